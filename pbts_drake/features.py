@@ -1,0 +1,100 @@
+"""Object features (surface, edge): what can be predicted, how they are explored, and the gains.
+
+The defaults are the paper's Table "Pose-based servo control parameters" (units mm, mm, mm; deg,
+deg, deg). Every value can be overridden from a scenario YAML through :class:`FeatureConfig`.
+
+- *predicted* components are those a tactile image determines (paper eqs. 4, 5, red);
+- *invariant* components leave the contact unchanged (blue) and are used for exploration.
+"""
+
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from pbts_drake.pose import COMPONENTS, PREDICTED_COMPONENTS, as_pose6, predicted_mask
+
+
+@dataclass(frozen=True)
+class Feature:
+    """A resolved object feature: component masks, reference and PI gains (paper units)."""
+
+    name: str
+    reference: np.ndarray  # F_P_R, mm/deg
+    kp: np.ndarray  # diagonal of K_P
+    ki: np.ndarray  # diagonal of K_I
+    integral_bounds: np.ndarray  # f[.] clips the integrated error to +-bounds, mm/deg
+
+    @property
+    def predicted(self) -> np.ndarray:
+        """Boolean mask of the components PoseNet predicts for this feature."""
+        return predicted_mask(self.name)
+
+    @property
+    def invariant(self) -> np.ndarray:
+        """Boolean mask of the exploration (invariant) components."""
+        return ~self.predicted
+
+    @property
+    def predicted_components(self) -> tuple[str, ...]:
+        return PREDICTED_COMPONENTS[self.name]
+
+    @property
+    def invariant_components(self) -> tuple[str, ...]:
+        return tuple(c for c in COMPONENTS if c not in PREDICTED_COMPONENTS[self.name])
+
+
+def _vec(*values: float) -> np.ndarray:
+    return np.array(values, dtype=float)
+
+
+#: The paper's controller table.
+PAPER_FEATURES: dict[str, Feature] = {
+    "surface": Feature(
+        name="surface",
+        reference=_vec(0, 1, -3, 0, 0, 0),
+        kp=_vec(1, 1, 1 / 2, 1 / 2, 1 / 2, 1),
+        ki=_vec(0, 0, 3 / 10, 1 / 10, 1 / 10, 0),
+        integral_bounds=_vec(0, 0, 5, 15, 15, 0),
+    ),
+    "edge": Feature(
+        name="edge",
+        reference=_vec(0, 1, -3, 0, 0, 0),
+        kp=_vec(1 / 2, 1, 1 / 2, 1 / 2, 1 / 2, 1 / 2),
+        ki=_vec(3 / 10, 0, 3 / 10, 1 / 10, 1 / 10, 1 / 10),
+        integral_bounds=_vec(5, 0, 5, 15, 15, 45),
+    ),
+}
+
+
+@dataclass
+class FeatureConfig:
+    """Scenario-level choice of feature; any field left None takes the paper's value."""
+
+    name: str = "surface"
+    reference: Optional[list[float]] = None
+    kp: Optional[list[float]] = None
+    ki: Optional[list[float]] = None
+    integral_bounds: Optional[list[float]] = None
+
+
+def resolve_feature(config: "FeatureConfig | str") -> Feature:
+    """Merges a :class:`FeatureConfig` (or a feature name) over the paper's defaults."""
+    if isinstance(config, str):
+        config = FeatureConfig(name=config)
+    if config.name not in PAPER_FEATURES:
+        raise ValueError(f"unknown feature {config.name!r}; expected one of {sorted(PAPER_FEATURES)}")
+    base = PAPER_FEATURES[config.name]
+    overrides = {}
+    for f in ("reference", "kp", "ki", "integral_bounds"):
+        value = getattr(config, f)
+        if value is not None:
+            try:
+                overrides[f] = as_pose6(value)
+            except ValueError as e:
+                raise ValueError(f"feature {config.name!r}: {f}: {e}") from None
+    if "integral_bounds" in overrides and np.any(overrides["integral_bounds"] < 0):
+        raise ValueError(f"feature {config.name!r}: integral_bounds must be non-negative")
+    return dataclasses.replace(base, **overrides)

@@ -1,0 +1,134 @@
+"""Ground truth of the sensor pose in the contact frame, F_P_S, from the object geometry itself.
+
+Everything here goes through SceneGraph queries on the object's proximity geometry (primitives and
+true, non-convex meshes alike); nothing knows which object it is looking at.
+
+Surface feature
+    Let p be the origin of S (the undeformed dome apex). ``ComputeSignedDistanceToPoint`` gives
+    the signed distance d from p to the object and its gradient n (the outward normal at the
+    nearest point c = p - d n). F has origin c and z = n; its x-axis is S's x-axis projected onto
+    the tangent plane, so that F_P_S = (0, 0, d; alpha, beta, 0) exactly as paper eq. 4 expects.
+
+Edge feature (objects with a flat top face whose outward normal is the model's +z axis)
+    The top plane height and the object's extent along n come from its oriented bounding boxes
+    (``ComputeObbInWorld``). p is projected onto a probe plane inside the slab, ``probe depth``
+    below the top (default: half the slab height). There the signed distance to the object is the
+    in-plane distance to the side wall, and its gradient is the outward edge normal in the top face.
+    F has origin on the top rim above the nearest wall point, z = top normal, x = outward edge
+    normal, y = z x x (along the edge), giving F_P_S = (x, 0, z; alpha, beta, gamma) (eq. 5).
+    Where the probe's nearest surface is not a side wall (p too far inside the top face), the
+    ground truth is unknown and ``None`` is returned.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import numpy as np
+from pydrake.geometry import GeometryId, QueryObject
+from pydrake.math import RigidTransform, RotationMatrix
+
+
+class NoGroundTruth(RuntimeError):
+    """Raised where the contact frame is not defined by the geometry (e.g. no geometry at all)."""
+
+
+def _nearest(query_object: QueryObject, p_BQ: np.ndarray, geometry_ids: frozenset):
+    nearest = None
+    for result in query_object.ComputeSignedDistanceToPoint(p_BQ, np.inf):
+        if result.id_G in geometry_ids and (nearest is None or result.distance < nearest.distance):
+            nearest = result
+    return nearest
+
+
+def _unit(v: np.ndarray) -> Optional[np.ndarray]:
+    norm = np.linalg.norm(v)
+    return None if norm < 1e-9 else v / norm
+
+
+def _frame(origin: np.ndarray, x_axis: np.ndarray, z_axis: np.ndarray) -> RigidTransform:
+    y_axis = np.cross(z_axis, x_axis)
+    return RigidTransform(RotationMatrix(np.column_stack([x_axis, y_axis, z_axis])), origin)
+
+
+class SurfaceGroundTruth:
+    """Contact frame of a surface feature at the point of the object nearest to the sensor apex."""
+
+    def __init__(self, geometry_ids: Sequence[GeometryId]):
+        if not geometry_ids:
+            raise NoGroundTruth("the object has no proximity geometry to measure the surface against")
+        self._ids = frozenset(geometry_ids)
+
+    def CalcContactFrame(self, query_object: QueryObject, X_BS: RigidTransform) -> Optional[RigidTransform]:
+        """X_BF for the sensor at X_BS, or None where the geometry gives no normal."""
+        p = X_BS.translation()
+        nearest = _nearest(query_object, p, self._ids)
+        if nearest is None:
+            return None
+        z_axis = _unit(np.asarray(nearest.grad_W).reshape(3))
+        if z_axis is None:
+            return None
+        x_S = X_BS.rotation().col(0)
+        x_axis = _unit(x_S - x_S.dot(z_axis) * z_axis)
+        if x_axis is None:  # S's x-axis along the normal: any tangent direction will do.
+            x_axis = _unit(np.cross(X_BS.rotation().col(1), z_axis))
+        return _frame(p - nearest.distance * z_axis, x_axis, z_axis)
+
+
+class EdgeGroundTruth:
+    """Contact frame of the top edge of a flat-topped object, nearest to the sensor apex."""
+
+    def __init__(self, geometry_ids: Sequence[GeometryId], top_normal_B: np.ndarray,
+                 probe_depth: Optional[float] = None):
+        if not geometry_ids:
+            raise NoGroundTruth("the object has no proximity geometry to find its edge on")
+        self._ids = frozenset(geometry_ids)
+        self._n = _unit(np.asarray(top_normal_B, dtype=float))
+        if self._n is None:
+            raise ValueError("the top-face normal must be non-zero")
+        self._probe_depth = probe_depth
+        self._slab: Optional[tuple[float, float]] = None  # (top height, probe height) along n
+
+    def _calc_slab(self, query_object: QueryObject) -> tuple[float, float]:
+        heights = []
+        for geometry_id in self._ids:
+            obb = query_object.ComputeObbInWorld(geometry_id)
+            if obb is None:
+                raise NoGroundTruth(f"geometry {geometry_id} has no bounding box (a half space has no edge)")
+            X_WB, half = obb.pose(), obb.half_width()
+            for sx in (-1, 1):
+                for sy in (-1, 1):
+                    for sz in (-1, 1):
+                        corner = X_WB @ (half * np.array([sx, sy, sz]))
+                        heights.append(float(corner.dot(self._n)))
+        top, bottom = max(heights), min(heights)
+        depth = self._probe_depth if self._probe_depth is not None else 0.5 * (top - bottom)
+        if not 0 < depth < top - bottom:
+            raise NoGroundTruth(f"edge probe depth {depth * 1e3:.1f} mm is outside the object's "
+                                f"{(top - bottom) * 1e3:.1f} mm thickness")
+        return top, top - depth
+
+    def top_height(self, query_object: QueryObject) -> float:
+        """Height of the top face along the top normal (m, in B)."""
+        if self._slab is None:
+            self._slab = self._calc_slab(query_object)
+        return self._slab[0]
+
+    def CalcContactFrame(self, query_object: QueryObject, X_BS: RigidTransform) -> Optional[RigidTransform]:
+        """X_BF for the sensor at X_BS, or None where the nearest edge is not determined."""
+        top = self.top_height(query_object)
+        probe = self._slab[1]
+        n = self._n
+        p = X_BS.translation()
+        q = p - (p.dot(n) - probe) * n
+        nearest = _nearest(query_object, q, self._ids)
+        if nearest is None:
+            return None
+        grad = np.asarray(nearest.grad_W).reshape(3)
+        if abs(grad.dot(n)) > 1e-6:
+            return None  # the probe's nearest surface is the top or bottom face, not a side wall.
+        x_axis = _unit(grad - grad.dot(n) * n)
+        if x_axis is None:
+            return None
+        wall_point = q - nearest.distance * x_axis
+        return _frame(wall_point + (top - probe) * n, x_axis, n)

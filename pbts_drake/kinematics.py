@@ -1,0 +1,145 @@
+"""Inverse kinematics of the IRB 120 with the TacTip frame S as the tool point.
+
+``Irb120Kinematics.Solve`` puts S at a target pose within the joint limits. The fast path is a
+damped Newton iteration on Drake's spatial Jacobian of S, warm-started from the current joint
+angles (servo steps are small, so it converges in two or three iterations). Where it fails (a
+large jump, a branch change, a limit in the way) Drake's ``InverseKinematics`` with joint limits
+is solved from several starting points. A target that neither reaches raises
+:class:`UnreachablePoseError`, naming the pose and the reason.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Optional, Sequence
+
+import numpy as np
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.multibody.inverse_kinematics import InverseKinematics
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import Frame, JacobianWrtVariable
+from pydrake.solvers import Solve
+
+from pbts_drake.pose import format_pose6, from_transform
+
+logger = logging.getLogger(__name__)
+
+POSITION_TOLERANCE_M = 1e-7
+ORIENTATION_TOLERANCE_RAD = 1e-6
+
+
+class UnreachablePoseError(RuntimeError):
+    """A commanded sensor pose that the arm cannot reach within its joint limits."""
+
+
+def _pose_residual(X_target: RigidTransform, X_now: RigidTransform) -> np.ndarray:
+    """Spatial error [rotation vector; translation] taking X_now to X_target, in the base frame."""
+    angle_axis = (X_target.rotation() @ X_now.rotation().inverse()).ToAngleAxis()
+    return np.concatenate([angle_axis.axis() * angle_axis.angle(), X_target.translation() - X_now.translation()])
+
+
+class Irb120Kinematics:
+    """Forward and inverse kinematics of sensor frame S for the arm's joints in ``plant``."""
+
+    def __init__(self, plant: MultibodyPlant, sensor_frame: Frame, joint_names: Sequence[str]):
+        self._plant = plant
+        self._frame_S = sensor_frame
+        self._context = plant.CreateDefaultContext()
+        self._joints = [plant.GetJointByName(name) for name in joint_names]
+        self._q_lower = np.array([j.position_lower_limits()[0] for j in self._joints])
+        self._q_upper = np.array([j.position_upper_limits()[0] for j in self._joints])
+        self._v_max = np.array([j.velocity_upper_limits()[0] for j in self._joints])
+        self._indices = [j.position_start() for j in self._joints]
+        if plant.num_positions() != len(self._joints):
+            raise ValueError("the kinematics plant must have only the arm's joints as positions")
+
+    @property
+    def joint_names(self) -> list[str]:
+        return [j.name() for j in self._joints]
+
+    @property
+    def position_lower_limits(self) -> np.ndarray:
+        return self._q_lower.copy()
+
+    @property
+    def position_upper_limits(self) -> np.ndarray:
+        return self._q_upper.copy()
+
+    @property
+    def velocity_limits(self) -> np.ndarray:
+        return self._v_max.copy()
+
+    def _set(self, q: np.ndarray) -> None:
+        full = np.zeros(self._plant.num_positions())
+        full[self._indices] = q
+        self._plant.SetPositions(self._context, full)
+
+    def CalcSensorPose(self, q: np.ndarray) -> RigidTransform:
+        """X_BS at joint angles q (rad)."""
+        self._set(np.asarray(q, dtype=float))
+        return self._frame_S.CalcPoseInWorld(self._context)
+
+    def CheckLimits(self, q: np.ndarray) -> Optional[str]:
+        """None within the joint limits, else a message naming the violated joint."""
+        for name, value, lo, hi in zip(self.joint_names, q, self._q_lower, self._q_upper):
+            if not lo - 1e-9 <= value <= hi + 1e-9:
+                return (f"{name} would be at {np.degrees(value):.1f} deg, outside its limits "
+                        f"[{np.degrees(lo):.0f}, {np.degrees(hi):.0f}] deg")
+        return None
+
+    def _newton(self, X_target: RigidTransform, q_guess: np.ndarray, clamp: bool,
+                max_iterations: int = 30) -> tuple[np.ndarray, bool]:
+        q = np.array(q_guess, dtype=float)
+        world = self._plant.world_frame()
+        damping = 1e-6
+        for _ in range(max_iterations):
+            self._set(q)
+            residual = _pose_residual(X_target, self._frame_S.CalcPoseInWorld(self._context))
+            if (np.linalg.norm(residual[3:]) < POSITION_TOLERANCE_M
+                    and np.linalg.norm(residual[:3]) < ORIENTATION_TOLERANCE_RAD):
+                return q, True
+            J = self._plant.CalcJacobianSpatialVelocity(
+                self._context, JacobianWrtVariable.kQDot, self._frame_S, np.zeros(3), world, world)
+            J = J[:, self._indices]
+            dq = J.T @ np.linalg.solve(J @ J.T + damping * np.eye(6), residual)
+            step = np.max(np.abs(dq))
+            if step > 0.3:  # keep each Newton step in the region where linearisation holds
+                dq *= 0.3 / step
+            q = q + dq
+            if clamp:
+                q = np.clip(q, self._q_lower, self._q_upper)
+        return q, False
+
+    def _drake_ik(self, X_target: RigidTransform, q_guess: np.ndarray) -> Optional[np.ndarray]:
+        ik = InverseKinematics(self._plant, with_joint_limits=True)
+        world = self._plant.world_frame()
+        p = X_target.translation()
+        ik.AddPositionConstraint(self._frame_S, np.zeros(3), world, p - 1e-6, p + 1e-6)
+        ik.AddOrientationConstraint(self._frame_S, RotationMatrix(), world, X_target.rotation(), 1e-5)
+        prog = ik.get_mutable_prog()
+        prog.AddQuadraticErrorCost(np.eye(len(q_guess)), q_guess, ik.q())
+        prog.SetInitialGuess(ik.q(), q_guess)
+        result = Solve(prog)
+        if not result.is_success():
+            return None
+        return np.clip(result.GetSolution(ik.q()), self._q_lower, self._q_upper)
+
+    def Solve(self, X_target: RigidTransform, q_guess: np.ndarray) -> np.ndarray:
+        """Joint angles (rad, within limits) putting S at X_target, near q_guess."""
+        q_guess = np.clip(np.asarray(q_guess, dtype=float), self._q_lower, self._q_upper)
+        q, ok = self._newton(X_target, q_guess, clamp=True)
+        if ok and self.CheckLimits(q) is None:
+            return q
+        starts = [q_guess, 0.5 * (self._q_lower + self._q_upper), np.radians([0, 20, 20, 0, 50, 0])]
+        for start in starts:
+            q = self._drake_ik(X_target, start)
+            if q is not None:
+                q, ok = self._newton(X_target, q, clamp=True, max_iterations=5)
+                if ok:
+                    return q
+        # Diagnose: does an unconstrained solution exist that violates a joint limit?
+        q_free, ok = self._newton(X_target, q_guess, clamp=False, max_iterations=60)
+        reason = self.CheckLimits(q_free) if ok else None
+        reason = reason or "it is out of the arm's reach"
+        raise UnreachablePoseError(
+            f"sensor pose {format_pose6(from_transform(X_target), 1)} (mm, deg, in B) is unreachable: {reason}")

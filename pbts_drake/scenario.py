@@ -1,0 +1,122 @@
+"""Typed scenarios, loaded from YAML with Drake's ``yaml_load_typed``.
+
+Poses in a scenario are the paper's 6-vectors (mm, deg). A scenario file may hold one scenario or
+a mapping of named scenarios (``LoadScenario(filename=..., scenario_name=...)``).
+"""
+
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import yaml
+from pydrake.common.yaml import yaml_load_typed
+
+from pbts_drake.features import FeatureConfig, resolve_feature
+from pbts_drake.pose import as_pose6
+
+
+@dataclass
+class ObjectSpec:
+    """An object to touch: an SDF file (path or package:// URI) holding one model, posed in B."""
+
+    file: str = "package://pbts_drake/objects/sphere.sdf"
+    pose: list[float] = field(default_factory=lambda: [400.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+
+
+@dataclass
+class SensorMount:
+    """The TacTip on the flange: its model and an optional mounting offset (mm, deg) on tool0."""
+
+    file: str = "package://pbts_drake/tactip/tactip.sdf"
+    mounting_offset: list[float] = field(default_factory=lambda: [0.0] * 6)
+
+
+@dataclass
+class Irb120SimDriver:
+    """Simulated IRC5: straight-line Cartesian moves at a set TCP speed, via inverse kinematics.
+
+    ``mode`` is ``kinematic`` (joints follow the IK solution exactly) or ``dynamic`` (a discrete
+    MultibodyPlant with position-controlled joints tracks it).
+    """
+
+    mode: str = "kinematic"
+    tcp_speed_mm_s: float = 100.0
+    angular_speed_deg_s: float = 100.0
+    interpolation_period_sec: float = 0.02
+    plant_time_step_sec: float = 0.001
+    joint_stiffness: float = 4000.0
+    joint_damping: float = 120.0
+    initial_joint_guess_deg: list[float] = field(default_factory=lambda: [0.0, 10.0, 20.0, 0.0, 60.0, 0.0])
+
+
+@dataclass
+class Scenario:
+    """Everything one servo run needs. Defaults: the paper's sphere experiment."""
+
+    objects: list[ObjectSpec] = field(default_factory=lambda: [ObjectSpec()])
+    sensor: SensorMount = field(default_factory=SensorMount)
+    driver: Irb120SimDriver = field(default_factory=Irb120SimDriver)
+    feature: FeatureConfig = field(default_factory=FeatureConfig)
+    start_pose: list[float] = field(default_factory=lambda: [400.0, 0.0, 77.0, 0.0, 0.0, 0.0])
+    control_period_sec: float = 0.1
+    steps: int = 80
+    estimator: str = "oracle"
+    seed: int = 0
+    edge_probe_depth_mm: Optional[float] = None
+
+    def validate(self) -> "Scenario":
+        """Raises ValueError naming the first malformed field; returns self."""
+        try:
+            as_pose6(self.start_pose)
+            as_pose6(self.sensor.mounting_offset)
+            for i, obj in enumerate(self.objects):
+                try:
+                    as_pose6(obj.pose)
+                except ValueError as e:
+                    raise ValueError(f"objects[{i}].pose: {e}") from None
+            resolve_feature(self.feature)
+        except ValueError as e:
+            raise ValueError(f"scenario: {e}") from None
+        if not self.objects:
+            raise ValueError("scenario: objects: at least one object is needed")
+        if self.control_period_sec <= 0:
+            raise ValueError(f"scenario: control_period_sec must be positive, got {self.control_period_sec}")
+        if self.steps < 0:
+            raise ValueError(f"scenario: steps must be >= 0, got {self.steps}")
+        if self.estimator not in ("oracle",):
+            raise ValueError(f"scenario: estimator {self.estimator!r} is not available (expected 'oracle')")
+        d = self.driver
+        if d.mode not in ("kinematic", "dynamic"):
+            raise ValueError(f"scenario: driver.mode must be 'kinematic' or 'dynamic', got {d.mode!r}")
+        for name in ("tcp_speed_mm_s", "angular_speed_deg_s", "interpolation_period_sec", "plant_time_step_sec"):
+            if not getattr(d, name) > 0:
+                raise ValueError(f"scenario: driver.{name} must be positive, got {getattr(d, name)}")
+        if len(d.initial_joint_guess_deg) != 6:
+            raise ValueError("scenario: driver.initial_joint_guess_deg needs 6 joint angles")
+        return self
+
+
+def LoadScenario(*, filename: "str | Path | None" = None, data: "str | None" = None,
+                 scenario_name: "str | None" = None) -> Scenario:
+    """Loads a :class:`Scenario` from a YAML file or string, optionally a named child of it."""
+    if (filename is None) == (data is None):
+        raise ValueError("LoadScenario needs exactly one of filename= or data=")
+    source = f"file {filename}" if filename is not None else "YAML text"
+    try:
+        kwargs = dict(schema=Scenario, child_name=scenario_name, defaults=Scenario())
+        if filename is not None:
+            scenario = yaml_load_typed(filename=str(filename), **kwargs)
+        else:
+            scenario = yaml_load_typed(data=data, **kwargs)
+    except (RuntimeError, KeyError, TypeError, ValueError, AssertionError, yaml.YAMLError) as e:
+        where = f" (scenario {scenario_name!r})" if scenario_name else ""
+        detail = str(e) or type(e).__name__
+        raise ValueError(f"malformed scenario in {source}{where}: {detail}") from None
+    return scenario.validate()
+
+
+def replace(scenario: Scenario, **changes) -> Scenario:
+    """A copy of ``scenario`` with fields replaced (validated)."""
+    return dataclasses.replace(scenario, **changes).validate()

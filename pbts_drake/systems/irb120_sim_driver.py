@@ -1,0 +1,137 @@
+"""A simulated IRC5 cabinet: MoveL-style straight-line Cartesian motion to commanded sensor poses."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from typing import Optional
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.systems.framework import Context, LeafSystem, State
+
+from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
+
+logger = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class _Motion:
+    """The straight-line segment being executed (an abstract state value)."""
+
+    X_start: RigidTransform
+    X_goal: RigidTransform
+    t_start: float
+    duration: float
+
+    def pose_at(self, t: float) -> RigidTransform:
+        s = 1.0 if self.duration <= 0 else min(max((t - self.t_start) / self.duration, 0.0), 1.0)
+        p = (1 - s) * self.X_start.translation() + s * self.X_goal.translation()
+        R = self.X_start.rotation().ToQuaternion().slerp(s, self.X_goal.rotation().ToQuaternion())
+        return RigidTransform(R, p)
+
+
+def _same_pose(a: RigidTransform, b: RigidTransform) -> bool:
+    return a.IsNearlyEqualTo(b, 1e-12)
+
+
+class Irb120SimDriver(LeafSystem):
+    """Moves the arm's joints as the IRC5 does for a MoveL to each new ``X_BS_command``.
+
+    Every ``interpolation_period_sec`` the driver checks the command; a new one starts a
+    straight-line segment (linear in position, slerp in orientation) from the current sensor pose,
+    timed by the TCP and angular speeds and stretched where a joint would exceed its speed limit.
+    Each tick it solves IK for the pose on the segment one tick ahead and sets the joint command.
+    The target is solved first: an unreachable target (or a joint-limit violation on the way)
+    raises :class:`~pbts_drake.kinematics.UnreachablePoseError` and the arm holds still.
+
+    .. pydrake_system::
+
+        name: Irb120SimDriver
+        input_ports:
+        - X_BS_command
+        output_ports:
+        - q_command
+        - v_command
+        - X_BS_goal
+
+    State: discrete group 0 is [q_command; v_command] (12); abstract state is the active segment.
+    """
+
+    def __init__(self, kinematics: Irb120Kinematics, q_initial: np.ndarray, *, tcp_speed: float,
+                 angular_speed: float, interpolation_period_sec: float,
+                 control_period_sec: Optional[float] = None):
+        super().__init__()
+        self._kinematics = kinematics
+        self._tcp_speed = float(tcp_speed)
+        self._angular_speed = float(angular_speed)
+        self._h = float(interpolation_period_sec)
+        self._control_period = control_period_sec
+        self._warned_slow = False
+        q_initial = np.asarray(q_initial, dtype=float)
+        X_initial = kinematics.CalcSensorPose(q_initial)
+        self._command_port = self.DeclareAbstractInputPort("X_BS_command", AbstractValue.Make(X_initial))
+        self._state_index = self.DeclareDiscreteState(np.concatenate([q_initial, np.zeros(6)]))
+        self._motion_index = self.DeclareAbstractState(AbstractValue.Make(_Motion(X_initial, X_initial, 0.0, 0.0)))
+        self.DeclareVectorOutputPort("q_command", 6, self._calc_q, {self.xd_ticket()})
+        self.DeclareVectorOutputPort("v_command", 6, self._calc_v, {self.xd_ticket()})
+        self.DeclareAbstractOutputPort("X_BS_goal", lambda: AbstractValue.Make(RigidTransform()),
+                                       self._calc_goal, {self.all_state_ticket()})
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self._h, 0.0, self._tick)
+
+    @property
+    def kinematics(self) -> Irb120Kinematics:
+        return self._kinematics
+
+    def SetJointPositions(self, context: Context, q: np.ndarray) -> None:
+        """Places the arm at q (rad) at rest, with no motion pending."""
+        q = np.asarray(q, dtype=float)
+        problem = self._kinematics.CheckLimits(q)
+        if problem:
+            raise UnreachablePoseError(f"initial joint angles: {problem}")
+        context.SetDiscreteState(self._state_index, np.concatenate([q, np.zeros(6)]))
+        X = self._kinematics.CalcSensorPose(q)
+        context.SetAbstractState(self._motion_index, _Motion(X, X, context.get_time(), 0.0))
+
+    def _duration(self, X_from: RigidTransform, X_to: RigidTransform, q_from: np.ndarray,
+                  q_to: np.ndarray) -> float:
+        distance = np.linalg.norm(X_to.translation() - X_from.translation())
+        angle = (X_from.rotation().inverse() @ X_to.rotation()).ToAngleAxis().angle()
+        duration = max(distance / self._tcp_speed, angle / self._angular_speed)
+        # The IRC5 slows a move down where an axis would exceed its speed limit.
+        joint_time = np.max(np.abs(q_to - q_from) / self._kinematics.velocity_limits)
+        return max(duration, joint_time)
+
+    def _tick(self, context: Context, state: State) -> None:
+        t = context.get_time()
+        qv = context.get_discrete_state(self._state_index).get_value()
+        q = qv[:6]
+        motion: _Motion = context.get_abstract_state(self._motion_index).get_value()
+        X_command: RigidTransform = self._command_port.Eval(context)
+        if not _same_pose(X_command, motion.X_goal):
+            X_now = self._kinematics.CalcSensorPose(q)
+            q_goal = self._kinematics.Solve(X_command, q)  # raises before anything moves
+            duration = self._duration(X_now, X_command, q, q_goal)
+            budget = None if self._control_period is None else self._control_period - self._h
+            if budget is not None and duration > budget and not self._warned_slow:
+                logger.warning("a move takes %.3f s, longer than the %.3f s left in the control period; "
+                               "the arm will lag its commands (raise tcp_speed_mm_s)", duration, budget)
+                self._warned_slow = True
+            motion = _Motion(X_now, X_command, t, duration)
+            state.get_mutable_abstract_state(self._motion_index).set_value(motion)
+        if t >= motion.t_start + motion.duration:  # q is already on the goal: come to rest
+            if np.any(qv[6:]):
+                state.get_mutable_discrete_state(self._state_index).set_value(np.concatenate([q, np.zeros(6)]))
+            return
+        q_next = self._kinematics.Solve(motion.pose_at(t + self._h), q)
+        state.get_mutable_discrete_state(self._state_index).set_value(np.concatenate([q_next, (q_next - q) / self._h]))
+
+    def _calc_q(self, context: Context, output) -> None:
+        output.SetFromVector(context.get_discrete_state(self._state_index).get_value()[:6])
+
+    def _calc_v(self, context: Context, output) -> None:
+        output.SetFromVector(context.get_discrete_state(self._state_index).get_value()[6:])
+
+    def _calc_goal(self, context: Context, output: AbstractValue) -> None:
+        output.set_value(context.get_abstract_state(self._motion_index).get_value().X_goal)

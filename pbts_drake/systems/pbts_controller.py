@@ -1,0 +1,122 @@
+"""Discrete PI controller on SE(3): the pose-based tactile servo law of the paper (eqs. 1, 9, 10)."""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.common.eigen_geometry import Quaternion
+from pydrake.systems.framework import BasicVector, Context, DiscreteValues, LeafSystem
+
+from pbts_drake.features import Feature
+from pbts_drake.pose import (
+    mask_transform,
+    pose6_to_si,
+    pose_error_transform,
+    to_transform,
+    transform_to_vector,
+    vector_to_transform,
+)
+
+
+def _pack(X: RigidTransform) -> np.ndarray:
+    return np.concatenate([X.rotation().ToQuaternion().wxyz(), X.translation()])
+
+
+def _unpack(packed: np.ndarray) -> RigidTransform:
+    q = np.asarray(packed[:4])
+    return RigidTransform(Quaternion(q / np.linalg.norm(q)), np.asarray(packed[4:7]))
+
+
+class PbtsController(LeafSystem):
+    """Pose-based tactile servo controller (discrete PI on the SE(3) pose error).
+
+    At every ``period_sec`` it computes, with F_P_S the estimated sensor pose in the contact frame
+    (only the feature's predicted components are used, the others are zero as in paper eq. 4/5)::
+
+        E(t) = inverse(F_P_S(t)) * F_P_R                           (eq. 1)
+        I(t) = clip(I(t-1) + E(t), -bounds, +bounds)               (anti-windup f)
+        U(t) = K_P E(t) + K_I I(t)                                 (eq. 9, as 6-vectors)
+        B_P_S_command = B_P_S_measured(t) * U(t)                   (eq. 10)
+
+    E, I and U are 6-vectors (x, y, z [m]; roll, pitch, yaw [rad]) in the sensor frame; the gains
+    are dimensionless, so they equal the paper's values in mm/deg.
+
+    .. pydrake_system::
+
+        name: PbtsController
+        input_ports:
+        - X_FS_estimated
+        - X_BS_measured
+        output_ports:
+        - X_BS_command
+        - pose_error
+        - control_correction
+        - integrated_error
+
+    State: discrete group 0 is the integrated error I (6); further groups hold the last E, U and the
+    held command pose, so that outputs only change at control updates.
+    """
+
+    def __init__(self, feature: Feature, period_sec: float, X_BS_initial: RigidTransform):
+        super().__init__()
+        if not period_sec > 0:
+            raise ValueError(f"controller period must be positive, got {period_sec}")
+        self._feature = feature
+        self._period_sec = float(period_sec)
+        self._mask = feature.predicted.copy()
+        self._X_FR = to_transform(feature.reference)
+        self._kp = feature.kp.copy()
+        self._ki = feature.ki.copy()
+        self._bounds = pose6_to_si(feature.integral_bounds)
+
+        self._estimate_port = self.DeclareAbstractInputPort("X_FS_estimated", AbstractValue.Make(RigidTransform()))
+        self._measured_port = self.DeclareAbstractInputPort("X_BS_measured", AbstractValue.Make(RigidTransform()))
+
+        self._integral_index = self.DeclareDiscreteState(6)
+        self._error_index = self.DeclareDiscreteState(6)
+        self._correction_index = self.DeclareDiscreteState(6)
+        self._command_index = self.DeclareDiscreteState(BasicVector(_pack(X_BS_initial)))
+
+        self.DeclareAbstractOutputPort(
+            "X_BS_command",
+            lambda: AbstractValue.Make(RigidTransform()),
+            self._calc_command,
+            prerequisites_of_calc={self.discrete_state_ticket(self._command_index)},
+        )
+        self.DeclareStateOutputPort("pose_error", self._error_index)
+        self.DeclareStateOutputPort("control_correction", self._correction_index)
+        self.DeclareStateOutputPort("integrated_error", self._integral_index)
+        self.DeclarePeriodicDiscreteUpdateEvent(self._period_sec, 0.0, self._update)
+
+    @property
+    def feature(self) -> Feature:
+        return self._feature
+
+    @property
+    def period_sec(self) -> float:
+        return self._period_sec
+
+    def reset_integral(self, context: Context) -> None:
+        """Zeroes the integrated error (e.g. after re-establishing contact)."""
+        context.SetDiscreteState(self._integral_index, np.zeros(6))
+
+    def set_command(self, context: Context, X_BS: RigidTransform) -> None:
+        """Sets the held command pose (e.g. the start pose before the first update)."""
+        context.SetDiscreteState(self._command_index, _pack(X_BS))
+
+    def _update(self, context: Context, discrete_state: DiscreteValues) -> None:
+        X_FS = mask_transform(self._estimate_port.Eval(context), self._mask)
+        X_BS = self._measured_port.Eval(context)
+        error = transform_to_vector(pose_error_transform(X_FS, self._X_FR))
+        integral = context.get_discrete_state(self._integral_index).get_value() + error
+        integral = np.clip(integral, -self._bounds, self._bounds)
+        correction = self._kp * error + self._ki * integral
+        X_BS_command = X_BS @ vector_to_transform(correction)
+        discrete_state.set_value(self._integral_index, integral)
+        discrete_state.set_value(self._error_index, error)
+        discrete_state.set_value(self._correction_index, correction)
+        discrete_state.set_value(self._command_index, _pack(X_BS_command))
+
+    def _calc_command(self, context: Context, output: AbstractValue) -> None:
+        output.set_value(_unpack(context.get_discrete_state(self._command_index).get_value()))
