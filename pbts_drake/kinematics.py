@@ -24,8 +24,8 @@ from pbts_drake.pose import format_pose6, from_transform
 
 logger = logging.getLogger(__name__)
 
-POSITION_TOLERANCE_M = 1e-7
-ORIENTATION_TOLERANCE_RAD = 1e-6
+POSITION_TOLERANCE_M = 1e-9
+ORIENTATION_TOLERANCE_RAD = 1e-8
 
 
 class UnreachablePoseError(RuntimeError):

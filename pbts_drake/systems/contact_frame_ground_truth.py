@@ -6,7 +6,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.geometry import QueryObject
 from pydrake.math import RigidTransform
-from pydrake.systems.framework import Context, LeafSystem
+from pydrake.systems.framework import Context, LeafSystem, ValueProducer
 
 from pbts_drake.ground_truth import EdgeGroundTruth, NoGroundTruth, SurfaceGroundTruth
 from pbts_drake.pose import format_pose6, from_transform, transform_to_vector
@@ -37,7 +37,8 @@ class ContactFrameGroundTruth(LeafSystem):
         self._query_port = self.DeclareAbstractInputPort("query_object", AbstractValue.Make(QueryObject()))
         self._pose_port = self.DeclareAbstractInputPort("X_BS_measured", AbstractValue.Make(RigidTransform()))
         frame_cache = self.DeclareCacheEntry(
-            "X_BF", lambda: AbstractValue.Make([None]), self._calc_frame_cache,
+            "contact frame", ValueProducer(allocate=lambda: AbstractValue.Make([None, None]),
+                                           calc=self._calc_frame_cache),
             {self.all_input_ports_ticket()})
         self._frame_cache = frame_cache
         self.DeclareAbstractOutputPort("X_FS_true", lambda: AbstractValue.Make(RigidTransform()),

@@ -6,7 +6,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.common.eigen_geometry import Quaternion
-from pydrake.systems.framework import BasicVector, Context, DiscreteValues, LeafSystem
+from pydrake.systems.framework import BasicVector, Context, DiscreteValues, LeafSystem, ValueProducer
 
 from pbts_drake.features import Feature
 from pbts_drake.pose import (
@@ -54,8 +54,9 @@ class PbtsController(LeafSystem):
         - control_correction
         - integrated_error
 
-    State: discrete group 0 is the integrated error I (6); further groups hold the last E, U and the
-    held command pose, so that outputs only change at control updates.
+    State: discrete group 0 is the integrated error I (6), group 1 the held command pose. The
+    ``pose_error`` and ``control_correction`` outputs are E and U computed from the present inputs,
+    i.e. what the next update applies (a logger sampling at the control period records them).
     """
 
     def __init__(self, feature: Feature, period_sec: float, X_BS_initial: RigidTransform):
@@ -74,9 +75,12 @@ class PbtsController(LeafSystem):
         self._measured_port = self.DeclareAbstractInputPort("X_BS_measured", AbstractValue.Make(RigidTransform()))
 
         self._integral_index = self.DeclareDiscreteState(6)
-        self._error_index = self.DeclareDiscreteState(6)
-        self._correction_index = self.DeclareDiscreteState(6)
         self._command_index = self.DeclareDiscreteState(BasicVector(_pack(X_BS_initial)))
+        # E, the clipped integral and U from the present inputs: what the next update applies.
+        self._law = self.DeclareCacheEntry(
+            "control law", ValueProducer(allocate=lambda: AbstractValue.Make(np.zeros((3, 6))),
+                                         calc=self._calc_law),
+            {self.all_input_ports_ticket(), self.discrete_state_ticket(self._integral_index)})
 
         self.DeclareAbstractOutputPort(
             "X_BS_command",
@@ -84,8 +88,10 @@ class PbtsController(LeafSystem):
             self._calc_command,
             prerequisites_of_calc={self.discrete_state_ticket(self._command_index)},
         )
-        self.DeclareStateOutputPort("pose_error", self._error_index)
-        self.DeclareStateOutputPort("control_correction", self._correction_index)
+        law_ticket = {self._law.ticket()}
+        self.DeclareVectorOutputPort("pose_error", 6, lambda c, o: o.SetFromVector(self._law.Eval(c)[0]), law_ticket)
+        self.DeclareVectorOutputPort("control_correction", 6,
+                                     lambda c, o: o.SetFromVector(self._law.Eval(c)[2]), law_ticket)
         self.DeclareStateOutputPort("integrated_error", self._integral_index)
         self.DeclarePeriodicDiscreteUpdateEvent(self._period_sec, 0.0, self._update)
 
@@ -105,17 +111,18 @@ class PbtsController(LeafSystem):
         """Sets the held command pose (e.g. the start pose before the first update)."""
         context.SetDiscreteState(self._command_index, _pack(X_BS))
 
-    def _update(self, context: Context, discrete_state: DiscreteValues) -> None:
+    def _calc_law(self, context: Context, value: AbstractValue) -> None:
         X_FS = mask_transform(self._estimate_port.Eval(context), self._mask)
-        X_BS = self._measured_port.Eval(context)
         error = transform_to_vector(pose_error_transform(X_FS, self._X_FR))
         integral = context.get_discrete_state(self._integral_index).get_value() + error
         integral = np.clip(integral, -self._bounds, self._bounds)
         correction = self._kp * error + self._ki * integral
-        X_BS_command = X_BS @ vector_to_transform(correction)
+        value.set_value(np.array([error, integral, correction]))
+
+    def _update(self, context: Context, discrete_state: DiscreteValues) -> None:
+        _, integral, correction = self._law.Eval(context)
+        X_BS_command = self._measured_port.Eval(context) @ vector_to_transform(correction)
         discrete_state.set_value(self._integral_index, integral)
-        discrete_state.set_value(self._error_index, error)
-        discrete_state.set_value(self._correction_index, correction)
         discrete_state.set_value(self._command_index, _pack(X_BS_command))
 
     def _calc_command(self, context: Context, output: AbstractValue) -> None:

@@ -1,0 +1,171 @@
+"""The ``pbts`` command: servo runs, the demo and benchmarks."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from importlib.resources import files
+from pathlib import Path
+from typing import Optional, Sequence
+
+logger = logging.getLogger("pbts")
+
+
+def _scenarios_file() -> Path:
+    return Path(str(files("pbts_drake.scenarios") / "paper.yaml"))
+
+
+def _add_servo_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario-file", type=Path, help="YAML file of scenarios (default: the shipped paper.yaml)")
+    p.add_argument("--scenario-name", help="named scenario in --scenario-file (default: sphere, or disk for edges)")
+    p.add_argument("--object", help="SDF file (or package:// URI) holding one object model")
+    p.add_argument("--object-pose", help="object pose in B: 'x,y,z,alpha,beta,gamma' (mm, deg)")
+    p.add_argument("--feature", choices=["surface", "edge"])
+    p.add_argument("--start", help="initial sensor pose in B: 'x,y,z,alpha,beta,gamma' (mm, deg)")
+    p.add_argument("--reference", help="reference pose F_P_R: 'x,y,z,alpha,beta,gamma' (mm, deg)")
+    p.add_argument("--steps", type=int, help="number of control steps")
+    p.add_argument("--estimator", choices=["oracle"], help="pose estimator (posenet comes with trained models)")
+    p.add_argument("--mode", choices=["kinematic", "dynamic"], help="simulated arm: kinematic or dynamic")
+    p.add_argument("--seed", type=int, help="random seed")
+    p.add_argument("--out", type=Path, default=Path("runs/servo"), help="output folder (default runs/servo)")
+    p.add_argument("--meshcat", action="store_true", help="show the run live in Meshcat (prints the URL)")
+    p.add_argument("--html", type=Path, help="write a self-contained Meshcat replay to this HTML file")
+    p.add_argument("--diagram", type=Path, help="write the Diagram's picture (SVG with Graphviz, else .dot)")
+    p.add_argument("--plot", action="store_true", help="also write deviations.png")
+
+
+def scenario_from_args(args: argparse.Namespace):
+    """The Scenario named by --scenario-file/--scenario-name, with the command-line overrides."""
+    from pbts_drake.features import FeatureConfig
+    from pbts_drake.pose import parse_pose6
+    from pbts_drake.scenario import LoadScenario, ObjectSpec
+
+    name = args.scenario_name or ("disk" if args.feature == "edge" else "sphere")
+    scenario = LoadScenario(filename=args.scenario_file or _scenarios_file(), scenario_name=name)
+    if args.object:
+        pose = list(parse_pose6(args.object_pose)) if args.object_pose else scenario.objects[0].pose
+        scenario.objects = [ObjectSpec(file=str(Path(args.object).resolve()) if "://" not in args.object
+                                       else args.object, pose=pose)]
+    elif args.object_pose:
+        scenario.objects[0].pose = list(parse_pose6(args.object_pose))
+    if args.feature and args.feature != scenario.feature.name:
+        scenario.feature = FeatureConfig(name=args.feature)
+    if args.reference:
+        scenario.feature.reference = list(parse_pose6(args.reference))
+    if args.start:
+        scenario.start_pose = list(parse_pose6(args.start))
+    for attr in ("steps", "estimator", "seed"):
+        if getattr(args, attr) is not None:
+            setattr(scenario, attr, getattr(args, attr))
+    if args.mode:
+        scenario.driver.mode = args.mode
+    return scenario.validate()
+
+
+def _print_summary(summary: dict, out: Path) -> None:
+    truth = summary["ground_truth_after_settling"]
+    parts = [f"{k} {v['mean']:+.3f}±{v['std']:.3f}" for k, v in truth.items()
+             if k.split("_")[0] in summary["predicted_components"] and v["mean"] is not None]
+    print(f"{summary['steps_recorded']}/{summary['steps_requested']} steps, contact path "
+          f"{summary['contact_path_length_mm']:.1f} mm; true pose after settling: {', '.join(parts)}")
+    if summary.get("loop_closed_at_step") is not None:
+        print(f"loop closed at step {summary['loop_closed_at_step']}")
+    print(f"wrote {out / 'trajectory.csv'} and {out / 'summary.json'}")
+
+
+def cmd_servo(args: argparse.Namespace) -> int:
+    from pbts_drake.experiments.plots import PlotDeviations
+    from pbts_drake.experiments.servo import RunServo
+
+    scenario = scenario_from_args(args)
+    meshcat = None
+    if args.meshcat or args.html:
+        from pydrake.geometry import Meshcat
+        meshcat = Meshcat()
+        if args.meshcat:
+            print(f"Meshcat: {meshcat.web_url()}", flush=True)
+    summary = RunServo(scenario, args.out, meshcat=meshcat, html_path=args.html, diagram_path=args.diagram,
+                       progress=sys.stderr.isatty())
+    if args.plot:
+        PlotDeviations(args.out / "trajectory.csv", args.out / "deviations.png", summary)
+    _print_summary(summary, args.out)
+    if args.html:
+        print(f"wrote {args.html}")
+    if summary["error"]:
+        print(f"error: the run stopped early: {summary['error']}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from pydrake.geometry import Meshcat
+
+    from pbts_drake.experiments.plots import PlotDeviations
+    from pbts_drake.experiments.servo import RunServo
+    from pbts_drake.scenario import LoadScenario
+
+    status = 0
+    meshcat = Meshcat()
+    for name in ("sphere", "disk"):
+        out = args.out / name
+        scenario = LoadScenario(filename=_scenarios_file(), scenario_name=name)
+        meshcat.Delete()
+        summary = RunServo(scenario, out, meshcat=meshcat, html_path=out / "replay.html",
+                           diagram_path=out / "diagram.svg" if name == "sphere" else None)
+        PlotDeviations(out / "trajectory.csv", out / "deviations.png", summary)
+        print(f"== {name} ==")
+        _print_summary(summary, out)
+        print(f"wrote {out / 'deviations.png'} and {out / 'replay.html'}")
+        status |= bool(summary["error"])
+    return int(status)
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from pbts_drake.experiments.bench import RunBench
+
+    results = RunBench(repeats=args.repeats)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=2))
+    width = max(len(r["name"]) for r in results["figures"])
+    print(f"{'figure':<{width}}  {'value':>12}  unit          target")
+    for r in results["figures"]:
+        target = r.get("target", "")
+        print(f"{r['name']:<{width}}  {r['value']:>12.4g}  {r['unit']:<12}  {target}")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="pbts", description=__doc__)
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+    servo = sub.add_parser("servo", help="run the pose-based tactile servo loop in simulation")
+    _add_servo_arguments(servo)
+    servo.set_defaults(func=cmd_servo)
+    demo = sub.add_parser("demo", help="trace the sphere and the disk with the oracle estimator")
+    demo.add_argument("--out", type=Path, default=Path("runs/demo"))
+    demo.set_defaults(func=cmd_demo)
+    bench = sub.add_parser("bench", help="time the controller, driver and servo loop")
+    bench.add_argument("--out", type=Path, default=Path("runs/bench.json"))
+    bench.add_argument("--repeats", type=int, default=3)
+    bench.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return args.func(args)
+    except (ValueError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except RuntimeError as e:  # e.g. an unreachable start pose
+        print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,274 @@
+"""Closed-loop servo runs: build the diagram, simulate, record the trajectory and deviations.
+
+The diagram is station + ground truth + estimator + PbtsController (+ Meshcat drawing), all
+recorded by Drake's vector loggers at the control period. ``RunServo`` writes
+
+- ``trajectory.csv``: one row per control step, columns ``step,t_s``, then ``bs_``, ``est_``,
+  ``true_``, ``err_`` and ``u_`` 6-vectors (mm, deg), then ``force_n``;
+- ``summary.json``: mean and standard deviation of each ground-truth component over the run (and
+  after the settling steps), the contact path length and, if any, the error that ended the run.
+
+A run that fails (an unreachable pose, a lost ground truth) still writes every step recorded
+before the failure, and the error names what went wrong.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import logging
+import math
+import shutil
+import subprocess
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+from pydrake.geometry import Meshcat
+from pydrake.math import RigidTransform
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import Diagram, DiagramBuilder
+from pydrake.systems.primitives import LogVectorOutput, VectorLogSink
+
+from pbts_drake.features import Feature, resolve_feature
+from pbts_drake.ground_truth import EdgeGroundTruth, SurfaceGroundTruth
+from pbts_drake.pose import COLUMN_SUFFIXES, COMPONENTS, UNITS, from_transform, si_to_pose6, to_transform, vector_to_transform
+from pbts_drake.scenario import Scenario
+from pbts_drake.station import MakeStation, ObjectGeometryIds, StationPlant, StationVisualizer
+from pbts_drake.systems.contact_frame_ground_truth import ContactFrameGroundTruth
+from pbts_drake.systems.oracle_estimator import OracleEstimator
+from pbts_drake.systems.pbts_controller import PbtsController
+from pbts_drake.systems.pose_to_vector import PoseToVector
+from pbts_drake.systems.servo_visualizer import ServoVisualizer
+
+logger = logging.getLogger(__name__)
+
+PREFIXES = ("bs", "est", "true", "err", "u")
+TRAJECTORY_COLUMNS = ["step", "t_s"] + [f"{p}_{s}" for p in PREFIXES for s in COLUMN_SUFFIXES] + ["force_n"]
+SETTLING_STEPS = 10
+
+
+@dataclasses.dataclass
+class ServoDiagram:
+    """A built servo diagram and the handles a run needs."""
+
+    diagram: Diagram
+    station: Diagram
+    controller: PbtsController
+    feature: Feature
+    loggers: dict[str, VectorLogSink]
+    visualizer: Optional[ServoVisualizer] = None
+
+
+def MakeGroundTruth(scenario: Scenario, station: Diagram, feature: Feature):
+    """The surface or edge ground truth of the scenario's first object."""
+    plant = StationPlant(station)
+    ids = ObjectGeometryIds(plant, 0)
+    if feature.name == "surface":
+        return SurfaceGroundTruth(ids)
+    top_normal = to_transform(scenario.objects[0].pose).rotation().col(2)
+    depth = None if scenario.edge_probe_depth_mm is None else scenario.edge_probe_depth_mm * 1e-3
+    return EdgeGroundTruth(ids, top_normal, depth)
+
+
+def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> ServoDiagram:
+    """Wires station, ground truth, estimator and controller for ``scenario``."""
+    feature = resolve_feature(scenario.feature)
+    builder = DiagramBuilder()
+    station = builder.AddNamedSystem("station", MakeStation(scenario, meshcat))
+    measured = station.GetOutputPort("irb120.X_BS_measured")
+
+    truth = builder.AddNamedSystem("ground_truth", ContactFrameGroundTruth(MakeGroundTruth(scenario, station, feature)))
+    builder.Connect(station.GetOutputPort("query_object"), truth.GetInputPort("query_object"))
+    builder.Connect(measured, truth.GetInputPort("X_BS_measured"))
+
+    if scenario.estimator != "oracle":
+        raise ValueError(f"estimator {scenario.estimator!r} is not available yet (expected 'oracle')")
+    estimator = builder.AddNamedSystem("pose_estimator", OracleEstimator(feature))
+    builder.Connect(truth.GetOutputPort("X_FS_true"), estimator.GetInputPort("X_FS_true"))
+
+    controller = builder.AddNamedSystem("pbts_controller", PbtsController(
+        feature, scenario.control_period_sec, to_transform(scenario.start_pose)))
+    builder.Connect(estimator.GetOutputPort("X_FS_estimated"), controller.GetInputPort("X_FS_estimated"))
+    builder.Connect(measured, controller.GetInputPort("X_BS_measured"))
+    builder.Connect(controller.GetOutputPort("X_BS_command"), station.GetInputPort("irb120.X_BS_command"))
+
+    period = scenario.control_period_sec
+    loggers = {}
+    for name, port in (("bs", measured), ("est", estimator.GetOutputPort("X_FS_estimated"))):
+        to_vector = builder.AddNamedSystem(f"{name}_vector", PoseToVector())
+        builder.Connect(port, to_vector.get_input_port())
+        loggers[name] = LogVectorOutput(to_vector.get_output_port(), builder, period)
+    loggers["true"] = LogVectorOutput(truth.GetOutputPort("X_FS_true_vector"), builder, period)
+    loggers["err"] = LogVectorOutput(controller.GetOutputPort("pose_error"), builder, period)
+    loggers["u"] = LogVectorOutput(controller.GetOutputPort("control_correction"), builder, period)
+    for name, sink in loggers.items():
+        sink.set_name(f"log_{name}")
+
+    visualizer = None
+    if meshcat is not None:
+        visualizer = builder.AddNamedSystem("servo_visualizer", ServoVisualizer(
+            meshcat, period, draw_edge_normal=feature.name == "edge"))
+        builder.Connect(measured, visualizer.GetInputPort("X_BS_measured"))
+        builder.Connect(estimator.GetOutputPort("X_FS_estimated"), visualizer.GetInputPort("X_FS_estimated"))
+    diagram = builder.Build()
+    diagram.set_name("pbts_servo")
+    return ServoDiagram(diagram, station, controller, feature, loggers, visualizer)
+
+
+def _recorded(servo: ServoDiagram, context) -> dict[str, np.ndarray]:
+    """The logged samples (one per control step), converted to mm/deg, trimmed to equal length."""
+    data = {}
+    for name, sink in servo.loggers.items():
+        log = sink.FindLog(context)
+        data[name] = si_to_pose6(log.data().T)  # (steps, 6)
+        data.setdefault("t", log.sample_times())
+    n = min(len(v) for v in data.values())
+    return {k: v[:n] for k, v in data.items()}
+
+
+def WriteTrajectory(path: Path, recorded: dict[str, np.ndarray]) -> None:
+    """Writes trajectory.csv (see module docstring)."""
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(TRAJECTORY_COLUMNS)
+        for k, t in enumerate(recorded["t"]):
+            row = [k, f"{t:.6f}"]
+            for prefix in PREFIXES:
+                row += ["" if math.isnan(v) else f"{v:.6f}" for v in recorded[prefix][k]]
+            row.append("")  # force_n: no force model in this station yet
+            writer.writerow(row)
+
+
+def _stats(values: np.ndarray) -> dict[str, dict[str, Optional[float]]]:
+    out = {}
+    for i, (c, u) in enumerate(zip(COMPONENTS, UNITS)):
+        column = values[:, i] if len(values) else np.array([])
+        column = column[~np.isnan(column)]
+        out[f"{c}_{u}"] = {
+            "mean": float(column.mean()) if len(column) else None,
+            "std": float(column.std()) if len(column) else None,
+        }
+    return out
+
+
+def _contact_points(recorded: dict[str, np.ndarray]) -> np.ndarray:
+    """Contact-frame origins in B (m) from the measured and true poses; NaN where unknown."""
+    points = []
+    for bs, true in zip(recorded["bs"], recorded["true"]):
+        if np.any(np.isnan(true)):
+            points.append(np.full(3, np.nan))
+        else:
+            points.append((to_transform(bs) @ to_transform(true).inverse()).translation())
+    return np.array(points).reshape(-1, 3)
+
+
+def Summarize(scenario: Scenario, feature: Feature, recorded: dict[str, np.ndarray],
+              error: Optional[str]) -> dict:
+    """The summary.json content: deviation statistics and path figures."""
+    true = recorded["true"]
+    points = _contact_points(recorded)
+    steps = np.linalg.norm(np.diff(points, axis=0), axis=1) if len(points) > 1 else np.array([])
+    reference = feature.reference
+    settled = true[SETTLING_STEPS:]
+    deviation = true - reference  # per-component deviation from the reference
+    summary = {
+        "feature": feature.name,
+        "estimator": scenario.estimator,
+        "object": scenario.objects[0].file,
+        "reference": reference.tolist(),
+        "steps_requested": scenario.steps,
+        "steps_recorded": int(len(recorded["t"])),
+        "completed": error is None and len(recorded["t"]) == scenario.steps,
+        "error": error,
+        "predicted_components": list(feature.predicted_components),
+        "ground_truth": _stats(true),
+        "ground_truth_after_settling": _stats(settled),
+        "settling_steps": SETTLING_STEPS,
+        "deviation_from_reference_after_settling": _stats(deviation[SETTLING_STEPS:]),
+        "max_abs_depth_error_after_settling_mm": (
+            float(np.nanmax(np.abs(settled[:, 2] - reference[2]))) if len(settled) else None),
+        "contact_path_length_mm": float(np.nansum(steps) * 1e3),
+    }
+    summary.update(_loop_closure(points))
+    return summary
+
+
+def _loop_closure(points: np.ndarray, leave_mm: float = 20.0, return_mm: float = 2.0) -> dict:
+    """Whether the contact path came back to its start after leaving it by ``leave_mm``."""
+    out = {"start_to_end_mm": None, "loop_closed_at_step": None, "loop_closure_mm": None}
+    if len(points) < 2 or np.any(np.isnan(points[0])):
+        return out
+    distance = np.linalg.norm(points - points[0], axis=1) * 1e3
+    if not np.isnan(distance[-1]):
+        out["start_to_end_mm"] = float(distance[-1])
+    left = np.flatnonzero(distance > leave_mm)
+    if len(left):
+        after = distance[left[0]:]
+        out["loop_closure_mm"] = float(np.nanmin(after))
+        back = np.flatnonzero(after < return_mm)
+        if len(back):
+            out["loop_closed_at_step"] = int(left[0] + back[0])
+    return out
+
+
+def WriteDiagram(diagram: Diagram, path: Path) -> Path:
+    """Writes Drake's Graphviz picture of ``diagram``: SVG where Graphviz's ``dot`` exists, else .dot."""
+    path = Path(path)
+    dot_text = diagram.GetGraphvizString(max_depth=2)
+    dot = shutil.which("dot")
+    if path.suffix.lower() == ".svg" and dot:
+        result = subprocess.run([dot, "-Tsvg", "-o", str(path)], input=dot_text.encode(), capture_output=True)
+        if result.returncode == 0:
+            return path
+        logger.warning("graphviz failed (%s); writing the .dot source instead", result.stderr.decode().strip())
+    elif path.suffix.lower() == ".svg":
+        logger.warning("graphviz 'dot' not found; writing the .dot source next to %s", path)
+    target = path if path.suffix.lower() == ".dot" else path.with_suffix(".dot")
+    target.write_text(dot_text)
+    return target
+
+
+def RunServo(scenario: Scenario, out_dir: Path, *, meshcat: Optional[Meshcat] = None,
+             html_path: Optional[Path] = None, diagram_path: Optional[Path] = None,
+             progress: bool = False) -> dict:
+    """Simulates ``scenario.steps`` control steps and writes trajectory.csv and summary.json."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if html_path is not None and meshcat is None:
+        meshcat = Meshcat()
+    servo = BuildServoDiagram(scenario, meshcat)
+    if diagram_path is not None:
+        WriteDiagram(servo.diagram, diagram_path)
+    simulator = Simulator(servo.diagram)
+    context = simulator.get_mutable_context()
+    visualizer = None
+    if meshcat is not None and html_path is not None:
+        visualizer = StationVisualizer(servo.station)
+        visualizer.StartRecording(True)
+    error = None
+    period = scenario.control_period_sec
+    try:
+        simulator.Initialize()
+        if scenario.steps > 0:
+            iterator = range(1, scenario.steps)
+            if progress:
+                from tqdm import tqdm
+                iterator = tqdm(iterator, desc="servo", unit="step")
+            for k in iterator:
+                simulator.AdvanceTo(k * period)
+    except Exception as e:  # noqa: BLE001 -- the run ends, but what was recorded is kept
+        error = f"{type(e).__name__}: {e}"
+        logger.error("servo run stopped at t = %.3f s: %s", context.get_time(), error)
+    recorded = _recorded(servo, context)
+    if scenario.steps >= 0:
+        recorded = {k: v[: max(scenario.steps, 0)] for k, v in recorded.items()}
+    WriteTrajectory(out_dir / "trajectory.csv", recorded)
+    summary = Summarize(scenario, servo.feature, recorded, error)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    if visualizer is not None:
+        visualizer.StopRecording()
+        visualizer.PublishRecording()
+        Path(html_path).write_text(meshcat.StaticHtml())
+    return summary

@@ -1,0 +1,218 @@
+"""The station: the one swap point between simulation and hardware.
+
+``MakeStation(scenario, meshcat=None)`` returns a Diagram with the same exported ports whatever
+drives the arm:
+
+- input ``irb120.X_BS_command``: the commanded sensor pose in the base frame B;
+- outputs ``irb120.X_BS_measured`` (RigidTransform), ``irb120.q_measured`` (6, rad),
+  ``irb120.q_command`` (6, rad), ``irb120.X_BS_goal`` (the pose the arm is moving to) and
+  ``query_object`` (SceneGraph queries on the arm, sensor and objects, for sensing and ground truth).
+
+The simulated IRC5 (``Irb120SimDriver``) runs in one of two modes chosen by the scenario:
+
+- ``kinematic``: the joints are exactly the IK solution on the straight-line path; SceneGraph is
+  fed by ``MultibodyPositionToGeometryPose`` and no dynamics is integrated (fast);
+- ``dynamic``: a discrete MultibodyPlant simulates the arm, whose joints track the driver's
+  commands through an ``InverseDynamicsController`` (position control with gravity compensation).
+
+Objects are welded to the world at their scenario poses under model instances prefixed
+``object_<i>``.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Optional
+
+import numpy as np
+from pydrake.geometry import GeometryId, Meshcat, MeshcatVisualizer, MeshcatVisualizerParams, Role, SceneGraph
+from pydrake.math import RigidTransform
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, MultibodyPlant
+from pydrake.multibody.tree import ModelInstanceIndex
+from pydrake.systems.controllers import InverseDynamicsController
+from pydrake.systems.framework import Diagram, DiagramBuilder
+from pydrake.systems.primitives import Demultiplexer, Multiplexer
+from pydrake.systems.rendering import MultibodyPositionToGeometryPose
+
+from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
+from pbts_drake.paths import add_package
+from pbts_drake.pose import format_pose6, to_transform
+from pbts_drake.scenario import Scenario
+from pbts_drake.systems.irb120_sim_driver import Irb120SimDriver
+from pbts_drake.systems.sensor_pose import SensorPoseFromJoints
+
+logger = logging.getLogger(__name__)
+
+ARM_JOINTS = [f"joint_{i}" for i in range(1, 7)]
+SENSOR_FRAME = "tactip_tip"
+OBJECT_PREFIX = "object_"
+
+
+def _add_arm_and_sensor(plant: MultibodyPlant, scenario: Scenario) -> tuple[ModelInstanceIndex, ModelInstanceIndex]:
+    parser = Parser(plant)
+    add_package(parser.package_map())
+    (arm,) = parser.AddModels(url="package://pbts_drake/irb120/irb120.sdf")
+    plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("base_link", arm))
+    sensor_models = _add_models(parser, scenario.sensor.file, "sensor")
+    if len(sensor_models) != 1:
+        raise ValueError(f"sensor file {scenario.sensor.file} must hold one model, got {len(sensor_models)}")
+    tactip = sensor_models[0]
+    mount = plant.GetBodyByName("tactip_body", tactip).body_frame()
+    plant.WeldFrames(plant.GetFrameByName("tool0", arm), mount, to_transform(scenario.sensor.mounting_offset))
+    return arm, tactip
+
+
+def _add_models(parser: Parser, file: str, what: str) -> list[ModelInstanceIndex]:
+    try:
+        if "://" in file:
+            return parser.AddModels(url=file)
+        return parser.AddModels(file_name=file)
+    except RuntimeError as e:
+        raise ValueError(f"cannot load the {what} model {file!r}: {e}") from None
+
+
+def _add_objects(plant: MultibodyPlant, scenario: Scenario) -> list[ModelInstanceIndex]:
+    instances = []
+    for i, spec in enumerate(scenario.objects):
+        parser = Parser(plant, f"{OBJECT_PREFIX}{i}")
+        add_package(parser.package_map())
+        models = _add_models(parser, spec.file, f"object {i}")
+        if len(models) != 1:
+            raise ValueError(f"object file {spec.file!r} must hold exactly one model, it holds {len(models)}")
+        (instance,) = models
+        model_frame = plant.GetFrameByName("__model__", instance)
+        plant.WeldFrames(plant.world_frame(), model_frame, to_transform(spec.pose))
+        instances.append(instance)
+    return instances
+
+
+def MakeControlPlant(scenario: Scenario) -> MultibodyPlant:
+    """The arm and sensor alone (no objects): the model for IK and the tracking controller."""
+    plant = MultibodyPlant(0.0)
+    _add_arm_and_sensor(plant, scenario)
+    plant.Finalize()
+    return plant
+
+
+def MakeKinematics(scenario: Scenario) -> Irb120Kinematics:
+    plant = MakeControlPlant(scenario)
+    return Irb120Kinematics(plant, plant.GetFrameByName(SENSOR_FRAME), ARM_JOINTS)
+
+
+def SolveStartConfiguration(kinematics: Irb120Kinematics, scenario: Scenario) -> np.ndarray:
+    """Joint angles putting the sensor at the scenario's start pose."""
+    q_guess = np.radians(scenario.driver.initial_joint_guess_deg)
+    try:
+        return kinematics.Solve(to_transform(scenario.start_pose), q_guess)
+    except UnreachablePoseError as e:
+        raise UnreachablePoseError(f"start pose {format_pose6(scenario.start_pose, 1)}: {e}") from None
+
+
+def ObjectInstances(plant: MultibodyPlant) -> list[ModelInstanceIndex]:
+    """The model instances of the scenario's objects, in scenario order."""
+    found = []
+    for index in range(plant.num_model_instances()):
+        instance = ModelInstanceIndex(index)
+        name = plant.GetModelInstanceName(instance)
+        if name.startswith(OBJECT_PREFIX) and "::" in name:
+            found.append((int(name[len(OBJECT_PREFIX):name.index("::")]), instance))
+    return [instance for _, instance in sorted(found)]
+
+
+def ObjectGeometryIds(plant: MultibodyPlant, object_index: int = 0) -> list[GeometryId]:
+    """Proximity geometries of one scenario object."""
+    instances = ObjectInstances(plant)
+    if not 0 <= object_index < len(instances):
+        raise IndexError(f"the station has {len(instances)} object(s), no object {object_index}")
+    ids = []
+    for body_index in plant.GetBodyIndices(instances[object_index]):
+        ids.extend(plant.GetCollisionGeometriesForBody(plant.get_body(body_index)))
+    return ids
+
+
+def StationPlant(station: Diagram) -> MultibodyPlant:
+    """The station's MultibodyPlant (simulated, or for visuals and geometry on hardware)."""
+    return station._pbts_plant
+
+
+def StationVisualizer(station: Diagram) -> Optional[MeshcatVisualizer]:
+    """The station's MeshcatVisualizer, if it was built with a Meshcat."""
+    return station._pbts_visualizer
+
+
+def StationKinematics(station: Diagram) -> Irb120Kinematics:
+    """The IK/FK model the station's driver uses."""
+    return station._pbts_kinematics
+
+
+def MakeStation(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> Diagram:
+    """Builds the simulated station Diagram for ``scenario`` (see module docstring)."""
+    scenario.validate()
+    driver_config = scenario.driver
+    builder = DiagramBuilder()
+    dynamic = driver_config.mode == "dynamic"
+
+    if dynamic:
+        plant, scene_graph = AddMultibodyPlantSceneGraph(builder, time_step=driver_config.plant_time_step_sec)
+    else:
+        scene_graph = builder.AddSystem(SceneGraph())
+        plant = MultibodyPlant(0.0)
+        plant.RegisterAsSourceForSceneGraph(scene_graph)
+    plant.set_name("plant")
+    scene_graph.set_name("scene_graph")
+    arm, _ = _add_arm_and_sensor(plant, scenario)
+    _add_objects(plant, scenario)
+    plant.Finalize()
+
+    kinematics = MakeKinematics(scenario)
+    q_start = SolveStartConfiguration(kinematics, scenario)
+    driver = builder.AddNamedSystem("irb120_driver", Irb120SimDriver(
+        kinematics, q_start,
+        tcp_speed=driver_config.tcp_speed_mm_s * 1e-3,
+        angular_speed=np.radians(driver_config.angular_speed_deg_s),
+        interpolation_period_sec=driver_config.interpolation_period_sec,
+        control_period_sec=scenario.control_period_sec))
+    sensor_pose = builder.AddNamedSystem("sensor_pose", SensorPoseFromJoints(kinematics))
+
+    if dynamic:
+        control_plant = MakeControlPlant(scenario)
+        gains = np.ones(6)
+        controller = builder.AddNamedSystem("irb120_tracking", InverseDynamicsController(
+            control_plant, driver_config.joint_stiffness * gains, 0 * gains,
+            driver_config.joint_damping * gains, False))
+        desired = builder.AddNamedSystem("desired_state", Multiplexer([6, 6]))
+        builder.Connect(driver.GetOutputPort("q_command"), desired.get_input_port(0))
+        builder.Connect(driver.GetOutputPort("v_command"), desired.get_input_port(1))
+        builder.Connect(desired.get_output_port(), controller.get_input_port_desired_state())
+        builder.Connect(plant.get_state_output_port(arm), controller.get_input_port_estimated_state())
+        builder.Connect(controller.get_output_port_control(), plant.get_actuation_input_port(arm))
+        split = builder.AddNamedSystem("measured_state", Demultiplexer([6, 6]))
+        builder.Connect(plant.get_state_output_port(arm), split.get_input_port())
+        q_measured = split.get_output_port(0)
+        plant.SetDefaultPositions(arm, q_start)
+    else:
+        to_geometry = builder.AddNamedSystem("plant_geometry", MultibodyPositionToGeometryPose(plant))
+        builder.Connect(driver.GetOutputPort("q_command"), to_geometry.get_input_port())
+        builder.Connect(to_geometry.get_output_port(), scene_graph.get_source_pose_port(plant.get_source_id()))
+        q_measured = driver.GetOutputPort("q_command")
+
+    builder.Connect(q_measured, sensor_pose.get_input_port())
+    visualizer = None
+    if meshcat is not None:
+        visualizer = MeshcatVisualizer.AddToBuilder(
+            builder, scene_graph, meshcat, MeshcatVisualizerParams(role=Role.kIllustration, prefix="station"))
+
+    builder.ExportInput(driver.GetInputPort("X_BS_command"), "irb120.X_BS_command")
+    builder.ExportOutput(sensor_pose.get_output_port(), "irb120.X_BS_measured")
+    builder.ExportOutput(q_measured, "irb120.q_measured")
+    builder.ExportOutput(driver.GetOutputPort("q_command"), "irb120.q_command")
+    builder.ExportOutput(driver.GetOutputPort("X_BS_goal"), "irb120.X_BS_goal")
+    builder.ExportOutput(scene_graph.get_query_output_port(), "query_object")
+    station = builder.Build()
+    station.set_name("station")
+    # Kept on the Python object: MultibodyPositionToGeometryPose does not own the plant.
+    station._pbts_plant = plant
+    station._pbts_kinematics = kinematics
+    station._pbts_visualizer = visualizer
+    return station
