@@ -17,7 +17,7 @@ import numpy as np
 from pbts_drake.pose import COMPONENTS, PREDICTED_COMPONENTS, as_pose6, predicted_mask
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Feature:
     """A resolved object feature: component masks, reference and PI gains (paper units)."""
 
@@ -26,6 +26,12 @@ class Feature:
     kp: np.ndarray  # diagonal of K_P
     ki: np.ndarray  # diagonal of K_I
     integral_bounds: np.ndarray  # f[.] clips the integrated error to +-bounds, mm/deg
+
+    def __post_init__(self):
+        for name in ("reference", "kp", "ki", "integral_bounds"):
+            value = np.array(getattr(self, name), dtype=float)  # a private, read-only copy
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
 
     @property
     def predicted(self) -> np.ndarray:

@@ -38,6 +38,8 @@ PREDICTED_COMPONENTS: dict[str, tuple[str, ...]] = {
 
 def as_pose6(pose6: Iterable[float]) -> np.ndarray:
     """Returns ``pose6`` as a float array of shape (6,), raising ValueError otherwise."""
+    if isinstance(pose6, (str, bytes)):
+        raise ValueError(f"a pose is 6 numbers, not the string {pose6!r} (use parse_pose6)")
     values = np.asarray(list(pose6) if not isinstance(pose6, np.ndarray) else pose6, dtype=float)
     if values.shape != (6,):
         raise ValueError(f"a pose needs 6 values (x, y, z mm; alpha, beta, gamma deg), got {values.shape}")
@@ -48,7 +50,7 @@ def as_pose6(pose6: Iterable[float]) -> np.ndarray:
 
 def parse_pose6(text: str) -> np.ndarray:
     """Parses ``"x,y,z,alpha,beta,gamma"`` (mm and degrees) into a 6-vector."""
-    parts = [p for p in text.replace(";", ",").split(",") if p.strip()]
+    parts = text.replace(";", ",").replace(",", " ").split()
     try:
         values = [float(p) for p in parts]
     except ValueError as e:

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
 import yaml
 from pydrake.common.yaml import yaml_load_typed
 
@@ -46,8 +47,8 @@ class Irb120SimDriver:
     angular_speed_deg_s: float = 100.0
     interpolation_period_sec: float = 0.02
     plant_time_step_sec: float = 0.001
-    joint_stiffness: float = 4000.0
-    joint_damping: float = 120.0
+    joint_stiffness: float = 1.0e6  # N m / rad, dynamic mode
+    joint_damping: float = 2.0e3  # N m s / rad, dynamic mode
     initial_joint_guess_deg: list[float] = field(default_factory=lambda: [0.0, 10.0, 20.0, 0.0, 60.0, 0.0])
 
 
@@ -72,21 +73,23 @@ class Scenario:
 
     def validate(self) -> "Scenario":
         """Raises ValueError naming the first malformed field; returns self."""
+        poses = [("start_pose", self.start_pose), ("sensor.mounting_offset", self.sensor.mounting_offset)]
+        poses += [(f"objects[{i}].pose", obj.pose) for i, obj in enumerate(self.objects)]
+        for name, pose in poses:
+            try:
+                as_pose6(pose)
+            except ValueError as e:
+                raise ValueError(f"scenario: {name}: {e}") from None
         try:
-            as_pose6(self.start_pose)
-            as_pose6(self.sensor.mounting_offset)
-            for i, obj in enumerate(self.objects):
-                try:
-                    as_pose6(obj.pose)
-                except ValueError as e:
-                    raise ValueError(f"objects[{i}].pose: {e}") from None
             resolve_feature(self.feature)
         except ValueError as e:
-            raise ValueError(f"scenario: {e}") from None
+            raise ValueError(f"scenario: feature: {e}") from None
         if not self.objects:
             raise ValueError("scenario: objects: at least one object is needed")
-        if self.control_period_sec <= 0:
+        if not self.control_period_sec > 0 or not np.isfinite(self.control_period_sec):
             raise ValueError(f"scenario: control_period_sec must be positive, got {self.control_period_sec}")
+        if self.edge_probe_depth_mm is not None and not self.edge_probe_depth_mm > 0:
+            raise ValueError(f"scenario: edge_probe_depth_mm must be positive, got {self.edge_probe_depth_mm}")
         if self.steps < 0:
             raise ValueError(f"scenario: steps must be >= 0, got {self.steps}")
         if self.estimator not in ("oracle",):
@@ -94,8 +97,9 @@ class Scenario:
         d = self.driver
         if d.mode not in ("kinematic", "dynamic"):
             raise ValueError(f"scenario: driver.mode must be 'kinematic' or 'dynamic', got {d.mode!r}")
-        for name in ("tcp_speed_mm_s", "angular_speed_deg_s", "interpolation_period_sec", "plant_time_step_sec"):
-            if not getattr(d, name) > 0:
+        for name in ("tcp_speed_mm_s", "angular_speed_deg_s", "interpolation_period_sec", "plant_time_step_sec",
+                     "joint_stiffness", "joint_damping"):
+            if not getattr(d, name) > 0 or not np.isfinite(getattr(d, name)):
                 raise ValueError(f"scenario: driver.{name} must be positive, got {getattr(d, name)}")
         if len(d.initial_joint_guess_deg) != 6:
             raise ValueError("scenario: driver.initial_joint_guess_deg needs 6 joint angles")
@@ -108,6 +112,10 @@ def LoadScenario(*, filename: "str | Path | None" = None, data: "str | None" = N
     if (filename is None) == (data is None):
         raise ValueError("LoadScenario needs exactly one of filename= or data=")
     source = f"file {filename}" if filename is not None else "YAML text"
+    if filename is not None and not Path(filename).is_file():
+        raise ValueError(f"scenario file {filename} does not exist")
+    if data is not None and not data.strip():
+        raise ValueError("the scenario YAML text is empty")
     try:
         kwargs = dict(schema=Scenario, child_name=scenario_name, defaults=Scenario())
         if filename is not None:
@@ -117,6 +125,8 @@ def LoadScenario(*, filename: "str | Path | None" = None, data: "str | None" = N
     except (RuntimeError, KeyError, TypeError, ValueError, AssertionError, yaml.YAMLError) as e:
         where = f" (scenario {scenario_name!r})" if scenario_name else ""
         detail = str(e) or type(e).__name__
+        if isinstance(e, KeyError) and scenario_name:
+            detail = f"no scenario named {scenario_name!r}"
         raise ValueError(f"malformed scenario in {source}{where}: {detail}") from None
     return scenario.validate()
 

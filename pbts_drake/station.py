@@ -12,8 +12,9 @@ The simulated IRC5 (``Irb120SimDriver``) runs in one of two modes chosen by the 
 
 - ``kinematic``: the joints are exactly the IK solution on the straight-line path; SceneGraph is
   fed by ``MultibodyPositionToGeometryPose`` and no dynamics is integrated (fast);
-- ``dynamic``: a discrete MultibodyPlant simulates the arm, whose joints track the driver's
-  commands through an ``InverseDynamicsController`` (position control with gravity compensation).
+- ``dynamic``: a discrete MultibodyPlant (SAP) simulates the arm, sensor and contact; each joint
+  tracks the driver's commands through an implicit PD controller on its actuator (stiff, like the
+  IRC5's joint servos).
 
 Objects are welded to the world at their scenario poses under model instances prefixed
 ``object_<i>``.
@@ -29,8 +30,8 @@ from pydrake.geometry import GeometryId, Meshcat, MeshcatVisualizer, MeshcatVisu
 from pydrake.math import RigidTransform
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, MultibodyPlant
+from pydrake.multibody.tree import PdControllerGains
 from pydrake.multibody.tree import ModelInstanceIndex
-from pydrake.systems.controllers import InverseDynamicsController
 from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.primitives import Demultiplexer, Multiplexer
 from pydrake.systems.rendering import MultibodyPositionToGeometryPose
@@ -163,6 +164,11 @@ def MakeStation(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> Diagra
     scene_graph.set_name("scene_graph")
     arm, _ = _add_arm_and_sensor(plant, scenario)
     _add_objects(plant, scenario)
+    if dynamic:
+        for joint_name in ARM_JOINTS:  # (GetJointActuatorIndices is empty before Finalize)
+            actuator = plant.GetJointActuatorByName(joint_name, arm)
+            plant.get_mutable_joint_actuator(actuator.index()).set_controller_gains(
+                PdControllerGains(p=driver_config.joint_stiffness, d=driver_config.joint_damping))
     plant.Finalize()
 
     kinematics = MakeKinematics(scenario)
@@ -176,17 +182,12 @@ def MakeStation(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> Diagra
     sensor_pose = builder.AddNamedSystem("sensor_pose", SensorPoseFromJoints(kinematics))
 
     if dynamic:
-        control_plant = MakeControlPlant(scenario)
-        gains = np.ones(6)
-        controller = builder.AddNamedSystem("irb120_tracking", InverseDynamicsController(
-            control_plant, driver_config.joint_stiffness * gains, 0 * gains,
-            driver_config.joint_damping * gains, False))
+        # The IRC5's joint servos are stiff: implicit PD (SAP) on every actuator, no gravity sag
+        # worth the name at these gains.
         desired = builder.AddNamedSystem("desired_state", Multiplexer([6, 6]))
         builder.Connect(driver.GetOutputPort("q_command"), desired.get_input_port(0))
         builder.Connect(driver.GetOutputPort("v_command"), desired.get_input_port(1))
-        builder.Connect(desired.get_output_port(), controller.get_input_port_desired_state())
-        builder.Connect(plant.get_state_output_port(arm), controller.get_input_port_estimated_state())
-        builder.Connect(controller.get_output_port_control(), plant.get_actuation_input_port(arm))
+        builder.Connect(desired.get_output_port(), plant.get_desired_state_input_port(arm))
         split = builder.AddNamedSystem("measured_state", Demultiplexer([6, 6]))
         builder.Connect(plant.get_state_output_port(arm), split.get_input_port())
         q_measured = split.get_output_port(0)

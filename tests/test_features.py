@@ -117,12 +117,6 @@ def test_unknown_feature_name_as_string():
         resolve_feature("Surface")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: resolve_feature returns dataclasses.replace(base) which shares the numpy arrays of "
-    "PAPER_FEATURES; Feature is frozen but its arrays are writeable, so mutating a resolved feature "
-    "silently changes the paper defaults for every later resolve_feature call",
-)
 def test_resolved_feature_does_not_alias_paper_defaults():
     original = PAPER_FEATURES["surface"].kp.copy()
     f = resolve_feature("surface")

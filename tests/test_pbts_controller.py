@@ -2,6 +2,11 @@
 
 The controller is driven with fixed input values and forced periodic updates; expected values are
 worked out by hand in paper units (mm, deg) or with independent scipy homogeneous matrices.
+
+Output semantics (controller docstring): ``integrated_error`` is the state I after the last update;
+``pose_error`` and ``control_correction`` are E and U computed from the present inputs, i.e. what the
+next update applies. So :func:`update` reads E and U just before forcing the update, and every test
+also checks that the command pose really was ``measured * U``.
 """
 
 import numpy as np
@@ -48,7 +53,8 @@ def fix(controller, context, estimate6, measured6=(0, 0, 0, 0, 0, 0)):
 
 def step(controller, context, n=1):
     for _ in range(n):
-        context.SetDiscreteState(controller.EvalUniquePeriodicDiscreteUpdate(context))
+        values = controller.EvalUniquePeriodicDiscreteUpdate(context)
+        context.SetDiscreteState(values)
 
 
 def out6(controller, context, name):
@@ -58,6 +64,17 @@ def out6(controller, context, name):
 
 def command(controller, context):
     return controller.GetOutputPort("X_BS_command").Eval(context)
+
+
+def update(controller, context):
+    """Reads the previewed E and U (mm, deg), forces one update, checks U was applied; returns E, U."""
+    E = out6(controller, context, "pose_error")
+    U = out6(controller, context, "control_correction")
+    measured = controller.GetInputPort("X_BS_measured").Eval(context)
+    step(controller, context)
+    np.testing.assert_allclose(command(controller, context).GetAsMatrix4(),
+                               (measured @ to_transform(U)).GetAsMatrix4(), atol=1e-12)
+    return E, U
 
 
 # --- construction and ports ----------------------------------------------------------------------
@@ -73,10 +90,11 @@ def test_ports_and_period():
     assert outputs == ["X_BS_command", "pose_error", "control_correction", "integrated_error"]
     for name in ("pose_error", "control_correction", "integrated_error"):
         assert controller.GetOutputPort(name).size() == 6
-        np.testing.assert_array_equal(controller.GetOutputPort(name).Eval(context), np.zeros(6))
     assert isinstance(command(controller, context), RigidTransform)
-    events = controller.GetPeriodicEvents()
-    assert [attr.period_sec() for attr in events] == [0.05]
+    np.testing.assert_array_equal(controller.GetOutputPort("integrated_error").Eval(context), np.zeros(6))
+    attribute = controller.GetUniquePeriodicDiscreteUpdateAttribute()
+    assert attribute is not None
+    assert attribute.period_sec() == 0.05 and attribute.offset_sec() == 0.0
 
 
 @pytest.mark.parametrize("period", [0.0, -0.1, float("nan")])
@@ -95,18 +113,21 @@ def test_command_before_update_is_initial_pose_and_set_command_changes_it():
     X1 = to_transform([300.0, -50.0, 120.0, 180.0, 0.0, -30.0])
     controller.set_command(context, X1)
     np.testing.assert_allclose(command(controller, context).GetAsMatrix4(), X1.GetAsMatrix4(), atol=1e-12)
-    # the other state is untouched
+    # the integral is untouched
     np.testing.assert_array_equal(controller.GetOutputPort("integrated_error").Eval(context), np.zeros(6))
 
 
-def test_command_does_not_change_between_updates():
+def test_command_and_integral_are_held_between_updates():
     controller, context = make(X0=RigidTransform())
     fix(controller, context, [0, 0, -2, 0, 0, 0], B_P_S)
-    before = command(controller, context).GetAsMatrix4()
-    # changing the inputs does not move the held outputs until the next update
+    update(controller, context)
+    held = command(controller, context).GetAsMatrix4()
+    held_I = controller.GetOutputPort("integrated_error").Eval(context).copy()
+    # new inputs change the preview of E and U, but not the command or I until the next update
     fix(controller, context, [0, 0, 0, 10, 0, 0], [0, 0, 0, 0, 0, 0])
-    np.testing.assert_array_equal(command(controller, context).GetAsMatrix4(), before)
-    np.testing.assert_array_equal(controller.GetOutputPort("pose_error").Eval(context), np.zeros(6))
+    np.testing.assert_array_equal(command(controller, context).GetAsMatrix4(), held)
+    np.testing.assert_array_equal(controller.GetOutputPort("integrated_error").Eval(context), held_I)
+    assert out6(controller, context, "pose_error")[3] == pytest.approx(-10.0)
 
 
 # --- (a) estimate equal to the reference: only the exploration step remains -----------------------
@@ -115,9 +136,9 @@ def test_command_does_not_change_between_updates():
 def test_estimate_at_reference_moves_one_mm_along_sensor_y():
     controller, context = make()
     fix(controller, context, [0, 1, -3, 0, 0, 0], B_P_S)  # y=1 is not predicted: masked to 0
-    step(controller, context)
-    np.testing.assert_allclose(out6(controller, context, "pose_error"), [0, 1, 0, 0, 0, 0], atol=1e-9)
-    np.testing.assert_allclose(out6(controller, context, "control_correction"), [0, 1, 0, 0, 0, 0], atol=1e-9)
+    E, U = update(controller, context)
+    np.testing.assert_allclose(E, [0, 1, 0, 0, 0, 0], atol=1e-9)
+    np.testing.assert_allclose(U, [0, 1, 0, 0, 0, 0], atol=1e-9)
     np.testing.assert_allclose(out6(controller, context, "integrated_error"), np.zeros(6), atol=1e-9)
 
     M = scipy_matrix(B_P_S)
@@ -129,17 +150,23 @@ def test_estimate_at_reference_moves_one_mm_along_sensor_y():
     assert np.linalg.norm(X.translation() - (M[:3, 3] + [0, 1 * MM, 0])) > 0.5 * MM
 
 
-def test_pose_error_output_is_si():
+def test_outputs_are_si():
     controller, context = make()
     fix(controller, context, [0, 0, -2, 4, 0, 0])
-    step(controller, context)
     E = controller.GetOutputPort("pose_error").Eval(context)
-    # rotation error -4 deg about x; translation (0,1,-1) mm rotated by Rx(-4 deg)
+    # rotation error -4 deg about x; translation (0, 1, -1) mm rotated by Rx(-4 deg)
     c, s = np.cos(4 * DEG), np.sin(4 * DEG)
-    expected = [0, (c * 1 + s * -1) * MM, (-s * 1 + c * -1) * MM, -4 * DEG, 0, 0]
-    np.testing.assert_allclose(E, expected, atol=1e-12)
+    expected_E = np.array([0, (c * 1 + s * -1) * MM, (-s * 1 + c * -1) * MM, -4 * DEG, 0, 0])
+    np.testing.assert_allclose(E, expected_E, atol=1e-12)
     assert abs(E[3]) < 0.1  # radians, not degrees
     assert abs(E[2]) < 0.01  # metres, not millimetres
+    kp = np.array([1, 1, 0.5, 0.5, 0.5, 1])
+    ki = np.array([0, 0, 0.3, 0.1, 0.1, 0])
+    I = np.clip(expected_E, -np.array([0, 0, 5, 15, 15, 0]) * TO_SI, np.array([0, 0, 5, 15, 15, 0]) * TO_SI)
+    np.testing.assert_allclose(controller.GetOutputPort("control_correction").Eval(context),
+                               kp * expected_E + ki * I, atol=1e-12)
+    step(controller, context)
+    np.testing.assert_allclose(controller.GetOutputPort("integrated_error").Eval(context), I, atol=1e-12)
 
 
 # --- (b) pure depth error ------------------------------------------------------------------------
@@ -148,16 +175,14 @@ def test_pose_error_output_is_si():
 def test_depth_error_with_reference_on_the_axis():
     controller, context = make(reference=[0, 0, -3, 0, 0, 0])
     fix(controller, context, [0, 0, -2, 0, 0, 0])
-    step(controller, context)
-    np.testing.assert_allclose(out6(controller, context, "pose_error"), [0, 0, -1, 0, 0, 0], atol=1e-9)
+    E, U = update(controller, context)
+    np.testing.assert_allclose(E, [0, 0, -1, 0, 0, 0], atol=1e-9)
     np.testing.assert_allclose(out6(controller, context, "integrated_error"), [0, 0, -1, 0, 0, 0], atol=1e-9)
-    np.testing.assert_allclose(out6(controller, context, "control_correction"),
-                               [0, 0, 0.5 * -1 + 0.3 * -1, 0, 0, 0], atol=1e-9)
+    np.testing.assert_allclose(U, [0, 0, 0.5 * -1 + 0.3 * -1, 0, 0, 0], atol=1e-9)
     np.testing.assert_allclose(command(controller, context).translation(), [0, 0, -0.8 * MM], atol=1e-12)
-    step(controller, context)
+    E, U = update(controller, context)
     np.testing.assert_allclose(out6(controller, context, "integrated_error"), [0, 0, -2, 0, 0, 0], atol=1e-9)
-    np.testing.assert_allclose(out6(controller, context, "control_correction"),
-                               [0, 0, 0.5 * -1 + 0.3 * -2, 0, 0, 0], atol=1e-9)
+    np.testing.assert_allclose(U, [0, 0, 0.5 * -1 + 0.3 * -2, 0, 0, 0], atol=1e-9)
     # measured is fixed at the identity, so the command is U itself (not accumulated)
     np.testing.assert_allclose(command(controller, context).translation(), [0, 0, -1.1 * MM], atol=1e-12)
 
@@ -165,13 +190,13 @@ def test_depth_error_with_reference_on_the_axis():
 def test_depth_error_with_paper_reference():
     controller, context = make()  # reference (0, 1, -3; 0, 0, 0)
     fix(controller, context, [0, 0, -2, 0, 0, 0])
-    step(controller, context)
-    np.testing.assert_allclose(out6(controller, context, "pose_error"), [0, 1, -1, 0, 0, 0], atol=1e-9)
+    E, U = update(controller, context)
+    np.testing.assert_allclose(E, [0, 1, -1, 0, 0, 0], atol=1e-9)
     # the y integral is bounded at 0 (and K_I y = 0)
     np.testing.assert_allclose(out6(controller, context, "integrated_error"), [0, 0, -1, 0, 0, 0], atol=1e-9)
-    np.testing.assert_allclose(out6(controller, context, "control_correction"), [0, 1, -0.8, 0, 0, 0], atol=1e-9)
-    step(controller, context)
-    np.testing.assert_allclose(out6(controller, context, "control_correction"), [0, 1, -1.1, 0, 0, 0], atol=1e-9)
+    np.testing.assert_allclose(U, [0, 1, -0.8, 0, 0, 0], atol=1e-9)
+    E, U = update(controller, context)
+    np.testing.assert_allclose(U, [0, 1, -1.1, 0, 0, 0], atol=1e-9)
 
 
 def test_simulator_runs_one_update_per_period():
@@ -180,7 +205,8 @@ def test_simulator_runs_one_update_per_period():
     simulator = Simulator(controller, context)
     simulator.AdvanceTo(0.25)  # updates at t = 0, 0.1, 0.2
     np.testing.assert_allclose(out6(controller, context, "integrated_error"), [0, 0, -3, 0, 0, 0], atol=1e-9)
-    np.testing.assert_allclose(out6(controller, context, "control_correction"),
+    # the command holds U of the update at t = 0.2
+    np.testing.assert_allclose(from_transform(command(controller, context)),
                                [0, 0, 0.5 * -1 + 0.3 * -3, 0, 0, 0], atol=1e-9)
 
 
@@ -190,33 +216,33 @@ def test_simulator_runs_one_update_per_period():
 def test_integral_saturates_at_depth_bound():
     controller, context = make(reference=[0, 0, -3, 0, 0, 0])
     fix(controller, context, [0, 0, 1, 0, 0, 0])  # E_z = -4 mm every update
-    expected_I = [-4, -5, -5, -5, -5]
-    for I_z in expected_I:
-        step(controller, context)
+    for I_z in [-4, -5, -5, -5, -5]:
+        E, U = update(controller, context)
+        np.testing.assert_allclose(E, [0, 0, -4, 0, 0, 0], atol=1e-9)
         np.testing.assert_allclose(out6(controller, context, "integrated_error"), [0, 0, I_z, 0, 0, 0], atol=1e-9)
-        np.testing.assert_allclose(out6(controller, context, "control_correction"),
-                                   [0, 0, 0.5 * -4 + 0.3 * I_z, 0, 0, 0], atol=1e-9)
+        np.testing.assert_allclose(U, [0, 0, 0.5 * -4 + 0.3 * I_z, 0, 0, 0], atol=1e-9)
     assert controller.GetOutputPort("integrated_error").Eval(context)[2] == pytest.approx(-5 * MM)
 
 
 def test_integral_saturates_at_angle_bound():
     controller, context = make(reference=[0, 0, -3, 0, 0, 0])
     fix(controller, context, [0, 0, -3, 10, -12, 0])
-    E = scipy_pose6(np.linalg.inv(scipy_matrix([0, 0, -3, 10, -12, 0])) @ scipy_matrix([0, 0, -3, 0, 0, 0]))
-    assert E[3] < -9 and E[4] > 11  # about (-10, +12) deg
+    E_expected = scipy_pose6(np.linalg.inv(scipy_matrix([0, 0, -3, 10, -12, 0])) @ scipy_matrix([0, 0, -3, 0, 0, 0]))
+    assert E_expected[3] < -9 and E_expected[4] > 11  # about (-10, +12) deg
     I = np.zeros(6)
     bounds = np.array([0, 0, 5, 15, 15, 0])
     for _ in range(4):
-        step(controller, context)
-        I = np.clip(I + E, -bounds, bounds)
+        E, U = update(controller, context)
+        I = np.clip(I + E_expected, -bounds, bounds)
+        np.testing.assert_allclose(E, E_expected, atol=1e-8)
         np.testing.assert_allclose(out6(controller, context, "integrated_error"), I, atol=1e-8)
-        np.testing.assert_allclose(out6(controller, context, "control_correction"),
-                                   np.array([1, 1, 0.5, 0.5, 0.5, 1]) * E + np.array([0, 0, 0.3, 0.1, 0.1, 0]) * I,
-                                   atol=1e-8)
+        np.testing.assert_allclose(U, np.array([1, 1, 0.5, 0.5, 0.5, 1]) * E_expected
+                                   + np.array([0, 0, 0.3, 0.1, 0.1, 0]) * I, atol=1e-8)
     np.testing.assert_allclose(out6(controller, context, "integrated_error")[3:5], [-15, 15], atol=1e-9)
-    u_before = out6(controller, context, "control_correction")
-    step(controller, context, 3)
-    np.testing.assert_allclose(out6(controller, context, "control_correction"), u_before, atol=1e-9)
+    _, u_saturated = update(controller, context)
+    for _ in range(3):
+        _, U = update(controller, context)
+        np.testing.assert_allclose(U, u_saturated, atol=1e-9)  # U stops growing
 
 
 def test_integral_unwinds_from_the_bound_immediately():
@@ -224,7 +250,7 @@ def test_integral_unwinds_from_the_bound_immediately():
     fix(controller, context, [0, 0, 1, 0, 0, 0])
     step(controller, context, 10)  # saturated at -5 mm
     fix(controller, context, [0, 0, -5, 0, 0, 0])  # now E_z = +2 mm
-    step(controller, context)
+    update(controller, context)
     np.testing.assert_allclose(out6(controller, context, "integrated_error"), [0, 0, -3, 0, 0, 0], atol=1e-9)
 
 
@@ -238,9 +264,9 @@ def test_reset_integral():
     np.testing.assert_allclose(out6(controller, context, "integrated_error"), [0, 0, -3, 0, 0, 0], atol=1e-9)
     controller.reset_integral(context)
     np.testing.assert_array_equal(controller.GetOutputPort("integrated_error").Eval(context), np.zeros(6))
-    step(controller, context)
+    E, U = update(controller, context)
     np.testing.assert_allclose(out6(controller, context, "integrated_error"), [0, 0, -1, 0, 0, 0], atol=1e-9)
-    np.testing.assert_allclose(out6(controller, context, "control_correction"), [0, 0, -0.8, 0, 0, 0], atol=1e-9)
+    np.testing.assert_allclose(U, [0, 0, -0.8, 0, 0, 0], atol=1e-9)
 
 
 # --- (e) components the feature cannot predict are ignored ---------------------------------------
@@ -258,12 +284,13 @@ def test_unpredicted_components_of_the_estimate_are_ignored(feature, clean, dirt
     for estimate in (clean, dirty):
         controller, context = make(feature)
         fix(controller, context, estimate, B_P_S)
-        step(controller, context, 2)
-        results.append([controller.GetOutputPort(n).Eval(context).copy()
-                        for n in ("pose_error", "control_correction", "integrated_error")]
-                       + [command(controller, context).GetAsMatrix4()])
+        E1, U1 = update(controller, context)
+        E2, U2 = update(controller, context)
+        results.append([E1, U1, E2, U2, out6(controller, context, "integrated_error"),
+                        command(controller, context).GetAsMatrix4()])
     for a, b in zip(*results):
-        np.testing.assert_allclose(a, b, atol=1e-12)
+        np.testing.assert_allclose(a, b, atol=1e-9)
+    assert np.max(np.abs(results[0][1])) > 0.5  # the case is not trivially zero
 
 
 # --- (g) edge feature with yaw -------------------------------------------------------------------
@@ -272,12 +299,20 @@ def test_unpredicted_components_of_the_estimate_are_ignored(feature, clean, dirt
 def test_edge_yaw_error_and_bound():
     controller, context = make("edge", reference=[0, 0, -3, 0, 0, 0])
     fix(controller, context, [0, 0, -3, 0, 0, 30])
-    for I_g, U_g in [(-30, 0.5 * -30 + 0.1 * -30), (-45, 0.5 * -30 + 0.1 * -45), (-45, 0.5 * -30 + 0.1 * -45)]:
-        step(controller, context)
-        np.testing.assert_allclose(out6(controller, context, "pose_error"), [0, 0, 0, 0, 0, -30], atol=1e-9)
+    for I_g in [-30, -45, -45]:
+        E, U = update(controller, context)
+        np.testing.assert_allclose(E, [0, 0, 0, 0, 0, -30], atol=1e-9)
         np.testing.assert_allclose(out6(controller, context, "integrated_error"), [0, 0, 0, 0, 0, I_g], atol=1e-9)
-        np.testing.assert_allclose(out6(controller, context, "control_correction"), [0, 0, 0, 0, 0, U_g], atol=1e-9)
+        np.testing.assert_allclose(U, [0, 0, 0, 0, 0, 0.5 * -30 + 0.1 * I_g], atol=1e-9)
     np.testing.assert_allclose(from_transform(command(controller, context)), [0, 0, 0, 0, 0, -19.5], atol=1e-9)
+
+
+def test_surface_ignores_yaw_that_edge_corrects():
+    estimate = [0, 0, -3, 0, 0, 30]
+    s_controller, s_context = make("surface", reference=[0, 0, -3, 0, 0, 0])
+    fix(s_controller, s_context, estimate)
+    _, U = update(s_controller, s_context)
+    np.testing.assert_allclose(U, np.zeros(6), atol=1e-9)
 
 
 def test_edge_general_case_against_scipy():
@@ -288,18 +323,18 @@ def test_edge_general_case_against_scipy():
     kp = np.array([1 / 2, 1, 1 / 2, 1 / 2, 1 / 2, 1 / 2])
     ki = np.array([3 / 10, 0, 3 / 10, 1 / 10, 1 / 10, 1 / 10])
     bounds = np.array([5, 0, 5, 15, 15, 45])
-    E = scipy_pose6(np.linalg.inv(scipy_matrix(estimate)) @ scipy_matrix(reference))
+    E_expected = scipy_pose6(np.linalg.inv(scipy_matrix(estimate)) @ scipy_matrix(reference))
     I = np.zeros(6)
     for _ in range(3):
-        step(controller, context)
-        I = np.clip(I + E, -bounds, bounds)
-        U = kp * E + ki * I
-        np.testing.assert_allclose(out6(controller, context, "pose_error"), E, atol=1e-8)
+        E, U = update(controller, context)
+        I = np.clip(I + E_expected, -bounds, bounds)
+        U_expected = kp * E_expected + ki * I
+        np.testing.assert_allclose(E, E_expected, atol=1e-8)
         np.testing.assert_allclose(out6(controller, context, "integrated_error"), I, atol=1e-8)
-        np.testing.assert_allclose(out6(controller, context, "control_correction"), U, atol=1e-8)
+        np.testing.assert_allclose(U, U_expected, atol=1e-8)
         np.testing.assert_allclose(command(controller, context).GetAsMatrix4(),
-                                   scipy_matrix(B_P_S) @ scipy_matrix(U), atol=1e-12)
-    assert I[0] == pytest.approx(3 * E[0]) and abs(I[0]) < 5  # x integrates (edge K_I x = 3/10)
+                                   scipy_matrix(B_P_S) @ scipy_matrix(U_expected), atol=1e-12)
+    assert I[0] == pytest.approx(3 * E_expected[0]) and abs(I[0]) < 5  # x integrates (edge K_I x = 3/10)
 
 
 # --- (h) eq. 10 is a right multiplication --------------------------------------------------------
@@ -314,7 +349,6 @@ def test_command_is_measured_times_correction():
     E = scipy_pose6(np.linalg.inv(scipy_matrix(estimate)) @ scipy_matrix(reference))
     I = np.clip(E, -np.array([0, 0, 5, 15, 15, 0]), [0, 0, 5, 15, 15, 0])
     U = np.array([1, 1, 0.5, 0.5, 0.5, 1]) * E + np.array([0, 0, 0.3, 0.1, 0.1, 0]) * I
-    np.testing.assert_allclose(out6(controller, context, "control_correction"), U, atol=1e-8)
     right = scipy_matrix(B_P_S) @ scipy_matrix(U)
     left = scipy_matrix(U) @ scipy_matrix(B_P_S)
     X = command(controller, context).GetAsMatrix4()

@@ -1,0 +1,35 @@
+# Set-up and the two entry points. Both create .venv if missing and install the project into it.
+PYTHON ?= python3.11
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.pbts-installed
+
+.PHONY: demo test bench sysdeps install clean
+
+$(PY):
+	$(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
+
+# torch is pinned first so that pip takes the CPU wheel, not a CUDA build.
+$(STAMP): pyproject.toml | $(PY)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q "torch==2.13.0"
+	$(PY) -m pip install -q -e ".[dev]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+# Optional system packages: Graphviz (diagram SVG), Chromium (Meshcat screenshot test), EGL (rendering).
+sysdeps:
+	-bash scripts/install-system-deps.sh
+
+demo: $(STAMP) sysdeps
+	$(VENV)/bin/pbts demo --out runs/demo
+
+test: $(STAMP) sysdeps
+	$(PY) -m pytest -q
+
+bench: $(STAMP)
+	$(VENV)/bin/pbts bench --out runs/bench.json
+
+clean:
+	rm -rf runs build *.egg-info

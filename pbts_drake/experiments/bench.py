@@ -1,0 +1,116 @@
+"""``pbts bench``: the speed figures of the servo loop (not tests: nothing here asserts a time)."""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from typing import Callable
+
+import numpy as np
+from pydrake.math import RigidTransform
+from pydrake.systems.analysis import Simulator
+
+from pbts_drake.features import resolve_feature
+from pbts_drake.pose import to_transform
+from pbts_drake.scenario import LoadScenario, Scenario
+from pbts_drake.station import MakeKinematics, MakeStation
+from pbts_drake.systems.pbts_controller import PbtsController
+
+
+def _best_of(repeats: int, run: Callable[[], float]) -> float:
+    return min(run() for _ in range(max(1, repeats)))
+
+
+def _controller_update_us(repeats: int, n: int = 2000) -> float:
+    controller = PbtsController(resolve_feature("edge"), 0.1, RigidTransform())
+    context = controller.CreateDefaultContext()
+    measured = controller.GetInputPort("X_BS_measured")
+    estimate = controller.GetInputPort("X_FS_estimated")
+    measured.FixValue(context, to_transform([350, 0, 197, 0, 0, 0]))
+    poses = [to_transform([0.1 * (i % 7), 0, -3 + 0.01 * i, 1, -1, 0.1 * i]) for i in range(n)]
+    def run() -> float:
+        start = time.perf_counter()
+        for X in poses:  # a new estimate each update (no cached result), as in the loop
+            estimate.FixValue(context, X)
+            controller.EvalUniquePeriodicDiscreteUpdate(context)
+        return (time.perf_counter() - start) / n * 1e6
+    return _best_of(repeats, run)
+
+
+def _ik_us(repeats: int, n: int = 500) -> float:
+    kinematics = MakeKinematics(Scenario())
+    q = kinematics.Solve(to_transform([350, 0, 197, 0, 0, 0]), np.radians([0, 10, 20, 0, 60, 0]))
+    targets = [to_transform([350 + 0.1 * i, 0, 197, 0, 0.05 * i, 0]) for i in range(n)]
+
+    def run() -> float:
+        q_now = q.copy()
+        start = time.perf_counter()
+        for X in targets:
+            q_now = kinematics.Solve(X, q_now)
+        return (time.perf_counter() - start) / n * 1e6
+    return _best_of(repeats, run)
+
+
+def _driver_step_ms(scenario: Scenario, repeats: int, steps: int = 50) -> float:
+    """Wall time of the station alone for one control period after a new 1 mm command."""
+    def run() -> float:
+        station = MakeStation(scenario)
+        simulator = Simulator(station)
+        context = simulator.get_mutable_context()
+        command = station.GetInputPort("irb120.X_BS_command")
+        start_pose = np.array(scenario.start_pose)
+        command.FixValue(context, to_transform(start_pose))
+        simulator.Initialize()
+        period = scenario.control_period_sec
+        start = time.perf_counter()
+        for k in range(1, steps + 1):
+            command.FixValue(context, to_transform(start_pose + [k, 0, 0, 0, 0, 0]))
+            simulator.AdvanceTo(k * period)
+        return (time.perf_counter() - start) / steps * 1e3
+    return _best_of(repeats, run)
+
+
+def _servo_step_ms(scenario: Scenario, repeats: int) -> float:
+    from pbts_drake.experiments.servo import BuildServoDiagram
+
+    def run() -> float:
+        servo = BuildServoDiagram(scenario)
+        simulator = Simulator(servo.diagram)
+        simulator.Initialize()
+        start = time.perf_counter()
+        simulator.AdvanceTo((scenario.steps - 1) * scenario.control_period_sec)
+        return (time.perf_counter() - start) / scenario.steps * 1e3
+    return _best_of(repeats, run)
+
+
+def RunBench(repeats: int = 3) -> dict:
+    """Times the pieces of the loop and returns {"machine": ..., "figures": [...]}."""
+    from pbts_drake.cli import _scenarios_file
+
+    sphere = LoadScenario(filename=_scenarios_file(), scenario_name="sphere")
+    disk = LoadScenario(filename=_scenarios_file(), scenario_name="disk")
+    dynamic = LoadScenario(filename=_scenarios_file(), scenario_name="sphere_dynamic")
+    dynamic.steps = 20
+    figures = []
+
+    def add(name: str, value: float, unit: str, target: str = "") -> None:
+        figures.append({"name": name, "value": float(value), "unit": unit, "target": target})
+
+    add("controller update", _controller_update_us(repeats), "us")
+    add("IK solve (1 step, warm start)", _ik_us(repeats), "us")
+    add("driver IK+motion per control step", _driver_step_ms(sphere, repeats), "ms")
+    sphere_ms = _servo_step_ms(sphere, repeats)
+    add("oracle servo step, sphere, kinematic", sphere_ms, "ms", "<= 2 ms")
+    add("oracle servo rate, sphere, kinematic", 1e3 / sphere_ms, "steps/s", ">= 500 steps/s")
+    disk_ms = _servo_step_ms(disk, repeats)
+    add("oracle servo step, disk edge, kinematic", disk_ms, "ms", "<= 2 ms")
+    dynamic_ms = _servo_step_ms(dynamic, 1)
+    add("oracle servo step, sphere, dynamic", dynamic_ms, "ms")
+    return {
+        "machine": {"platform": platform.platform(), "python": platform.python_version(),
+                    "cpus": os.cpu_count()},
+        "control_period_sec": sphere.control_period_sec,
+        "interpolation_period_sec": sphere.driver.interpolation_period_sec,
+        "figures": figures,
+    }

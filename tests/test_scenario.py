@@ -1,0 +1,249 @@
+"""Tests for pbts_drake.scenario: typed scenarios loaded with yaml_load_typed, and their validation."""
+
+import dataclasses
+import re
+from importlib.resources import files
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pbts_drake.features import FeatureConfig, resolve_feature
+from pbts_drake.scenario import Irb120SimDriver, LoadScenario, ObjectSpec, Scenario, SensorMount, replace
+
+SDF_DIR = Path(str(files("pbts_drake.sdf")))
+PAPER_YAML = Path(str(files("pbts_drake.scenarios"))) / "paper.yaml"
+
+NAMED = """
+slow:
+  control_period_sec: 0.5
+  steps: 3
+edge_run:
+  objects:
+  - file: package://pbts_drake/objects/disk.sdf
+    pose: [350, 0, 200, 0, 0, 0]
+  feature:
+    name: edge
+    reference: [1, 1, -3, 0, 0, 0]
+    kp: [1, 1, 1, 1, 1, 1]
+  start_pose: [405, 0, 197, 0, 0, 0]
+  driver: {mode: dynamic, tcp_speed_mm_s: 50}
+"""
+
+
+# --- defaults ------------------------------------------------------------------------------------
+
+
+def test_empty_mapping_gives_the_dataclass_defaults():
+    s = LoadScenario(data="{}")
+    assert isinstance(s, Scenario)
+    assert s == Scenario()
+    assert s.control_period_sec == 0.1
+    assert s.estimator == "oracle"
+    assert s.driver.mode == "kinematic"
+    assert s.feature.name == "surface"
+    assert len(s.objects) == 1 and s.objects[0].file.endswith("sphere.sdf")
+    assert len(s.start_pose) == 6 and s.sensor.mounting_offset == [0.0] * 6
+    assert s.edge_probe_depth_mm is None
+
+
+def test_default_feature_resolves_to_the_paper_surface():
+    f = resolve_feature(LoadScenario(data="{}").feature)
+    np.testing.assert_array_equal(f.kp, [1, 1, 0.5, 0.5, 0.5, 1])
+    np.testing.assert_array_equal(f.reference, [0, 1, -3, 0, 0, 0])
+
+
+def test_default_start_pose_is_on_the_sphere_apex_3mm_deep():
+    """The defaults are one consistent experiment: start = sphere centre + radius - 3 mm, upright."""
+    s = Scenario()
+    assert s.objects[0].file == "package://pbts_drake/objects/sphere.sdf"
+    sdf = (SDF_DIR / "objects" / "sphere.sdf").read_text()
+    collision = re.search(r"<collision.*?</collision>", sdf, re.S).group(0)
+    radius_m = float(re.search(r"<radius>\s*([0-9.eE+-]+)\s*</radius>", collision).group(1))
+    centre = np.array(s.objects[0].pose)
+    start = np.array(s.start_pose)
+    np.testing.assert_allclose(start[:2], centre[:2])
+    assert start[2] == pytest.approx(centre[2] + radius_m * 1000 - 3.0)
+    np.testing.assert_array_equal(start[3:], 0.0)
+
+
+def test_partial_nested_mapping_keeps_other_defaults():
+    s = LoadScenario(data="driver: {mode: dynamic}\nfeature: {name: edge}\n")
+    assert s.driver.mode == "dynamic"
+    assert s.driver.tcp_speed_mm_s == Irb120SimDriver().tcp_speed_mm_s
+    assert s.driver.initial_joint_guess_deg == Irb120SimDriver().initial_joint_guess_deg
+    assert s.feature == FeatureConfig(name="edge")
+    assert s.start_pose == Scenario().start_pose
+    assert s.objects == Scenario().objects
+
+
+def test_object_list_entries_take_object_defaults():
+    s = LoadScenario(data="objects:\n- file: package://pbts_drake/objects/disk.sdf\n- {pose: [1, 2, 3, 4, 5, 6]}\n")
+    assert s.objects[0] == ObjectSpec(file="package://pbts_drake/objects/disk.sdf")
+    assert s.objects[1] == ObjectSpec(pose=[1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+
+
+# --- named scenarios and files -------------------------------------------------------------------
+
+
+def test_named_child_scenario_from_text():
+    s = LoadScenario(data=NAMED, scenario_name="slow")
+    assert s.control_period_sec == 0.5 and s.steps == 3
+    assert s.feature.name == "surface" and s.start_pose == Scenario().start_pose
+
+    e = LoadScenario(data=NAMED, scenario_name="edge_run")
+    assert e.objects == [ObjectSpec(file="package://pbts_drake/objects/disk.sdf", pose=[350.0, 0.0, 200.0, 0, 0, 0])]
+    assert e.start_pose == [405.0, 0.0, 197.0, 0.0, 0.0, 0.0]
+    assert e.driver.mode == "dynamic" and e.driver.tcp_speed_mm_s == 50.0
+    assert e.control_period_sec == Scenario().control_period_sec
+
+
+def test_missing_child_name_is_reported():
+    with pytest.raises(ValueError, match="nope"):
+        LoadScenario(data=NAMED, scenario_name="nope")
+
+
+def test_named_scenarios_at_the_top_level_need_a_name():
+    with pytest.raises(ValueError, match="unknown"):
+        LoadScenario(data=NAMED)
+
+
+def test_load_from_file(tmp_path):
+    path = tmp_path / "scenarios.yaml"
+    path.write_text(NAMED)
+    for filename in (path, str(path)):
+        s = LoadScenario(filename=filename, scenario_name="edge_run")
+        assert s.feature.name == "edge" and s.driver.mode == "dynamic"
+    single = tmp_path / "single.yaml"
+    single.write_text("steps: 7\nseed: 3\n")
+    s = LoadScenario(filename=single)
+    assert s.steps == 7 and s.seed == 3
+
+
+def test_malformed_file_error_names_the_file(tmp_path):
+    path = tmp_path / "bad.yaml"
+    path.write_text("stepz: 7\n")
+    with pytest.raises(ValueError) as info:
+        LoadScenario(filename=path)
+    assert str(path) in str(info.value) and "stepz" in str(info.value)
+
+
+@pytest.mark.parametrize("name, feature", [("sphere", "surface"), ("sphere_dynamic", "surface"), ("disk", "edge")])
+def test_shipped_paper_scenarios_load(name, feature):
+    s = LoadScenario(filename=PAPER_YAML, scenario_name=name)
+    assert s.feature.name == feature
+    resolve_feature(s.feature)
+
+
+def test_exactly_one_source():
+    with pytest.raises(ValueError, match="exactly one"):
+        LoadScenario()
+    with pytest.raises(ValueError, match="exactly one"):
+        LoadScenario(filename="x.yaml", data="{}")
+
+
+# --- feature overrides ---------------------------------------------------------------------------
+
+
+def test_feature_overrides_from_yaml():
+    s = LoadScenario(data=NAMED, scenario_name="edge_run")
+    assert s.feature.reference == [1.0, 1.0, -3.0, 0.0, 0.0, 0.0]
+    f = resolve_feature(s.feature)
+    np.testing.assert_array_equal(f.reference, [1, 1, -3, 0, 0, 0])
+    np.testing.assert_array_equal(f.kp, [1, 1, 1, 1, 1, 1])
+    np.testing.assert_array_equal(f.ki, [0.3, 0, 0.3, 0.1, 0.1, 0.1])  # paper edge value kept
+    np.testing.assert_array_equal(f.integral_bounds, [5, 0, 5, 15, 15, 45])
+
+
+def test_feature_bounds_override_from_yaml():
+    s = LoadScenario(data="feature: {integral_bounds: [0, 0, 2, 10, 10, 0], ki: [0, 0, 0.2, 0, 0, 0]}")
+    f = resolve_feature(s.feature)
+    np.testing.assert_array_equal(f.integral_bounds, [0, 0, 2, 10, 10, 0])
+    np.testing.assert_array_equal(f.ki, [0, 0, 0.2, 0, 0, 0])
+
+
+# --- malformed scenarios -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "text, fragments",
+    [
+        ("bogus_field: 3", ["bogus_field", "unknown"]),
+        ("driver: {foo: 1}", ["foo", "unknown"]),
+        ("feature: {name: edge, gain: 3}", ["gain", "unknown"]),
+        ("objects: [{pose: [1, 2]}]", ["objects[0].pose", "6 values"]),
+        ("objects: []", ["objects", "at least one"]),
+        ("feature: {name: corner}", ["unknown feature", "corner"]),
+        ("feature: {name: edge, kp: [1, 2]}", ["kp", "6 values"]),
+        ("feature: {integral_bounds: [0, 0, -5, 15, 15, 0]}", ["integral_bounds", "non-negative"]),
+        ("driver: {mode: fast}", ["driver.mode", "fast"]),
+        ("driver: {tcp_speed_mm_s: 0}", ["driver.tcp_speed_mm_s", "positive"]),
+        ("driver: {initial_joint_guess_deg: [0, 0]}", ["initial_joint_guess_deg"]),
+        ("control_period_sec: -0.1", ["control_period_sec", "positive"]),
+        ("control_period_sec: 0", ["control_period_sec", "positive"]),
+        ("control_period_sec: abc", ["abc", "float"]),
+        ("start_pose: [1, 2, a, 4, 5, 6]", ["'a'", "float"]),
+        ("start_pose: [1, 2, .nan, 4, 5, 6]", ["finite"]),
+        ("steps: 1.5", ["steps", "int"]),
+        ("steps: -1", ["steps", ">= 0"]),
+        ("estimator: posenet", ["estimator", "posenet"]),
+        ("- 1\n- 2\n", ["dict"]),
+    ],
+)
+def test_malformed_scenarios_raise_value_error_naming_the_problem(text, fragments):
+    with pytest.raises(ValueError) as info:
+        LoadScenario(data=text)
+    message = str(info.value)
+    for fragment in fragments:
+        assert fragment in message, f"{fragment!r} not in {message!r}"
+
+
+def test_wrong_start_pose_length_raises():
+    with pytest.raises(ValueError, match="6 values"):
+        LoadScenario(data="start_pose: [1, 2, 3]")
+
+
+def test_empty_text_raises_value_error():
+    with pytest.raises(ValueError, match="empty"):
+        LoadScenario(data="")
+
+
+def test_wrong_start_pose_length_names_the_field():
+    with pytest.raises(ValueError, match="start_pose"):
+        LoadScenario(data="start_pose: [1, 2, 3]")
+
+
+def test_wrong_mounting_offset_length_names_the_field():
+    with pytest.raises(ValueError, match="mounting_offset"):
+        LoadScenario(data="sensor: {mounting_offset: [1]}")
+
+
+def test_nan_control_period_is_rejected():
+    with pytest.raises(ValueError, match="control_period_sec"):
+        LoadScenario(data="control_period_sec: .nan")
+
+
+def test_nan_driver_speed_is_rejected():
+    with pytest.raises(ValueError, match="tcp_speed_mm_s"):
+        LoadScenario(data="driver: {tcp_speed_mm_s: .nan}")
+
+
+# --- replace -------------------------------------------------------------------------------------
+
+
+def test_replace_validates():
+    s = LoadScenario(data="{}")
+    t = replace(s, steps=5, feature=FeatureConfig(name="edge"))
+    assert t.steps == 5 and t.feature.name == "edge" and s.steps == Scenario().steps
+    with pytest.raises(ValueError, match="control_period_sec"):
+        replace(s, control_period_sec=-1.0)
+    with pytest.raises(ValueError, match="unknown feature"):
+        replace(s, feature=FeatureConfig(name="corner"))
+    with pytest.raises(ValueError, match="objects\\[0\\].pose"):
+        replace(s, objects=[ObjectSpec(pose=[0, 0, 0])])
+
+
+def test_validate_returns_self():
+    s = Scenario(sensor=SensorMount(mounting_offset=[0, 0, 5, 0, 0, 0]))
+    assert s.validate() is s
+    assert dataclasses.asdict(s)["sensor"]["mounting_offset"] == [0, 0, 5, 0, 0, 0]
