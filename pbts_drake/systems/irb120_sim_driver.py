@@ -95,13 +95,17 @@ class Irb120SimDriver(LeafSystem):
         context.SetAbstractState(self._motion_index, _Motion(X, X, context.get_time(), 0.0))
 
     def _duration(self, X_from: RigidTransform, X_to: RigidTransform, q_from: np.ndarray,
-                  q_to: np.ndarray) -> float:
+                  q_to: np.ndarray) -> tuple[float, str]:
+        """The move's duration and what limits it."""
         distance = np.linalg.norm(X_to.translation() - X_from.translation())
         angle = (X_from.rotation().inverse() @ X_to.rotation()).ToAngleAxis().angle()
-        duration = max(distance / self._tcp_speed, angle / self._angular_speed)
-        # The IRC5 slows a move down where an axis would exceed its speed limit.
-        joint_time = np.max(np.abs(q_to - q_from) / self._kinematics.velocity_limits)
-        return max(duration, joint_time)
+        candidates = [(distance / self._tcp_speed, "the TCP speed"), (angle / self._angular_speed, "the angular speed")]
+        # The IRC5 slows a move down where an axis would exceed its speed limit (e.g. near a
+        # wrist singularity, where joints 4 and 6 swing fast for a small Cartesian step).
+        joint_times = np.abs(q_to - q_from) / self._kinematics.velocity_limits
+        j = int(np.argmax(joint_times))
+        candidates.append((float(joint_times[j]), f"the speed limit of {self._kinematics.joint_names[j]}"))
+        return max(candidates)
 
     def _tick(self, context: Context, state: State) -> None:
         t = context.get_time()
@@ -112,11 +116,12 @@ class Irb120SimDriver(LeafSystem):
         if not _same_pose(X_command, motion.X_goal):
             X_now = self._kinematics.CalcSensorPose(q)
             q_goal = self._kinematics.Solve(X_command, q)  # raises before anything moves
-            duration = self._duration(X_now, X_command, q, q_goal)
+            duration, limited_by = self._duration(X_now, X_command, q, q_goal)
             budget = None if self._control_period is None else self._control_period - self._h
             if budget is not None and duration > budget and not self._warned_slow:
-                logger.warning("a move takes %.3f s, longer than the %.3f s left in the control period; "
-                               "the arm will lag its commands (raise tcp_speed_mm_s)", duration, budget)
+                logger.warning("at t = %.2f s a move takes %.3f s (limited by %s), longer than the %.3f s "
+                               "left in the control period: the arm lags its commands", t, duration,
+                               limited_by, budget)
                 self._warned_slow = True
             motion = _Motion(X_now, X_command, t, duration)
             state.get_mutable_abstract_state(self._motion_index).set_value(motion)
