@@ -42,7 +42,9 @@ class Irb120SimDriver(LeafSystem):
     Every ``interpolation_period_sec`` the driver checks the command; a new one starts a
     straight-line segment (linear in position, slerp in orientation) from the current sensor pose,
     timed by the TCP and angular speeds and stretched where a joint would exceed its speed limit.
-    Each tick it solves IK for the pose on the segment one tick ahead and sets the joint command.
+    Each tick at time t it solves IK for the pose the segment reaches at t + h and holds that joint
+    command until the next tick (the interpolator leads the servo by one sample), so the pose read
+    at a control instant is where the arm is then.
     The target is solved first: an unreachable target (or a joint-limit violation on the way)
     raises :class:`~pbts_drake.kinematics.UnreachablePoseError` and the arm holds still.
 
