@@ -239,6 +239,9 @@ def RunServo(scenario: Scenario, out_dir: Path, *, meshcat: Optional[Meshcat] = 
     if html_path is not None and meshcat is None:
         meshcat = Meshcat()
     servo = BuildServoDiagram(scenario, meshcat)
+    if meshcat is not None:
+        target = to_transform(scenario.start_pose).translation()
+        meshcat.SetCameraPose(target + np.array([0.45, -0.55, 0.3]), target)
     if diagram_path is not None:
         WriteDiagram(servo.diagram, diagram_path)
     simulator = Simulator(servo.diagram)

@@ -18,7 +18,9 @@ class ServoVisualizer(LeafSystem):
 
     The estimated frame is ``X_BF = X_BS_measured * inverse(X_FS_estimated)``; its z-axis (the
     surface normal) is drawn red and, for edges, its x-axis (the edge normal) blue, as in the
-    paper's figures. While Meshcat records, each triad appears at its step in the replay.
+    paper's figures. The path (green) joins the estimated contact points, lifted ``path_lift``
+    along the normal so that the object does not hide it. While Meshcat records, each triad
+    appears at its step in the replay.
 
     .. pydrake_system::
 
@@ -29,13 +31,15 @@ class ServoVisualizer(LeafSystem):
     """
 
     def __init__(self, meshcat: Meshcat, period_sec: float, draw_edge_normal: bool,
-                 prefix: str = "servo", normal_length: float = 0.012, every_n_steps: int = 1):
+                 prefix: str = "servo", normal_length: float = 0.02, every_n_steps: int = 1,
+                 path_lift: float = 0.002):
         super().__init__()
         self._meshcat = meshcat
         self._prefix = prefix
         self._length = normal_length
         self._draw_edge = draw_edge_normal
         self._every = max(1, int(every_n_steps))
+        self._lift = path_lift
         self._measured_port = self.DeclareAbstractInputPort("X_BS_measured", AbstractValue.Make(RigidTransform()))
         self._estimate_port = self.DeclareAbstractInputPort("X_FS_estimated", AbstractValue.Make(RigidTransform()))
         self._path: list[np.ndarray] = []
@@ -44,7 +48,7 @@ class ServoVisualizer(LeafSystem):
         meshcat.Delete(prefix)
 
     def _arrow(self, path: str, X_BF: RigidTransform, axis: int, rgba: Rgba, time: float) -> None:
-        radius = 0.0006
+        radius = 0.0008
         self._meshcat.SetObject(path, Cylinder(radius, self._length), rgba)
         # A Cylinder lies along its frame's z; rotate it onto the requested axis of F.
         R_FA = RotationMatrix() if axis == 2 else RotationMatrix.MakeYRotation(np.pi / 2)
@@ -57,11 +61,11 @@ class ServoVisualizer(LeafSystem):
     def _draw(self, context: Context) -> None:
         X_BS = self._measured_port.Eval(context)
         X_BF = X_BS @ self._estimate_port.Eval(context).inverse()
-        self._path.append(X_BS.translation().copy())
+        self._path.append(X_BF @ np.array([0.0, 0.0, self._lift]))
         t = context.get_time()
         if len(self._path) >= 2:
             points = np.array(self._path).T
-            self._meshcat.SetLine(f"{self._prefix}/path", points, 2.0, _PATH)
+            self._meshcat.SetLine(f"{self._prefix}/path", points, 3.0, _PATH)
         if self._step % self._every == 0:
             base = f"{self._prefix}/frames/{self._step:05d}"
             self._arrow(f"{base}/surface_normal", X_BF, 2, _RED, t)
