@@ -42,8 +42,11 @@ def scenario_from_args(args: argparse.Namespace):
     from pbts_drake.pose import parse_pose6
     from pbts_drake.scenario import LoadScenario, ObjectSpec
 
-    name = args.scenario_name or ("disk" if args.feature == "edge" else "sphere")
-    scenario = LoadScenario(filename=args.scenario_file or _scenarios_file(), scenario_name=name)
+    if args.scenario_file is not None:  # a file of named scenarios, or one unnamed scenario
+        scenario = LoadScenario(filename=args.scenario_file, scenario_name=args.scenario_name)
+    else:
+        name = args.scenario_name or ("disk" if args.feature == "edge" else "sphere")
+        scenario = LoadScenario(filename=_scenarios_file(), scenario_name=name)
     if args.object:
         pose = list(parse_pose6(args.object_pose)) if args.object_pose else scenario.objects[0].pose
         scenario.objects = [ObjectSpec(file=str(Path(args.object).resolve()) if "://" not in args.object
@@ -80,6 +83,9 @@ def cmd_servo(args: argparse.Namespace) -> int:
     from pbts_drake.experiments.servo import RunServo
 
     scenario = scenario_from_args(args)
+    for path in (args.html, args.diagram):
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
     meshcat = None
     if args.meshcat or args.html:
         from pydrake.geometry import Meshcat
