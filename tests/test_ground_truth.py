@@ -14,6 +14,8 @@ from pbts_drake.systems.contact_frame_ground_truth import ContactFrameGroundTrut
 
 from unshipped_objects import write_trefoil
 
+_KEEP_ALIVE = []
+
 
 def _scene(url_or_file, X_BO):
     builder = DiagramBuilder()
@@ -25,6 +27,7 @@ def _scene(url_or_file, X_BO):
     plant.Finalize()
     diagram = builder.Build()
     context = diagram.CreateDefaultContext()
+    _KEEP_ALIVE.append((diagram, context))  # a QueryObject is valid only while its context lives
     query = scene_graph.get_query_output_port().Eval(scene_graph.GetMyContextFromRoot(context))
     ids = [g for b in plant.GetBodyIndices(model) for g in plant.GetCollisionGeometriesForBody(plant.get_body(b))]
     return query, ids

@@ -34,6 +34,8 @@ IRB120_MASSES = {
 }
 TCP = 0.0891  # TacTip apex along tool0 z, m.
 
+_KEEP_ALIVE = []
+
 
 def _make_parser(plant):
     parser = Parser(plant)
@@ -296,6 +298,7 @@ def _contact_query(fixed, free, X_WFree):
     context = diagram.CreateDefaultContext()
     plant.SetFreeBodyPose(plant.GetMyContextFromRoot(context),
                           plant.GetBodyByName(free[1], free_instance), X_WFree)
+    _KEEP_ALIVE.append((diagram, context))  # a QueryObject is valid only while its context lives
     return scene_graph.get_query_output_port().Eval(scene_graph.GetMyContextFromRoot(context))
 
 
