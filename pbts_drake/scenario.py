@@ -16,6 +16,7 @@ from pydrake.common.yaml import yaml_load_typed
 
 from pbts_drake.features import FeatureConfig, resolve_feature
 from pbts_drake.pose import as_pose6
+from pbts_drake.sensor.config import TactipSensorConfig
 
 
 @dataclass
@@ -28,10 +29,12 @@ class ObjectSpec:
 
 @dataclass
 class SensorMount:
-    """The TacTip on the flange: its model and an optional mounting offset (mm, deg) on tool0."""
+    """The TacTip on the flange: its model, an optional mounting offset (mm, deg) on tool0, and
+    the simulated sensor's parameters."""
 
     file: str = "package://pbts_drake/tactip/tactip.sdf"
     mounting_offset: list[float] = field(default_factory=lambda: [0.0] * 6)
+    tactip: TactipSensorConfig = field(default_factory=TactipSensorConfig)
 
 
 @dataclass
@@ -84,6 +87,10 @@ class Scenario:
             resolve_feature(self.feature)
         except ValueError as e:
             raise ValueError(f"scenario: feature: {e}") from None
+        try:
+            self.sensor.tactip.validate()
+        except ValueError as e:
+            raise ValueError(f"scenario: {e}") from None
         if not self.objects:
             raise ValueError("scenario: objects: at least one object is needed")
         if not self.control_period_sec > 0 or not np.isfinite(self.control_period_sec):

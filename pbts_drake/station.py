@@ -5,8 +5,10 @@ drives the arm:
 
 - input ``irb120.X_BS_command``: the commanded sensor pose in the base frame B;
 - outputs ``irb120.X_BS_measured`` (RigidTransform), ``irb120.q_measured`` (6, rad),
-  ``irb120.q_command`` (6, rad), ``irb120.X_BS_goal`` (the pose the arm is moving to) and
-  ``query_object`` (SceneGraph queries on the arm, sensor and objects, for sensing and ground truth).
+  ``irb120.q_command`` (6, rad), ``irb120.X_BS_goal`` (the pose the arm is moving to),
+  ``tactip.camera_image``, ``tactip.tactile_image``, ``tactip.marker_positions``,
+  ``tactip.in_contact``, ``tactip.contact_force`` (the TacTip) and ``query_object`` (SceneGraph
+  queries on the arm, sensor and objects, for ground truth).
 
 The simulated IRC5 (``Irb120SimDriver``) runs in one of two modes chosen by the scenario:
 
@@ -26,7 +28,10 @@ import logging
 from typing import Optional
 
 import numpy as np
-from pydrake.geometry import GeometryId, Meshcat, MeshcatVisualizer, MeshcatVisualizerParams, Role, SceneGraph
+from pydrake.geometry import (
+    GeometryId, MakeRenderEngineVtk, Meshcat, MeshcatVisualizer, MeshcatVisualizerParams, RenderEngineVtkParams, Role,
+    SceneGraph,
+)
 from pydrake.math import RigidTransform
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, MultibodyPlant
@@ -41,7 +46,9 @@ from pbts_drake.paths import add_package
 from pbts_drake.pose import format_pose6, to_transform
 from pbts_drake.scenario import Scenario
 from pbts_drake.systems.irb120_sim_driver import Irb120SimDriver
+from pbts_drake.sensor.contact import TACTIP_RENDERER, primitive_ids
 from pbts_drake.systems.sensor_pose import SensorPoseFromJoints
+from pbts_drake.systems.tactip_sensor import TactipSensor
 
 logger = logging.getLogger(__name__)
 
@@ -142,6 +149,11 @@ def StationVisualizer(station: Diagram) -> Optional[MeshcatVisualizer]:
     return station._pbts_visualizer
 
 
+def StationTactip(station: Diagram) -> TactipSensor:
+    """The station's simulated TacTip system."""
+    return station._pbts_tactip
+
+
 def StationKinematics(station: Diagram) -> Irb120Kinematics:
     """The IK/FK model the station's driver uses."""
     return station._pbts_kinematics
@@ -162,7 +174,15 @@ def MakeStation(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> Diagra
         plant.RegisterAsSourceForSceneGraph(scene_graph)
     plant.set_name("plant")
     scene_graph.set_name("scene_graph")
-    arm, _ = _add_arm_and_sensor(plant, scenario)
+    scene_graph.AddRenderer(TACTIP_RENDERER, MakeRenderEngineVtk(RenderEngineVtkParams()))
+    arm, tactip = _add_arm_and_sensor(plant, scenario)
+    # The TacTip's contact renderer must see the objects alone: the arm and sensor keep their
+    # illustration role (Meshcat) but lose the perception role.
+    for instance in (arm, tactip):
+        for body_index in plant.GetBodyIndices(instance):
+            for frame_id in [plant.GetBodyFrameIdOrThrow(body_index)]:
+                for geometry_id in scene_graph.model_inspector().GetGeometries(frame_id, Role.kPerception):
+                    scene_graph.RemoveRole(plant.get_source_id(), geometry_id, Role.kPerception)
     _add_objects(plant, scenario)
     if dynamic:
         for joint_name in ARM_JOINTS:  # (GetJointActuatorIndices is empty before Finalize)
@@ -199,6 +219,13 @@ def MakeStation(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> Diagra
         q_measured = driver.GetOutputPort("q_command")
 
     builder.Connect(q_measured, sensor_pose.get_input_port())
+    dome_ids = [g for b in plant.GetBodyIndices(tactip) for g in plant.GetCollisionGeometriesForBody(plant.get_body(b))]
+    object_ids = [g for i in range(len(scenario.objects)) for g in ObjectGeometryIds(plant, i)]
+    sensor = builder.AddNamedSystem("tactip", TactipSensor(
+        scenario.sensor.tactip, dome_ids, to_transform(scenario.start_pose),
+        refine_on=primitive_ids(scene_graph.model_inspector(), object_ids)))
+    builder.Connect(scene_graph.get_query_output_port(), sensor.GetInputPort("query_object"))
+    builder.Connect(sensor_pose.get_output_port(), sensor.GetInputPort("X_BS_measured"))
     visualizer = None
     if meshcat is not None:
         visualizer = MeshcatVisualizer.AddToBuilder(
@@ -209,6 +236,8 @@ def MakeStation(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> Diagra
     builder.ExportOutput(q_measured, "irb120.q_measured")
     builder.ExportOutput(driver.GetOutputPort("q_command"), "irb120.q_command")
     builder.ExportOutput(driver.GetOutputPort("X_BS_goal"), "irb120.X_BS_goal")
+    for name in ("camera_image", "tactile_image", "marker_positions", "in_contact", "contact_force"):
+        builder.ExportOutput(sensor.GetOutputPort(name), f"tactip.{name}")
     builder.ExportOutput(scene_graph.get_query_output_port(), "query_object")
     station = builder.Build()
     station.set_name("station")
@@ -216,4 +245,5 @@ def MakeStation(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> Diagra
     station._pbts_plant = plant
     station._pbts_kinematics = kinematics
     station._pbts_visualizer = visualizer
+    station._pbts_tactip = sensor
     return station

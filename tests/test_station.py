@@ -12,7 +12,8 @@ from pbts_drake.station import MakeKinematics, MakeStation, ObjectGeometryIds, S
 
 EXPORTED_INPUTS = {"irb120.X_BS_command"}
 EXPORTED_OUTPUTS = {"irb120.X_BS_measured", "irb120.q_measured", "irb120.q_command", "irb120.X_BS_goal",
-                    "query_object"}
+                    "tactip.camera_image", "tactip.tactile_image", "tactip.marker_positions",
+                    "tactip.in_contact", "tactip.contact_force", "query_object"}
 
 
 def _ports(system):

@@ -16,12 +16,20 @@ def write_extruded_mesh(folder: Path, name: str, radius_mm, height_mm: float, n:
     h = height_mm * 1e-3
     lines = [f"v {x:.7f} {y:.7f} 0" for x, y in xy] + [f"v {x:.7f} {y:.7f} {-h:.7f}" for x, y in xy]
     lines += ["v 0 0 0", f"v 0 0 {-h:.7f}"]
+    vertices = np.array([[float(c) for c in line.split()[1:]] for line in lines])
     top_c, bot_c = 2 * n + 1, 2 * n + 2
+    faces = []
     for i in range(n):
         j = (i + 1) % n
         a, b, c, d = i + 1, j + 1, n + j + 1, n + i + 1
-        lines += [f"f {a} {d} {c}", f"f {a} {c} {b}"]  # side wall, outward
-        lines += [f"f {top_c} {a} {b}", f"f {bot_c} {c} {d}"]  # caps
+        faces += [(a, d, c), (a, c, b)]  # side wall, outward
+        faces += [(top_c, a, b), (bot_c, c, d)]  # caps
+    for k, face in enumerate(faces, start=1):  # one flat normal per face (VTK needs normals)
+        p0, p1, p2 = (vertices[i - 1] for i in face)
+        normal = np.cross(p1 - p0, p2 - p0)
+        normal /= np.linalg.norm(normal)
+        lines.append(f"vn {normal[0]:.6f} {normal[1]:.6f} {normal[2]:.6f}")
+    lines += [f"f {a}//{k} {b}//{k} {c}//{k}" for k, (a, b, c) in enumerate(faces, start=1)]
     obj = folder / f"{name}.obj"
     obj.write_text("\n".join(lines) + "\n")
     sdf = folder / f"{name}.sdf"

@@ -1,0 +1,1 @@
+"""The simulated BRL TacTip: pin layout, skin mechanics, camera rendering and image processing."""

@@ -1,0 +1,81 @@
+"""Typed parameters of the simulated TacTip and of the image processing (scenario YAML).
+
+Lengths in millimetres and angles in degrees here, as at every user boundary; the sensor code
+converts. Defaults describe the paper's sensor: a 40 mm dome with 127 pins, a 640x480 grey camera.
+"""
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class ImageProcessingConfig:
+    """The OpenCV pipeline shared by simulated and real frames (see image_processing.py)."""
+
+    crop: list[int] = field(default_factory=lambda: [110, 30, 420, 420])  # x, y, width, height (px)
+    size: int = 128  # output is size x size
+    threshold_block_size: int = 11  # adaptive mean threshold neighbourhood (px, odd)
+    threshold_offset: float = -8.0  # C of cv2.adaptiveThreshold (negative: keep bright blobs)
+    mask_radius_fraction: float = 0.93  # circular mask radius, fraction of size / 2
+
+
+@dataclass
+class TactipSensorConfig:
+    """Physical and optical parameters of the simulated TacTip."""
+
+    frame_period_sec: float = 0.1
+    # Geometry of the dome and pins.
+    dome_radius_mm: float = 20.0
+    pin_rings: int = 6  # rings around the centre pin: 1 + 3 r (r + 1) pins, 127 for 6
+    max_pin_polar_angle_deg: float = 78.0
+    pin_length_mm: float = 3.0
+    marker_radius_mm: float = 1.0
+    # Skin mechanics.
+    falloff_mm: float = 2.5  # width of the elastic fall-off around a contact
+    contact_threshold_mm: float = 0.02  # indentation below this is "no contact"
+    shear_limit_per_depth: float = 0.35  # friction limit: max skin shear (mm) per mm of indentation
+    torsion_limit_deg_per_depth: float = 1.5  # max skin twist (deg) per mm of indentation
+    shear_relax_time_sec: float = 0.01  # the free skin springs back within milliseconds
+    gravity_sag_mm: float = 0.25  # marker sag with the sensor axis horizontal (0 disables)
+    # Contact sensing (a depth render from the dome centre, see sensor/contact.py).
+    depth_image_size: int = 96
+    depth_fov_deg: float = 124.0
+    # Camera.
+    image_width: int = 640
+    image_height: int = 480
+    focal_length_px: float = 512.0
+    camera_behind_centre_mm: float = 50.0
+    # Nuisances.
+    noise_std: float = 3.0  # grey levels
+    brightness_variation: float = 0.04  # frame-to-frame gain spread (fraction)
+    seed: int = 0
+    image_processing: ImageProcessingConfig = field(default_factory=ImageProcessingConfig)
+
+    def validate(self) -> "TactipSensorConfig":
+        positive = ["frame_period_sec", "dome_radius_mm", "pin_length_mm", "marker_radius_mm", "falloff_mm",
+                    "focal_length_px", "camera_behind_centre_mm", "depth_fov_deg"]
+        for name in positive:
+            value = getattr(self, name)
+            if not value > 0:
+                raise ValueError(f"sensor.tactip.{name} must be positive, got {value}")
+        for name in ("noise_std", "brightness_variation", "gravity_sag_mm", "shear_limit_per_depth",
+                     "torsion_limit_deg_per_depth", "shear_relax_time_sec", "contact_threshold_mm"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"sensor.tactip.{name} must be non-negative, got {getattr(self, name)}")
+        if not 0 < self.max_pin_polar_angle_deg < 90:
+            raise ValueError("sensor.tactip.max_pin_polar_angle_deg must be in (0, 90)")
+        if not 0 < self.depth_fov_deg < 170:
+            raise ValueError("sensor.tactip.depth_fov_deg must be in (0, 170)")
+        if self.pin_rings < 1:
+            raise ValueError("sensor.tactip.pin_rings must be at least 1")
+        ip = self.image_processing
+        if len(ip.crop) != 4 or min(ip.crop[2:]) <= 0:
+            raise ValueError(f"sensor.tactip.image_processing.crop must be [x, y, width, height], got {ip.crop}")
+        x, y, w, h = ip.crop
+        if x < 0 or y < 0 or x + w > self.image_width or y + h > self.image_height:
+            raise ValueError(f"sensor.tactip.image_processing.crop {ip.crop} is outside the "
+                             f"{self.image_width}x{self.image_height} camera frame")
+        if ip.threshold_block_size < 3 or ip.threshold_block_size % 2 == 0:
+            raise ValueError("sensor.tactip.image_processing.threshold_block_size must be odd and >= 3")
+        if ip.size < 8:
+            raise ValueError("sensor.tactip.image_processing.size must be >= 8")
+        return self

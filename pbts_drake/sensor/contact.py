@@ -1,0 +1,138 @@
+"""Contact geometry for the simulated TacTip, from SceneGraph queries on the object geometry.
+
+Indentation
+    A depth camera sits at the centre C of the undeformed dome and looks out through the dome
+    along the sensor axis (``QueryObject.RenderDepthImage`` with a VTK renderer). Each pixel is a
+    ray from C; where the object's surface lies inside the dome sphere, at ray distance d < R, the
+    skin there is pushed in along that ray (the dome normal) by ``R - d``. The map of these
+    indentations over the field of view (``depth_fov_deg``, centred on the apex) is the contact
+    geometry: exact for primitives and for true, non-convex meshes alike, and the same cost for
+    both. Contact beyond the field of view (far round the dome's side) is not sensed.
+
+Exact refinement on primitives
+    VTK draws curved primitives (spheres, cylinders, ellipsoids) as polygons, a few tenths of a
+    millimetre off the true surface on a 100 mm sphere. Where every object is a primitive, the
+    indentation along each pin's ray is refined by Newton steps on the signed distance
+    (``ComputeSignedDistanceToPoint``) along the ray, which is exact for primitives. Meshes are
+    rendered as they are, so their depth is already exact and needs no refinement.
+
+Contact force
+    The dome's proximity geometry is a compliant hydroelastic sphere; the object is rigid or
+    compliant hydroelastic. ``ComputeContactSurfaces`` gives the contact surface with its pressure
+    field; the force is the integral of pressure times the surface normal over it (newtons).
+"""
+
+from __future__ import annotations
+
+from typing import Iterable
+
+import numpy as np
+from pydrake.geometry import (
+    ClippingRange, DepthRange, DepthRenderCamera, GeometryId, HydroelasticContactRepresentation,
+    QueryObject, RenderCameraCore,
+)
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.systems.sensors import CameraInfo
+
+#: The name of the SceneGraph renderer the TacTip's depth probe uses.
+TACTIP_RENDERER = "tactip_contact"
+
+
+class DepthProbe:
+    """The depth camera at the dome centre and the conversion of its image to indentation (m)."""
+
+    def __init__(self, dome_radius: float, size: int, fov_deg: float, renderer: str = TACTIP_RENDERER):
+        self.radius = float(dome_radius)
+        self.size = int(size)
+        info = CameraInfo(self.size, self.size, np.radians(fov_deg))
+        self.info = info
+        near, far = 0.1 * self.radius, 1.25 * self.radius
+        self.camera = DepthRenderCamera(
+            RenderCameraCore(renderer, info, ClippingRange(0.5 * near, 1.1 * far), RigidTransform()),
+            DepthRange(near, far))
+        # The camera frame D: z out through the apex (-z_S), x = x_S, y = -y_S, origin at C.
+        self.X_SD = RigidTransform(RotationMatrix.MakeXRotation(np.pi), [0.0, 0.0, self.radius])
+        u = (np.arange(self.size) - info.center_x()) / info.focal_x()
+        v = (np.arange(self.size) - info.center_y()) / info.focal_y()
+        uu, vv = np.meshgrid(u, v)
+        self._ray_scale = np.sqrt(1.0 + uu ** 2 + vv ** 2).astype(np.float32)  # ray length per z-depth
+        self._near = near
+
+    def pixels_of(self, directions_S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Depth-image pixel coordinates (float) of unit directions from C given in S."""
+        d_D = directions_S * np.array([1.0, -1.0, -1.0])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = self.info.center_x() + self.info.focal_x() * d_D[:, 0] / d_D[:, 2]
+            v = self.info.center_y() + self.info.focal_y() * d_D[:, 1] / d_D[:, 2]
+        behind = d_D[:, 2] <= 1e-6
+        u[behind] = -1e6
+        v[behind] = -1e6
+        return u.astype(np.float32), v.astype(np.float32)
+
+    def render(self, query_object: QueryObject, X_BS: RigidTransform) -> np.ndarray:
+        """The z-depth image (m) seen from the dome centre of the sensor at X_BS."""
+        image = query_object.RenderDepthImage(self.camera, query_object.inspector().world_frame_id(),
+                                              X_BS @ self.X_SD)
+        return np.asarray(image.data)[:, :, 0]
+
+    def indentation(self, depth: np.ndarray) -> np.ndarray:
+        """Indentation map (m, float32): how far inside the dome the object surface is, per ray."""
+        distance = depth * self._ray_scale
+        distance = np.where(depth <= 0, self._near, distance)  # closer than the near plane
+        return np.clip(self.radius - distance, 0.0, None).astype(np.float32)  # inf (nothing) -> 0
+
+
+def primitive_ids(inspector, geometry_ids: Iterable[GeometryId]) -> "list[GeometryId] | None":
+    """The ids, if every geometry is a primitive (no Mesh or Convex); else None."""
+    from pydrake.geometry import Convex, Mesh
+
+    ids = list(geometry_ids)
+    if not ids or any(isinstance(inspector.GetShape(g), (Mesh, Convex)) for g in ids):
+        return None
+    return ids
+
+
+def refine_along_rays(query_object: QueryObject, object_ids: frozenset, C_B: np.ndarray,
+                      directions_B: np.ndarray, indentation: np.ndarray, radius: float,
+                      iterations: int = 2) -> np.ndarray:
+    """Exact indentation along rays from C_B (world), starting from the rendered estimate.
+
+    Newton on f(t) = phi(C + t u) along each ray whose estimate is in contact; a ray at a grazing
+    angle (|grad phi . u| < 0.2) keeps its rendered value."""
+    refined = indentation.copy()
+    for i in np.flatnonzero(indentation > 0):
+        u = directions_B[i]
+        t = radius - indentation[i]
+        for _ in range(iterations):
+            nearest = None
+            for result in query_object.ComputeSignedDistanceToPoint(C_B + t * u, 0.01):
+                if result.id_G in object_ids and (nearest is None or result.distance < nearest.distance):
+                    nearest = result
+            if nearest is None:
+                break
+            slope = float(np.dot(np.asarray(nearest.grad_W).reshape(3), u))
+            if abs(slope) < 0.2:
+                break
+            t -= nearest.distance / slope
+        else:
+            refined[i] = max(0.0, radius - t)
+    return refined
+
+
+def contact_force(query_object: QueryObject, dome_ids: Iterable[GeometryId]) -> np.ndarray:
+    """Net hydroelastic contact force (N) on the dome, in the world frame, summed over surfaces."""
+    dome_ids = set(dome_ids)
+    force = np.zeros(3)
+    for surface in query_object.ComputeContactSurfaces(HydroelasticContactRepresentation.kTriangle):
+        if surface.id_M() in dome_ids:
+            sign = 1.0  # face normals point out of N into M: the pressure pushes M along them
+        elif surface.id_N() in dome_ids:
+            sign = -1.0
+        else:
+            continue
+        mesh = surface.tri_mesh_W()
+        pressure = surface.tri_e_MN()
+        for f in range(mesh.num_triangles()):
+            force += (sign * mesh.area(f) * pressure.EvaluateCartesian(f, mesh.element_centroid(f))
+                      * mesh.face_normal(f))
+    return force

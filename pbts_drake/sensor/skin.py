@@ -1,0 +1,178 @@
+"""Skin mechanics of the TacTip: from the indentation map to 3D marker positions.
+
+Units: metres and radians. Directions are from the dome centre C, in the sensor frame S (apex at
+the origin, z into the sensor, C at (0, 0, R)).
+
+Conformity and fall-off
+    Where the object presses in, the skin takes the object's shape: its radius along a ray is
+    R - delta (delta from the depth probe). Around the contact the elastic membrane falls off
+    smoothly: the skin displacement is w = max(delta, G * delta), G a Gaussian of width
+    ``falloff`` (the membrane's bending length), so w equals the geometry inside the contact and
+    decays smoothly outside it.
+
+Pins and markers
+    Each marker is the tip of a pin of length L standing on the inside of the skin along its
+    normal. The deformed skin surface r(u) = (R - w(u)) u has normal n ~ u + grad_s w (grad_s: the
+    tangential gradient per unit arc length), so the marker sits at
+    ``C + (R - w - L) u - L grad_s w``: it moves inwards with the indentation and sideways, away
+    from the contact centre, with the local skin slope (the pins splay), as on the real sensor.
+
+Shear (state)
+    While in contact the skin sticks to the object: between frames the contact point's motion
+    relative to the sensor, projected on the sensor's xy-plane, accumulates as the skin shear s;
+    the sensor's twist about its axis accumulates as a torsion tau. Friction limits both (stick,
+    then slip): |s| <= shear_limit_per_depth * delta_max and |tau| <= torsion_limit * delta_max.
+    Out of contact both relax exponentially with ``shear_relax_time``. Markers shift globally by
+    s (and turn by tau), most at the centre and less towards the rim, where the skin is clamped.
+
+Gravity
+    The soft dome sags under its own weight: markers shift by ``gravity_sag`` times the component
+    of gravity across the sensor axis (zero pointing straight down, largest horizontal).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+from pydrake.math import RigidTransform, RollPitchYaw
+
+from pbts_drake.sensor.config import TactipSensorConfig
+from pbts_drake.sensor.contact import DepthProbe
+from pbts_drake.sensor.pins import pin_directions, tangent_frames
+
+_GRADIENT_STEP = 1.0e-3  # arc length (m) of the finite differences for the skin slope
+
+
+@dataclasses.dataclass
+class SkinState:
+    """The sensor's mechanical state between frames."""
+
+    shear: np.ndarray  # (2,) skin shear in S's xy-plane (m)
+    torsion: float  # skin twist about S's z-axis (rad)
+    X_BS_previous: RigidTransform
+    in_contact: bool
+
+    @staticmethod
+    def rest(X_BS: RigidTransform) -> "SkinState":
+        return SkinState(np.zeros(2), 0.0, X_BS, False)
+
+
+@dataclasses.dataclass
+class SkinFrame:
+    """What the skin looks like at one instant."""
+
+    markers_S: np.ndarray  # (N, 3) marker positions in S (m)
+    indentation_max: float  # deepest indentation (m)
+    in_contact: bool
+    displacement: np.ndarray  # (N,) skin displacement w at each pin (m)
+
+
+class SkinModel:
+    """Pins on the dome and the mechanics that move them (see module docstring)."""
+
+    def __init__(self, config: TactipSensorConfig, probe: DepthProbe):
+        self.config = config
+        self.probe = probe
+        self.radius = config.dome_radius_mm * 1e-3
+        self.pin_length = config.pin_length_mm * 1e-3
+        self.directions = pin_directions(config.pin_rings, np.radians(config.max_pin_polar_angle_deg))
+        self.tangents = tangent_frames(self.directions)
+        polar = np.arccos(np.clip(-self.directions[:, 2], -1, 1))
+        self.shift_weight = 1.0 - 0.7 * (polar / np.radians(config.max_pin_polar_angle_deg)) ** 2
+        # Sample points: each pin and +-h along both tangents, as depth-image pixel maps.
+        eps = _GRADIENT_STEP / self.radius
+        samples = [self.directions]
+        for tangent in self.tangents:
+            for sign in (1.0, -1.0):
+                d = self.directions + sign * eps * tangent
+                samples.append(d / np.linalg.norm(d, axis=1, keepdims=True))
+        map_u, map_v = probe.pixels_of(np.concatenate(samples))
+        self._map_u = map_u.reshape(1, -1)
+        self._map_v = map_v.reshape(1, -1)
+        self._n = len(self.directions)
+        # Gaussian fall-off in pixels (the angular pixel size at the centre).
+        self._sigma_px = config.falloff_mm * 1e-3 / self.radius * probe.info.focal_x()
+        self._threshold = config.contact_threshold_mm * 1e-3
+        self._sag = config.gravity_sag_mm * 1e-3
+
+    @property
+    def num_pins(self) -> int:
+        return self._n
+
+    def displacement_map(self, indentation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(w, G * delta): w = max(delta, G * delta) is conformity inside the contact and fall-off
+        outside it; G * delta is the fall-off alone."""
+        if not np.any(indentation > 0):
+            return indentation, indentation
+        blurred = cv2.GaussianBlur(indentation, (0, 0), self._sigma_px, borderType=cv2.BORDER_CONSTANT)
+        return np.maximum(indentation, blurred), blurred
+
+    def sample(self, field: np.ndarray) -> np.ndarray:
+        """Bilinear samples of a depth-image-sized field at the pins and their gradient points."""
+        values = cv2.remap(field, self._map_u, self._map_v, cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+        return values.reshape(5, self._n)
+
+    def contact_point_S(self, indentation: np.ndarray) -> np.ndarray:
+        """The deepest skin point (in S, m) of an indentation map."""
+        v, u = np.unravel_index(int(np.argmax(indentation)), indentation.shape)
+        ray_D = np.array([(u - self.probe.info.center_x()) / self.probe.info.focal_x(),
+                          (v - self.probe.info.center_y()) / self.probe.info.focal_y(), 1.0])
+        ray_S = ray_D * np.array([1.0, -1.0, -1.0])
+        ray_S /= np.linalg.norm(ray_S)
+        return np.array([0.0, 0.0, self.radius]) + (self.radius - float(indentation[v, u])) * ray_S
+
+    def update_state(self, state: SkinState, indentation: np.ndarray, X_BS: RigidTransform, dt: float) -> SkinState:
+        """Advances the shear by one frame (stick/slip in contact, relaxation out of it)."""
+        depth = float(indentation.max()) if indentation.size else 0.0
+        in_contact = depth > self._threshold
+        shear, torsion = state.shear.copy(), state.torsion
+        if in_contact and state.in_contact:
+            c_S = self.contact_point_S(indentation)
+            c_B = X_BS @ c_S
+            c_S_previous = state.X_BS_previous.inverse() @ c_B
+            shear += (c_S - c_S_previous)[:2]  # the skin stays with the object
+            R_rel = state.X_BS_previous.rotation().inverse() @ X_BS.rotation()
+            torsion -= RollPitchYaw(R_rel).yaw_angle()
+            limit = self.config.shear_limit_per_depth * depth
+            norm = np.linalg.norm(shear)
+            if norm > limit:  # slip at the friction limit
+                shear *= limit / norm
+            torsion_limit = np.radians(self.config.torsion_limit_deg_per_depth) * depth * 1e3
+            torsion = float(np.clip(torsion, -torsion_limit, torsion_limit))
+        elif not in_contact:
+            tau = self.config.shear_relax_time_sec
+            decay = 0.0 if tau <= 0 else float(np.exp(-dt / tau))
+            shear *= decay
+            torsion *= decay
+        return SkinState(shear, torsion, X_BS, in_contact)
+
+    def pin_indentation(self, indentation: np.ndarray) -> np.ndarray:
+        """The indentation map sampled along each pin's ray (m)."""
+        return self.sample(indentation)[0]
+
+    def markers(self, indentation: np.ndarray, state: SkinState, X_BS: RigidTransform,
+                pin_indentation: "np.ndarray | None" = None) -> SkinFrame:
+        """3D marker positions in S for an indentation map and skin state; ``pin_indentation``
+        (exact values along the pins' rays, where known) overrides the map at the pins."""
+        w_map, blurred = self.displacement_map(indentation)
+        samples = self.sample(w_map)
+        w = samples[0]
+        if pin_indentation is not None:
+            w = np.maximum(pin_indentation, self.sample(blurred)[0])
+        grad = ((samples[1] - samples[2]) / (2 * _GRADIENT_STEP))[:, None] * self.tangents[0] \
+            + ((samples[3] - samples[4]) / (2 * _GRADIENT_STEP))[:, None] * self.tangents[1]
+        centre = np.array([0.0, 0.0, self.radius])
+        markers = centre + (self.radius - w - self.pin_length)[:, None] * self.directions - self.pin_length * grad
+        # Global shifts: shear and gravity sag, weighted towards the centre; torsion about z.
+        gravity_S = X_BS.rotation().inverse() @ np.array([0.0, 0.0, -1.0])
+        shift = state.shear + self._sag * gravity_S[:2]
+        if state.torsion:
+            c, s = np.cos(state.torsion * self.shift_weight), np.sin(state.torsion * self.shift_weight)
+            x, y = markers[:, 0].copy(), markers[:, 1].copy()
+            markers[:, 0], markers[:, 1] = c * x - s * y, s * x + c * y
+        markers[:, :2] += self.shift_weight[:, None] * shift
+        depth = float(indentation.max()) if indentation.size else 0.0
+        return SkinFrame(markers, depth, depth > self._threshold, w)

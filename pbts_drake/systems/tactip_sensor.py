@@ -1,0 +1,164 @@
+"""The simulated TacTip: camera frame, processed tactile image, markers, contact and force."""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.geometry import GeometryId, QueryObject
+from pydrake.math import RigidTransform
+from pydrake.systems.framework import Context, LeafSystem, State
+from pydrake.systems.sensors import ImageGrey8U
+
+from pbts_drake.sensor.config import TactipSensorConfig
+from pbts_drake.sensor.contact import DepthProbe, contact_force, refine_along_rays
+from pbts_drake.sensor.image_processing import process_cropped
+from pbts_drake.sensor.rendering import TactipCamera
+from pbts_drake.sensor.skin import SkinModel, SkinState
+
+
+def _grey_image(array: np.ndarray) -> ImageGrey8U:
+    image = ImageGrey8U(array.shape[1], array.shape[0])
+    image.mutable_data[:, :, 0] = array
+    return image
+
+
+class TactipFrame:
+    """One sensor frame: everything the outputs show until the next frame."""
+
+    def __init__(self, camera_crop, tactile_image, marker_px, in_contact, indentation_max, index, camera):
+        self.camera_crop = camera_crop  # the drawn crop region of the raw frame, uint8
+        self.tactile_image = tactile_image  # (size, size) uint8 0/255
+        self.marker_px = marker_px  # (N, 2)
+        self.in_contact = in_contact
+        self.indentation_max = indentation_max  # m
+        self.index = index
+        self._camera = camera
+
+    @property
+    def camera_image(self) -> np.ndarray:
+        """The whole raw camera frame (H, W) uint8."""
+        return self._camera.full_frame(self.camera_crop)
+
+
+class TactipSensor(LeafSystem):
+    """A BRL TacTip simulated from SceneGraph geometry (see ``pbts_drake.sensor``).
+
+    Every ``frame_period_sec`` it renders the object's depth from the dome centre, turns it into
+    skin indentation, advances the skin's shear state, moves the 127 markers, draws the camera
+    frame and processes it with the shared OpenCV pipeline. The image outputs hold the last frame.
+    ``contact_force`` is the hydroelastic force on the dome (N, in S), evaluated from the current
+    geometry when asked for.
+
+    .. pydrake_system::
+
+        name: TactipSensor
+        input_ports:
+        - query_object
+        - X_BS_measured
+        output_ports:
+        - camera_image
+        - tactile_image
+        - marker_positions
+        - in_contact
+        - contact_force
+    """
+
+    def __init__(self, config: TactipSensorConfig, dome_geometry_ids: list[GeometryId],
+                 X_BS_initial: RigidTransform = RigidTransform(),
+                 refine_on: "list[GeometryId] | None" = None):
+        """``refine_on``: the objects' proximity geometries, when all are primitives (their
+        rendered depth is then refined to the exact surface along the pins' rays)."""
+        super().__init__()
+        self._config = config.validate()
+        self._probe = DepthProbe(config.dome_radius_mm * 1e-3, config.depth_image_size, config.depth_fov_deg)
+        self._skin = SkinModel(config, self._probe)
+        self._camera = TactipCamera(config)
+        self._dome_ids = list(dome_geometry_ids)
+        self._refine_ids = frozenset(refine_on) if refine_on else None
+        self._period = config.frame_period_sec
+        n = self._skin.num_pins
+        self._query_port = self.DeclareAbstractInputPort("query_object", AbstractValue.Make(QueryObject()))
+        self._pose_port = self.DeclareAbstractInputPort("X_BS_measured", AbstractValue.Make(RigidTransform()))
+        rest = self._render(None, SkinState.rest(X_BS_initial), X_BS_initial, index=0)
+        self._skin_index = self.DeclareAbstractState(AbstractValue.Make(SkinState.rest(X_BS_initial)))
+        self._frame_index = self.DeclareAbstractState(AbstractValue.Make(rest))
+        frame_ticket = {self.abstract_state_ticket(self._frame_index)}
+        self.DeclareAbstractOutputPort(
+            "camera_image", lambda: AbstractValue.Make(ImageGrey8U(config.image_width, config.image_height)),
+            lambda c, o: o.set_value(_grey_image(self._frame(c).camera_image)), frame_ticket)
+        size = config.image_processing.size
+        self.DeclareAbstractOutputPort(
+            "tactile_image", lambda: AbstractValue.Make(ImageGrey8U(size, size)),
+            lambda c, o: o.set_value(_grey_image(self._frame(c).tactile_image)), frame_ticket)
+        self.DeclareVectorOutputPort("marker_positions", 2 * n,
+                                     lambda c, o: o.SetFromVector(self._frame(c).marker_px.reshape(-1)), frame_ticket)
+        self.DeclareVectorOutputPort("in_contact", 1,
+                                     lambda c, o: o.SetFromVector([float(self._frame(c).in_contact)]), frame_ticket)
+        self.DeclareVectorOutputPort("contact_force", 3, self._calc_force, {self.all_input_ports_ticket()})
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self._period, 0.0, self._update)
+
+    @property
+    def config(self) -> TactipSensorConfig:
+        return self._config
+
+    @property
+    def skin(self) -> SkinModel:
+        return self._skin
+
+    @property
+    def probe(self) -> DepthProbe:
+        return self._probe
+
+    def _frame(self, context: Context) -> TactipFrame:
+        return context.get_abstract_state(self._frame_index).get_value()
+
+    def GetFrame(self, context: Context) -> TactipFrame:
+        """The last frame (images, markers, contact flag) held in ``context``."""
+        return self._frame(context)
+
+    def GetSkinState(self, context: Context) -> SkinState:
+        return context.get_abstract_state(self._skin_index).get_value()
+
+    def ResetSkin(self, context: Context) -> None:
+        """Puts the skin at rest at the present pose (no shear), e.g. after teleporting the arm."""
+        context.SetAbstractState(self._skin_index, SkinState.rest(self._pose_port.Eval(context)))
+
+    def _render(self, indentation, skin_state: SkinState, X_BS: RigidTransform, index: int,
+                pin_indentation=None) -> TactipFrame:
+        if indentation is None:
+            indentation = np.zeros((self._probe.size, self._probe.size), np.float32)
+        skin_frame = self._skin.markers(indentation, skin_state, X_BS, pin_indentation)
+        rng = np.random.default_rng([self._config.seed, index])
+        crop, pixels = self._camera.draw(skin_frame.markers_S, self._skin.directions, rng)
+        tactile = process_cropped(crop, self._config.image_processing)
+        return TactipFrame(crop, tactile, pixels, skin_frame.in_contact, skin_frame.indentation_max, index,
+                           self._camera)
+
+    def CalcFrame(self, query_object: QueryObject, X_BS: RigidTransform, skin_state: SkinState,
+                  index: int) -> tuple[TactipFrame, SkinState]:
+        """One frame from the geometry: the new frame and the advanced skin state."""
+        indentation = self._probe.indentation(self._probe.render(query_object, X_BS))
+        pins = self.PinIndentation(query_object, X_BS, indentation)
+        new_state = self._skin.update_state(skin_state, indentation, X_BS, self._period)
+        return self._render(indentation, new_state, X_BS, index, pins), new_state
+
+    def PinIndentation(self, query_object: QueryObject, X_BS: RigidTransform, indentation: np.ndarray) -> np.ndarray:
+        """Indentation along each pin's ray (m): the rendered map, refined on primitives."""
+        pins = self._skin.pin_indentation(indentation)
+        if self._refine_ids is None or not np.any(pins > 0):
+            return pins
+        C_B = X_BS @ np.array([0.0, 0.0, self._probe.radius])
+        directions_B = self._skin.directions @ X_BS.rotation().matrix().T
+        return refine_along_rays(query_object, self._refine_ids, C_B, directions_B, pins, self._probe.radius)
+
+    def _update(self, context: Context, state: State) -> None:
+        previous = self._frame(context)
+        frame, skin_state = self.CalcFrame(self._query_port.Eval(context), self._pose_port.Eval(context),
+                                           self.GetSkinState(context), previous.index + 1)
+        state.get_mutable_abstract_state(self._skin_index).set_value(skin_state)
+        state.get_mutable_abstract_state(self._frame_index).set_value(frame)
+
+    def _calc_force(self, context: Context, output) -> None:
+        force_B = contact_force(self._query_port.Eval(context), self._dome_ids)
+        R_BS = self._pose_port.Eval(context).rotation()
+        output.SetFromVector(R_BS.inverse() @ force_B)
