@@ -53,6 +53,9 @@ def test_wheel_contents(wheel):
             assert z.read(name) == source.read_bytes(), name
     lines = [line.replace(" ", "") for line in text.splitlines()]
     assert "[console_scripts]" in lines
+    # Every module of the package ships (a sub-package missing from pyproject.toml would not).
+    for source in (REPO / "pbts_drake").rglob("*.py"):
+        assert source.relative_to(REPO).as_posix() in names, source
     assert "pbts=pbts_drake.cli:main" in lines
 
 

@@ -1,0 +1,1 @@
+"""Hardware interfaces: the ABB RAPID socket protocol (client and emulator), drivers and cameras."""

@@ -1,0 +1,78 @@
+"""``pbts rapid-emulator``: serve the RAPID server emulator until Ctrl-C.
+
+``main(argv)`` parses ``--host`` (default 127.0.0.1, loopback only), ``--port`` (default 5000; 0
+picks a free port) and ``--time-scale`` (default 1.0: moves take real time), starts a
+:class:`~pbts_drake.hardware.rapid_emulator.RapidEmulator`, logs its address and serves until
+interrupted. It returns an exit status and never calls ``sys.exit``.
+
+To hook it into the ``pbts`` command as a subcommand: ``add_arguments(subparser)``, then
+``run(args)`` with the parsed namespace (the caller configures logging).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+from typing import Optional, Sequence
+
+logger = logging.getLogger("pbts.rapid_emulator")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Adds the emulator's arguments to ``parser`` and returns it."""
+    parser.add_argument("--host", default="127.0.0.1",
+                        help="address to listen on (default 127.0.0.1, loopback only)")
+    parser.add_argument("--port", type=int, default=5000, help="TCP port (default 5000; 0 picks a free port)")
+    parser.add_argument("--time-scale", type=float, default=1.0,
+                        help="multiplies every move's duration (1 = real time, 0 = instantaneous)")
+    return parser
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="pbts rapid-emulator",
+        description="Emulate the IRC5's RAPID socket server with the IRB 120 model, for dry runs.")
+    add_arguments(parser)
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging (every command)")
+    return parser
+
+
+def run(args: argparse.Namespace, stop_event: Optional[threading.Event] = None) -> int:
+    """Serves until Ctrl-C (or until ``stop_event`` is set); returns 0, or 2 on bad arguments or a busy port."""
+    if not args.time_scale >= 0:
+        logger.error("--time-scale must be >= 0, got %g", args.time_scale)
+        return 2
+    if not 0 <= args.port <= 65535:
+        logger.error("--port must be in 0..65535, got %d", args.port)
+        return 2
+
+    from pbts_drake.hardware.rapid_emulator import RapidEmulator
+
+    logger.info("building the IRB 120 model ...")
+    emulator = RapidEmulator(args.host, args.port, time_scale=args.time_scale)
+    try:
+        emulator.start()
+    except OSError as e:
+        logger.error("cannot listen on %s:%d: %s", args.host, args.port, e)
+        return 2
+    host, port = emulator.address
+    logger.info("RAPID emulator serving on %s:%d; press Ctrl-C to stop", host, port)
+    stop_event = stop_event if stop_event is not None else threading.Event()
+    try:
+        while not stop_event.wait(0.5):
+            pass
+    except KeyboardInterrupt:
+        logger.info("interrupted")
+    finally:
+        emulator.stop()
+    return 0
+
+
+def main(argv: Optional[Sequence[str]] = None, stop_event: Optional[threading.Event] = None) -> int:
+    """``pbts rapid-emulator [--host H] [--port P] [--time-scale S] [-v]``; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                            format="%(levelname)s %(name)s: %(message)s")
+    return run(args, stop_event)

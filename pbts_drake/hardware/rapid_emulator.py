@@ -1,0 +1,637 @@
+"""An emulator of the RAPID socket server, backed by the IRB 120 model, for dry runs and tests.
+
+``RapidEmulator`` speaks the server side of the protocol in
+:mod:`pbts_drake.hardware.rapid_protocol` (the binary protocol of
+``reference/abb_rapid_protocol.md``) over TCP on the loopback interface by default, so that the
+client, the RAPID driver and whole experiments can be run without an IRC5.
+
+Behaviour (as the RAPID server):
+
+- one client at a time; the listener keeps accepting after a client closes (99), disconnects or
+  is dropped (the real server closes and re-creates its listening socket; keeping it open is the
+  same for a client, minus the moment of refused connections, which the client retries anyway);
+- the server's defaults: speed 100 mm/s and 50 deg/s, fine-point zone, TCP = tool0, work
+  object = the base frame; the arm starts at the scenario's start configuration;
+- motion replies (ack 1) are sent only when the move has finished; a move takes the time the set
+  speeds imply (see *Timing*), multiplied by ``time_scale`` (0 makes moves instantaneous);
+- an unreachable Cartesian target, a path through an unreachable pose, joint targets outside the
+  joint limits, a non-unit quaternion (| |q| - 1 | > 1e-3), non-positive speeds or negative zone
+  sizes are answered with ack 0 and change nothing (the arm does not move);
+- an unknown command code is answered with ack 0 (after draining what the client sent with it,
+  as the server reads one chunk per request);
+- close (99) gets no reply; the connection is closed and the next client is accepted.
+
+Frames (the TCP convention)
+---------------------------
+- ``B``: the robot base frame (the model's world frame).
+- ``tool0``: ABB's flange frame ``tool0``: the model's ``link_6`` flange frame rotated +90 deg
+  about y, so its z-axis points out of the flange (``reference/irb120.md``; frame ``tool0`` of
+  ``sdf/irb120/irb120.sdf``).
+- ``T``: the tool centre point. ``set_tcp(x, y, z, qw, qx, qy, qz)`` sets ``X_tool0_T`` (the tool
+  frame in tool0, mm), as RAPID's ``tooldata.tframe``; the default is the identity (TCP = tool0).
+  The lab's TacTip TCP is ``(0, 0, 89.1, 1, 0, 0, 0)``: the dome apex, z out of the flange.
+- ``W``: the work object. ``set_work_object`` sets ``X_BW`` (as RAPID's ``wobjdata.oframe`` with
+  ``uframe`` the identity); the default is the identity (``wobj0``).
+- ``S``: the model's TacTip apex frame (``tactip_tip``), the frame the model's kinematics
+  (``pbts_drake.station.MakeKinematics``) solves for; ``X_tool0_S`` is fixed by the model
+  (including the scenario's sensor mounting offset).
+
+The arm state is its joint angles q. ``get_pose`` returns ``X_WT = X_BW^-1 X_B_tool0(q) X_tool0_T``;
+a Cartesian target ``X_WT`` is reached by solving the model's IK for
+``X_BS = X_BW X_WT X_tool0_T^-1 X_tool0_S``.
+
+Timing
+------
+Paths are cut into segments of at most 5 mm and 2 deg (2 deg per joint for ``move_joints``),
+each solved by IK warm-started from the previous one, so the arm follows the path (straight line
+for ``move_linear``, a circular arc for ``move_circular``, joint-space interpolation for
+``move_joints``) and an unreachable pose on the way is found before anything moves. Each segment
+takes ``max(tcp distance / linear speed, tcp reorientation / angular speed, max_i |dq_i| /
+joint speed limit_i)``: the TCP speeds apply to ``move_joints`` too (RAPID's speeddata governs
+MoveAbsJ as well), and the joint speed limits slow Cartesian moves near singularities. Orientation
+is interpolated from the start to the end orientation by the shortest rotation (for MoveC the via
+orientation is not used, as on the controller it only matters for the direction of reorientation).
+
+Fault injection
+---------------
+``inject(fault)`` arms one fault for the next command only (a later inject replaces it):
+
+- ``"close_mid_move"``: a motion command moves for half its duration, then the connection is
+  closed with no reply and the arm stops where it is; another command: closed at once, unexecuted;
+- ``"ack0_next"``: the command is not executed and answered with ack 0 (the 2-byte ack alone);
+- ``"truncate_next_reply"``: the command is executed, then only the first half of its reply (at
+  least one byte, never all) is sent and the connection is closed;
+- ``"stall_next"``: no reply; with ``stall_s=None`` the server hangs on that connection (reading
+  and discarding what arrives) until the client disconnects; with ``stall_s`` seconds it waits that
+  long, then executes the command and replies late.
+
+A close (99) consumes an armed fault without effect. Every received request is appended, as its
+raw bytes, to ``wire_log``, and every reply sent (in full or truncated) to ``reply_log``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import select
+import socket
+import struct
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+from pydrake.common.eigen_geometry import AngleAxis, Quaternion
+from pydrake.math import RigidTransform, RotationMatrix
+
+from pbts_drake.hardware.rapid_protocol import (
+    ACK_ERROR, COMMANDS, RAPID_RAWBYTES_MAX, RAPID_STRING_MAX, Command, CommandSpec, encode_ack, encode_reply)
+from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
+
+logger = logging.getLogger(__name__)
+
+FAULTS = ("close_mid_move", "ack0_next", "truncate_next_reply", "stall_next")
+
+DEFAULT_LINEAR_SPEED_MM_S = 100.0
+DEFAULT_ANGULAR_SPEED_DEG_S = 50.0
+MAX_SEGMENT_MM = 5.0
+MAX_SEGMENT_DEG = 2.0
+MAX_SEGMENTS = 2000
+QUATERNION_NORM_TOLERANCE = 1e-3
+_POLL_S = 0.05
+
+
+@dataclass
+class Irb120Model:
+    """The emulator's arm model: IK/FK of S and the fixed pose of S in tool0.
+
+    One model may serve several emulators one after the other, not at the same time (the
+    kinematics keeps a context).
+    """
+
+    kinematics: Irb120Kinematics
+    X_tool0_S: RigidTransform
+    q_start: np.ndarray  # rad
+
+    @staticmethod
+    def FromScenario(scenario=None) -> "Irb120Model":
+        """The IRB 120 and TacTip of ``scenario`` (default: ``Scenario()``), at its start configuration."""
+        from pbts_drake.scenario import Scenario
+        from pbts_drake.station import (
+            SENSOR_FRAME, MakeControlPlant, MakeKinematics, SolveStartConfiguration)
+
+        scenario = Scenario() if scenario is None else scenario
+        kinematics = MakeKinematics(scenario)
+        plant = MakeControlPlant(scenario)
+        context = plant.CreateDefaultContext()
+        X_tool0_S = plant.CalcRelativeTransform(
+            context, plant.GetFrameByName("tool0"), plant.GetFrameByName(SENSOR_FRAME))
+        return Irb120Model(kinematics, X_tool0_S, SolveStartConfiguration(kinematics, scenario))
+
+
+class _CommandRejected(Exception):
+    """A command the server answers with ack 0."""
+
+
+def _pose_from_wire(values: Sequence[float], what: str) -> RigidTransform:
+    """(x, y, z mm, qw, qx, qy, qz) -> RigidTransform (m); _CommandRejected on a non-unit quaternion."""
+    v = np.asarray(values, dtype=float)
+    q = v[3:7]
+    norm = float(np.linalg.norm(q))
+    if not abs(norm - 1.0) <= QUATERNION_NORM_TOLERANCE:
+        raise _CommandRejected(f"{what}: quaternion {q.tolist()} is not normalised (|q| = {norm:.6g})")
+    return RigidTransform(RotationMatrix(Quaternion(q / norm)), v[:3] * 1e-3)
+
+
+def _pose_to_wire(X: RigidTransform) -> list[float]:
+    q = X.rotation().ToQuaternion().wxyz()
+    if q[0] < 0:
+        q = -q
+    return list(X.translation() * 1e3) + list(q)
+
+
+def _angle_between(R_a: RotationMatrix, R_b: RotationMatrix) -> float:
+    """Angle (rad) of the rotation taking R_a to R_b."""
+    return (R_a.inverse() @ R_b).ToAngleAxis().angle()
+
+
+class RapidEmulator:
+    """TCP server emulating the IRC5's RAPID socket server (see module docstring).
+
+    Args:
+        host, port: where to listen (port 0 picks a free port; see ``address`` after start()).
+        time_scale: multiplies every move's duration (1 = real time, 0 = instantaneous).
+        model: the arm model (default: ``Irb120Model.FromScenario(scenario)``).
+        scenario: the scenario whose arm and sensor the default model is built from.
+        q_start_deg: initial joint angles (default: the scenario's start configuration).
+    """
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 0, *, time_scale: float = 1.0,
+                 model: Optional[Irb120Model] = None, scenario=None,
+                 q_start_deg: Optional[Sequence[float]] = None,
+                 serial: str = "120-EMULATOR", software_version: str = "6.99.00 pbts-drake emulator"):
+        if not time_scale >= 0 or not math.isfinite(time_scale):
+            raise ValueError(f"time_scale must be finite and >= 0, got {time_scale}")
+        self._host = host
+        self._requested_port = int(port)
+        self.time_scale = float(time_scale)
+        self._model = model if model is not None else Irb120Model.FromScenario(scenario)
+        self._kin = self._model.kinematics
+        q0 = self._model.q_start if q_start_deg is None else np.radians(np.asarray(q_start_deg, dtype=float))
+        if q0.shape != (6,) or self._kin.CheckLimits(q0) is not None:
+            raise ValueError(f"bad start joint angles {np.degrees(q0).tolist()}: {self._kin.CheckLimits(q0)}")
+        self._serial = serial
+        self._software_version = software_version
+
+        self._lock = threading.RLock()
+        self._q = np.array(q0, dtype=float)
+        self._X_tool0_T = RigidTransform()
+        self._X_BW = RigidTransform()
+        self._speed = (DEFAULT_LINEAR_SPEED_MM_S, DEFAULT_ANGULAR_SPEED_DEG_S)
+        self._zone = (True, 0.0, 0.0, 0.0)
+        self._fault: Optional[tuple[str, Optional[float]]] = None
+
+        #: Raw bytes of every request received, in order.
+        self.wire_log: list[bytes] = []
+        #: Raw bytes of every reply sent (truncated ones as sent), in order.
+        self.reply_log: list[bytes] = []
+        self.connections = 0
+
+        self._stop = threading.Event()
+        self._listener: Optional[socket.socket] = None
+        self._thread: Optional[threading.Thread] = None
+        self._conn: Optional[socket.socket] = None
+        self._local_ip = host
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    def start(self) -> "RapidEmulator":
+        """Binds, listens and serves in a background thread; returns self."""
+        if self._thread is not None:
+            raise RuntimeError("the emulator is already started")
+        listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            listener.bind((self._host, self._requested_port))
+        except OSError:
+            listener.close()
+            raise
+        listener.listen(4)
+        listener.settimeout(_POLL_S)
+        self._listener = listener
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._serve_forever, name="rapid-emulator", daemon=True)
+        self._thread.start()
+        logger.info("RAPID emulator listening on %s:%d (time scale %g)", *self.address, self.time_scale)
+        return self
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Stops serving (aborting a move in progress) and closes every socket."""
+        self._stop.set()
+        conn = self._conn
+        if conn is not None:
+            try:
+                conn.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():
+                logger.warning("the RAPID emulator thread did not stop within %g s", timeout_s)
+            self._thread = None
+        if self._listener is not None:
+            self._listener.close()
+            self._listener = None
+        logger.info("RAPID emulator stopped")
+
+    def __enter__(self) -> "RapidEmulator":
+        return self.start() if self._thread is None else self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """(host, port) the emulator listens on (after start())."""
+        if self._listener is None:
+            raise RuntimeError("the emulator is not started")
+        host, port = self._listener.getsockname()[:2]
+        return host, port
+
+    def inject(self, fault: str, *, stall_s: Optional[float] = None) -> None:
+        """Arms ``fault`` (one of FAULTS) for the next command only."""
+        if fault not in FAULTS:
+            raise ValueError(f"unknown fault {fault!r}; expected one of {FAULTS}")
+        if stall_s is not None and (fault != "stall_next" or not stall_s >= 0):
+            raise ValueError("stall_s is a non-negative duration, for stall_next only")
+        with self._lock:
+            if self._fault is not None:
+                logger.warning("fault %s replaces the armed fault %s", fault, self._fault[0])
+            self._fault = (fault, stall_s)
+
+    # -- state (for tests and users) ---------------------------------------------------------
+
+    @property
+    def joint_angles_deg(self) -> np.ndarray:
+        with self._lock:
+            return np.degrees(self._q)
+
+    @property
+    def tcp_pose(self) -> np.ndarray:
+        """The TCP pose in the work object, (x, y, z mm, qw, qx, qy, qz)."""
+        with self._lock:
+            return np.array(_pose_to_wire(self._X_WT(self._q)))
+
+    @property
+    def speed(self) -> tuple[float, float]:
+        return self._speed
+
+    @property
+    def zone(self) -> tuple[bool, float, float, float]:
+        return self._zone
+
+    @property
+    def tcp(self) -> np.ndarray:
+        return np.array(_pose_to_wire(self._X_tool0_T))
+
+    @property
+    def work_object(self) -> np.ndarray:
+        return np.array(_pose_to_wire(self._X_BW))
+
+    # -- frames ------------------------------------------------------------------------------
+
+    def _X_BT(self, q: np.ndarray) -> RigidTransform:
+        X_BS = self._kin.CalcSensorPose(q)
+        return X_BS @ self._model.X_tool0_S.inverse() @ self._X_tool0_T
+
+    def _X_WT(self, q: np.ndarray) -> RigidTransform:
+        return self._X_BW.inverse() @ self._X_BT(q)
+
+    # -- serving -----------------------------------------------------------------------------
+
+    def _serve_forever(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, peer = self._listener.accept()
+            except (socket.timeout, TimeoutError):
+                continue
+            except OSError:
+                break
+            self.connections += 1
+            logger.info("RAPID emulator: client connected from %s:%d", *peer[:2])
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            conn.settimeout(_POLL_S)
+            self._local_ip = conn.getsockname()[0]
+            self._conn = conn
+            try:
+                self._serve_connection(conn)
+            except OSError as e:
+                logger.info("RAPID emulator: connection lost: %s", e)
+            finally:
+                self._conn = None
+                try:
+                    conn.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
+                conn.close()
+                logger.info("RAPID emulator: connection closed; listening again")
+
+    def _recv_exact(self, conn: socket.socket, n: int) -> Optional[bytes]:
+        """n bytes, or None at EOF or stop (the server waits for requests without a timeout)."""
+        data = bytearray()
+        while len(data) < n:
+            if self._stop.is_set():
+                return None
+            try:
+                chunk = conn.recv(n - len(data))
+            except (socket.timeout, TimeoutError):
+                continue
+            except OSError:
+                return None
+            if not chunk:
+                if data:
+                    logger.warning("RAPID emulator: client closed after %d of %d request bytes", len(data), n)
+                return None
+            data += chunk
+        return bytes(data)
+
+    def _drain(self, conn: socket.socket) -> bytes:
+        """What the client sent along with an unknown code (one chunk, as RAPID's SocketReceive)."""
+        data = bytearray()
+        while len(data) < RAPID_RAWBYTES_MAX:
+            ready, _, _ = select.select([conn], [], [], 0.02)
+            if not ready:
+                break
+            try:
+                chunk = conn.recv(RAPID_RAWBYTES_MAX - len(data))
+            except (socket.timeout, TimeoutError):
+                break
+            if not chunk:
+                break
+            data += chunk
+        return bytes(data)
+
+    def _send(self, conn: socket.socket, reply: bytes) -> None:
+        self.reply_log.append(reply)
+        conn.sendall(reply)
+
+    def _take_fault(self) -> tuple[Optional[str], Optional[float]]:
+        with self._lock:
+            fault, self._fault = self._fault, None
+        return fault if fault is not None else (None, None)
+
+    def _serve_connection(self, conn: socket.socket) -> None:
+        while not self._stop.is_set():
+            head = self._recv_exact(conn, 2)
+            if head is None:
+                return
+            (code,) = struct.unpack(">H", head)
+            spec = COMMANDS.get(code)
+            if spec is None:
+                raw = head + self._drain(conn)
+            else:
+                body = self._recv_exact(conn, spec.request_size - 2)
+                if body is None:
+                    return
+                raw = head + body
+            self.wire_log.append(raw)
+            fault, stall_s = self._take_fault()
+            if spec is None:
+                logger.warning("RAPID emulator: unknown command %d (%d bytes): ack 0", code, len(raw))
+                self._send(conn, encode_ack(ACK_ERROR))
+                continue
+            if spec.code == Command.CLOSE:
+                logger.info("RAPID emulator: client sent close (99)")
+                return
+            params = struct.unpack_from(">" + spec.request_format, raw, 2)
+            logger.debug("RAPID emulator: %s %s%s", spec.name, np.round(params, 4).tolist(),
+                         f" [fault {fault}]" if fault else "")
+            if fault == "ack0_next":
+                self._send(conn, encode_ack(ACK_ERROR))
+                continue
+            if fault == "close_mid_move":
+                if spec.is_motion:
+                    self._execute(spec, params, abort_fraction=0.5)
+                logger.info("RAPID emulator: injected close during %s", spec.name)
+                return
+            if fault == "stall_next":
+                if stall_s is None:
+                    self._hang(conn, spec)
+                    return
+                if self._stop.wait(stall_s):
+                    return
+            reply = self._execute(spec, params)
+            if fault == "truncate_next_reply":
+                cut = max(1, min(len(reply) - 1, len(reply) // 2))
+                logger.info("RAPID emulator: injected truncated reply to %s (%d of %d bytes)",
+                            spec.name, cut, len(reply))
+                self._send(conn, reply[:cut])
+                return
+            self._send(conn, reply)
+
+    def _hang(self, conn: socket.socket, spec: CommandSpec) -> None:
+        logger.info("RAPID emulator: injected stall: %s is never answered", spec.name)
+        while not self._stop.is_set():
+            ready, _, _ = select.select([conn], [], [], _POLL_S)
+            if ready:
+                try:
+                    data = conn.recv(RAPID_RAWBYTES_MAX)
+                except OSError:
+                    return
+                if not data:
+                    return
+                logger.debug("RAPID emulator (stalled): discarded %d bytes", len(data))
+
+    # -- commands ----------------------------------------------------------------------------
+
+    def _execute(self, spec: CommandSpec, params: tuple, abort_fraction: Optional[float] = None) -> bytes:
+        """Performs one command and returns its reply bytes (ack 0 if it is rejected)."""
+        try:
+            values = self._perform(spec, params, abort_fraction)
+        except _CommandRejected as e:
+            logger.warning("RAPID emulator: %s rejected (ack 0): %s", spec.name, e)
+            return encode_ack(ACK_ERROR)
+        return encode_reply(spec.code, *values)
+
+    def _perform(self, spec: CommandSpec, p: tuple, abort_fraction: Optional[float]) -> tuple:
+        code = spec.code
+        if code == Command.GET_INFO:
+            info = f"{self._serial}, {self._software_version}, IRB 120-3/0.58, {self._local_ip}"
+            return (info.encode("ascii", "replace")[:RAPID_STRING_MAX].decode("ascii"),)
+        if code == Command.GET_JOINT_ANGLES:
+            return tuple(self.joint_angles_deg)
+        if code == Command.GET_POSE:
+            return tuple(self.tcp_pose)
+        if code == Command.SET_TCP:
+            X = _pose_from_wire(p, "set_tcp")
+            with self._lock:
+                self._X_tool0_T = X
+            return ()
+        if code == Command.SET_WORK_OBJECT:
+            X = _pose_from_wire(p, "set_work_object")
+            with self._lock:
+                self._X_BW = X
+            return ()
+        if code == Command.SET_SPEED:
+            linear, angular = p
+            if not (linear > 0 and angular > 0 and math.isfinite(linear) and math.isfinite(angular)):
+                raise _CommandRejected(f"speeds must be positive, got {linear} mm/s, {angular} deg/s")
+            with self._lock:
+                self._speed = (float(linear), float(angular))
+            return ()
+        if code == Command.SET_ZONE:
+            flag, pzone_tcp, pzone_ori, zone_ori = p
+            if flag == 1:
+                zone = (True, 0.0, 0.0, 0.0)
+            else:
+                if not min(pzone_tcp, pzone_ori, zone_ori) >= 0:
+                    raise _CommandRejected(f"zone sizes must be >= 0, got {pzone_tcp}, {pzone_ori}, {zone_ori}")
+                zone = (False, float(pzone_tcp), float(pzone_ori), float(zone_ori))
+            with self._lock:
+                self._zone = zone
+            return ()
+        if code == Command.MOVE_JOINTS:
+            qs, durations = self._plan_joints(np.radians(np.asarray(p, dtype=float)))
+        elif code == Command.MOVE_LINEAR:
+            qs, durations = self._plan_linear(_pose_from_wire(p, "move_linear"))
+        elif code == Command.MOVE_CIRCULAR:
+            qs, durations = self._plan_circular(_pose_from_wire(p[:7], "move_circular via"),
+                                                _pose_from_wire(p[7:], "move_circular end"))
+        else:  # pragma: no cover (every code of the table is handled above)
+            raise _CommandRejected(f"{spec.name} is not implemented")
+        self._run(spec.name, qs, durations, abort_fraction)
+        return ()
+
+    # -- motion ------------------------------------------------------------------------------
+
+    def _segment_duration(self, X_a: RigidTransform, X_b: RigidTransform, q_a: np.ndarray, q_b: np.ndarray) -> float:
+        linear, angular = self._speed
+        distance_mm = np.linalg.norm(X_b.translation() - X_a.translation()) * 1e3
+        angle_deg = math.degrees(_angle_between(X_a.rotation(), X_b.rotation()))
+        joint_s = float(np.max(np.abs(q_b - q_a) / self._kin.velocity_limits))
+        return self.time_scale * max(distance_mm / linear, angle_deg / angular, joint_s)
+
+    def _plan_cartesian(self, path: Callable[[float], RigidTransform], length_mm: float,
+                        angle_deg: float, what: str) -> tuple[list[np.ndarray], list[float]]:
+        """IK along ``path(s)`` (X_BT for s in [0, 1]); _CommandRejected where it is unreachable."""
+        with self._lock:  # the kinematics' context is shared with the state properties
+            return self._plan_cartesian_locked(path, length_mm, angle_deg, what)
+
+    def _plan_cartesian_locked(self, path, length_mm, angle_deg, what):
+        n = int(min(MAX_SEGMENTS, max(1, math.ceil(max(length_mm / MAX_SEGMENT_MM, angle_deg / MAX_SEGMENT_DEG)))))
+        q = self._q.copy()
+        X_T_S = self._X_tool0_T.inverse() @ self._model.X_tool0_S
+        try:  # the target first: a clear message, and no path search for a target out of reach
+            self._kin.Solve(path(1.0) @ X_T_S, q)
+        except UnreachablePoseError as e:
+            raise _CommandRejected(f"{what}: the target is unreachable: {e}") from None
+        X_prev = path(0.0)
+        qs, durations = [], []
+        for i in range(1, n + 1):
+            X_BT = path(i / n)
+            try:
+                q_next = self._kin.Solve(X_BT @ X_T_S, q)
+            except UnreachablePoseError as e:
+                where = "the target" if i == n else f"a pose {100.0 * i / n:.0f}% along the path"
+                raise _CommandRejected(f"{what}: {where} is unreachable: {e}") from None
+            durations.append(self._segment_duration(X_prev, X_BT, q, q_next))
+            qs.append(q_next)
+            q, X_prev = q_next, X_BT
+        return qs, durations
+
+    def _orientation_path(self, R0: RotationMatrix, R1: RotationMatrix) -> tuple[Callable[[float], RotationMatrix], float]:
+        aa = (R0.inverse() @ R1).ToAngleAxis()
+        angle, axis = aa.angle(), aa.axis()
+        return (lambda s: R0 @ RotationMatrix(AngleAxis(s * angle, axis))), math.degrees(angle)
+
+    def _plan_linear(self, X_WT_target: RigidTransform):
+        with self._lock:
+            X_B0 = self._X_BT(self._q)
+            X_B1 = self._X_BW @ X_WT_target
+        p0, p1 = X_B0.translation(), X_B1.translation()
+        rotation, angle_deg = self._orientation_path(X_B0.rotation(), X_B1.rotation())
+
+        def path(s: float) -> RigidTransform:
+            if s >= 1.0:
+                return X_B1
+            return RigidTransform(rotation(s), p0 + s * (p1 - p0))
+
+        return self._plan_cartesian(path, np.linalg.norm(p1 - p0) * 1e3, angle_deg, "move_linear")
+
+    def _plan_circular(self, X_W_via: RigidTransform, X_W_end: RigidTransform):
+        with self._lock:
+            X_B0 = self._X_BT(self._q)
+            X_Bv = self._X_BW @ X_W_via
+            X_B1 = self._X_BW @ X_W_end
+        p0, pv, p1 = X_B0.translation(), X_Bv.translation(), X_B1.translation()
+        a, b = pv - p0, p1 - p0
+        if min(np.linalg.norm(a), np.linalg.norm(b), np.linalg.norm(p1 - pv)) < 1e-4:
+            raise _CommandRejected("move_circular: start, via and end points must be at least 0.1 mm apart")
+        normal = np.cross(a, b)
+        if np.linalg.norm(normal) < 1e-4 * np.linalg.norm(a) * np.linalg.norm(b):
+            raise _CommandRejected("move_circular: start, via and end points are collinear: no circle")
+        normal /= np.linalg.norm(normal)
+        # Circumcentre of the triangle (p0, pv, p1).
+        axb = np.cross(a, b)
+        center = p0 + (np.dot(a, a) * np.cross(b, axb) + np.dot(b, b) * np.cross(axb, a)) / (2.0 * np.dot(axb, axb))
+        radius = np.linalg.norm(p0 - center)
+        u = (p0 - center) / radius
+        w = np.cross(normal, u)
+
+        def angle_of(p: np.ndarray) -> float:
+            d = p - center
+            return math.atan2(np.dot(d, w), np.dot(d, u)) % (2.0 * math.pi)
+
+        sweep = angle_of(p1)  # p0 -> pv -> p1 runs counter-clockwise about `normal`
+        rotation, angle_deg = self._orientation_path(X_B0.rotation(), X_B1.rotation())
+
+        def path(s: float) -> RigidTransform:
+            if s >= 1.0:
+                return X_B1
+            phi = s * sweep
+            return RigidTransform(rotation(s), center + radius * (math.cos(phi) * u + math.sin(phi) * w))
+
+        return self._plan_cartesian(path, radius * sweep * 1e3, angle_deg, "move_circular")
+
+    def _plan_joints(self, q_target: np.ndarray):
+        reason = self._kin.CheckLimits(q_target)
+        if reason is not None:
+            raise _CommandRejected(f"move_joints: {reason}")
+        with self._lock:  # the kinematics' context is shared with the state properties
+            return self._plan_joints_locked(q_target)
+
+    def _plan_joints_locked(self, q_target: np.ndarray):
+        q0 = self._q.copy()
+        X_T_S = self._X_tool0_T.inverse() @ self._model.X_tool0_S
+        max_step_deg = float(np.max(np.abs(np.degrees(q_target - q0))))
+        n = int(min(MAX_SEGMENTS, max(1, math.ceil(max_step_deg / MAX_SEGMENT_DEG))))
+        qs, durations = [], []
+        q_prev = q0
+        X_prev = self._kin.CalcSensorPose(q0) @ X_T_S.inverse()
+        for i in range(1, n + 1):
+            q = q_target if i == n else q0 + (i / n) * (q_target - q0)
+            X = self._kin.CalcSensorPose(q) @ X_T_S.inverse()
+            durations.append(self._segment_duration(X_prev, X, q_prev, q))
+            qs.append(np.array(q, dtype=float))
+            q_prev, X_prev = q, X
+        return qs, durations
+
+    def _run(self, name: str, qs: list[np.ndarray], durations: list[float], abort_fraction: Optional[float]) -> None:
+        """Moves along ``qs`` in real time (scaled); stops early at ``abort_fraction`` of the duration."""
+        total = float(sum(durations))
+        abort_at = None if abort_fraction is None else abort_fraction * total
+        logger.debug("RAPID emulator: %s takes %.3f s in %d segments", name, total, len(qs))
+        t0 = time.monotonic()
+        elapsed = 0.0
+        for q, dt in zip(qs, durations):
+            elapsed += dt
+            if abort_at is not None and elapsed > abort_at:
+                self._stop.wait(max(0.0, t0 + abort_at - time.monotonic()))
+                logger.info("RAPID emulator: %s stopped after %.3f of %.3f s", name, abort_at, total)
+                return
+            if self._stop.wait(max(0.0, t0 + elapsed - time.monotonic())):
+                logger.info("RAPID emulator: %s aborted by stop()", name)
+                return
+            with self._lock:
+                self._q = q
