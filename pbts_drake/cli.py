@@ -128,6 +128,30 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return int(status)
 
 
+def cmd_render(args: argparse.Namespace) -> int:
+    from pbts_drake.experiments.sensor_images import RenderSensor
+    from pbts_drake.pose import parse_pose6
+    from pbts_drake.scenario import ObjectSpec
+
+    obj = args.object if "://" in args.object else str(Path(args.object).resolve())
+    if "://" not in obj and not Path(obj).is_file():
+        raise ValueError(f"--object {args.object}: no such file")
+    spec = ObjectSpec(file=obj, pose=list(parse_pose6(args.object_pose)))
+    slide_from = parse_pose6(args.slide_from) if args.slide_from else None
+    frame = RenderSensor(spec, parse_pose6(args.pose), args.out, slide_from6=slide_from, seed=args.seed)
+    state = "in contact" if frame.in_contact else "no contact"
+    print(f"{state}, deepest indentation {frame.indentation_max * 1e3:.3f} mm; wrote "
+          f"{args.out / 'raw.png'}, {args.out / 'tactile.png'} and {args.out / 'markers.csv'}")
+    return 0
+
+
+def cmd_sensor_panel(args: argparse.Namespace) -> int:
+    from pbts_drake.experiments.sensor_images import SensorPanel
+
+    print(f"wrote {SensorPanel(args.out, seed=args.seed)}")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from pbts_drake.experiments.bench import RunBench
 
@@ -153,7 +177,20 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="trace the sphere and the disk with the oracle estimator")
     demo.add_argument("--out", type=Path, default=Path("runs/demo"))
     demo.set_defaults(func=cmd_demo)
-    bench = sub.add_parser("bench", help="time the controller, driver and servo loop")
+    render = sub.add_parser("render", help="render the simulated TacTip at a pose against an object")
+    render.add_argument("--object", default="package://pbts_drake/objects/disk.sdf",
+                        help="SDF file (or package:// URI) of the object (default: the disk)")
+    render.add_argument("--object-pose", default="0,0,0,0,0,0", help="object pose in B (mm, deg)")
+    render.add_argument("--pose", required=True, help="sensor pose in B: 'x,y,z,alpha,beta,gamma' (mm, deg)")
+    render.add_argument("--slide-from", help="touch down at this pose first, then slide in contact to --pose")
+    render.add_argument("--seed", type=int, default=0)
+    render.add_argument("--out", type=Path, default=Path("runs/render"))
+    render.set_defaults(func=cmd_render)
+    panel = sub.add_parser("sensor-panel", help="the README figure of simulated TacTip images")
+    panel.add_argument("--out", type=Path, default=Path("docs/tactip_panel.png"))
+    panel.add_argument("--seed", type=int, default=0)
+    panel.set_defaults(func=cmd_sensor_panel)
+    bench = sub.add_parser("bench", help="time the controller, driver, servo loop and sensor")
     bench.add_argument("--out", type=Path, default=Path("runs/bench.json"))
     bench.add_argument("--repeats", type=int, default=3)
     bench.set_defaults(func=cmd_bench)

@@ -73,6 +73,7 @@ class Scenario:
     estimator: str = "oracle"
     seed: int = 0
     edge_probe_depth_mm: Optional[float] = None
+    record_contact_force: bool = True  # fill trajectory.csv's force_n (about 1 ms per step)
 
     def validate(self) -> "Scenario":
         """Raises ValueError naming the first malformed field; returns self."""

@@ -100,7 +100,9 @@ def test_trajectory_has_one_row_per_step_at_the_control_period(default_run):
     t = column(rows, "t_s")
     assert t[0] == pytest.approx(0.0, abs=1e-9)
     np.testing.assert_allclose(np.diff(t), 0.1, atol=1e-6)
-    assert all(r["force_n"] == "" for r in rows)
+    # The TacTip's hydroelastic contact force, a few newtons at 3 mm deep.
+    forces = [float(r["force_n"]) for r in rows]
+    assert all(0.5 < f < 10 for f in forces)
     # Every pose column of every row holds a finite number (the sphere run never loses contact).
     for name in EXPECTED_HEADER[2:-1]:
         assert np.all(np.isfinite(column(rows, name))), name

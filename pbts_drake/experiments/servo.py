@@ -4,7 +4,8 @@ The diagram is station + ground truth + estimator + PbtsController (+ Meshcat dr
 recorded by Drake's vector loggers at the control period. ``RunServo`` writes
 
 - ``trajectory.csv``: one row per control step, columns ``step,t_s``, then ``bs_``, ``est_``,
-  ``true_``, ``err_`` and ``u_`` 6-vectors (mm, deg), then ``force_n``;
+  ``true_``, ``err_`` and ``u_`` 6-vectors (mm, deg), then ``force_n`` (the magnitude of the
+  TacTip's hydroelastic contact force; empty if the scenario does not record it);
 - ``summary.json``: mean and standard deviation of each ground-truth component over the run (and
   after the settling steps), the contact path length and, if any, the error that ended the run.
 
@@ -103,6 +104,8 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> 
     loggers["true"] = LogVectorOutput(truth.GetOutputPort("X_FS_true_vector"), builder, period)
     loggers["err"] = LogVectorOutput(controller.GetOutputPort("pose_error"), builder, period)
     loggers["u"] = LogVectorOutput(controller.GetOutputPort("control_correction"), builder, period)
+    if scenario.record_contact_force:
+        loggers["force"] = LogVectorOutput(station.GetOutputPort("tactip.contact_force"), builder, period)
     for name, sink in loggers.items():
         sink.set_name(f"log_{name}")
 
@@ -122,7 +125,10 @@ def _recorded(servo: ServoDiagram, context) -> dict[str, np.ndarray]:
     data = {}
     for name, sink in servo.loggers.items():
         log = sink.FindLog(context)
-        data[name] = si_to_pose6(log.data().T)  # (steps, 6)
+        if name == "force":
+            data[name] = np.linalg.norm(log.data().T, axis=1)  # (steps,) N
+        else:
+            data[name] = si_to_pose6(log.data().T)  # (steps, 6)
         data.setdefault("t", log.sample_times())
     n = min(len(v) for v in data.values())
     return {k: v[:n] for k, v in data.items()}
@@ -137,7 +143,8 @@ def WriteTrajectory(path: Path, recorded: dict[str, np.ndarray]) -> None:
             row = [k, f"{t:.6f}"]
             for prefix in PREFIXES:
                 row += ["" if math.isnan(v) else f"{v:.6f}" for v in recorded[prefix][k]]
-            row.append("")  # force_n: no force model in this station yet
+            force = recorded.get("force")
+            row.append("" if force is None else f"{force[k]:.4f}")
             writer.writerow(row)
 
 
@@ -190,6 +197,8 @@ def Summarize(scenario: Scenario, feature: Feature, recorded: dict[str, np.ndarr
         "max_abs_depth_error_after_settling_mm": (
             float(np.nanmax(np.abs(settled[:, 2] - reference[2]))) if len(settled) else None),
         "contact_path_length_mm": float(np.nansum(steps) * 1e3),
+        "force_n": ({"mean": float(np.mean(recorded["force"])), "std": float(np.std(recorded["force"]))}
+                    if "force" in recorded and len(recorded["force"]) else None),
     }
     summary.update(_loop_closure(points))
     return summary

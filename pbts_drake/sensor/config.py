@@ -23,6 +23,7 @@ class TactipSensorConfig:
     """Physical and optical parameters of the simulated TacTip."""
 
     frame_period_sec: float = 0.1
+    simulate_images: bool = True  # False: hold the rest frame (e.g. oracle runs that need no image)
     # Geometry of the dome and pins.
     dome_radius_mm: float = 20.0
     pin_rings: int = 6  # rings around the centre pin: 1 + 3 r (r + 1) pins, 127 for 6

@@ -123,16 +123,16 @@ def contact_force(query_object: QueryObject, dome_ids: Iterable[GeometryId]) -> 
     """Net hydroelastic contact force (N) on the dome, in the world frame, summed over surfaces."""
     dome_ids = set(dome_ids)
     force = np.zeros(3)
-    for surface in query_object.ComputeContactSurfaces(HydroelasticContactRepresentation.kTriangle):
+    for surface in query_object.ComputeContactSurfaces(HydroelasticContactRepresentation.kPolygon):
         if surface.id_M() in dome_ids:
             sign = 1.0  # face normals point out of N into M: the pressure pushes M along them
         elif surface.id_N() in dome_ids:
             sign = -1.0
         else:
             continue
-        mesh = surface.tri_mesh_W()
-        pressure = surface.tri_e_MN()
-        for f in range(mesh.num_triangles()):
+        mesh = surface.poly_mesh_W()
+        pressure = surface.poly_e_MN()  # linear on each polygon: exact at the centroid
+        for f in range(mesh.num_faces()):
             force += (sign * mesh.area(f) * pressure.EvaluateCartesian(f, mesh.element_centroid(f))
                       * mesh.face_normal(f))
     return force

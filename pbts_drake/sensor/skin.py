@@ -12,10 +12,11 @@ Conformity and fall-off
 
 Pins and markers
     Each marker is the tip of a pin of length L standing on the inside of the skin along its
-    normal. The deformed skin surface r(u) = (R - w(u)) u has normal n ~ u + grad_s w (grad_s: the
-    tangential gradient per unit arc length), so the marker sits at
-    ``C + (R - w - L) u - L grad_s w``: it moves inwards with the indentation and sideways, away
-    from the contact centre, with the local skin slope (the pins splay), as on the real sensor.
+    normal. The deformed skin surface r(u) = (R - w(u)) u has normal n = (u + grad_s w) / |.|
+    (grad_s: the tangential gradient per unit arc length), so the marker sits at
+    ``C + (R - w) u - L n``: it moves inwards with the indentation and sideways, away from the
+    contact centre, with the local skin slope (the pins splay, by at most their length), as on
+    the real sensor.
 
 Shear (state)
     While in contact the skin sticks to the object: between frames the contact point's motion
@@ -165,7 +166,10 @@ class SkinModel:
         grad = ((samples[1] - samples[2]) / (2 * _GRADIENT_STEP))[:, None] * self.tangents[0] \
             + ((samples[3] - samples[4]) / (2 * _GRADIENT_STEP))[:, None] * self.tangents[1]
         centre = np.array([0.0, 0.0, self.radius])
-        markers = centre + (self.radius - w - self.pin_length)[:, None] * self.directions - self.pin_length * grad
+        # The pin stands along the deformed skin's inward normal -n, n = (u + grad w) / |u + grad w|.
+        normal = self.directions + grad
+        normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+        markers = centre + (self.radius - w)[:, None] * self.directions - self.pin_length * normal
         # Global shifts: shear and gravity sag, weighted towards the centre; torsion about z.
         gravity_S = X_BS.rotation().inverse() @ np.array([0.0, 0.0, -1.0])
         shift = state.shear + self._sag * gravity_S[:2]

@@ -152,6 +152,8 @@ class TactipSensor(LeafSystem):
         return refine_along_rays(query_object, self._refine_ids, C_B, directions_B, pins, self._probe.radius)
 
     def _update(self, context: Context, state: State) -> None:
+        if not self._config.simulate_images:
+            return
         previous = self._frame(context)
         frame, skin_state = self.CalcFrame(self._query_port.Eval(context), self._pose_port.Eval(context),
                                            self.GetSkinState(context), previous.index + 1)
