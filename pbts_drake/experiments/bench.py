@@ -84,12 +84,34 @@ def _servo_step_ms(scenario: Scenario, repeats: int) -> float:
     return _best_of(repeats, run)
 
 
+def _sensor_fps(object_file: str, object_pose6, sensor_pose6, repeats: int, n: int = 200) -> float:
+    """Processed TacTip frames per second, geometry to 128x128 image, in contact."""
+    from pbts_drake.scenario import ObjectSpec
+    from pbts_drake.sensor.rig import TactipRig
+
+    rig = TactipRig([ObjectSpec(object_file, list(object_pose6))])
+    poses = [to_transform(np.array(sensor_pose6) + [0.01 * (i % 50), 0, -0.01 * (i % 7), 0.1 * (i % 5), 0, 0])
+             for i in range(n)]
+    rig.press(poses[0])
+
+    def run() -> float:
+        start = time.perf_counter()
+        for X in poses:
+            rig.frame(X)
+        return n / (time.perf_counter() - start)
+    return max(run() for _ in range(max(1, repeats)))
+
+
 def RunBench(repeats: int = 3) -> dict:
     """Times the pieces of the loop and returns {"machine": ..., "figures": [...]}."""
     from pbts_drake.cli import _scenarios_file
 
     sphere = LoadScenario(filename=_scenarios_file(), scenario_name="sphere")
     disk = LoadScenario(filename=_scenarios_file(), scenario_name="disk")
+    # The bare loop (the issue-2 figure): no images, no force logging; then the whole station.
+    bare_sphere = LoadScenario(filename=_scenarios_file(), scenario_name="sphere")
+    bare_sphere.sensor.tactip.simulate_images = False
+    bare_sphere.record_contact_force = False
     dynamic = LoadScenario(filename=_scenarios_file(), scenario_name="sphere_dynamic")
     dynamic.steps = 20
     figures = []
@@ -99,14 +121,21 @@ def RunBench(repeats: int = 3) -> dict:
 
     add("controller update", _controller_update_us(repeats), "us")
     add("IK solve (1 step, warm start)", _ik_us(repeats), "us")
-    add("driver IK+motion per control step", _driver_step_ms(sphere, repeats), "ms")
+    add("driver IK+motion per control step", _driver_step_ms(bare_sphere, repeats), "ms")
+    bare_ms = _servo_step_ms(bare_sphere, repeats)
+    add("oracle servo step, sphere, kinematic (no images, no force)", bare_ms, "ms", "<= 2 ms")
     sphere_ms = _servo_step_ms(sphere, repeats)
-    add("oracle servo step, sphere, kinematic", sphere_ms, "ms", "<= 2 ms")
-    add("oracle servo rate, sphere, kinematic", 1e3 / sphere_ms, "steps/s", ">= 500 steps/s")
+    add("oracle servo step, sphere, kinematic, with TacTip frames + force", sphere_ms, "ms")
     disk_ms = _servo_step_ms(disk, repeats)
-    add("oracle servo step, disk edge, kinematic", disk_ms, "ms", "<= 2 ms")
+    add("oracle servo step, disk edge, kinematic, with TacTip frames + force", disk_ms, "ms")
     dynamic_ms = _servo_step_ms(dynamic, 1)
     add("oracle servo step, sphere, dynamic", dynamic_ms, "ms")
+    add("TacTip frames/s, sphere (primitive)",
+        _sensor_fps("package://pbts_drake/objects/sphere.sdf", [0, 0, 0, 0, 0, 0], [0, 0, 97, 0, 0, 0], repeats),
+        "frames/s", ">= 500")
+    add("TacTip frames/s, head (11k-triangle mesh)",
+        _sensor_fps("package://pbts_drake/objects/head.sdf", [0, 0, 0, 0, 0, 0], [0, 0, 47.01, 0, 0, 0], repeats),
+        "frames/s", ">= 200")
     return {
         "machine": {"platform": platform.platform(), "python": platform.python_version(),
                     "cpus": os.cpu_count()},

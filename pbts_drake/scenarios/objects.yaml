@@ -27,12 +27,12 @@ head:
     pose: [370, 0, 150, 0, 0, 0]         # bridge of the nose (model (0, 0, 50.01)) at z = 200.01
   feature: {name: surface, reference: [0.976, 0.216, -3, 0, 0, 0]}  # through the right eye socket to the temple
   start_pose: [370, -0.23, 197.02, -4.39, 0, 0]  # 3 mm in along the normal (0, 0.0765, 0.9971)
-  steps: 70
+  steps: 65                           # at ~68 the temple's steep flank puts joint 5 at its 120 deg limit
 
 brain:
   objects:
   - file: package://pbts_drake/objects/brain.sdf
-    pose: [370, 0, 159, 0, 0, 0]         # top centre (model (0, 0, 41)) at z = 200
+    pose: [370, 0, 157.5, 0, 0, 0]       # top centre (model (0, 0, 42.5)) at z = 200
   feature: {name: surface, reference: [0.906, 0.423, -3, 0, 0, 0]}  # out of the fissure, across the gyri
   start_pose: [370, 0, 197, 0, 0, 0]
   steps: 70
@@ -43,7 +43,7 @@ volute:
     pose: [317.5, 0, 200, 0, 0, 0]       # top face at z = 200; rim at model (52.5, 0, 0)
   feature: {name: edge, reference: [0, 1, -3, 0, 0, 0]}
   start_pose: [370, 0, 197, 0, 0, -6.5]  # edge normal 6.5 deg below +x
-  steps: 380
+  steps: 368                           # perimeter 353 mm
 
 teardrop:
   objects:
@@ -51,7 +51,7 @@ teardrop:
     pose: [325, 0, 200, 0, 0, 0]         # rim at model (45, 0, 0); the point at B x = 225
   feature: {name: edge, reference: [0, 1, -3, 0, 0, 0]}
   start_pose: [370, 0, 197, 0, 0, 0]
-  steps: 390
+  steps: 380                           # perimeter 362 mm
 
 clover:
   objects:
@@ -59,7 +59,7 @@ clover:
     pose: [309, 0, 200, 0, 0, 0]         # lobe tip at model (61, 0, 0)
   feature: {name: edge, reference: [0, 1, -3, 0, 0, 0]}
   start_pose: [370, 0, 197, 0, 0, 0]
-  steps: 390
+  steps: 376                           # perimeter 363 mm
 
 spiral:
   objects:
@@ -67,7 +67,7 @@ spiral:
     pose: [296.97, 0, 200, 0, 0, 0]      # rim at model (73.03, 0, 0)
   feature: {name: edge, reference: [0, 1, -3, 0, 0, 0]}
   start_pose: [370, 0, 197, 0, 0, -5.5]  # edge normal 5.5 deg below +x
-  steps: 980
+  steps: 965                           # perimeter 952 mm
 
 lid:
   objects:
@@ -75,7 +75,7 @@ lid:
     pose: [320, 0, 200, 0, 0, 0]         # flat top at z = 200, rounded rim of radius 50
   feature: {name: edge, reference: [0, 1, -3, 0, 0, 0]}
   start_pose: [370, 0, 197, 0, 0, 0]
-  steps: 340
+  steps: 328                           # rim 314 mm
 
 saddle_edge:
   objects:

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 class ImageProcessingConfig:
     """The OpenCV pipeline shared by simulated and real frames (see image_processing.py)."""
 
-    crop: list[int] = field(default_factory=lambda: [110, 30, 420, 420])  # x, y, width, height (px)
+    crop: list[int] = field(default_factory=lambda: [128, 48, 384, 384])  # x, y, width, height (px)
     size: int = 128  # output is size x size
     threshold_block_size: int = 11  # adaptive mean threshold neighbourhood (px, odd)
     threshold_offset: float = -8.0  # C of cv2.adaptiveThreshold (negative: keep bright blobs)
@@ -38,12 +38,12 @@ class TactipSensorConfig:
     shear_relax_time_sec: float = 0.01  # the free skin springs back within milliseconds
     gravity_sag_mm: float = 0.25  # marker sag with the sensor axis horizontal (0 disables)
     # Contact sensing (a depth render from the dome centre, see sensor/contact.py).
-    depth_image_size: int = 96
+    depth_image_size: int = 64
     depth_fov_deg: float = 124.0
     # Camera.
     image_width: int = 640
     image_height: int = 480
-    focal_length_px: float = 512.0
+    focal_length_px: float = 470.0  # the dome's rim images at a radius of 188 px
     camera_behind_centre_mm: float = 50.0
     # Nuisances.
     noise_std: float = 3.0  # grey levels

@@ -23,7 +23,9 @@ def _grey_image(array: np.ndarray) -> ImageGrey8U:
 
 
 class TactipFrame:
-    """One sensor frame: everything the outputs show until the next frame."""
+    """One sensor frame: everything the outputs show until the next frame.
+
+    A frame is immutable once made, so copies (Drake clones abstract state) share its arrays."""
 
     def __init__(self, camera_crop, tactile_image, marker_px, in_contact, indentation_max, index, camera):
         self.camera_crop = camera_crop  # the drawn crop region of the raw frame, uint8
@@ -33,6 +35,12 @@ class TactipFrame:
         self.indentation_max = indentation_max  # m
         self.index = index
         self._camera = camera
+
+    def __deepcopy__(self, memo):
+        return self
+
+    def __copy__(self):
+        return self
 
     @property
     def camera_image(self) -> np.ndarray:
