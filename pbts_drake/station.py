@@ -46,7 +46,7 @@ from pbts_drake.paths import add_package
 from pbts_drake.pose import format_pose6, to_transform
 from pbts_drake.scenario import Scenario
 from pbts_drake.systems.irb120_sim_driver import Irb120SimDriver
-from pbts_drake.sensor.contact import TACTIP_RENDERER, primitive_ids
+from pbts_drake.sensor.contact import TACTIP_RENDERER, EnsureHydroelastic, primitive_ids
 from pbts_drake.systems.sensor_pose import SensorPoseFromJoints
 from pbts_drake.systems.tactip_sensor import TactipSensor
 
@@ -221,6 +221,7 @@ def MakeStation(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> Diagra
     builder.Connect(q_measured, sensor_pose.get_input_port())
     dome_ids = [g for b in plant.GetBodyIndices(tactip) for g in plant.GetCollisionGeometriesForBody(plant.get_body(b))]
     object_ids = [g for i in range(len(scenario.objects)) for g in ObjectGeometryIds(plant, i)]
+    EnsureHydroelastic(scene_graph, plant.get_source_id(), object_ids)
     sensor = builder.AddNamedSystem("tactip", TactipSensor(
         scenario.sensor.tactip, dome_ids, to_transform(scenario.start_pose),
         refine_on=primitive_ids(scene_graph.model_inspector(), object_ids)))

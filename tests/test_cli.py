@@ -373,14 +373,15 @@ def test_bench(tmp_path, capsys):
     results = json.loads(target.read_text())
     figures = {f["name"]: f for f in results["figures"]}
     assert isinstance(results["figures"], list) and len(figures) == len(results["figures"])
-    step = figures["oracle servo step, sphere, kinematic"]
+    bare = "oracle servo step, sphere, kinematic (no images, no force)"
+    step = figures[bare]
     assert step["unit"] == "ms"
     assert math.isfinite(step["value"]) and step["value"] > 0
     for figure in results["figures"]:
         assert math.isfinite(figure["value"]) and figure["value"] > 0, figure
-    rate = figures["oracle servo rate, sphere, kinematic"]
-    assert rate["value"] == pytest.approx(1e3 / step["value"], rel=1e-9)
-    assert "oracle servo step, sphere, kinematic" in out and f"wrote {target}" in out
+    assert figures["TacTip frames/s, sphere (primitive)"]["unit"] == "frames/s"
+    assert figures["TacTip frames/s, head (11k-triangle mesh)"]["unit"] == "frames/s"
+    assert bare in out and f"wrote {target}" in out
 
 
 # --- the console script ---------------------------------------------------------------------------

@@ -24,6 +24,7 @@ Contact force
 
 from __future__ import annotations
 
+import logging
 from typing import Iterable
 
 import numpy as np
@@ -33,6 +34,8 @@ from pydrake.geometry import (
 )
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.sensors import CameraInfo
+
+logger = logging.getLogger(__name__)
 
 #: The name of the SceneGraph renderer the TacTip's depth probe uses.
 TACTIP_RENDERER = "tactip_contact"
@@ -80,6 +83,28 @@ class DepthProbe:
         distance = depth * self._ray_scale
         distance = np.where(depth <= 0, self._near, distance)  # closer than the near plane
         return np.clip(self.radius - distance, 0.0, None).astype(np.float32)  # inf (nothing) -> 0
+
+
+def EnsureHydroelastic(scene_graph, source_id, geometry_ids: Iterable[GeometryId],
+                       resolution_hint: float = 0.005) -> list[GeometryId]:
+    """Gives rigid hydroelastic properties to object geometries that have none, so that the
+    TacTip's contact force is defined on any object; returns the ids it changed."""
+    from pydrake.geometry import AddRigidHydroelasticProperties, ProximityProperties, RoleAssign
+
+    changed = []
+    inspector = scene_graph.model_inspector()
+    for geometry_id in geometry_ids:
+        properties = inspector.GetProximityProperties(geometry_id)
+        if properties is None or properties.HasProperty("hydroelastic", "compliance_type"):
+            continue
+        updated = ProximityProperties(properties)
+        AddRigidHydroelasticProperties(resolution_hint, updated)
+        scene_graph.AssignRole(source_id, geometry_id, updated, RoleAssign.kReplace)
+        changed.append(geometry_id)
+    if changed:
+        logger.info("gave %d object geometr%s rigid hydroelastic properties (for the contact force)",
+                    len(changed), "y" if len(changed) == 1 else "ies")
+    return changed
 
 
 def primitive_ids(inspector, geometry_ids: Iterable[GeometryId]) -> "list[GeometryId] | None":

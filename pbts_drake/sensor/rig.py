@@ -21,7 +21,7 @@ from pbts_drake.paths import add_package
 from pbts_drake.pose import to_transform
 from pbts_drake.scenario import ObjectSpec
 from pbts_drake.sensor.config import TactipSensorConfig
-from pbts_drake.sensor.contact import TACTIP_RENDERER, primitive_ids
+from pbts_drake.sensor.contact import TACTIP_RENDERER, EnsureHydroelastic, primitive_ids
 from pbts_drake.sensor.skin import SkinState
 from pbts_drake.systems.tactip_sensor import TactipFrame, TactipSensor
 
@@ -53,6 +53,7 @@ class TactipRig:
         dome_ids = list(plant.GetCollisionGeometriesForBody(body))
         object_ids = [g for b in range(plant.num_bodies()) if plant.get_body(BodyIndex(b)) != body
                       for g in plant.GetCollisionGeometriesForBody(plant.get_body(BodyIndex(b)))]
+        EnsureHydroelastic(scene_graph, plant.get_source_id(), object_ids)
         refine = primitive_ids(scene_graph.model_inspector(), object_ids)
         self.sensor = builder.AddNamedSystem("tactip", TactipSensor(self.config, dome_ids, refine_on=refine))
         builder.Connect(scene_graph.get_query_output_port(), self.sensor.GetInputPort("query_object"))
