@@ -9,15 +9,17 @@ Surface feature
     nearest point c = p - d n). F has origin c and z = n; its x-axis is S's x-axis projected onto
     the tangent plane, so that F_P_S = (0, 0, d; alpha, beta, 0) exactly as paper eq. 4 expects.
 
-Edge feature (objects with a flat top face whose outward normal is the model's +z axis)
-    The top plane height and the object's extent along n come from its oriented bounding boxes
-    (``ComputeObbInWorld``). p is projected onto a probe plane inside the slab, ``probe depth``
-    below the top (default: half the slab height). There the signed distance to the object is the
-    in-plane distance to the side wall, and its gradient is the outward edge normal in the top face.
-    F has origin on the top rim above the nearest wall point, z = top normal, x = outward edge
-    normal, y = z x x (along the edge), giving F_P_S = (x, 0, z; alpha, beta, gamma) (eq. 5).
-    Where the probe's nearest surface is not a side wall (p too far inside the top face), the
-    ground truth is unknown and ``None`` is returned.
+Edge feature (prisms: side walls parallel to the model's +z axis, the "up" direction n)
+    The object's extent along n comes from its oriented bounding boxes (``ComputeObbInWorld``).
+    p is moved down along n by a probe depth (default: the smaller of 10 mm and half the
+    object's thickness) to q, inside the slab; there the signed distance to the object is the
+    in-plane distance to the side wall and its gradient g is the outward wall normal. Above the
+    wall point, from a point just inside it and above the object, the signed distance finds the
+    top surface and its normal. F has its origin on the rim, z = the top surface's normal there,
+    x = g made orthogonal to z (the outward edge normal in the top face), y = z x x (along the
+    edge), giving F_P_S = (x, 0, z; alpha, beta, gamma) (eq. 5). A flat top gives z = n; a
+    curved top (the saddle and wave edges, "3D edges") tilts F with the surface. Where the
+    probe's nearest surface is not a side wall, the ground truth is unknown (``None``).
 """
 
 from __future__ import annotations
@@ -76,7 +78,9 @@ class SurfaceGroundTruth:
 
 
 class EdgeGroundTruth:
-    """Contact frame of the top edge of a flat-topped object, nearest to the sensor apex."""
+    """Contact frame of the top edge of a prism-like object, nearest to the sensor apex."""
+
+    _INSIDE = 0.5e-3  # how far inside the wall the top surface is sought (m)
 
     def __init__(self, geometry_ids: Sequence[GeometryId], top_normal_B: np.ndarray,
                  probe_depth: Optional[float] = None):
@@ -87,9 +91,9 @@ class EdgeGroundTruth:
         if self._n is None:
             raise ValueError("the top-face normal must be non-zero")
         self._probe_depth = probe_depth
-        self._slab: Optional[tuple[float, float]] = None  # (top height, probe height) along n
+        self._slab: Optional[tuple[float, float, float]] = None  # (top, bottom, probe depth) along n
 
-    def _calc_slab(self, query_object: QueryObject) -> tuple[float, float]:
+    def _calc_slab(self, query_object: QueryObject) -> tuple[float, float, float]:
         heights = []
         for geometry_id in self._ids:
             obb = query_object.ComputeObbInWorld(geometry_id)
@@ -102,14 +106,14 @@ class EdgeGroundTruth:
                         corner = X_WB @ (half * np.array([sx, sy, sz]))
                         heights.append(float(corner.dot(self._n)))
         top, bottom = max(heights), min(heights)
-        depth = self._probe_depth if self._probe_depth is not None else 0.5 * (top - bottom)
+        depth = self._probe_depth if self._probe_depth is not None else min(0.01, 0.5 * (top - bottom))
         if not 0 < depth < top - bottom:
             raise NoGroundTruth(f"edge probe depth {depth * 1e3:.1f} mm is outside the object's "
                                 f"{(top - bottom) * 1e3:.1f} mm thickness")
-        return top, top - depth
+        return top, bottom, depth
 
     def top_height(self, query_object: QueryObject) -> float:
-        """Height of the top face along the top normal (m, in B)."""
+        """The object's highest point along the up direction (m, in B)."""
         if self._slab is None:
             self._slab = self._calc_slab(query_object)
         return self._slab[0]
@@ -117,18 +121,32 @@ class EdgeGroundTruth:
     def CalcContactFrame(self, query_object: QueryObject, X_BS: RigidTransform) -> Optional[RigidTransform]:
         """X_BF for the sensor at X_BS, or None where the nearest edge is not determined."""
         top = self.top_height(query_object)
-        probe = self._slab[1]
+        _, bottom, depth = self._slab
         n = self._n
         p = X_BS.translation()
-        q = p - (p.dot(n) - probe) * n
+        probe_height = min(max(p.dot(n) - depth, bottom + 1e-4), top - 1e-4)
+        q = p - (p.dot(n) - probe_height) * n
         nearest = _nearest(query_object, q, self._ids)
         if nearest is None:
             return None
         grad = np.asarray(nearest.grad_W).reshape(3)
         if abs(grad.dot(n)) > 1e-6:
             return None  # the probe's nearest surface is the top or bottom face, not a side wall.
-        x_axis = _unit(grad - grad.dot(n) * n)
+        wall_normal = _unit(grad - grad.dot(n) * n)
+        if wall_normal is None:
+            return None
+        wall_point = q - nearest.distance * wall_normal
+        # The top surface above the wall: from just inside the wall, above the whole object.
+        above = wall_point - self._INSIDE * wall_normal + (top + 0.01 - wall_point.dot(n)) * n
+        top_hit = _nearest(query_object, above, self._ids)
+        if top_hit is None:
+            return None
+        z_axis = _unit(np.asarray(top_hit.grad_W).reshape(3))
+        if z_axis is None or z_axis.dot(n) < 0.3:
+            return None  # no top surface above the wall
+        x_axis = _unit(wall_normal - wall_normal.dot(z_axis) * z_axis)
         if x_axis is None:
             return None
-        wall_point = q - nearest.distance * x_axis
-        return _frame(wall_point + (top - probe) * n, x_axis, n)
+        # Back out to the wall along the top surface's tangent plane.
+        rim = above - top_hit.distance * z_axis + (self._INSIDE / x_axis.dot(wall_normal)) * x_axis
+        return _frame(rim, x_axis, z_axis)
