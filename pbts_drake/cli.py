@@ -152,6 +152,15 @@ def cmd_sensor_panel(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_collect(args: argparse.Namespace) -> int:
+    from pbts_drake.experiments.collect import Collect
+
+    meta = Collect(args.feature, args.samples, args.seed, args.out, displacement=not args.no_displacement,
+                   progress=sys.stderr.isatty())
+    print(f"{args.out}: {meta['samples']} {args.feature} samples (seed {args.seed})")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from pbts_drake.experiments.bench import RunBench
 
@@ -190,6 +199,14 @@ def build_parser() -> argparse.ArgumentParser:
     panel.add_argument("--out", type=Path, default=Path("docs/tactip_panel.png"))
     panel.add_argument("--seed", type=int, default=0)
     panel.set_defaults(func=cmd_sensor_panel)
+    collect = sub.add_parser("collect", help="collect PoseNet training data through the station")
+    collect.add_argument("--feature", choices=["surface", "edge"], required=True)
+    collect.add_argument("--samples", type=int, required=True)
+    collect.add_argument("--seed", type=int, default=0)
+    collect.add_argument("--out", type=Path, required=True)
+    collect.add_argument("--no-displacement", action="store_true",
+                         help="no unlabelled displacement (no sliding: for the shear-insensitivity comparison)")
+    collect.set_defaults(func=cmd_collect)
     bench = sub.add_parser("bench", help="time the controller, driver, servo loop and sensor")
     bench.add_argument("--out", type=Path, default=Path("runs/bench.json"))
     bench.add_argument("--repeats", type=int, default=3)

@@ -159,6 +159,25 @@ class TactipSensor(LeafSystem):
         directions_B = self._skin.directions @ X_BS.rotation().matrix().T
         return refine_along_rays(query_object, self._refine_ids, C_B, directions_B, pins, self._probe.radius)
 
+    def CaptureFrame(self, context: Context, draw: bool = True, noise_key: "int | None" = None) -> TactipFrame:
+        """Takes a frame now, from the present inputs, into ``context`` (for procedures that
+        grab frames at chosen instants, like data collection; the periodic frames are the same
+        computation). ``draw=False`` advances the skin state only (no image is drawn; the held
+        frame is kept). ``noise_key`` seeds this frame's camera noise (default: the frame index)."""
+        query_object, X_BS = self._query_port.Eval(context), self._pose_port.Eval(context)
+        previous = self._frame(context)
+        indentation = self._probe.indentation(self._probe.render(query_object, X_BS))
+        skin_state = self._skin.update_state(self.GetSkinState(context), indentation, X_BS, self._period)
+        context.SetAbstractState(self._skin_index, skin_state)
+        if not draw:
+            return previous
+        pins = self.PinIndentation(query_object, X_BS, indentation)
+        index = previous.index + 1
+        frame = self._render(indentation, skin_state, X_BS, index if noise_key is None else noise_key, pins)
+        frame.index = index
+        context.SetAbstractState(self._frame_index, frame)
+        return frame
+
     def _update(self, context: Context, state: State) -> None:
         if not self._config.simulate_images:
             return

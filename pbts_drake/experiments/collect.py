@@ -1,0 +1,211 @@
+"""``pbts collect``: shear-insensitive PoseNet training data, collected as on the real robot.
+
+For each sample the labelled pose F_P_S is drawn uniformly over the paper's ranges and an
+unlabelled displacement D over its ranges (``reference/paper_results.md``). The arm, driven
+through the station's ports exactly as the real IRB 120 would be, then
+
+1. moves above the touch pose and takes a frame out of contact (the skin relaxes);
+2. descends to the touch pose F_P_S * D and takes a frame (contact, no shear yet);
+3. slides in contact to the labelled pose F_P_S: the skin's shear comes from this motion;
+4. captures the processed tactile image there, and lifts off.
+
+The data are those of the paper: a flat disk's top face (surface) or its rim (edge). Each
+sample's random draws come from (seed, index), so the same seed gives the same data and an
+interrupted run resumes where it stopped. The folder holds ``images/{index:06d}.png``,
+``labels.csv`` (the label, then the displacement) and ``meta.json``.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import dataclasses
+import json
+import logging
+from pathlib import Path
+from typing import Optional
+
+import cv2
+import numpy as np
+from pydrake.math import RigidTransform
+from pydrake.systems.analysis import Simulator
+
+import pbts_drake
+from pbts_drake.pose import COLUMN_SUFFIXES, COMPONENTS, PREDICTED_COMPONENTS, from_transform, to_transform
+from pbts_drake.scenario import LoadScenario, Scenario
+from pbts_drake.station import MakeStation, StationTactip
+
+logger = logging.getLogger(__name__)
+
+#: The paper's training-data ranges (mm, deg): labelled poses and unlabelled displacements.
+LABEL_RANGES = {
+    "surface": {"x": [0, 0], "y": [0, 0], "z": [-5, -1], "alpha": [-15, 15], "beta": [-15, 15], "gamma": [0, 0]},
+    "edge": {"x": [-5, 5], "y": [0, 0], "z": [-5, -1], "alpha": [-15, 15], "beta": [-15, 15], "gamma": [-45, 45]},
+}
+DISPLACEMENT_RANGES = {"x": [-5, 5], "y": [-5, 5], "z": [0, 0], "alpha": [-5, 5], "beta": [-5, 5], "gamma": [-5, 5]}
+NO_DISPLACEMENT = {c: [0, 0] for c in COMPONENTS}
+LIFT_MM = 8.0  # clearance above the touch pose between samples
+LABEL_COLUMNS = ["index", "image"] + list(COLUMN_SUFFIXES) + [f"d{s}" for s in COLUMN_SUFFIXES]
+DATASET_VERSION = "1"
+
+
+def _draw(ranges: dict, rng: np.random.Generator) -> np.ndarray:
+    return np.array([rng.uniform(*ranges[c]) if ranges[c][0] != ranges[c][1] else ranges[c][0] for c in COMPONENTS])
+
+
+def SamplePoses(feature: str, seed: int, index: int, displacement: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The labelled pose and the displacement (paper 6-vectors) of sample ``index``."""
+    rng = np.random.default_rng([seed, index])
+    label = _draw(LABEL_RANGES[feature], rng)
+    shift = _draw(DISPLACEMENT_RANGES if displacement else NO_DISPLACEMENT, rng)
+    return label, shift
+
+
+def CollectionScenario(feature: str) -> Scenario:
+    """The paper's collection set-up: the flat disk, a stiff fast arm, frames taken on demand."""
+    from pbts_drake.cli import _scenarios_file
+
+    scenario = LoadScenario(filename=_scenarios_file(), scenario_name="disk")
+    scenario.feature.name = feature
+    scenario.driver.interpolation_period_sec = 0.05
+    scenario.driver.tcp_speed_mm_s = 200.0
+    scenario.driver.angular_speed_deg_s = 200.0
+    scenario.sensor.tactip.simulate_images = False  # no periodic frames: the procedure takes them
+    return scenario.validate()
+
+
+def FeatureFrame(scenario: Scenario, feature: str) -> RigidTransform:
+    """X_BF of the disk feature the data are taken on: the top-face centre, or the rim at +x."""
+    X_BO = to_transform(scenario.objects[0].pose)
+    if feature == "surface":
+        return X_BO
+    radius = 0.055
+    return X_BO @ RigidTransform([radius, 0.0, 0.0])
+
+
+class _Station:
+    """The station, simulated; moved and read through its exported ports only."""
+
+    def __init__(self, scenario: Scenario):
+        self.station = MakeStation(scenario)
+        self.simulator = Simulator(self.station)
+        self.context = self.simulator.get_mutable_context()
+        self.command = self.station.GetInputPort("irb120.X_BS_command")
+        self.measured = self.station.GetOutputPort("irb120.X_BS_measured")
+        self.tactip = StationTactip(self.station)
+        self.tactip_context = self.tactip.GetMyContextFromRoot(self.context)
+        self.h = scenario.driver.interpolation_period_sec
+        self.command.FixValue(self.context, to_transform(scenario.start_pose))
+        self.simulator.Initialize()
+
+    def move(self, X_BS: RigidTransform, max_seconds: float = 10.0) -> None:
+        """Commands a MoveL and waits until the arm is there."""
+        self.command.FixValue(self.context, X_BS)
+        t_end = self.context.get_time() + max_seconds
+        while True:
+            self.simulator.AdvanceTo(self.context.get_time() + self.h)
+            if self.measured.Eval(self.context).IsNearlyEqualTo(X_BS, 1e-7):
+                return
+            if self.context.get_time() > t_end:
+                raise RuntimeError(f"the arm did not reach {from_transform(X_BS).round(2)} within {max_seconds} s")
+
+    def frame(self, draw: bool, noise_key: Optional[int] = None):
+        return self.tactip.CaptureFrame(self.tactip_context, draw=draw, noise_key=noise_key)
+
+
+def _meta(feature: str, samples: int, seed: int, displacement: bool, scenario: Scenario) -> dict:
+    return {
+        "feature": feature,
+        "components": list(PREDICTED_COMPONENTS[feature]),
+        "samples": samples,
+        "seed": seed,
+        "label_ranges": LABEL_RANGES[feature],
+        "displacement_ranges": DISPLACEMENT_RANGES if displacement else NO_DISPLACEMENT,
+        "image_size": scenario.sensor.tactip.image_processing.size,
+        "sensor": dataclasses.asdict(scenario.sensor.tactip),
+        "object": scenario.objects[0].file,
+        "version": f"pbts-drake {pbts_drake.__version__}, dataset {DATASET_VERSION}",
+    }
+
+
+def _comparable(meta: dict) -> dict:
+    return {k: v for k, v in meta.items() if k not in ("samples", "version")}
+
+
+def _completed(out_dir: Path) -> int:
+    """How many samples a previous run wrote completely (rows whose image exists)."""
+    labels = out_dir / "labels.csv"
+    if not labels.exists():
+        return 0
+    with open(labels, newline="") as f:
+        rows = list(csv.reader(f))[1:]
+    done = 0
+    for row in rows:
+        if len(row) != len(LABEL_COLUMNS) or not (out_dir / row[1]).exists():
+            break
+        done += 1
+    if done < len(rows):  # drop a half-written tail
+        with open(labels, "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(LABEL_COLUMNS)
+            writer.writerows(rows[:done])
+    return done
+
+
+def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacement: bool = True,
+            scenario: Optional[Scenario] = None, progress: bool = True) -> dict:
+    """Collects (or resumes collecting) ``samples`` labelled tactile images into ``out_dir``."""
+    if feature not in LABEL_RANGES:
+        raise ValueError(f"unknown feature {feature!r}; expected 'surface' or 'edge'")
+    if samples < 1:
+        raise ValueError(f"--samples must be positive, got {samples}")
+    scenario = copy.deepcopy(scenario) if scenario is not None else CollectionScenario(feature)
+    out_dir = Path(out_dir)
+    (out_dir / "images").mkdir(parents=True, exist_ok=True)
+    meta = _meta(feature, samples, seed, displacement, scenario)
+    meta_path = out_dir / "meta.json"
+    if meta_path.exists():
+        previous = json.loads(meta_path.read_text())
+        if _comparable(previous) != _comparable(json.loads(json.dumps(meta))):
+            raise ValueError(f"{out_dir} holds a different collection (feature, seed, ranges or sensor differ); "
+                             "use another --out")
+    start = _completed(out_dir)
+    meta_path.write_text(json.dumps(meta, indent=2))
+    if start >= samples:
+        logger.info("%s already holds %d samples", out_dir, start)
+        return meta
+    if start:
+        logger.info("resuming %s at sample %d of %d", out_dir, start, samples)
+    rig = _Station(scenario)
+    X_BF = FeatureFrame(scenario, feature)
+    up = X_BF.rotation().col(2)
+    labels_path = out_dir / "labels.csv"
+    new_file = not labels_path.exists() or start == 0
+    with open(labels_path, "w" if new_file else "a", newline="") as f:
+        writer = csv.writer(f)
+        if new_file:
+            writer.writerow(LABEL_COLUMNS)
+        indices = range(start, samples)
+        if progress:
+            from tqdm import tqdm
+            indices = tqdm(indices, desc=f"collect {feature}", unit="sample", initial=start, total=samples)
+        for index in indices:
+            label, shift = SamplePoses(feature, seed, index, displacement)
+            X_BS_label = X_BF @ to_transform(label)
+            X_BS_touch = X_BS_label @ to_transform(shift)
+            above = RigidTransform(X_BS_touch.rotation(), X_BS_touch.translation() + LIFT_MM * 1e-3 * up)
+            rig.move(above)
+            rig.frame(draw=False)  # out of contact: the skin relaxes
+            rig.move(X_BS_touch)
+            rig.frame(draw=False)  # touch down: contact, no shear yet
+            rig.move(X_BS_label)  # slide in contact to the labelled pose
+            frame = rig.frame(draw=True, noise_key=10_000_000 + index)
+            if not frame.in_contact:  # possible far off the edge: kept, as the robot would
+                logger.debug("sample %d: no contact at the labelled pose %s", index, label.round(2))
+            name = f"images/{index:06d}.png"
+            cv2.imwrite(str(out_dir / name), frame.tactile_image)
+            writer.writerow([index, name] + [f"{v:.6f}" for v in label] + [f"{v:.6f}" for v in shift])
+            f.flush()
+            lift = RigidTransform(X_BS_label.rotation(), X_BS_label.translation() + LIFT_MM * 1e-3 * up)
+            rig.move(lift)
+    return meta

@@ -1,0 +1,36 @@
+"""PoseNet learning: dataset, model, training, evaluation and hyperparameter search.
+
+Plain PyTorch (plus OpenCV for reading images and Optuna for the search): nothing in this
+package imports Drake, so a model can be trained or evaluated on a machine without it, and the
+Drake-side pose estimator only needs :class:`~pbts_drake.learning.predictor.PosePredictor`.
+
+Poses at this boundary are the paper's 6-vectors ``(x, y, z [mm]; alpha, beta, gamma [deg])``
+(extrinsic xyz Euler angles), the same convention as :mod:`pbts_drake.pose`.
+
+Modules (imported lazily so that ``import pbts_drake.learning`` stays cheap):
+
+- :mod:`~pbts_drake.learning.dataset`: the dataset folder format, ``load_dataset``,
+  ``LabelScaler``, ``split``.
+- :mod:`~pbts_drake.learning.model`: ``PoseNetConfig``, the ``PAPER`` and ``CPU_DEFAULT``
+  presets, ``PoseNet``.
+- :mod:`~pbts_drake.learning.train`: ``train`` (Adam, MSE, early stopping, LR on plateau).
+- :mod:`~pbts_drake.learning.predictor`: ``PosePredictor`` (trained model -> 6-vectors).
+- :mod:`~pbts_drake.learning.evaluate`: ``evaluate`` and the paper's accuracy table.
+- :mod:`~pbts_drake.learning.search`: Optuna TPE search over activation/dropout/L1/L2/LR.
+- :mod:`~pbts_drake.learning.cli`: argparse pieces for ``pbts train`` and ``pbts search``.
+"""
+
+#: Names of the six pose components, in order (as :data:`pbts_drake.pose.COMPONENTS`; re-declared
+#: here so that this package does not import Drake).
+COMPONENTS: tuple[str, ...] = ("x", "y", "z", "alpha", "beta", "gamma")
+#: Units of the six components (as :data:`pbts_drake.pose.UNITS`).
+UNITS: tuple[str, ...] = ("mm", "mm", "mm", "deg", "deg", "deg")
+#: ``{component: "component_unit"}``, e.g. ``{"z": "z_mm", "alpha": "alpha_deg"}``.
+COLUMN_NAMES: dict[str, str] = {c: f"{c}_{u}" for c, u in zip(COMPONENTS, UNITS)}
+#: The components PoseNet predicts for each feature (as :data:`pbts_drake.pose.PREDICTED_COMPONENTS`).
+PREDICTED_COMPONENTS: dict[str, tuple[str, ...]] = {
+    "surface": ("z", "alpha", "beta"),
+    "edge": ("x", "z", "alpha", "beta", "gamma"),
+}
+
+__all__ = ["COMPONENTS", "UNITS", "COLUMN_NAMES", "PREDICTED_COMPONENTS"]
