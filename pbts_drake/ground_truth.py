@@ -17,7 +17,9 @@ Edge feature (prisms: side walls parallel to the model's +z axis, the "up" direc
     wall point, from a point just inside it and above the object, the signed distance finds the
     top surface and its normal. F has its origin on the rim, z = the top surface's normal there,
     x = g made orthogonal to z (the outward edge normal in the top face), y = z x x (along the
-    edge), giving F_P_S = (x, 0, z; alpha, beta, gamma) (eq. 5). A flat top gives z = n; a
+    edge), giving F_P_S = (x, 0, z; alpha, beta, gamma) (eq. 5). A rounded rim (a lid's fillet)
+    is stepped over: the top is sought further in until its normal settles, and the rim is the
+    top's tangent plane extended to the wall. A flat top gives z = n; a
     curved top (the saddle and wave edges, "3D edges") tilts F with the surface. Where the
     probe's nearest surface is not a side wall, the ground truth is unknown (``None``).
 """
@@ -80,7 +82,7 @@ class SurfaceGroundTruth:
 class EdgeGroundTruth:
     """Contact frame of the top edge of a prism-like object, nearest to the sensor apex."""
 
-    _INSIDE = 0.5e-3  # how far inside the wall the top surface is sought (m)
+    _INSETS = (0.5e-3, 1e-3, 2e-3, 4e-3, 8e-3)  # where the top surface is sought, inside the wall (m)
 
     def __init__(self, geometry_ids: Sequence[GeometryId], top_normal_B: np.ndarray,
                  probe_depth: Optional[float] = None):
@@ -112,6 +114,27 @@ class EdgeGroundTruth:
                                 f"{(top - bottom) * 1e3:.1f} mm thickness")
         return top, bottom, depth
 
+    def _surface_below(self, query_object: QueryObject, point: np.ndarray, top: float):
+        """(point, normal) of the top surface straight below ``point`` along -n, by sphere
+        tracing down from above the object; None where there is none."""
+        n = self._n
+        p = point + (top + 0.01 - point.dot(n)) * n
+        for _ in range(40):
+            hit = _nearest(query_object, p, self._ids)
+            if hit is None:
+                return None
+            if hit.distance < 1e-6:
+                # The gradient on the surface itself is ill-defined on a mesh: take it just above.
+                above = _nearest(query_object, p + 1e-4 * n, self._ids)
+                normal = None if above is None else _unit(np.asarray(above.grad_W).reshape(3))
+                if normal is None or normal.dot(n) < 0.3:
+                    return None
+                return p, normal
+            p = p - hit.distance * n
+            if p.dot(n) < top - 0.2:
+                return None
+        return None
+
     def top_height(self, query_object: QueryObject) -> float:
         """The object's highest point along the up direction (m, in B)."""
         if self._slab is None:
@@ -136,17 +159,22 @@ class EdgeGroundTruth:
         if wall_normal is None:
             return None
         wall_point = q - nearest.distance * wall_normal
-        # The top surface above the wall: from just inside the wall, above the whole object.
-        above = wall_point - self._INSIDE * wall_normal + (top + 0.01 - wall_point.dot(n)) * n
-        top_hit = _nearest(query_object, above, self._ids)
-        if top_hit is None:
-            return None
-        z_axis = _unit(np.asarray(top_hit.grad_W).reshape(3))
-        if z_axis is None or z_axis.dot(n) < 0.3:
-            return None  # no top surface above the wall
+        # The top surface above the wall, at growing insets from it until its normal settles: a
+        # rounded (filleted) rim is stepped over, and the rim is the top's tangent plane extended
+        # to the wall (the edge of the flat part).
+        found = []
+        for inset in self._INSETS:
+            surface = self._surface_below(query_object, wall_point - inset * wall_normal, top)
+            if surface is None:
+                return None
+            found.append((inset, *surface))
+            if len(found) >= 2 and found[-2][2].dot(found[-1][2]) > np.cos(np.radians(2.0)):
+                found.pop()
+                break
+        inset, top_point, z_axis = found[-1]
         x_axis = _unit(wall_normal - wall_normal.dot(z_axis) * z_axis)
         if x_axis is None:
             return None
         # Back out to the wall along the top surface's tangent plane.
-        rim = above - top_hit.distance * z_axis + (self._INSIDE / x_axis.dot(wall_normal)) * x_axis
+        rim = top_point + (inset / x_axis.dot(wall_normal)) * x_axis
         return _frame(rim, x_axis, z_axis)

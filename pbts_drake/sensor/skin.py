@@ -57,7 +57,7 @@ class SkinState:
 
     @staticmethod
     def rest(X_BS: RigidTransform) -> "SkinState":
-        return SkinState(np.zeros(2), 0.0, X_BS, False)
+        return SkinState(np.zeros(2), 0.0, RigidTransform(X_BS), False)
 
 
 @dataclasses.dataclass
@@ -148,7 +148,7 @@ class SkinModel:
             decay = 0.0 if tau <= 0 else float(np.exp(-dt / tau))
             shear *= decay
             torsion *= decay
-        return SkinState(shear, torsion, X_BS, in_contact)
+        return SkinState(shear, torsion, RigidTransform(X_BS), in_contact)  # a copy: X_BS may be a port's cache
 
     def pin_indentation(self, indentation: np.ndarray) -> np.ndarray:
         """The indentation map sampled along each pin's ray (m)."""

@@ -48,7 +48,7 @@ class ContactFrameGroundTruth(LeafSystem):
                                        self._calc_X_BF, {frame_cache.ticket()})
 
     def _calc_frame_cache(self, context: Context, value: AbstractValue) -> None:
-        X_BS = self._pose_port.Eval(context)
+        X_BS = RigidTransform(self._pose_port.Eval(context))  # a copy, not the port's cache
         X_BF = self._ground_truth.CalcContactFrame(self._query_port.Eval(context), X_BS)
         value.set_value([X_BF, X_BS])
 

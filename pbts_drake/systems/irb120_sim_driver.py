@@ -114,7 +114,7 @@ class Irb120SimDriver(LeafSystem):
         qv = context.get_discrete_state(self._state_index).get_value()
         q = qv[:6]
         motion: _Motion = context.get_abstract_state(self._motion_index).get_value()
-        X_command: RigidTransform = self._command_port.Eval(context)
+        X_command = RigidTransform(self._command_port.Eval(context))  # a copy, not the port's cache
         if not _same_pose(X_command, motion.X_goal):
             X_now = self._kinematics.CalcSensorPose(q)
             q_goal = self._kinematics.Solve(X_command, q)  # raises before anything moves

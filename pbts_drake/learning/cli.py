@@ -1,0 +1,197 @@
+"""Command-line pieces for the learning commands that need no Drake: train, evaluate, search.
+
+The ``pbts`` command wires them in as sub-commands::
+
+    p = sub.add_parser("train", help=...);  add_train_arguments(p);  -> run_train(args)
+
+Each ``run_*`` returns a process exit status and prints a short summary. They also run
+stand-alone: ``python -m pbts_drake.learning.cli {train,evaluate-model,search} ...``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+logger = logging.getLogger(__name__)
+
+
+def _parse_set(items: Sequence[str] | None) -> dict[str, Any]:
+    """``["filters=24", "activation=elu"]`` -> ``{"filters": 24, "activation": "elu"}``."""
+    from pbts_drake.learning.model import PoseNetConfig
+
+    names = {f.name for f in dataclasses.fields(PoseNetConfig)}
+    out = {}
+    for item in items or ():
+        key, sep, text = item.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep or key not in names:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE with KEY one of {sorted(names)}")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        out[key] = value
+    return out
+
+
+def _config_from_args(args: argparse.Namespace, feature: str):
+    from pbts_drake.learning.model import preset
+
+    config = preset(args.config, feature)
+    changes: dict[str, Any] = {}
+    if getattr(args, "params", None):
+        data = json.loads(Path(args.params).read_text())
+        changes.update(data.get("best_params", data))  # a search's best_params.json, or a plain dict
+    changes.update(_parse_set(getattr(args, "set", None)))
+    if getattr(args, "epochs", None) is not None:
+        changes["max_epochs"] = args.epochs
+    if getattr(args, "seed", None) is not None:
+        changes["seed"] = args.seed
+    if getattr(args, "device", None):
+        changes["device"] = args.device
+    if getattr(args, "time_limit", None) is not None:
+        changes["max_train_time_s"] = args.time_limit if args.time_limit > 0 else None
+    try:
+        return config.replace(**changes)
+    except TypeError as e:
+        raise ValueError(f"bad config override: {e}") from e
+
+
+def _add_data_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", type=Path, required=True, help="dataset folder (from `pbts collect`)")
+    p.add_argument("--config", choices=["cpu", "paper"], default="cpu",
+                   help="PoseNet preset: cpu (small, trains on a CPU in minutes; default) or paper (the paper's)")
+    p.add_argument("--seed", type=int, help="seed of the split and the training (default: the preset's, 0)")
+    p.add_argument("--n-train", type=int, default=5000, help="training samples taken from --data (default 5000)")
+    p.add_argument("--n-val", type=int, default=5000, help="validation samples taken from --data (default 5000)")
+    p.add_argument("--device", choices=["cpu", "cuda", "auto"], help="torch device (default cpu)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a PoseNetConfig field, e.g. --set filters=24 (repeatable)")
+    p.add_argument("--params", type=Path, help="JSON of config overrides, e.g. a search's best_params.json")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def add_train_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``pbts train``."""
+    _add_data_arguments(p)
+    p.add_argument("--out", type=Path, required=True, help="model folder to write (model.pt, meta.json, loss.png)")
+    p.add_argument("--epochs", type=int, help="maximum epochs (default: the preset's)")
+    p.add_argument("--time-limit", type=float, help="stop after the epoch that passes this many seconds (0: none)")
+    p.add_argument("--test", type=Path, help="also evaluate the trained model on this test dataset folder")
+
+
+def _load_split(args):
+    from pbts_drake.learning.dataset import load_dataset, split
+
+    data = load_dataset(args.data)
+    seed = args.seed if args.seed is not None else 0
+    train_set, val_set = split(data, args.n_train, args.n_val, seed=seed)
+    return data, train_set, val_set
+
+
+def run_train(args: argparse.Namespace) -> int:
+    """``pbts train``: trains a PoseNet, prints validation (and test) MAE; returns the exit status."""
+    from pbts_drake.learning.train import train
+
+    try:
+        data, train_set, val_set = _load_split(args)
+        config = _config_from_args(args, data.feature)
+    except ValueError as e:
+        print(f"pbts train: {e}", file=sys.stderr)
+        return 2
+    print(f"training a {data.feature} PoseNet on {len(train_set)} samples (validation {len(val_set)}) "
+          f"of {args.data}: {config}")
+    metrics = train(train_set, val_set, config, args.out, progress=not args.quiet)
+    print(f"{metrics['epochs_run']} epochs ({metrics['stop_reason']}) in {metrics['train_wall_time_s']:.0f} s; "
+          f"best validation loss {metrics['best_val_loss']:.4g} at epoch {metrics['best_epoch']}")
+    print("validation MAE: " + ", ".join(f"{k} {v:.3f}" for k, v in metrics["val_mae"].items()))
+    print(f"wrote {args.out}")
+    if args.test:
+        return _evaluate(args.out, args.test, args.out / "test", args.device or "cpu")
+    return 0
+
+
+def add_evaluate_model_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``pbts evaluate-model`` (a trained PoseNet on a test dataset)."""
+    p.add_argument("--model", type=Path, required=True, help="trained model folder")
+    p.add_argument("--data", type=Path, required=True, help="test dataset folder")
+    p.add_argument("--out", type=Path, help="folder for metrics.json and predictions.png (default MODEL/test)")
+    p.add_argument("--device", choices=["cpu", "cuda", "auto"], default="cpu", help="torch device (default cpu)")
+
+
+def _evaluate(model_dir: Path, data_dir: Path, out_dir: Path, device: str) -> int:
+    from pbts_drake.learning.dataset import load_dataset
+    from pbts_drake.learning.evaluate import evaluate, format_comparison
+    from pbts_drake.learning.predictor import PosePredictor
+
+    try:
+        predictor = PosePredictor(model_dir, device=device)
+        test_set = load_dataset(data_dir)
+        metrics = evaluate(predictor, test_set, out_dir)
+    except ValueError as e:
+        print(f"pbts evaluate-model: {e}", file=sys.stderr)
+        return 2
+    print(f"test MAE on {metrics['n']} samples of {data_dir} ({metrics['feature']}):")
+    print(format_comparison(metrics))
+    print(f"wrote {out_dir}")
+    return 0
+
+
+def run_evaluate_model(args: argparse.Namespace) -> int:
+    """``pbts evaluate-model``: test MAE beside the paper's; returns the exit status."""
+    return _evaluate(args.model, args.data, args.out or args.model / "test", args.device)
+
+
+def add_search_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``pbts search`` (Optuna TPE over activation, dropout, L1, L2, learning rate)."""
+    _add_data_arguments(p)
+    p.add_argument("--trials", type=int, default=20, help="trials to add to the study (default 20)")
+    p.add_argument("--study", default=None, help="study name (default posenet-<feature>-<config>)")
+    p.add_argument("--storage", help="Optuna storage URL (default sqlite:///runs/search/<study>.db)")
+    p.add_argument("--out", type=Path, help="folder for trial models and best_params.json (default runs/search/<study>)")
+    p.add_argument("--epochs", type=int, help="maximum epochs per trial (default: the preset's)")
+    p.add_argument("--time-limit", type=float, help="per-trial training time limit, s (0: none)")
+    p.add_argument("--no-prune", action="store_true", help="do not stop unpromising trials early")
+
+
+def run_search(args: argparse.Namespace) -> int:
+    """``pbts search``: adds trials to a resumable study and prints the best parameters."""
+    import optuna
+
+    from pbts_drake.learning.search import search
+
+    try:
+        data, train_set, val_set = _load_split(args)
+        config = _config_from_args(args, data.feature)
+    except ValueError as e:
+        print(f"pbts search: {e}", file=sys.stderr)
+        return 2
+    study = args.study or f"posenet-{data.feature}-{args.config}"
+    if args.quiet:
+        optuna.logging.set_verbosity(optuna.logging.WARNING)
+    result = search(train_set, val_set, config, args.trials, storage=args.storage, study_name=study,
+                    out_dir=args.out, seed=config.seed, prune=not args.no_prune, progress=not args.quiet)
+    print(f"study {result['study']} ({result['storage']}): {result['n_complete']} complete trials; best "
+          f"validation loss {result['best_value']:.4g} (trial {result['best_trial']}) with {result['best_params']}")
+    return 0
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m pbts_drake.learning.cli", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_train_arguments(sub.add_parser("train", help="train a PoseNet"))
+    add_evaluate_model_arguments(sub.add_parser("evaluate-model", help="test a trained PoseNet"))
+    add_search_arguments(sub.add_parser("search", help="hyperparameter search (Optuna TPE)"))
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    return {"train": run_train, "evaluate-model": run_evaluate_model, "search": run_search}[args.command](args)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

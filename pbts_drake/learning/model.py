@@ -1,0 +1,212 @@
+"""PoseNet: the paper's CNN from a processed tactile image to the pose components of a feature.
+
+The architecture follows the paper (Table "PoseNet parameters", after Lepora & Lloyd 2020):
+``conv_layers`` x [3x3 conv ("same" padding) -> activation -> 2x2 max pool], flatten,
+dropout, one dense layer -> activation, dropout, linear output of the predicted components
+(scaled to [-1, 1] by :class:`~pbts_drake.learning.dataset.LabelScaler`). No batch norm.
+Weights are initialised as Keras does (Glorot-uniform kernels, zero biases) and the L1/L2
+weight penalties are Keras' kernel regularisers: ``l1 * sum|W| + l2 * sum W^2`` over the conv and
+dense kernels (not the biases), added to the MSE loss during training.
+
+Two presets, each per feature: :data:`PAPER` (the paper's table; 256 filters; heavy on a CPU)
+and :data:`CPU_DEFAULT` (much smaller; trains to the paper's accuracy on a 2-core CPU in
+minutes, see ``TUNING.md``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import torch
+from torch import nn
+
+#: Activations the config may name.
+ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU}
+#: Devices the config may name (besides explicit "cuda:N").
+DEVICES = ("cpu", "cuda", "auto")
+
+
+@dataclass(frozen=True)
+class PoseNetConfig:
+    """Network and training hyperparameters of a PoseNet.
+
+    Architecture: ``conv_layers`` conv layers of ``filters`` kernels of ``kernel_size`` x
+    ``kernel_size``, each followed by the activation and a 2x2 max pool; one dense layer of
+    ``dense_units``; ``dropout`` before the dense and the output layer.
+    Regularisation: ``l1``, ``l2`` kernel penalties (Keras semantics).
+    Training: Adam at ``learning_rate`` with ``batch_size``; at most ``max_epochs`` epochs,
+    early stopping after ``patience`` epochs without a better validation loss (best weights
+    restored); the learning rate is multiplied by ``lr_factor`` after ``lr_patience`` epochs without
+    improvement, down to ``min_learning_rate``; ``max_train_time_s`` (optional) stops training
+    after the epoch that passes that wall time. ``device``: "cpu" (default), "cuda[:N]", or
+    "auto" (CUDA when available).
+    """
+
+    conv_layers: int = 5
+    filters: int = 32
+    kernel_size: int = 3
+    dense_units: int = 128
+    activation: str = "relu"
+    dropout: float = 0.0
+    l1: float = 0.0
+    l2: float = 0.0
+    batch_size: int = 16
+    learning_rate: float = 1e-3
+    max_epochs: int = 100
+    patience: int = 10
+    lr_patience: int = 4
+    lr_factor: float = 0.5
+    min_learning_rate: float = 1e-6
+    max_train_time_s: float | None = None
+    seed: int = 0
+    device: str = "cpu"
+
+    def __post_init__(self):
+        def positive_int(name):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
+                raise ValueError(f"PoseNetConfig.{name} must be a positive integer, got {v!r}")
+
+        for name in ("conv_layers", "filters", "kernel_size", "dense_units", "batch_size", "max_epochs"):
+            positive_int(name)
+        for name in ("patience", "lr_patience", "seed"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ValueError(f"PoseNetConfig.{name} must be a non-negative integer, got {v!r}")
+        if self.kernel_size % 2 != 1:
+            raise ValueError(f"PoseNetConfig.kernel_size must be odd ('same' padding), got {self.kernel_size}")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"PoseNetConfig.activation must be one of {list(ACTIVATIONS)}, got {self.activation!r}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"PoseNetConfig.dropout must be in [0, 1), got {self.dropout}")
+        for name in ("l1", "l2"):
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"PoseNetConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if not self.learning_rate > 0 or not self.min_learning_rate >= 0:
+            raise ValueError("PoseNetConfig: learning rates must be positive")
+        if not 0.0 < self.lr_factor < 1.0:
+            raise ValueError(f"PoseNetConfig.lr_factor must be in (0, 1), got {self.lr_factor}")
+        if self.max_train_time_s is not None and not self.max_train_time_s > 0:
+            raise ValueError(f"PoseNetConfig.max_train_time_s must be positive or None, got {self.max_train_time_s}")
+        if self.device not in DEVICES and not self.device.startswith("cuda:"):
+            raise ValueError(f"PoseNetConfig.device must be one of {list(DEVICES)} or 'cuda:N', got {self.device!r}")
+
+    def replace(self, **changes: Any) -> "PoseNetConfig":
+        """A copy with some fields changed (validated)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> "PoseNetConfig":
+        """The config of a dict (e.g. a model's meta.json); unknown keys raise ValueError."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - names)
+        if unknown:
+            raise ValueError(f"PoseNetConfig: unknown fields {unknown}")
+        return cls(**dict(values))
+
+
+def resolve_device(device: str) -> torch.device:
+    """``"auto"`` -> CUDA when available, else CPU; otherwise ``torch.device(device)``."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r} requested but CUDA is not available")
+    return torch.device(device)
+
+
+_PAPER_COMMON = dict(conv_layers=5, filters=256, kernel_size=3, dense_units=256, batch_size=16,
+                     # Not in the paper's tables: Adam's learning rate and the stopping rules.
+                     learning_rate=1e-4, max_epochs=100, patience=10, lr_patience=5, lr_factor=0.5)
+
+#: The paper's PoseNets (Table "PoseNet parameters"), per feature.
+PAPER: dict[str, PoseNetConfig] = {
+    "surface": PoseNetConfig(**_PAPER_COMMON, activation="elu", dropout=0.0047, l1=1e-4, l2=0.0159),
+    "edge": PoseNetConfig(**_PAPER_COMMON, activation="relu", dropout=0.07, l1=1e-4, l2=0.0019),
+}
+
+_CPU_COMMON = dict(conv_layers=5, filters=32, kernel_size=3, dense_units=128, batch_size=32,
+                   learning_rate=1e-3, max_epochs=60, patience=8, lr_patience=3, lr_factor=0.5,
+                   max_train_time_s=14 * 60.0)
+
+#: Small PoseNets that train on a 2-core CPU in minutes (measurements in TUNING.md), per feature.
+CPU_DEFAULT: dict[str, PoseNetConfig] = {
+    "surface": PoseNetConfig(**_CPU_COMMON, activation="elu", dropout=0.0, l1=0.0, l2=0.0),
+    "edge": PoseNetConfig(**_CPU_COMMON, activation="relu", dropout=0.0, l1=0.0, l2=0.0),
+}
+
+#: Named presets, for the command line.
+PRESETS: dict[str, dict[str, PoseNetConfig]] = {"paper": PAPER, "cpu": CPU_DEFAULT}
+
+
+def preset(name: str, feature: str) -> PoseNetConfig:
+    """The ``"paper"`` or ``"cpu"`` preset of ``feature`` ("surface" or "edge")."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown PoseNet preset {name!r}; choose from {list(PRESETS)}")
+    if feature not in PRESETS[name]:
+        raise ValueError(f"unknown feature {feature!r}; choose from {list(PRESETS[name])}")
+    return PRESETS[name][feature]
+
+
+class PoseNet(nn.Module):
+    """The PoseNet CNN of ``config`` with ``n_outputs`` outputs for ``image_size`` square images.
+
+    ``forward`` takes (N, 1, H, W) images, either uint8 (0..255, scaled here to [0, 1]) or float
+    already in [0, 1], and returns (N, n_outputs) scaled pose components.
+    """
+
+    def __init__(self, config: PoseNetConfig, n_outputs: int, image_size: int = 128):
+        super().__init__()
+        if n_outputs <= 0:
+            raise ValueError(f"PoseNet: n_outputs must be positive, got {n_outputs}")
+        side = image_size
+        for _ in range(config.conv_layers):
+            side //= 2
+        if side < 1:
+            raise ValueError(f"PoseNet: {config.conv_layers} pooling layers leave nothing of a "
+                             f"{image_size}x{image_size} image")
+        self.config = config
+        self.n_outputs = n_outputs
+        self.image_size = image_size
+        act = ACTIVATIONS[config.activation]
+        layers: list[nn.Module] = []
+        channels = 1
+        for _ in range(config.conv_layers):
+            layers += [nn.Conv2d(channels, config.filters, config.kernel_size, padding=config.kernel_size // 2),
+                       act(), nn.MaxPool2d(2)]
+            channels = config.filters
+        self.features = nn.Sequential(*layers)
+        self.head = nn.Sequential(
+            nn.Flatten(), nn.Dropout(config.dropout),
+            nn.Linear(channels * side * side, config.dense_units), act(), nn.Dropout(config.dropout),
+            nn.Linear(config.dense_units, n_outputs))
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """Keras' defaults: Glorot-uniform kernels, zero biases."""
+        for m in self.modules():
+            if isinstance(m, (nn.Conv2d, nn.Linear)):
+                nn.init.xavier_uniform_(m.weight)
+                nn.init.zeros_(m.bias)
+
+    def kernels(self) -> list[torch.Tensor]:
+        """The conv and dense kernels (the regularised weights)."""
+        return [m.weight for m in self.modules() if isinstance(m, (nn.Conv2d, nn.Linear))]
+
+    def penalty(self) -> torch.Tensor:
+        """Keras' L1/L2 kernel regularisation: ``l1 * sum|W| + l2 * sum W^2``."""
+        total = torch.zeros((), device=self.kernels()[0].device)
+        if self.config.l1 > 0:
+            total = total + self.config.l1 * sum(w.abs().sum() for w in self.kernels())
+        if self.config.l2 > 0:
+            total = total + self.config.l2 * sum(w.square().sum() for w in self.kernels())
+        return total
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        if images.dtype == torch.uint8:
+            images = images.float().mul_(1.0 / 255.0)
+        return self.head(self.features(images))

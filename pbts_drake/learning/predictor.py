@@ -1,0 +1,175 @@
+"""A trained PoseNet as a function from tactile images to paper pose 6-vectors.
+
+:class:`PosePredictor` loads a model folder written by :func:`~pbts_drake.learning.train.train`
+(``model.pt`` + ``meta.json``). The weights are read with ``torch.load(weights_only=True)``, so a
+model file cannot run code when loaded; anything that is not a plain state dict of tensors that
+fits the network described by meta.json is refused with ``ValueError``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+
+from pbts_drake.learning import COMPONENTS, PREDICTED_COMPONENTS
+from pbts_drake.learning.dataset import LabelScaler, check_components, check_label_ranges
+from pbts_drake.learning.model import PoseNet, PoseNetConfig, resolve_device
+from pbts_drake.learning.train import META_FILE, MODEL_FILE
+
+
+def load_state_dict(path: str | Path, device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
+    """Reads a state dict of tensors with ``weights_only=True``; ValueError on anything else."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"missing model weights file {path}")
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:  # UnpicklingError for arbitrary objects, RuntimeError for corrupt zips, ...
+        raise ValueError(f"cannot load model weights {path}: not a plain tensor state dict "
+                         f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from e
+    if not isinstance(state, dict) or not state or not all(
+            isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()):
+        raise ValueError(f"model weights {path} must hold a dict of named tensors, got {type(state).__name__}")
+    return state
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, bool) or isinstance(b, bool):
+        return a is b if isinstance(a, bool) and isinstance(b, bool) else False
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return math.isclose(float(a), float(b), rel_tol=1e-9, abs_tol=1e-12)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    if isinstance(a, Mapping) and isinstance(b, Mapping):
+        return set(a) == set(b) and all(_same(a[k], b[k]) for k in a)
+    return a == b
+
+
+def _sensor_mismatches(expected: Mapping, actual: Mapping, prefix: str = "") -> list[str]:
+    """Keys of ``actual`` whose values differ from (or are missing in) ``expected``."""
+    out = []
+    for key, value in actual.items():
+        name = f"{prefix}{key}"
+        if key not in expected:
+            out.append(f"sensor.{name} = {value!r} (the model's training data did not record it)")
+        elif isinstance(value, Mapping) and isinstance(expected[key], Mapping):
+            out += _sensor_mismatches(expected[key], value, name + ".")
+        elif not _same(expected[key], value):
+            out.append(f"sensor.{name} = {value!r}, the model was trained with {expected[key]!r}")
+    return out
+
+
+class PosePredictor:
+    """Loads a trained PoseNet folder and predicts paper 6-vectors from tactile images.
+
+    Attributes: ``feature``, ``components`` (the predicted ones), ``label_ranges``,
+    ``image_size``, ``sensor`` (the sensor parameters of the training data), ``meta`` (the whole
+    meta.json), ``config`` (:class:`PoseNetConfig`), ``model`` (the torch module, eval mode).
+    """
+
+    def __init__(self, model_dir: str | Path, device: str = "cpu", batch_size: int = 256):
+        self.model_dir = Path(model_dir)
+        meta_path = self.model_dir / META_FILE
+        if not meta_path.is_file():
+            raise ValueError(f"missing model metadata file {meta_path}")
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise ValueError(f"cannot read model metadata {meta_path}: {e}") from e
+        if not isinstance(meta, dict):
+            raise ValueError(f"model metadata {meta_path} must hold a JSON object")
+        for key in ("feature", "components", "label_ranges", "image_size", "config"):
+            if key not in meta:
+                raise ValueError(f"model metadata {meta_path} lacks {key!r}")
+        if meta["feature"] not in PREDICTED_COMPONENTS:
+            raise ValueError(f"model metadata {meta_path}: unknown feature {meta['feature']!r}")
+        image_size = meta["image_size"]
+        if not isinstance(image_size, int) or isinstance(image_size, bool) or image_size <= 0:
+            raise ValueError(f"model metadata {meta_path}: image_size must be a positive integer, got {image_size!r}")
+        self.meta = meta
+        self.feature: str = meta["feature"]
+        self.components = check_components(meta["components"], str(meta_path))
+        self.label_ranges = check_label_ranges(meta["label_ranges"], str(meta_path))
+        self.image_size: int = image_size
+        self.sensor: dict = dict(meta.get("sensor") or {})
+        self.scaler = LabelScaler(self.components, self.label_ranges)
+        try:
+            config = PoseNetConfig.from_dict(meta["config"])
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"model metadata {meta_path}: bad config: {e}") from e
+        self.device = resolve_device(device)
+        self.config = config.replace(device=str(self.device) if device != "auto" else "auto")
+        self.batch_size = int(batch_size)
+        try:
+            self.model = PoseNet(self.config, self.scaler.n_outputs, image_size)
+        except ValueError as e:
+            raise ValueError(f"model metadata {meta_path}: {e}") from e
+        state = load_state_dict(self.model_dir / MODEL_FILE, self.device)
+        try:
+            self.model.load_state_dict(state, strict=True)
+        except RuntimeError as e:
+            raise ValueError(f"model weights {self.model_dir / MODEL_FILE} do not fit the network of "
+                             f"{meta_path}: {str(e).splitlines()[0]}") from e
+        self.model.to(self.device).eval()
+
+    @property
+    def predicted_mask(self) -> np.ndarray:
+        """Boolean (6,) mask of the predicted components."""
+        return np.array([c in self.components for c in COMPONENTS])
+
+    def check_compatible(self, feature: str, image_size: int, sensor_params: Mapping[str, Any] | None = None) -> None:
+        """Raises ValueError naming what differs between this model and the given use.
+
+        ``sensor_params`` is compared key by key (nested dicts recursively, numbers to 1e-9
+        relative) against the sensor parameters recorded with the model's training data; keys the
+        caller does not pass are not checked.
+        """
+        problems = []
+        if feature != self.feature:
+            problems.append(f"feature {feature!r}, the model predicts a {self.feature!r}")
+        if image_size != self.image_size:
+            problems.append(f"image size {image_size}, the model takes {self.image_size}x{self.image_size}")
+        if sensor_params:
+            problems += _sensor_mismatches(self.sensor, sensor_params)
+        if problems:
+            raise ValueError(f"PoseNet {self.model_dir} is not compatible: " + "; ".join(problems))
+
+    def _as_batch(self, images: np.ndarray) -> np.ndarray:
+        images = np.asarray(images)
+        if images.dtype != np.uint8:
+            raise ValueError(f"PosePredictor.predict: expected uint8 processed tactile images, got {images.dtype}")
+        if images.ndim == 2:
+            images = images[None]
+        elif images.ndim == 4 and images.shape[1] == 1:
+            images = images[:, 0]
+        if images.ndim != 3 or images.shape[1:] != (self.image_size, self.image_size):
+            raise ValueError(f"PosePredictor.predict: expected (N, {self.image_size}, {self.image_size}) or "
+                             f"({self.image_size}, {self.image_size}) images, got {images.shape}")
+        return images
+
+    @torch.inference_mode()
+    def predict(self, images: np.ndarray) -> np.ndarray:
+        """uint8 images (N, H, W) or (H, W) -> (N, 6) paper 6-vectors (mm, deg), float64.
+
+        The components the model does not predict are 0.
+        """
+        images = self._as_batch(images)
+        if len(images) == 0:
+            return np.zeros((0, 6))
+        x = torch.from_numpy(np.ascontiguousarray(images)).unsqueeze(1)
+        outputs = [self.model(x[i:i + self.batch_size].to(self.device)).float().cpu()
+                   for i in range(0, len(x), self.batch_size)]
+        return self.scaler.unscale(torch.cat(outputs).numpy())
+
+    def predict_one(self, image: np.ndarray) -> np.ndarray:
+        """One uint8 (H, W) image -> its (6,) pose 6-vector (mm, deg)."""
+        return self.predict(image)[0]
+
+    def __repr__(self) -> str:
+        return (f"PosePredictor({str(self.model_dir)!r}, feature={self.feature!r}, "
+                f"components={list(self.components)}, device={str(self.device)!r})")

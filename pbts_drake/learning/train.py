@@ -1,0 +1,233 @@
+"""Training a PoseNet: Adam on the MSE of scaled labels, early stopping, LR on plateau.
+
+:func:`train` writes a model folder::
+
+    OUT/model.pt    the network's state dict (plain tensors: loads with weights_only=True)
+    OUT/meta.json   feature, components, label_ranges, image_size, sensor (from the dataset),
+                    the full training config, epochs run, best val loss, wall time,
+                    validation MAE per component (mm, deg), version
+    OUT/loss.png    training and validation loss per epoch
+
+The run is seeded (Python, NumPy, torch; deterministic algorithms on CPU), so the same data,
+config and seed give the same weights on the same machine and torch build.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import math
+import random
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm.auto import tqdm
+
+from pbts_drake.learning import COLUMN_NAMES
+from pbts_drake.learning.dataset import TactileDataset
+from pbts_drake.learning.model import PoseNet, PoseNetConfig, resolve_device
+
+logger = logging.getLogger(__name__)
+
+MODEL_FILE = "model.pt"
+META_FILE = "meta.json"
+LOSS_FIGURE = "loss.png"
+#: Version of the model folder format (meta.json "format").
+MODEL_FORMAT = 1
+
+#: Called after every epoch with (epoch (1-based), train loss, val loss); may raise to stop
+#: (e.g. ``optuna.TrialPruned``).
+EpochCallback = Callable[[int, float, float], None]
+
+
+def package_version() -> str:
+    try:
+        from pbts_drake import __version__
+        return __version__
+    except ImportError:  # pragma: no cover
+        return "unknown"
+
+
+def seed_everything(seed: int) -> None:
+    """Seeds Python's, NumPy's and torch's generators."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _check_compatible_sets(train_set: TactileDataset, val_set: TactileDataset) -> None:
+    for name in ("feature", "components", "label_ranges", "image_size"):
+        a, b = getattr(train_set, name), getattr(val_set, name)
+        if a != b:
+            raise ValueError(f"train: training and validation sets differ in {name}: {a!r} vs {b!r}")
+    if len(train_set) == 0 or len(val_set) == 0:
+        raise ValueError("train: empty training or validation set")
+
+
+@torch.inference_mode()
+def predict_scaled(model: PoseNet, images: torch.Tensor, device: torch.device, batch_size: int = 256) -> torch.Tensor:
+    """(N, k) scaled network outputs for uint8 (N, 1, H, W) images, in eval mode, on the CPU."""
+    was_training = model.training
+    model.eval()
+    outputs = [model(images[i:i + batch_size].to(device)).float().cpu() for i in range(0, len(images), batch_size)]
+    model.train(was_training)
+    return torch.cat(outputs) if outputs else torch.zeros((0, model.n_outputs))
+
+
+def mae_per_component(dataset: TactileDataset, predicted6: np.ndarray) -> dict[str, float]:
+    """``{"z_mm": MAE, ...}`` of (N, 6) predictions over the dataset's predicted components."""
+    truth = dataset.poses.numpy().astype(np.float64)
+    return {COLUMN_NAMES[c]: float(np.mean(np.abs(predicted6[:, i] - truth[:, i])))
+            for c, i in zip(dataset.scaler.components, dataset.scaler.indices)}
+
+
+def _plot_losses(history: list[dict], best_epoch: int, path: Path, title: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    epochs = [h["epoch"] for h in history]
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    ax.semilogy(epochs, [h["train_loss"] for h in history], label="train (MSE)")
+    ax.semilogy(epochs, [h["val_loss"] for h in history], label="validation (MSE)")
+    if best_epoch:
+        ax.axvline(best_epoch, color="grey", linestyle=":", label=f"best (epoch {best_epoch})")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("loss on labels scaled to [-1, 1]")
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def train(train_set: TactileDataset, val_set: TactileDataset, config: PoseNetConfig, out_dir: str | Path,
+          progress: bool = True, epoch_callback: Optional[EpochCallback] = None) -> dict:
+    """Trains a PoseNet on ``train_set``, early-stopped on ``val_set``; writes ``out_dir``.
+
+    Returns the metrics written to meta.json (``epochs_run``, ``best_epoch``, ``best_val_loss``,
+    ``train_wall_time_s``, ``val_mae`` per component in mm/deg, ``history``, ...).
+    """
+    _check_compatible_sets(train_set, val_set)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    device = resolve_device(config.device)
+    seed_everything(config.seed)
+    deterministic_before = torch.are_deterministic_algorithms_enabled()
+    if device.type == "cpu":
+        torch.use_deterministic_algorithms(True)
+    try:
+        return _train(train_set, val_set, config, out_dir, device, progress, epoch_callback)
+    finally:
+        torch.use_deterministic_algorithms(deterministic_before)
+
+
+def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback) -> dict:
+    scaler = train_set.scaler
+    model = PoseNet(config, scaler.n_outputs, train_set.image_size).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
+    plateau = torch.optim.lr_scheduler.ReduceLROnPlateau(
+        optimizer, mode="min", factor=config.lr_factor, patience=config.lr_patience,
+        min_lr=config.min_learning_rate)
+    loss_fn = nn.MSELoss()
+    x_train, y_train = train_set.images, train_set.targets()
+    x_val, y_val = val_set.images, val_set.targets()
+    if device.type != "cpu":  # small enough to live on the accelerator
+        x_train, y_train = x_train.to(device), y_train.to(device)
+    generator = torch.Generator().manual_seed(config.seed)
+    n = len(train_set)
+
+    history: list[dict] = []
+    best_val, best_epoch, best_state = math.inf, 0, copy.deepcopy(model.state_dict())
+    stop_reason = "max_epochs"
+    start = time.perf_counter()
+    bar = tqdm(range(1, config.max_epochs + 1), desc=f"train {train_set.feature} PoseNet", unit="epoch",
+               disable=not progress, leave=True)
+    for epoch in bar:
+        model.train()
+        order = torch.randperm(n, generator=generator)
+        total, count = 0.0, 0
+        for i in range(0, n, config.batch_size):
+            rows = order[i:i + config.batch_size]
+            xb, yb = x_train[rows.to(x_train.device)], y_train[rows.to(y_train.device)]
+            xb, yb = xb.to(device, non_blocking=True), yb.to(device, non_blocking=True)
+            optimizer.zero_grad(set_to_none=True)
+            mse = loss_fn(model(xb), yb)
+            loss = mse + model.penalty() if (config.l1 > 0 or config.l2 > 0) else mse
+            loss.backward()
+            optimizer.step()
+            total += float(mse.detach()) * len(rows)
+            count += len(rows)
+        train_loss = total / count
+        if not math.isfinite(train_loss):
+            stop_reason = "diverged"
+            logger.warning("training diverged at epoch %d (loss %s)", epoch, train_loss)
+            history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": math.nan,
+                            "lr": optimizer.param_groups[0]["lr"], "time_s": time.perf_counter() - start})
+            break
+        val_loss = float(loss_fn(predict_scaled(model, x_val, device), y_val))
+        plateau.step(val_loss)
+        elapsed = time.perf_counter() - start
+        history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
+                        "lr": optimizer.param_groups[0]["lr"], "time_s": elapsed})
+        if val_loss < best_val:
+            best_val, best_epoch = val_loss, epoch
+            best_state = copy.deepcopy(model.state_dict())
+        bar.set_postfix(train=f"{train_loss:.2e}", val=f"{val_loss:.2e}", best=f"{best_val:.2e}",
+                        lr=f"{optimizer.param_groups[0]['lr']:.1e}")
+        if epoch_callback is not None:
+            epoch_callback(epoch, train_loss, val_loss)
+        if epoch - best_epoch >= config.patience:
+            stop_reason = "early_stopping"
+            break
+        if config.max_train_time_s is not None and elapsed >= config.max_train_time_s:
+            stop_reason = "time_limit"
+            break
+    bar.close()
+    wall = time.perf_counter() - start
+    model.load_state_dict(best_state)
+    model.eval()
+
+    predicted = scaler.unscale(predict_scaled(model, val_set.images, device).numpy())
+    val_mae = mae_per_component(val_set, predicted)
+    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    torch.save(state, out_dir / MODEL_FILE)
+    metrics = {
+        "epochs_run": len(history),
+        "best_epoch": best_epoch,
+        "best_val_loss": best_val,
+        "stop_reason": stop_reason,
+        "train_wall_time_s": wall,
+        "val_mae": val_mae,
+        "n_train": len(train_set),
+        "n_val": len(val_set),
+        "history": history,
+    }
+    dataset_meta = train_set.meta
+    meta = {
+        "format": MODEL_FORMAT,
+        "feature": train_set.feature,
+        "components": list(scaler.components),
+        "label_ranges": {c: list(map(float, r)) for c, r in train_set.label_ranges.items()},
+        "image_size": train_set.image_size,
+        "sensor": train_set.sensor,
+        "config": config.to_dict(),
+        "device": str(device),
+        **metrics,
+        "dataset": {"path": str(train_set.root) if train_set.root else None,
+                    "seed": dataset_meta.get("seed"), "version": dataset_meta.get("version")},
+        "version": package_version(),
+        "torch_version": torch.__version__,
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    }
+    (out_dir / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
+    _plot_losses(history, best_epoch, out_dir / LOSS_FIGURE,
+                 f"{train_set.feature} PoseNet: best val {best_val:.3g} at epoch {best_epoch}")
+    return metrics
