@@ -28,7 +28,7 @@ OBJECTS_YAML = Path(str(files("pbts_drake.scenarios"))) / "objects.yaml"
 LIBRARY = ["saddle", "wave", "head", "brain", "volute", "teardrop", "clover", "spiral", "lid",
            "saddle_edge", "wave_edge"]
 SURFACES = {"saddle", "wave", "head", "brain"}
-NO_GROUND_TRUTH_YET = {"saddle_edge", "wave_edge"}  # 3D edges: EdgeGroundTruth assumes a flat top
+NO_GROUND_TRUTH_YET: set = set()  # (the 3D edges, saddle_edge and wave_edge, have ground truth too)
 SCENARIOS = yaml.safe_load(OBJECTS_YAML.read_text())
 SERVO_STEPS = 40
 SETTLE = 10
@@ -182,7 +182,10 @@ def test_oracle_servo_on_each_object(tmp_path, name):
     summary = RunServo(scenario, tmp_path)
     assert summary["completed"], summary["error"]
     data = ReadTrajectory(tmp_path / "trajectory.csv")
-    assert abs(data["true_z_mm"][0] + 3) < 0.05  # the start pose is 3 mm into the surface / below the rim
-    assert summary["max_abs_depth_error_after_settling_mm"] <= 0.1
-    assert np.max(np.abs(data["true_z_mm"][SETTLE:] + 3)) <= 0.1
+    three_d_edge = name in ("saddle_edge", "wave_edge")  # the rim rises and falls: looser bounds
+    # The start pose is 3 mm into the surface / below the rim (a 3D edge's rim is not level).
+    assert abs(data["true_z_mm"][0] + 3) < (0.5 if three_d_edge else 0.05)
+    tolerance = 0.15 if three_d_edge else 0.1
+    assert summary["max_abs_depth_error_after_settling_mm"] <= tolerance
+    assert np.max(np.abs(data["true_z_mm"][SETTLE:] + 3)) <= tolerance
     assert summary["contact_path_length_mm"] >= 0.9 * (SERVO_STEPS - 1)
