@@ -26,7 +26,8 @@ def _add_servo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--start", help="initial sensor pose in B: 'x,y,z,alpha,beta,gamma' (mm, deg)")
     p.add_argument("--reference", help="reference pose F_P_R: 'x,y,z,alpha,beta,gamma' (mm, deg)")
     p.add_argument("--steps", type=int, help="number of control steps")
-    p.add_argument("--estimator", choices=["oracle"], help="pose estimator (posenet comes with trained models)")
+    p.add_argument("--estimator", choices=["oracle", "posenet"], help="pose estimator (default: the scenario's)")
+    p.add_argument("--model", type=Path, help="PoseNet model folder (default: the shipped one for the feature)")
     p.add_argument("--mode", choices=["kinematic", "dynamic"], help="simulated arm: kinematic or dynamic")
     p.add_argument("--seed", type=int, help="random seed")
     p.add_argument("--out", type=Path, default=Path("runs/servo"), help="output folder (default runs/servo)")
@@ -64,6 +65,10 @@ def scenario_from_args(args: argparse.Namespace):
             setattr(scenario, attr, getattr(args, attr))
     if args.mode:
         scenario.driver.mode = args.mode
+    if args.model:
+        scenario.model = str(args.model)
+        if args.estimator is None:
+            scenario.estimator = "posenet"
     return scenario.validate()
 
 
@@ -161,6 +166,30 @@ def cmd_collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """Collects an independent test set through the station (unless --data) and reports MAE."""
+    from pbts_drake.experiments.collect import Collect
+    from pbts_drake.learning.dataset import load_dataset
+    from pbts_drake.learning.evaluate import evaluate, format_comparison
+    from pbts_drake.learning.predictor import PosePredictor
+
+    predictor = PosePredictor(args.model)
+    data_dir = args.data
+    if data_dir is None:
+        trained_on = (predictor.meta.get("dataset") or {}).get("seed")
+        if trained_on is not None and int(trained_on) == args.seed:
+            raise ValueError(f"--seed {args.seed} is the seed of the model's training data: "
+                             "an independent test set needs another seed")
+        data_dir = args.out / "test_data"
+        Collect(predictor.feature, args.samples, args.seed, data_dir, progress=sys.stderr.isatty(),
+                displacement=not args.no_displacement)
+    metrics = evaluate(predictor, load_dataset(data_dir), args.out)
+    print(f"test MAE on {metrics['n']} {predictor.feature} samples ({data_dir}):")
+    print(format_comparison(metrics))
+    print(f"wrote {args.out / 'metrics.json'}")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from pbts_drake.experiments.bench import RunBench
 
@@ -207,6 +236,22 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--no-displacement", action="store_true",
                          help="no unlabelled displacement (no sliding: for the shear-insensitivity comparison)")
     collect.set_defaults(func=cmd_collect)
+    from pbts_drake.learning import cli as learning_cli
+
+    train = sub.add_parser("train", help="train a PoseNet on collected data")
+    learning_cli.add_train_arguments(train)
+    train.set_defaults(func=learning_cli.run_train)
+    evaluate = sub.add_parser("evaluate", help="test a PoseNet on fresh data collected through the station")
+    evaluate.add_argument("--model", type=Path, required=True, help="trained model folder")
+    evaluate.add_argument("--samples", type=int, default=2000)
+    evaluate.add_argument("--seed", type=int, default=1000, help="seed of the test data (not the training seed)")
+    evaluate.add_argument("--out", type=Path, required=True, help="folder for metrics.json, plots and the test data")
+    evaluate.add_argument("--data", type=Path, help="use this test dataset instead of collecting one")
+    evaluate.add_argument("--no-displacement", action="store_true", help="test data without sliding")
+    evaluate.set_defaults(func=cmd_evaluate)
+    search = sub.add_parser("search", help="Optuna hyper-parameter search on validation loss")
+    learning_cli.add_search_arguments(search)
+    search.set_defaults(func=learning_cli.run_search)
     bench = sub.add_parser("bench", help="time the controller, driver, servo loop and sensor")
     bench.add_argument("--out", type=Path, default=Path("runs/bench.json"))
     bench.add_argument("--repeats", type=int, default=3)

@@ -70,7 +70,8 @@ class Scenario:
     start_pose: list[float] = field(default_factory=lambda: [370.0, 0.0, 197.0, 0.0, 0.0, 0.0])
     control_period_sec: float = 0.1
     steps: int = 80
-    estimator: str = "oracle"
+    estimator: str = "oracle"  # or "posenet"
+    model: Optional[str] = None  # PoseNet model folder (default: the shipped models/<feature>)
     seed: int = 0
     edge_probe_depth_mm: Optional[float] = None
     record_contact_force: bool = True  # fill trajectory.csv's force_n (about 1 ms per step)
@@ -100,8 +101,8 @@ class Scenario:
             raise ValueError(f"scenario: edge_probe_depth_mm must be positive, got {self.edge_probe_depth_mm}")
         if self.steps < 0:
             raise ValueError(f"scenario: steps must be >= 0, got {self.steps}")
-        if self.estimator not in ("oracle",):
-            raise ValueError(f"scenario: estimator {self.estimator!r} is not available (expected 'oracle')")
+        if self.estimator not in ("oracle", "posenet"):
+            raise ValueError(f"scenario: estimator {self.estimator!r} is unknown (expected 'oracle' or 'posenet')")
         d = self.driver
         if d.mode not in ("kinematic", "dynamic"):
             raise ValueError(f"scenario: driver.mode must be 'kinematic' or 'dynamic', got {d.mode!r}")

@@ -71,6 +71,7 @@ def CollectionScenario(feature: str) -> Scenario:
     scenario.driver.tcp_speed_mm_s = 200.0
     scenario.driver.angular_speed_deg_s = 200.0
     scenario.sensor.tactip.simulate_images = False  # no periodic frames: the procedure takes them
+    scenario.control_period_sec = 1.0  # moves are waited for (blocking, as over RAPID), not timed
     return scenario.validate()
 
 

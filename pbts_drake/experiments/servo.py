@@ -38,7 +38,9 @@ from pbts_drake.pose import COLUMN_SUFFIXES, COMPONENTS, UNITS, from_transform, 
 from pbts_drake.scenario import Scenario
 from pbts_drake.station import MakeStation, ObjectGeometryIds, StationPlant, StationVisualizer
 from pbts_drake.systems.contact_frame_ground_truth import ContactFrameGroundTruth
+from pbts_drake.paths import models_dir
 from pbts_drake.systems.oracle_estimator import OracleEstimator
+from pbts_drake.systems.pose_estimator import PoseEstimator
 from pbts_drake.systems.pbts_controller import PbtsController
 from pbts_drake.systems.pose_to_vector import PoseToVector
 from pbts_drake.systems.servo_visualizer import ServoVisualizer
@@ -73,6 +75,16 @@ def MakeGroundTruth(scenario: Scenario, station: Diagram, feature: Feature):
     return EdgeGroundTruth(ids, top_normal, depth)
 
 
+def ModelDir(scenario: Scenario, feature: Feature) -> Path:
+    """The PoseNet folder of a scenario: its ``model``, else the shipped one for the feature."""
+    if scenario.model:
+        return Path(scenario.model)
+    shipped = models_dir() / feature.name
+    if not (shipped / "model.pt").is_file():
+        raise ValueError(f"no shipped PoseNet for the {feature.name} feature in {shipped}; give --model DIR")
+    return shipped
+
+
 def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> ServoDiagram:
     """Wires station, ground truth, estimator and controller for ``scenario``."""
     feature = resolve_feature(scenario.feature)
@@ -84,10 +96,14 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> 
     builder.Connect(station.GetOutputPort("query_object"), truth.GetInputPort("query_object"))
     builder.Connect(measured, truth.GetInputPort("X_BS_measured"))
 
-    if scenario.estimator != "oracle":
-        raise ValueError(f"estimator {scenario.estimator!r} is not available yet (expected 'oracle')")
-    estimator = builder.AddNamedSystem("pose_estimator", OracleEstimator(feature))
-    builder.Connect(truth.GetOutputPort("X_FS_true"), estimator.GetInputPort("X_FS_true"))
+    if scenario.estimator == "posenet":
+        estimator = builder.AddNamedSystem("pose_estimator", PoseEstimator(
+            ModelDir(scenario, feature), feature.name, scenario.sensor.tactip))
+        builder.Connect(station.GetOutputPort("tactip.tactile_image"), estimator.GetInputPort("tactile_image"))
+        builder.Connect(station.GetOutputPort("tactip.in_contact"), estimator.GetInputPort("in_contact"))
+    else:
+        estimator = builder.AddNamedSystem("pose_estimator", OracleEstimator(feature))
+        builder.Connect(truth.GetOutputPort("X_FS_true"), estimator.GetInputPort("X_FS_true"))
 
     controller = builder.AddNamedSystem("pbts_controller", PbtsController(
         feature, scenario.control_period_sec, to_transform(scenario.start_pose)))

@@ -23,6 +23,9 @@ class TactipSensorConfig:
     """Physical and optical parameters of the simulated TacTip."""
 
     frame_period_sec: float = 0.1
+    # Frames are taken this long before each multiple of the period (and once at the start), so
+    # that a controller sampling at the same period sees the frame of the pose it is at.
+    frame_lead_sec: float = 0.001
     simulate_images: bool = True  # False: hold the rest frame (e.g. oracle runs that need no image)
     # Geometry of the dome and pins.
     dome_radius_mm: float = 20.0
@@ -62,6 +65,8 @@ class TactipSensorConfig:
                      "torsion_limit_deg_per_depth", "shear_relax_time_sec", "contact_threshold_mm"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"sensor.tactip.{name} must be non-negative, got {getattr(self, name)}")
+        if not 0 <= self.frame_lead_sec < self.frame_period_sec:
+            raise ValueError("sensor.tactip.frame_lead_sec must be in [0, frame_period_sec)")
         if not 0 < self.max_pin_polar_angle_deg < 90:
             raise ValueError("sensor.tactip.max_pin_polar_angle_deg must be in (0, 90)")
         if not 0 < self.depth_fov_deg < 170:

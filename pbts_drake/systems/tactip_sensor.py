@@ -51,7 +51,9 @@ class TactipFrame:
 class TactipSensor(LeafSystem):
     """A BRL TacTip simulated from SceneGraph geometry (see ``pbts_drake.sensor``).
 
-    Every ``frame_period_sec`` it renders the object's depth from the dome centre, turns it into
+    At the start and every ``frame_period_sec`` (``frame_lead_sec`` ahead of the period's
+    multiples, so that a controller at the same period reads the frame of where the arm now is)
+    it renders the object's depth from the dome centre, turns it into
     skin indentation, advances the skin's shear state, moves the 127 markers, draws the camera
     frame and processes it with the shared OpenCV pipeline. The image outputs hold the last frame.
     ``contact_force`` is the hydroelastic force on the dome (N, in S), evaluated from the current
@@ -103,7 +105,8 @@ class TactipSensor(LeafSystem):
         self.DeclareVectorOutputPort("in_contact", 1,
                                      lambda c, o: o.SetFromVector([float(self._frame(c).in_contact)]), frame_ticket)
         self.DeclareVectorOutputPort("contact_force", 3, self._calc_force, {self.all_input_ports_ticket()})
-        self.DeclarePeriodicUnrestrictedUpdateEvent(self._period, 0.0, self._update)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self._period, self._period - config.frame_lead_sec, self._update)
+        self.DeclareInitializationUnrestrictedUpdateEvent(self._update)
 
     @property
     def config(self) -> TactipSensorConfig:
