@@ -1,0 +1,76 @@
+"""PoseEstimator: a trained PoseNet in the diagram, refusing what does not fit."""
+
+import numpy as np
+import pytest
+from pydrake.systems.sensors import ImageGrey8U
+
+from pbts_drake.experiments.collect import Collect
+from pbts_drake.learning.dataset import load_dataset, split
+from pbts_drake.learning.model import preset
+from pbts_drake.learning.train import train
+from pbts_drake.sensor.config import TactipSensorConfig
+from pbts_drake.systems.pose_estimator import NoContactError, PoseEstimator
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    """A PoseNet trained for a moment on a few edge samples collected through the station."""
+    root = tmp_path_factory.mktemp("posenet")
+    Collect("edge", 24, seed=5, out_dir=root / "data", progress=False)
+    train_set, val_set = split(load_dataset(root / "data"), 16, 8, seed=0)
+    config = preset("cpu", "edge").replace(max_epochs=1, batch_size=8)
+    train(train_set, val_set, config, root / "model", progress=False)
+    return root / "model", load_dataset(root / "data")
+
+
+def _image(array):
+    image = ImageGrey8U(array.shape[1], array.shape[0])
+    image.mutable_data[:, :, 0] = array
+    return image
+
+
+def test_estimate_from_an_image(tiny_model):
+    model_dir, data = tiny_model
+    estimator = PoseEstimator(model_dir, "edge", TactipSensorConfig())
+    context = estimator.CreateDefaultContext()
+    image = data.images[0, 0].numpy()
+    estimator.GetInputPort("tactile_image").FixValue(context, _image(image))
+    estimator.GetInputPort("in_contact").FixValue(context, [1.0])
+    estimate = estimator.GetOutputPort("pose_estimate").Eval(context)
+    assert estimate.shape == (6,)
+    assert estimate[1] == 0  # y is not predicted for an edge
+    np.testing.assert_allclose(estimate, estimator.predictor.predict_one(image) * [1, 0, 1, 1, 1, 1])
+    X = estimator.GetOutputPort("X_FS_estimated").Eval(context)
+    np.testing.assert_allclose(X.translation() * 1e3, estimate[:3], atol=1e-9)
+
+
+def test_no_contact_is_a_clear_error(tiny_model):
+    model_dir, data = tiny_model
+    estimator = PoseEstimator(model_dir, "edge", TactipSensorConfig())
+    context = estimator.CreateDefaultContext()
+    estimator.GetInputPort("tactile_image").FixValue(context, _image(data.images[0, 0].numpy()))
+    estimator.GetInputPort("in_contact").FixValue(context, [0.0])
+    with pytest.raises(NoContactError, match="no contact"):
+        estimator.GetOutputPort("X_FS_estimated").Eval(context)
+
+
+def test_mismatched_feature_or_sensor_is_refused(tiny_model):
+    model_dir, _ = tiny_model
+    with pytest.raises(ValueError, match="feature 'surface'"):
+        PoseEstimator(model_dir, "surface", TactipSensorConfig())
+    with pytest.raises(ValueError, match="pin_length_mm"):
+        PoseEstimator(model_dir, "edge", TactipSensorConfig(pin_length_mm=2.0))
+    config = TactipSensorConfig()
+    config.image_processing.size = 96
+    with pytest.raises(ValueError, match="image size 96"):
+        PoseEstimator(model_dir, "edge", config)
+
+
+def test_corrupt_model_file_is_refused(tiny_model, tmp_path):
+    model_dir, _ = tiny_model
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "meta.json").write_text((model_dir / "meta.json").read_text())
+    (broken / "model.pt").write_bytes(b"not a torch file")
+    with pytest.raises(ValueError, match="model.pt"):
+        PoseEstimator(broken, "edge", TactipSensorConfig())
