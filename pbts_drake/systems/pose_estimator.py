@@ -77,5 +77,5 @@ class PoseEstimator(LeafSystem):
     def _calc_estimate(self, context: Context, value: AbstractValue) -> None:
         if self._contact_port.HasValue(context) and self._contact_port.Eval(context)[0] < 0.5:
             raise NoContactError("the tactile frame shows no contact: the sensor has lost the object")
-        image = self._image_port.Eval(context).data[:, :, 0]
+        image = np.array(self._image_port.Eval(context).data[:, :, 0])  # a writable copy for torch
         value.set_value(mask_pose6(self._predictor.predict_one(image), self._mask))
