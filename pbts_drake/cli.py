@@ -29,6 +29,8 @@ def _add_servo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--estimator", choices=["oracle", "posenet"], help="pose estimator (default: the scenario's)")
     p.add_argument("--model", type=Path, help="PoseNet model folder (default: the shipped one for the feature)")
     p.add_argument("--mode", choices=["kinematic", "dynamic"], help="simulated arm: kinematic or dynamic")
+    p.add_argument("--robot", help="a real (or emulated) arm: rapid://HOST:PORT (its RAPID socket server), "
+                                   "with the simulated TacTip sensing the simulated object")
     p.add_argument("--seed", type=int, help="random seed")
     p.add_argument("--out", type=Path, default=Path("runs/servo"), help="output folder (default runs/servo)")
     p.add_argument("--meshcat", action="store_true", help="show the run live in Meshcat (prints the URL)")
@@ -63,13 +65,32 @@ def scenario_from_args(args: argparse.Namespace):
     for attr in ("steps", "estimator", "seed"):
         if getattr(args, attr) is not None:
             setattr(scenario, attr, getattr(args, attr))
+    if args.robot:
+        scenario.driver = _robot_driver(args.robot, scenario.driver)
     if args.mode:
+        if not hasattr(scenario.driver, "mode"):
+            raise ValueError("--mode applies to the simulated arm, not to --robot")
         scenario.driver.mode = args.mode
     if args.model:
         scenario.model = str(args.model)
         if args.estimator is None:
             scenario.estimator = "posenet"
     return scenario.validate()
+
+
+def _robot_driver(url: str, current):
+    """The driver config of ``rapid://HOST:PORT``."""
+    from urllib.parse import urlparse
+
+    from pbts_drake.scenario import Irb120RapidDriver
+
+    parsed = urlparse(url)
+    if parsed.scheme != "rapid" or not parsed.hostname:
+        raise ValueError(f"--robot {url!r}: expected rapid://HOST:PORT")
+    driver = current if isinstance(current, Irb120RapidDriver) else Irb120RapidDriver()
+    driver.host = parsed.hostname
+    driver.port = parsed.port or 5000
+    return driver
 
 
 def _print_summary(summary: dict, out: Path) -> None:
@@ -252,6 +273,11 @@ def build_parser() -> argparse.ArgumentParser:
     search = sub.add_parser("search", help="Optuna hyper-parameter search on validation loss")
     learning_cli.add_search_arguments(search)
     search.set_defaults(func=learning_cli.run_search)
+    from pbts_drake.hardware import rapid_cli
+
+    emulator = sub.add_parser("rapid-emulator", help="serve the RAPID socket protocol for dry runs (loopback)")
+    rapid_cli.add_arguments(emulator)
+    emulator.set_defaults(func=rapid_cli.run)
     bench = sub.add_parser("bench", help="time the controller, driver, servo loop and sensor")
     bench.add_argument("--out", type=Path, default=Path("runs/bench.json"))
     bench.add_argument("--repeats", type=int, default=3)

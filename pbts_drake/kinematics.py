@@ -54,6 +54,11 @@ class Irb120Kinematics:
             raise ValueError("the kinematics plant must have only the arm's joints as positions")
 
     @property
+    def plant(self) -> MultibodyPlant:
+        """The arm-and-sensor plant these kinematics are of."""
+        return self._plant
+
+    @property
     def joint_names(self) -> list[str]:
         return [j.name() for j in self._joints]
 

@@ -8,7 +8,7 @@ a mapping of named scenarios (``LoadScenario(filename=..., scenario_name=...)``)
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Union
 
 import numpy as np
 import yaml
@@ -56,6 +56,30 @@ class Irb120SimDriver:
 
 
 @dataclass
+class Irb120RapidDriver:
+    """A real (or emulated) IRB 120 behind its RAPID socket server (YAML tag ``!Irb120RapidDriver``).
+
+    Safety limits are checked before anything is sent: the commanded sensor pose must lie in the
+    workspace box (mm, in B), move at most ``max_step_mm`` / ``max_step_deg`` per command, and be
+    reachable within the joint limits.
+    """
+
+    host: str = "127.0.0.1"
+    port: int = 5000
+    period_sec: float = 0.02  # how often the driver looks for a new command
+    tcp_speed_mm_s: float = 100.0
+    angular_speed_deg_s: float = 100.0
+    workspace_min_mm: list[float] = field(default_factory=lambda: [150.0, -300.0, 80.0])
+    workspace_max_mm: list[float] = field(default_factory=lambda: [560.0, 300.0, 450.0])
+    max_step_mm: float = 10.0
+    max_step_deg: float = 10.0
+    connect_timeout_sec: float = 3.0
+    reply_timeout_sec: float = 2.0
+    move_timeout_sec: float = 10.0
+    initial_joint_guess_deg: list[float] = field(default_factory=lambda: [0.0, 10.0, 20.0, 0.0, 60.0, 0.0])
+
+
+@dataclass
 class Scenario:
     """Everything one servo run needs.
 
@@ -65,7 +89,7 @@ class Scenario:
 
     objects: list[ObjectSpec] = field(default_factory=lambda: [ObjectSpec()])
     sensor: SensorMount = field(default_factory=SensorMount)
-    driver: Irb120SimDriver = field(default_factory=Irb120SimDriver)
+    driver: Union[Irb120SimDriver, Irb120RapidDriver] = field(default_factory=Irb120SimDriver)
     feature: FeatureConfig = field(default_factory=FeatureConfig)
     start_pose: list[float] = field(default_factory=lambda: [370.0, 0.0, 197.0, 0.0, 0.0, 0.0])
     control_period_sec: float = 0.1
@@ -104,6 +128,17 @@ class Scenario:
         if self.estimator not in ("oracle", "posenet"):
             raise ValueError(f"scenario: estimator {self.estimator!r} is unknown (expected 'oracle' or 'posenet')")
         d = self.driver
+        if isinstance(d, Irb120RapidDriver):
+            for name in ("period_sec", "tcp_speed_mm_s", "angular_speed_deg_s", "max_step_mm", "max_step_deg",
+                         "connect_timeout_sec", "reply_timeout_sec", "move_timeout_sec"):
+                if not getattr(d, name) > 0:
+                    raise ValueError(f"scenario: driver.{name} must be positive, got {getattr(d, name)}")
+            if len(d.workspace_min_mm) != 3 or len(d.workspace_max_mm) != 3 or any(
+                    lo >= hi for lo, hi in zip(d.workspace_min_mm, d.workspace_max_mm)):
+                raise ValueError("scenario: driver.workspace_min_mm/max_mm must be 3 values each, min < max")
+            if not 0 < d.port < 65536:
+                raise ValueError(f"scenario: driver.port must be a TCP port, got {d.port}")
+            return self
         if d.mode not in ("kinematic", "dynamic"):
             raise ValueError(f"scenario: driver.mode must be 'kinematic' or 'dynamic', got {d.mode!r}")
         for name in ("tcp_speed_mm_s", "angular_speed_deg_s", "interpolation_period_sec", "plant_time_step_sec",

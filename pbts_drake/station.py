@@ -18,6 +18,11 @@ The simulated IRC5 (``Irb120SimDriver``) runs in one of two modes chosen by the 
   tracks the driver's commands through an implicit PD controller on its actuator (stiff, like the
   IRC5's joint servos).
 
+With ``driver: !Irb120RapidDriver {host, port}`` the arm is a real (or emulated) IRB 120 behind its
+RAPID socket server (``pbts_drake.hardware.rapid_driver``): the plant then only shows the arm at
+its measured joints and carries the simulated TacTip and objects (hardware-in-the-loop), and the
+exported ports are the same.
+
 Objects are welded to the world at their scenario poses under model instances prefixed
 ``object_<i>``.
 """
@@ -44,6 +49,8 @@ from pydrake.systems.rendering import MultibodyPositionToGeometryPose
 from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
 from pbts_drake.paths import add_package
 from pbts_drake.pose import format_pose6, to_transform
+from pbts_drake.hardware.rapid_driver import Irb120RapidDriver
+from pbts_drake.scenario import Irb120RapidDriver as Irb120RapidDriverConfig
 from pbts_drake.scenario import Scenario
 from pbts_drake.systems.irb120_sim_driver import Irb120SimDriver
 from pbts_drake.sensor.contact import TACTIP_RENDERER, EnsureHydroelastic, primitive_ids
@@ -154,6 +161,11 @@ def StationTactip(station: Diagram) -> TactipSensor:
     return station._pbts_tactip
 
 
+def StationDriver(station: Diagram):
+    """The station's arm driver system (simulated, RAPID or LCM)."""
+    return station._pbts_driver
+
+
 def StationKinematics(station: Diagram) -> Irb120Kinematics:
     """The IK/FK model the station's driver uses."""
     return station._pbts_kinematics
@@ -164,7 +176,8 @@ def MakeStation(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> Diagra
     scenario.validate()
     driver_config = scenario.driver
     builder = DiagramBuilder()
-    dynamic = driver_config.mode == "dynamic"
+    hardware = isinstance(driver_config, Irb120RapidDriverConfig)
+    dynamic = not hardware and driver_config.mode == "dynamic"
 
     if dynamic:
         plant, scene_graph = AddMultibodyPlantSceneGraph(builder, time_step=driver_config.plant_time_step_sec)
@@ -193,12 +206,21 @@ def MakeStation(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> Diagra
 
     kinematics = MakeKinematics(scenario)
     q_start = SolveStartConfiguration(kinematics, scenario)
-    driver = builder.AddNamedSystem("irb120_driver", Irb120SimDriver(
-        kinematics, q_start,
-        tcp_speed=driver_config.tcp_speed_mm_s * 1e-3,
-        angular_speed=np.radians(driver_config.angular_speed_deg_s),
-        interpolation_period_sec=driver_config.interpolation_period_sec,
-        control_period_sec=scenario.control_period_sec))
+    if hardware:
+        # The real (or emulated) arm; the plant is for visuals and the simulated TacTip only.
+        control_plant = kinematics.plant
+        X_tool0_S = control_plant.CalcRelativeTransform(
+            control_plant.CreateDefaultContext(), control_plant.GetFrameByName("tool0"),
+            control_plant.GetFrameByName(SENSOR_FRAME))
+        driver = builder.AddNamedSystem("irb120_driver", Irb120RapidDriver(
+            kinematics, X_tool0_S, to_transform(scenario.start_pose), q_start, driver_config))
+    else:
+        driver = builder.AddNamedSystem("irb120_driver", Irb120SimDriver(
+            kinematics, q_start,
+            tcp_speed=driver_config.tcp_speed_mm_s * 1e-3,
+            angular_speed=np.radians(driver_config.angular_speed_deg_s),
+            interpolation_period_sec=driver_config.interpolation_period_sec,
+            control_period_sec=scenario.control_period_sec))
     sensor_pose = builder.AddNamedSystem("sensor_pose", SensorPoseFromJoints(kinematics))
 
     if dynamic:
@@ -247,4 +269,5 @@ def MakeStation(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> Diagra
     station._pbts_kinematics = kinematics
     station._pbts_visualizer = visualizer
     station._pbts_tactip = sensor
+    station._pbts_driver = driver
     return station

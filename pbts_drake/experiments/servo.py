@@ -36,7 +36,7 @@ from pbts_drake.features import Feature, resolve_feature
 from pbts_drake.ground_truth import EdgeGroundTruth, SurfaceGroundTruth
 from pbts_drake.pose import COLUMN_SUFFIXES, COMPONENTS, UNITS, from_transform, si_to_pose6, to_transform, vector_to_transform
 from pbts_drake.scenario import Scenario
-from pbts_drake.station import MakeStation, ObjectGeometryIds, StationPlant, StationVisualizer
+from pbts_drake.station import MakeStation, ObjectGeometryIds, StationDriver, StationPlant, StationVisualizer
 from pbts_drake.systems.contact_frame_ground_truth import ContactFrameGroundTruth
 from pbts_drake.paths import models_dir
 from pbts_drake.systems.oracle_estimator import OracleEstimator
@@ -289,6 +289,10 @@ def RunServo(scenario: Scenario, out_dir: Path, *, meshcat: Optional[Meshcat] = 
     except Exception as e:  # noqa: BLE001 -- the run ends, but what was recorded is kept
         error = f"{type(e).__name__}: {e}"
         logger.error("servo run stopped at t = %.3f s: %s", context.get_time(), error)
+    finally:
+        driver = StationDriver(servo.station)
+        if hasattr(driver, "Close"):
+            driver.Close()  # a hardware link: the server goes back to listening
     recorded = _recorded(servo, context)
     if scenario.steps >= 0:
         recorded = {k: v[: max(scenario.steps, 0)] for k, v in recorded.items()}

@@ -32,8 +32,8 @@ DEVICES = ("cpu", "cuda", "auto")
 class PoseNetConfig:
     """Network and training hyperparameters of a PoseNet.
 
-    Architecture: ``conv_layers`` conv layers of ``filters`` kernels of ``kernel_size`` x
-    ``kernel_size``, each followed by the activation and a 2x2 max pool; one dense layer of
+    Architecture: ``conv_layers`` conv layers of ``filters`` kernels (one number for all layers, as
+    in the paper, or one per layer) of ``kernel_size`` x ``kernel_size``, each followed by the activation and a 2x2 max pool; one dense layer of
     ``dense_units``; ``dropout`` before the dense and the output layer.
     Regularisation: ``l1``, ``l2`` kernel penalties (Keras semantics).
     Training: Adam at ``learning_rate`` with ``batch_size``; at most ``max_epochs`` epochs,
@@ -45,7 +45,7 @@ class PoseNetConfig:
     """
 
     conv_layers: int = 5
-    filters: int = 32
+    filters: int | tuple[int, ...] = 32
     kernel_size: int = 3
     dense_units: int = 128
     activation: str = "relu"
@@ -69,8 +69,15 @@ class PoseNetConfig:
             if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
                 raise ValueError(f"PoseNetConfig.{name} must be a positive integer, got {v!r}")
 
-        for name in ("conv_layers", "filters", "kernel_size", "dense_units", "batch_size", "max_epochs"):
+        for name in ("conv_layers", "kernel_size", "dense_units", "batch_size", "max_epochs"):
             positive_int(name)
+        if isinstance(self.filters, list):  # from JSON
+            object.__setattr__(self, "filters", tuple(self.filters))
+        widths = self.filters if isinstance(self.filters, tuple) else (self.filters,)
+        if (not widths or any(not isinstance(f, int) or isinstance(f, bool) or f <= 0 for f in widths)
+                or (isinstance(self.filters, tuple) and len(self.filters) != self.conv_layers)):
+            raise ValueError(f"PoseNetConfig.filters must be a positive integer or one per conv layer "
+                             f"({self.conv_layers}), got {self.filters!r}")
         for name in ("patience", "lr_patience", "seed"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
@@ -92,6 +99,13 @@ class PoseNetConfig:
             raise ValueError(f"PoseNetConfig.max_train_time_s must be positive or None, got {self.max_train_time_s}")
         if self.device not in DEVICES and not self.device.startswith("cuda:"):
             raise ValueError(f"PoseNetConfig.device must be one of {list(DEVICES)} or 'cuda:N', got {self.device!r}")
+
+    @property
+    def layer_filters(self) -> tuple[int, ...]:
+        """The number of kernels of each conv layer."""
+        if isinstance(self.filters, tuple):
+            return self.filters
+        return (self.filters,) * self.conv_layers
 
     def replace(self, **changes: Any) -> "PoseNetConfig":
         """A copy with some fields changed (validated)."""
@@ -175,10 +189,10 @@ class PoseNet(nn.Module):
         act = ACTIVATIONS[config.activation]
         layers: list[nn.Module] = []
         channels = 1
-        for _ in range(config.conv_layers):
-            layers += [nn.Conv2d(channels, config.filters, config.kernel_size, padding=config.kernel_size // 2),
+        for width in config.layer_filters:
+            layers += [nn.Conv2d(channels, width, config.kernel_size, padding=config.kernel_size // 2),
                        act(), nn.MaxPool2d(2)]
-            channels = config.filters
+            channels = width
         self.features = nn.Sequential(*layers)
         self.head = nn.Sequential(
             nn.Flatten(), nn.Dropout(config.dropout),

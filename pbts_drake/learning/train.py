@@ -147,7 +147,7 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
     history: list[dict] = []
     best_val, best_epoch, best_state = math.inf, 0, copy.deepcopy(model.state_dict())
     stop_reason = "max_epochs"
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     bar = tqdm(range(1, config.max_epochs + 1), desc=f"train {train_set.feature} PoseNet", unit="epoch",
                disable=not progress, leave=True)
     for epoch in bar:
@@ -176,7 +176,8 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
         plateau.step(val_loss)
         elapsed = time.perf_counter() - start
         history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
-                        "lr": optimizer.param_groups[0]["lr"], "time_s": elapsed})
+                        "lr": optimizer.param_groups[0]["lr"], "time_s": elapsed,
+                        "cpu_s": time.process_time() - cpu_start})
         if val_loss < best_val:
             best_val, best_epoch = val_loss, epoch
             best_state = copy.deepcopy(model.state_dict())
@@ -191,7 +192,7 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
             stop_reason = "time_limit"
             break
     bar.close()
-    wall = time.perf_counter() - start
+    wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
     model.load_state_dict(best_state)
     model.eval()
 
@@ -205,6 +206,8 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
         "best_val_loss": best_val,
         "stop_reason": stop_reason,
         "train_wall_time_s": wall,
+        "train_cpu_time_s": cpu,
+        "torch_threads": torch.get_num_threads(),
         "val_mae": val_mae,
         "n_train": len(train_set),
         "n_val": len(val_set),

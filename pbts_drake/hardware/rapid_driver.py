@@ -1,0 +1,171 @@
+"""The IRB 120 over the RAPID socket protocol, with exactly the simulated driver's ports.
+
+The driver keeps the user's RAPID server: at initialisation it connects, logs get_info, sets the
+TCP to the TacTip apex (frame S in tool0, from the model, mounting offset included), the work
+object to the base frame B, the speed and a fine-point zone, and moves the arm (MoveL) to the
+scenario's start pose. Then, at each tick, a new ``X_BS_command`` is
+
+1. checked before a byte is sent: inside the workspace box, within the maximum translation and
+   rotation per command, and reachable within the joint limits (the model's IK);
+2. sent as a MoveL (``move_linear``), whose reply comes when the move is done;
+3. followed by ``get_joint_angles``: the measured joints the station reports.
+
+Any error (a refused check, ack 0, a timeout, a dropped socket, a truncated reply) faults the
+driver: it sends nothing more and raises :class:`RapidDriverError` naming the fault, so the run
+stops and its recorded trajectory is written. All network I/O happens in events, never in output
+calculations.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from typing import Optional
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.systems.framework import Context, LeafSystem, State
+
+from pbts_drake.hardware.rapid_protocol import RapidClient, RapidError
+from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
+from pbts_drake.pose import format_pose6, from_transform
+
+logger = logging.getLogger(__name__)
+
+
+class RapidDriverError(RuntimeError):
+    """The RAPID driver stopped: a safety check refused a command or the robot link failed."""
+
+
+def pose7(X: RigidTransform) -> list[float]:
+    """(x, y, z mm; qw, qx, qy, qz) of a transform, as on the RAPID wire."""
+    return list(X.translation() * 1e3) + list(X.rotation().ToQuaternion().wxyz())
+
+
+@dataclasses.dataclass
+class _Link:
+    """What the driver knows of the robot (abstract state)."""
+
+    q_measured: np.ndarray
+    X_goal: RigidTransform
+
+
+class Irb120RapidDriver(LeafSystem):
+    """Drives a real (or emulated) IRB 120 through its RAPID server (see module docstring).
+
+    .. pydrake_system::
+
+        name: Irb120RapidDriver
+        input_ports:
+        - X_BS_command
+        output_ports:
+        - q_command
+        - v_command
+        - X_BS_goal
+    """
+
+    def __init__(self, kinematics: Irb120Kinematics, X_tool0_S: RigidTransform, X_BS_start: RigidTransform,
+                 q_guess: np.ndarray, config, client: Optional[RapidClient] = None):
+        super().__init__()
+        self._kinematics = kinematics
+        self._X_tool0_S = X_tool0_S
+        self._X_BS_start = X_BS_start
+        self._config = config
+        self._client = client or RapidClient(reply_timeout_s=config.reply_timeout_sec,
+                                             move_timeout_s=config.move_timeout_sec)
+        self._fault: Optional[str] = None  # the robot link, not the diagram, is faulted
+        self._box_lo = np.array(config.workspace_min_mm) * 1e-3
+        self._box_hi = np.array(config.workspace_max_mm) * 1e-3
+        q_guess = np.asarray(q_guess, dtype=float)
+        self._command_port = self.DeclareAbstractInputPort("X_BS_command", AbstractValue.Make(X_BS_start))
+        self._link_index = self.DeclareAbstractState(AbstractValue.Make(_Link(q_guess, X_BS_start)))
+        link_ticket = {self.abstract_state_ticket(self._link_index)}
+        self.DeclareVectorOutputPort("q_command", 6, lambda c, o: o.SetFromVector(self._link(c).q_measured), link_ticket)
+        self.DeclareVectorOutputPort("v_command", 6, lambda c, o: o.SetFromVector(np.zeros(6)), link_ticket)
+        self.DeclareAbstractOutputPort("X_BS_goal", lambda: AbstractValue.Make(RigidTransform()),
+                                       lambda c, o: o.set_value(self._link(c).X_goal), link_ticket)
+        self.DeclareInitializationUnrestrictedUpdateEvent(self._initialize)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(config.period_sec, 0.0, self._tick)
+
+    @property
+    def client(self) -> RapidClient:
+        return self._client
+
+    def _link(self, context: Context) -> _Link:
+        return context.get_abstract_state(self._link_index).get_value()
+
+    @property
+    def fault(self) -> Optional[str]:
+        """What stopped the driver, or None."""
+        return self._fault
+
+    def Close(self) -> None:
+        """Closes the connection (the server goes back to listening)."""
+        self._client.close()
+
+    def Reset(self) -> None:
+        """Clears a fault (after the cause is dealt with); the next run reconnects."""
+        self._fault = None
+
+    def _fail(self, message: str) -> None:
+        self._fault = message
+        logger.error("RAPID driver: %s", message)
+        raise RapidDriverError(message)
+
+    def _check(self, X_BS: RigidTransform, X_from: Optional[RigidTransform], q_guess: np.ndarray) -> np.ndarray:
+        """The safety checks; returns the IK joint angles, or raises RapidDriverError."""
+        p = X_BS.translation()
+        if np.any(p < self._box_lo) or np.any(p > self._box_hi):
+            raise RapidDriverError(f"command {format_pose6(from_transform(X_BS), 1)} is outside the workspace box "
+                                   f"{list(self._config.workspace_min_mm)}..{list(self._config.workspace_max_mm)} mm; "
+                                   "nothing was sent")
+        if X_from is not None:
+            step = np.linalg.norm(p - X_from.translation()) * 1e3
+            turn = np.degrees((X_from.rotation().inverse() @ X_BS.rotation()).ToAngleAxis().angle())
+            if step > self._config.max_step_mm or turn > self._config.max_step_deg:
+                raise RapidDriverError(f"command {format_pose6(from_transform(X_BS), 1)} is a step of {step:.1f} mm / "
+                                       f"{turn:.1f} deg, over the limit of {self._config.max_step_mm} mm / "
+                                       f"{self._config.max_step_deg} deg per command; nothing was sent")
+        try:
+            return self._kinematics.Solve(X_BS, q_guess)
+        except UnreachablePoseError as e:
+            raise RapidDriverError(f"{e}; nothing was sent") from None
+
+    def _move(self, X_BS: RigidTransform) -> np.ndarray:
+        self._client.move_linear(pose7(X_BS))
+        return np.radians(self._client.get_joint_angles())
+
+    def _initialize(self, context: Context, state: State) -> None:
+        link = self._link(context)
+        cfg = self._config
+        if self._fault:
+            raise RapidDriverError(f"the RAPID driver is faulted ({self._fault}); call Reset() first")
+        try:
+            q_start = self._check(self._X_BS_start, None, link.q_measured)
+            self._client.connect(cfg.host, cfg.port, cfg.connect_timeout_sec)
+            logger.info("RAPID server: %s", self._client.get_info().strip())
+            self._client.set_tcp(pose7(self._X_tool0_S))
+            self._client.set_work_object(pose7(RigidTransform()))
+            self._client.set_speed(cfg.tcp_speed_mm_s, cfg.angular_speed_deg_s)
+            self._client.set_zone(True, 0.0, 0.0, 0.0)
+            q = self._move(self._X_BS_start)
+        except (RapidError, RapidDriverError) as e:
+            self._fail(f"at start-up: {type(e).__name__}: {e}")
+        del q_start
+        state.get_mutable_abstract_state(self._link_index).set_value(_Link(q, RigidTransform(self._X_BS_start)))
+
+    def _tick(self, context: Context, state: State) -> None:
+        link = self._link(context)
+        if self._fault:
+            raise RapidDriverError(f"the RAPID driver is faulted ({self._fault}); nothing more is sent")
+        X_command = RigidTransform(self._command_port.Eval(context))
+        if X_command.IsNearlyEqualTo(link.X_goal, 1e-12):
+            return
+        X_now = self._kinematics.CalcSensorPose(link.q_measured)
+        try:
+            self._check(X_command, X_now, link.q_measured)
+            q = self._move(X_command)
+        except (RapidError, RapidDriverError) as e:
+            self._fail(f"{type(e).__name__}: {e}")
+        state.get_mutable_abstract_state(self._link_index).set_value(_Link(q, X_command))
