@@ -35,6 +35,7 @@ class TactipSensorConfig:
     marker_radius_mm: float = 1.0
     # Skin mechanics.
     falloff_mm: float = 2.5  # width of the elastic fall-off around a contact
+    stretch_gain: float = 1.5  # lateral skin flow away from the contact per unit of indentation
     contact_threshold_mm: float = 0.02  # indentation below this is "no contact"
     shear_limit_per_depth: float = 0.35  # friction limit: max skin shear (mm) per mm of indentation
     torsion_limit_deg_per_depth: float = 1.5  # max skin twist (deg) per mm of indentation
@@ -61,7 +62,7 @@ class TactipSensorConfig:
             value = getattr(self, name)
             if not value > 0:
                 raise ValueError(f"sensor.tactip.{name} must be positive, got {value}")
-        for name in ("noise_std", "brightness_variation", "gravity_sag_mm", "shear_limit_per_depth",
+        for name in ("noise_std", "brightness_variation", "gravity_sag_mm", "shear_limit_per_depth", "stretch_gain",
                      "torsion_limit_deg_per_depth", "shear_relax_time_sec", "contact_threshold_mm"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"sensor.tactip.{name} must be non-negative, got {getattr(self, name)}")

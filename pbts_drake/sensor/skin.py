@@ -18,6 +18,11 @@ Pins and markers
     contact centre, with the local skin slope (the pins splay, by at most their length), as on
     the real sensor.
 
+Stretch
+    The skin is a membrane over an incompressible gel: what the object pushes in flows sideways,
+    so skin (and pin bases) move along the dome away from the contact's centre (the
+    indentation-weighted mean direction u*) by ``stretch_gain * w * sin(angle(u, u*))``.
+
 Shear (state)
     While in contact the skin sticks to the object: between frames the contact point's motion
     relative to the sensor, projected on the sensor's xy-plane, accumulates as the skin shear s;
@@ -96,6 +101,12 @@ class SkinModel:
         # Gaussian fall-off in pixels (the angular pixel size at the centre).
         self._sigma_px = config.falloff_mm * 1e-3 / self.radius * probe.info.focal_x()
         self._threshold = config.contact_threshold_mm * 1e-3
+        # Unit ray directions of the depth image's pixels, in S.
+        u = (np.arange(probe.size) - probe.info.center_x()) / probe.info.focal_x()
+        v = (np.arange(probe.size) - probe.info.center_y()) / probe.info.focal_y()
+        uu, vv = np.meshgrid(u, v)
+        rays = np.stack([uu, -vv, -np.ones_like(uu)], axis=-1)
+        self._pixel_rays_S = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
         self._sag = config.gravity_sag_mm * 1e-3
 
     @property
@@ -124,6 +135,19 @@ class SkinModel:
         ray_S = ray_D * np.array([1.0, -1.0, -1.0])
         ray_S /= np.linalg.norm(ray_S)
         return np.array([0.0, 0.0, self.radius]) + (self.radius - float(indentation[v, u])) * ray_S
+
+    def _stretch(self, indentation: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """(N, 3) lateral skin flow away from the contact centre (see module docstring)."""
+        total = float(indentation.sum())
+        if total <= 0 or self.config.stretch_gain == 0:
+            return np.zeros_like(self.directions)
+        centre = np.tensordot(indentation, self._pixel_rays_S, axes=([0, 1], [0, 1]))
+        centre /= np.linalg.norm(centre)
+        cosine = self.directions @ centre
+        away = self.directions * cosine[:, None] - centre  # tangent at u, pointing away from u*
+        sine = np.linalg.norm(away, axis=1)
+        away /= np.maximum(sine, 1e-12)[:, None]
+        return (self.config.stretch_gain * w * sine)[:, None] * away
 
     def update_state(self, state: SkinState, indentation: np.ndarray, X_BS: RigidTransform, dt: float) -> SkinState:
         """Advances the shear by one frame (stick/slip in contact, relaxation out of it)."""
@@ -170,6 +194,7 @@ class SkinModel:
         normal = self.directions + grad
         normal /= np.linalg.norm(normal, axis=1, keepdims=True)
         markers = centre + (self.radius - w)[:, None] * self.directions - self.pin_length * normal
+        markers += self._stretch(indentation, w)
         # Global shifts: shear and gravity sag, weighted towards the centre; torsion about z.
         gravity_S = X_BS.rotation().inverse() @ np.array([0.0, 0.0, -1.0])
         shift = state.shear + self._sag * gravity_S[:2]
