@@ -211,6 +211,20 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_shear_study(args: argparse.Namespace) -> int:
+    from pbts_drake.experiments.shear_study import ShearStudy
+
+    results = ShearStudy(args.feature, args.out, n_train=args.n_train, n_val=args.n_val, n_test=args.n_test,
+                         seed=args.seed, config=args.config, time_limit_s=args.time_limit,
+                         with_data=args.with_data, progress=sys.stderr.isatty())
+    print(f"{'component':<12}{'with':>10}{'without':>10}{'ratio':>8}   (test MAE on data with displacement)")
+    for key, value in results["with_displacement"].items():
+        other = results["without_displacement"][key]
+        print(f"{key:<12}{value:>10.3f}{other:>10.3f}{other / max(value, 1e-12):>8.2f}")
+    print(f"wrote {args.out / 'shear_study.json'}")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from pbts_drake.experiments.bench import RunBench
 
@@ -273,6 +287,17 @@ def build_parser() -> argparse.ArgumentParser:
     search = sub.add_parser("search", help="Optuna hyper-parameter search on validation loss")
     learning_cli.add_search_arguments(search)
     search.set_defaults(func=learning_cli.run_search)
+    study = sub.add_parser("shear-study", help="PoseNets trained with and without the unlabelled displacement")
+    study.add_argument("--feature", choices=["surface", "edge"], required=True)
+    study.add_argument("--out", type=Path, required=True)
+    study.add_argument("--n-train", type=int, default=2000)
+    study.add_argument("--n-val", type=int, default=1000)
+    study.add_argument("--n-test", type=int, default=1000)
+    study.add_argument("--seed", type=int, default=500)
+    study.add_argument("--config", choices=["cpu", "paper"], default="cpu")
+    study.add_argument("--time-limit", type=float, help="training time limit per model (s)")
+    study.add_argument("--with-data", type=Path, help="an existing dataset collected with displacement")
+    study.set_defaults(func=cmd_shear_study)
     from pbts_drake.hardware import rapid_cli
 
     emulator = sub.add_parser("rapid-emulator", help="serve the RAPID socket protocol for dry runs (loopback)")
