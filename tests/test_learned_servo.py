@@ -1,0 +1,49 @@
+"""The loop closed on the shipped PoseNets (the paper's learned servo experiments)."""
+
+import numpy as np
+import pytest
+
+from pbts_drake.cli import _scenarios_file
+from pbts_drake.experiments.plots import ReadTrajectory
+from pbts_drake.experiments.servo import RunServo
+from pbts_drake.paths import models_dir
+from pbts_drake.scenario import LoadScenario
+
+SETTLE = 10
+
+
+def _scenario(name, reference=None, steps=None):
+    scenario = LoadScenario(filename=_scenarios_file(), scenario_name=name)
+    scenario.estimator = "posenet"
+    if reference is not None:
+        scenario.feature.reference = list(reference)
+    if steps is not None:
+        scenario.steps = steps
+    return scenario.validate()
+
+
+def test_shipped_models_exist_with_metrics():
+    for feature in ("surface", "edge"):
+        folder = models_dir() / feature
+        assert (folder / "model.pt").is_file() and (folder / "meta.json").is_file(), folder
+
+
+@pytest.mark.parametrize("phi_deg", range(0, 360, 45))
+def test_learned_loop_traces_the_sphere(tmp_path, phi_deg):
+    phi = np.radians(phi_deg)
+    summary = RunServo(_scenario("sphere", [np.cos(phi), np.sin(phi), -3, 0, 0, 0], steps=100), tmp_path)
+    assert summary["completed"], summary["error"]
+    data = ReadTrajectory(tmp_path / "trajectory.csv")
+    assert summary["contact_path_length_mm"] > 85
+    assert np.max(np.abs(data["true_z_mm"][SETTLE:] + 3)) < 0.2
+    tilt = np.degrees(np.arccos(np.cos(np.radians(data["true_alpha_deg"])) * np.cos(np.radians(data["true_beta_deg"]))))
+    assert np.max(tilt[SETTLE:]) < 5
+
+
+def test_learned_loop_goes_round_the_disk(tmp_path):
+    summary = RunServo(_scenario("disk"), tmp_path)
+    assert summary["completed"], summary["error"]
+    data = ReadTrajectory(tmp_path / "trajectory.csv")
+    assert summary["loop_closed_at_step"] is not None
+    assert np.max(np.abs(data["true_x_mm"][SETTLE:])) < 0.5
+    assert np.max(np.abs(data["true_gamma_deg"][SETTLE:])) < 5

@@ -1,0 +1,370 @@
+"""Tests for pbts_drake.learning (plain torch): dataset format, PoseNet, training, loading, search.
+
+The data are synthetic, written in the exact folder format of ``pbts collect``: a white disc
+whose centre encodes (alpha, beta) and whose radius encodes z, a mapping a small CNN learns in a
+few epochs.
+"""
+
+import csv
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from pbts_drake.learning import COMPONENTS, PREDICTED_COMPONENTS
+from pbts_drake.learning.dataset import LABELS_HEADER, LabelScaler, image_filename, load_dataset, split
+from pbts_drake.learning.evaluate import PAPER_MAE, evaluate, format_comparison
+from pbts_drake.learning.model import CPU_DEFAULT, PAPER, PoseNet, PoseNetConfig, preset
+from pbts_drake.learning.predictor import PosePredictor
+from pbts_drake.learning.train import train
+
+SIZE = 128
+RANGES = {"surface": {"x": [0, 0], "y": [0, 0], "z": [-5, -1], "alpha": [-15, 15], "beta": [-15, 15],
+                      "gamma": [0, 0]},
+          "edge": {"x": [-5, 5], "y": [0, 0], "z": [-5, -1], "alpha": [-15, 15], "beta": [-15, 15],
+                   "gamma": [-45, 45]}}
+SENSOR = {"pins": 127, "dome_radius_mm": 20.0, "processing": {"threshold_block": 11, "crop": [0, 0, 480, 480]}}
+#: A config small enough to train in seconds.
+TINY = PoseNetConfig(conv_layers=4, filters=8, dense_units=32, batch_size=16, learning_rate=3e-3,
+                     max_epochs=8, patience=8, lr_patience=3, seed=0)
+
+
+def synthetic_image(pose6) -> np.ndarray:
+    x, _, z, alpha, beta, gamma = pose6
+    image = np.zeros((SIZE, SIZE), np.uint8)
+    centre = (int(round(64 + 2.2 * alpha + 2.0 * x)), int(round(64 + 2.2 * beta)))
+    cv2.circle(image, centre, int(round(8 - 3 * z)), 255, -1)
+    if gamma:  # a bar whose angle encodes yaw
+        c, s = np.cos(np.radians(gamma)), np.sin(np.radians(gamma))
+        cv2.line(image, (int(64 - 50 * c), int(64 - 50 * s)), (int(64 + 50 * c), int(64 + 50 * s)), 255, 3)
+    return image
+
+
+def write_dataset(root, n=200, feature="surface", seed=0):
+    """Writes a synthetic dataset of ``n`` samples in the folder format of ``pbts collect``."""
+    rng = np.random.default_rng(seed)
+    (root / "images").mkdir(parents=True)
+    ranges = RANGES[feature]
+    poses = np.array([[rng.uniform(*ranges[c]) for c in COMPONENTS] for _ in range(n)])
+    displacements = rng.uniform(-5, 5, (n, 6)) * [1, 1, 0, 1, 1, 1]
+    with (root / "labels.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(LABELS_HEADER)
+        for i in range(n):
+            cv2.imwrite(str(root / image_filename(i)), synthetic_image(poses[i]))
+            w.writerow([i, image_filename(i), *(f"{v:.6f}" for v in poses[i]), *(f"{v:.6f}" for v in displacements[i])])
+    meta = {"feature": feature, "components": list(PREDICTED_COMPONENTS[feature]), "label_ranges": ranges,
+            "image_size": SIZE, "sensor": SENSOR, "seed": seed, "version": "test", "n_samples": n}
+    (root / "meta.json").write_text(json.dumps(meta))
+    return poses
+
+
+@pytest.fixture(scope="module")
+def surface_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data") / "surface"
+    write_dataset(root, n=200, seed=1)
+    return root
+
+
+@pytest.fixture(scope="module")
+def surface_data(surface_dir):
+    return load_dataset(surface_dir)
+
+
+@pytest.fixture(scope="module")
+def trained(surface_data, tmp_path_factory):
+    train_set, val_set = split(surface_data, 160, 40, seed=0)
+    out = tmp_path_factory.mktemp("model")
+    metrics = train(train_set, val_set, TINY, out, progress=False)
+    return out, metrics, train_set, val_set
+
+
+def test_load_dataset(surface_dir, surface_data):
+    data = surface_data
+    assert len(data) == 200
+    assert data.images.dtype == torch.uint8 and tuple(data.images.shape) == (200, 1, SIZE, SIZE)
+    assert set(np.unique(data.images.numpy())) <= {0, 255}
+    assert data.poses.dtype == torch.float32 and tuple(data.poses.shape) == (200, 6)
+    assert tuple(data.displacements.shape) == (200, 6)
+    assert data.feature == "surface" and data.components == ("z", "alpha", "beta")
+    assert data.sensor == SENSOR
+    with (surface_dir / "labels.csv").open() as f:
+        row = list(csv.DictReader(f))[7]
+    assert data.poses[7, 3].item() == pytest.approx(float(row["alpha_deg"]), abs=1e-5)
+    assert data.displacements[7, 0].item() == pytest.approx(float(row["dx_mm"]), abs=1e-5)
+    np.testing.assert_array_equal(data.images[7, 0].numpy(), cv2.imread(str(surface_dir / row["image"]), 0))
+    targets = data.targets()
+    assert tuple(targets.shape) == (200, 3) and targets.abs().max() <= 1.0
+    a, b = split(data, 150, 50, seed=3)
+    assert len(a) == 150 and len(b) == 50
+    assert not set(a.indices.tolist()) & set(b.indices.tolist())
+    a2, _ = split(data, 150, 50, seed=3)
+    assert torch.equal(a.indices, a2.indices)
+    with pytest.raises(ValueError, match="exceeds"):
+        split(data, 150, 51)
+
+
+def _copy(src, dst):
+    import shutil
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_bad_datasets_name_the_file(surface_dir, tmp_path):
+    corrupt = _copy(surface_dir, tmp_path / "corrupt")
+    (corrupt / "images/000042.png").write_bytes(b"\x89PNG\r\n\x1a\nnot really a png")
+    with pytest.raises(ValueError, match="000042.png"):
+        load_dataset(corrupt)
+
+    no_labels = _copy(surface_dir, tmp_path / "no_labels")
+    (no_labels / "labels.csv").unlink()
+    with pytest.raises(ValueError, match="labels.csv"):
+        load_dataset(no_labels)
+
+    no_meta = _copy(surface_dir, tmp_path / "no_meta")
+    (no_meta / "meta.json").unlink()
+    with pytest.raises(ValueError, match="meta.json"):
+        load_dataset(no_meta)
+
+    missing_image = _copy(surface_dir, tmp_path / "missing_image")
+    (missing_image / "images/000013.png").unlink()
+    with pytest.raises(ValueError, match="200 samples but .*199 PNG"):
+        load_dataset(missing_image)
+
+    renamed = _copy(surface_dir, tmp_path / "renamed")
+    (renamed / "images/000013.png").rename(renamed / "images/x.png")
+    with pytest.raises(ValueError, match="000013.png"):
+        load_dataset(renamed)
+
+    bad_header = _copy(surface_dir, tmp_path / "bad_header")
+    text = (bad_header / "labels.csv").read_text().replace("alpha_deg", "roll_deg", 1)
+    (bad_header / "labels.csv").write_text(text)
+    with pytest.raises(ValueError, match="header"):
+        load_dataset(bad_header)
+
+    wrong_size = _copy(surface_dir, tmp_path / "wrong_size")
+    cv2.imwrite(str(wrong_size / "images/000005.png"), np.zeros((64, 64), np.uint8))
+    with pytest.raises(ValueError, match="000005.png"):
+        load_dataset(wrong_size)
+
+    with pytest.raises(ValueError, match="does not exist"):
+        load_dataset(tmp_path / "nowhere")
+
+
+def test_label_scaler_round_trip():
+    scaler = LabelScaler(PREDICTED_COMPONENTS["edge"], RANGES["edge"])
+    rng = np.random.default_rng(0)
+    poses = np.zeros((50, 6))
+    for c in scaler.components:
+        i = COMPONENTS.index(c)
+        poses[:, i] = rng.uniform(*RANGES["edge"][c], 50)
+    scaled = scaler.scale(poses)
+    assert scaled.shape == (50, 5) and np.all(np.abs(scaled) <= 1.0)
+    np.testing.assert_allclose(scaler.unscale(scaled), poses, atol=1e-4)
+    lo = [RANGES["edge"][c][0] for c in COMPONENTS]
+    hi = [RANGES["edge"][c][1] for c in COMPONENTS]
+    np.testing.assert_allclose(scaler.scale(np.array([lo, hi])), [[-1] * 5, [1] * 5])
+    with pytest.raises(ValueError, match="empty label range"):
+        LabelScaler(["y"], RANGES["edge"])
+
+
+@pytest.mark.parametrize("feature", ["surface", "edge"])
+def test_model_shapes(feature):
+    n = len(PREDICTED_COMPONENTS[feature])
+    x = torch.randint(0, 2, (2, 1, SIZE, SIZE), dtype=torch.uint8) * 255
+    for config in (CPU_DEFAULT[feature], PAPER[feature]):
+        model = PoseNet(config, n, SIZE).eval()
+        with torch.inference_mode():
+            y = model(x)
+        assert tuple(y.shape) == (2, n)
+        assert not any(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in model.modules())
+        assert model.penalty().item() >= 0
+    paper = PAPER[feature]
+    assert (paper.conv_layers, paper.filters, paper.kernel_size, paper.dense_units, paper.batch_size) == (5, 256, 3, 256, 16)
+    assert preset("paper", feature) is paper and preset("cpu", feature) is CPU_DEFAULT[feature]
+    assert CPU_DEFAULT[feature].device == "cpu"
+    assert PoseNetConfig.from_dict(paper.to_dict()) == paper
+
+
+def test_paper_presets_are_the_papers_table():
+    s, e = PAPER["surface"], PAPER["edge"]
+    assert (s.activation, s.dropout, s.l1, s.l2) == ("elu", 0.0047, 1e-4, 0.0159)
+    assert (e.activation, e.dropout, e.l1, e.l2) == ("relu", 0.07, 1e-4, 0.0019)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="activation"):
+        PoseNetConfig(activation="tanh")
+    with pytest.raises(ValueError, match="dropout"):
+        PoseNetConfig(dropout=1.5)
+    with pytest.raises(ValueError, match="device"):
+        PoseNetConfig(device="tpu")
+    with pytest.raises(ValueError, match="unknown fields"):
+        PoseNetConfig.from_dict({"filters": 8, "bogus": 1})
+
+
+def test_training_reduces_validation_loss(trained):
+    out, metrics, train_set, val_set = trained
+    for name in ("model.pt", "meta.json", "loss.png"):
+        assert (out / name).is_file(), name
+    history = metrics["history"]
+    baseline = float(val_set.targets().square().mean())  # the loss of predicting the range centres
+    assert metrics["best_val_loss"] < 0.3 * baseline, (metrics["best_val_loss"], baseline)
+    assert metrics["best_val_loss"] < history[0]["val_loss"]
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["feature"] == "surface" and meta["components"] == ["z", "alpha", "beta"]
+    assert meta["image_size"] == SIZE and meta["sensor"] == SENSOR
+    assert meta["label_ranges"]["alpha"] == [-15.0, 15.0]
+    assert meta["config"] == TINY.to_dict()
+    assert meta["epochs_run"] == len(history) and meta["best_val_loss"] == metrics["best_val_loss"]
+    assert meta["train_wall_time_s"] > 0 and "version" in meta
+    assert set(meta["val_mae"]) == {"z_mm", "alpha_deg", "beta_deg"}
+
+
+def test_training_is_deterministic(surface_data, tmp_path):
+    train_set, val_set = split(surface_data, 64, 32, seed=0)
+    config = TINY.replace(max_epochs=2)
+    a = train(train_set, val_set, config, tmp_path / "a", progress=False)
+    b = train(train_set, val_set, config, tmp_path / "b", progress=False)
+    assert a["best_val_loss"] == b["best_val_loss"]
+    sa, sb = torch.load(tmp_path / "a/model.pt", weights_only=True), torch.load(tmp_path / "b/model.pt", weights_only=True)
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+def test_predictor_reproduces_the_trained_model(trained):
+    out, metrics, _, val_set = trained
+    p1, p2 = PosePredictor(out), PosePredictor(out)
+    images = val_set.images.numpy()[:, 0]
+    y1, y2 = p1.predict(images), p2.predict(images)
+    assert y1.shape == (len(val_set), 6)
+    np.testing.assert_array_equal(y1, y2)
+    assert np.all(y1[:, [0, 1, 5]] == 0)  # not predicted for a surface
+    # The same numbers as the validation MAE that train() computed from its in-memory model.
+    mae = np.abs(y1 - val_set.poses.numpy()).mean(axis=0)
+    for c, v in metrics["val_mae"].items():
+        assert mae[COMPONENTS.index(c.split("_")[0])] == pytest.approx(v, rel=1e-6, abs=1e-9)
+    # Batch size does not change the answer beyond float rounding; one image gives one row.
+    np.testing.assert_allclose(PosePredictor(out, batch_size=7).predict(images), y1, atol=1e-4)
+    np.testing.assert_allclose(p1.predict(images[3]), y1[3:4], atol=1e-4)
+    assert p1.predict_one(images[3]).shape == (6,)
+    with pytest.raises(ValueError, match="uint8"):
+        p1.predict(images.astype(np.float32))
+    with pytest.raises(ValueError, match="expected"):
+        p1.predict(images[:, :64])
+
+
+def test_check_compatible(trained):
+    predictor = PosePredictor(trained[0])
+    predictor.check_compatible("surface", SIZE, SENSOR)
+    predictor.check_compatible("surface", SIZE, {"pins": 127})
+    with pytest.raises(ValueError, match="feature 'edge'"):
+        predictor.check_compatible("edge", SIZE, {})
+    with pytest.raises(ValueError, match="image size 64"):
+        predictor.check_compatible("surface", 64, {})
+    with pytest.raises(ValueError, match="sensor.dome_radius_mm"):
+        predictor.check_compatible("surface", SIZE, {"dome_radius_mm": 21.0})
+    with pytest.raises(ValueError, match="sensor.processing.threshold_block"):
+        predictor.check_compatible("surface", SIZE, {"processing": {"threshold_block": 13}})
+
+
+class NotWeights:
+    """An arbitrary pickled object: weights_only loading must refuse it."""
+
+    def __reduce__(self):
+        return (print, ("this must never run",))
+
+
+def _model_copy(trained, tmp_path, name):
+    import shutil
+    return shutil.copytree(trained[0], tmp_path / name)
+
+
+def test_loading_refuses_bad_model_files(trained, tmp_path):
+    evil = _model_copy(trained, tmp_path, "evil")
+    torch.save({"weights": NotWeights()}, evil / "model.pt")
+    with pytest.raises(ValueError, match="model.pt"):
+        PosePredictor(evil)
+
+    corrupt = _model_copy(trained, tmp_path, "corrupt")
+    (corrupt / "model.pt").write_bytes(b"not a torch file")
+    with pytest.raises(ValueError, match="model.pt"):
+        PosePredictor(corrupt)
+
+    missing = _model_copy(trained, tmp_path, "missing")
+    (missing / "model.pt").unlink()
+    with pytest.raises(ValueError, match="missing model weights"):
+        PosePredictor(missing)
+
+    resized = _model_copy(trained, tmp_path, "resized")
+    meta = json.loads((resized / "meta.json").read_text())
+    meta["image_size"] = 96
+    (resized / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="do not fit"):
+        PosePredictor(resized)
+
+    with pytest.raises(ValueError, match="meta.json"):
+        PosePredictor(tmp_path / "nowhere")
+
+
+def test_evaluate_writes_metrics(trained, tmp_path):
+    out, _, _, val_set = trained
+    metrics = evaluate(PosePredictor(out), val_set, tmp_path / "eval")
+    assert set(metrics["mae"]) == {"z_mm", "alpha_deg", "beta_deg"}
+    saved = json.loads((tmp_path / "eval/metrics.json").read_text())
+    assert saved["mae"] == metrics["mae"] and saved["n"] == len(val_set)
+    assert set(saved["paper_mae"]) == set(PAPER_MAE["surface"])
+    assert (tmp_path / "eval/predictions.png").is_file()
+    assert "alpha_deg" in format_comparison(metrics)
+    assert PAPER_MAE["edge"] == {"x_mm": 0.3, "z_mm": 0.2, "alpha_deg": 1.2, "beta_deg": 2.4, "gamma_deg": 4.1}
+    with pytest.raises(ValueError, match="feature"):
+        evaluate(PosePredictor(out), val_set.subset(range(4)).__class__(
+            images=val_set.images[:4], poses=val_set.poses[:4], displacements=val_set.displacements[:4],
+            indices=val_set.indices[:4], meta={**val_set.meta, "feature": "edge",
+                                                 "components": list(PREDICTED_COMPONENTS["edge"]),
+                                                 "label_ranges": RANGES["edge"]}), tmp_path / "e2")
+
+
+def test_search_is_resumable(surface_data, tmp_path):
+    optuna = pytest.importorskip("optuna")
+    from pbts_drake.learning.search import search
+
+    train_set, val_set = split(surface_data, 48, 32, seed=0)
+    base = TINY.replace(max_epochs=2, filters=4, dense_units=16)
+    storage = f"sqlite:///{tmp_path}/search/study.db"
+    first = search(train_set, val_set, base, 2, storage=storage, study_name="s", out_dir=tmp_path / "out")
+    assert first["n_trials_total"] == 2
+    assert set(first["best_params"]) == {"activation", "dropout", "l1", "l2", "learning_rate"}
+    second = search(train_set, val_set, base, 2, storage=storage, study_name="s", out_dir=tmp_path / "out")
+    assert second["n_trials_total"] == 4
+    study = optuna.load_study(study_name="s", storage=storage)
+    assert len(study.trials) == 4
+    params = [t.params for t in study.trials]
+    assert params[2] != params[0] and params[3] != params[1]  # resuming does not replay suggestions
+    saved = json.loads((tmp_path / "out/best_params.json").read_text())
+    assert saved["n_trials_total"] == 4 and saved["best_value"] <= first["best_value"]
+
+
+def test_cli_train(surface_dir, tmp_path, capsys):
+    from pbts_drake.learning.cli import main
+
+    out = tmp_path / "cli_model"
+    status = main(["train", "--data", str(surface_dir), "--out", str(out), "--n-train", "40", "--n-val", "20",
+                   "--epochs", "1", "--quiet", "--set", "filters=4", "--set", "dense_units=8",
+                   "--set", "conv_layers=3", "--test", str(surface_dir)])
+    assert status == 0
+    assert (out / "model.pt").is_file() and (out / "test/metrics.json").is_file()
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["config"]["filters"] == 4 and meta["config"]["max_epochs"] == 1
+    assert "z_mm" in capsys.readouterr().out
+    assert main(["train", "--data", str(tmp_path / "nowhere"), "--out", str(out), "--quiet"]) == 2
+
+
+def test_learning_does_not_import_drake():
+    code = ("import sys; import pbts_drake.learning.cli, pbts_drake.learning.train, pbts_drake.learning.predictor, "
+            "pbts_drake.learning.evaluate, pbts_drake.learning.search, pbts_drake.learning.dataset; "
+            "assert not [m for m in sys.modules if m.startswith('pydrake')], 'pydrake imported'")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
