@@ -80,6 +80,20 @@ class Irb120RapidDriver:
 
 
 @dataclass
+class Irb120LcmDriver:
+    """The IRB 120 over LCM (YAML tag ``!Irb120LcmDriver``): joint commands on IRB120_COMMAND
+    (lcmt_iiwa_command), status on IRB120_STATUS (lcmt_iiwa_status); see hardware/lcm_driver.py."""
+
+    lcm_url: str = "udpm://239.255.76.67:7667?ttl=0"
+    period_sec: float = 0.01
+    max_step_mm: float = 10.0
+    max_step_deg: float = 10.0
+    max_joint_step_deg: float = 15.0
+    command_channel: str = "IRB120_COMMAND"
+    status_channel: str = "IRB120_STATUS"
+
+
+@dataclass
 class Scenario:
     """Everything one servo run needs.
 
@@ -89,7 +103,7 @@ class Scenario:
 
     objects: list[ObjectSpec] = field(default_factory=lambda: [ObjectSpec()])
     sensor: SensorMount = field(default_factory=SensorMount)
-    driver: Union[Irb120SimDriver, Irb120RapidDriver] = field(default_factory=Irb120SimDriver)
+    driver: Union[Irb120SimDriver, Irb120RapidDriver, Irb120LcmDriver] = field(default_factory=Irb120SimDriver)
     feature: FeatureConfig = field(default_factory=FeatureConfig)
     start_pose: list[float] = field(default_factory=lambda: [370.0, 0.0, 197.0, 0.0, 0.0, 0.0])
     control_period_sec: float = 0.1
@@ -128,6 +142,11 @@ class Scenario:
         if self.estimator not in ("oracle", "posenet"):
             raise ValueError(f"scenario: estimator {self.estimator!r} is unknown (expected 'oracle' or 'posenet')")
         d = self.driver
+        if isinstance(d, Irb120LcmDriver):
+            for name in ("period_sec", "max_step_mm", "max_step_deg", "max_joint_step_deg"):
+                if not getattr(d, name) > 0:
+                    raise ValueError(f"scenario: driver.{name} must be positive, got {getattr(d, name)}")
+            return self
         if isinstance(d, Irb120RapidDriver):
             for name in ("period_sec", "tcp_speed_mm_s", "angular_speed_deg_s", "max_step_mm", "max_step_deg",
                          "connect_timeout_sec", "reply_timeout_sec", "move_timeout_sec"):

@@ -49,7 +49,9 @@ from pydrake.systems.rendering import MultibodyPositionToGeometryPose
 from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
 from pbts_drake.paths import add_package
 from pbts_drake.pose import format_pose6, to_transform
+from pbts_drake.hardware.lcm_driver import Irb120LcmDriver
 from pbts_drake.hardware.rapid_driver import Irb120RapidDriver
+from pbts_drake.scenario import Irb120LcmDriver as Irb120LcmDriverConfig
 from pbts_drake.scenario import Irb120RapidDriver as Irb120RapidDriverConfig
 from pbts_drake.scenario import Scenario
 from pbts_drake.systems.irb120_sim_driver import Irb120SimDriver
@@ -117,7 +119,7 @@ def MakeKinematics(scenario: Scenario) -> Irb120Kinematics:
 
 def SolveStartConfiguration(kinematics: Irb120Kinematics, scenario: Scenario) -> np.ndarray:
     """Joint angles putting the sensor at the scenario's start pose."""
-    q_guess = np.radians(scenario.driver.initial_joint_guess_deg)
+    q_guess = np.radians(getattr(scenario.driver, "initial_joint_guess_deg", [0.0, 10.0, 20.0, 0.0, 60.0, 0.0]))
     try:
         return kinematics.Solve(to_transform(scenario.start_pose), q_guess)
     except UnreachablePoseError as e:
@@ -176,7 +178,7 @@ def MakeStation(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> Diagra
     scenario.validate()
     driver_config = scenario.driver
     builder = DiagramBuilder()
-    hardware = isinstance(driver_config, Irb120RapidDriverConfig)
+    hardware = isinstance(driver_config, (Irb120RapidDriverConfig, Irb120LcmDriverConfig))
     dynamic = not hardware and driver_config.mode == "dynamic"
 
     if dynamic:
@@ -206,7 +208,17 @@ def MakeStation(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> Diagra
 
     kinematics = MakeKinematics(scenario)
     q_start = SolveStartConfiguration(kinematics, scenario)
-    if hardware:
+    if isinstance(driver_config, Irb120LcmDriverConfig):
+        from pydrake.lcm import DrakeLcm
+
+        lcm = DrakeLcm(driver_config.lcm_url)
+        driver = builder.AddNamedSystem("irb120_driver", Irb120LcmDriver(
+            kinematics, lcm, q_start, period_sec=driver_config.period_sec,
+            max_joint_step_rad=np.radians(driver_config.max_joint_step_deg),
+            max_step_m=driver_config.max_step_mm * 1e-3, max_step_rad=np.radians(driver_config.max_step_deg),
+            command_channel=driver_config.command_channel, status_channel=driver_config.status_channel))
+        driver._pbts_lcm = lcm  # kept alive with the driver
+    elif hardware:
         # The real (or emulated) arm; the plant is for visuals and the simulated TacTip only.
         control_plant = kinematics.plant
         X_tool0_S = control_plant.CalcRelativeTransform(
@@ -236,9 +248,11 @@ def MakeStation(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> Diagra
         plant.SetDefaultPositions(arm, q_start)
     else:
         to_geometry = builder.AddNamedSystem("plant_geometry", MultibodyPositionToGeometryPose(plant))
-        builder.Connect(driver.GetOutputPort("q_command"), to_geometry.get_input_port())
+        # The LCM driver reports the robot's measured joints; the others' commanded joints are where
+        # the arm is (kinematic sim, or the RAPID driver, which reads them back after each move).
+        q_measured = driver.GetOutputPort("q_measured" if driver.HasOutputPort("q_measured") else "q_command")
+        builder.Connect(q_measured, to_geometry.get_input_port())
         builder.Connect(to_geometry.get_output_port(), scene_graph.get_source_pose_port(plant.get_source_id()))
-        q_measured = driver.GetOutputPort("q_command")
 
     builder.Connect(q_measured, sensor_pose.get_input_port())
     dome_ids = [g for b in plant.GetBodyIndices(tactip) for g in plant.GetCollisionGeometriesForBody(plant.get_body(b))]

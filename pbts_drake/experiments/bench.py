@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import os
 import platform
+from pathlib import Path
 import time
 from typing import Callable
 
@@ -102,6 +104,40 @@ def _sensor_fps(object_file: str, object_pose6, sensor_pose6, repeats: int, n: i
     return max(run() for _ in range(max(1, repeats)))
 
 
+def _inference(model_dir, repeats: int) -> tuple[float, float]:
+    """PoseNet inference: ms per image at batch 1, images/s at batch 64."""
+    from pbts_drake.learning.predictor import PosePredictor
+
+    predictor = PosePredictor(model_dir)
+    rng = np.random.default_rng(0)
+    images = (rng.random((64, predictor.image_size, predictor.image_size)) > 0.7).astype(np.uint8) * 255
+    predictor.predict(images[:1])
+
+    def one() -> float:
+        start = time.perf_counter()
+        for image in images:
+            predictor.predict_one(image)
+        return (time.perf_counter() - start) / len(images) * 1e3
+
+    def batch() -> float:
+        start = time.perf_counter()
+        for _ in range(5):
+            predictor.predict(images)
+        return 5 * len(images) / (time.perf_counter() - start)
+    return min(one() for _ in range(repeats)), max(batch() for _ in range(repeats))
+
+
+def _collect_rate(feature: str, samples: int = 100) -> float:
+    import tempfile
+
+    from pbts_drake.experiments.collect import Collect
+
+    with tempfile.TemporaryDirectory() as folder:
+        start = time.perf_counter()
+        Collect(feature, samples, 0, Path(folder) / "data", progress=False)
+        return samples / (time.perf_counter() - start)
+
+
 def RunBench(repeats: int = 3) -> dict:
     """Times the pieces of the loop and returns {"machine": ..., "figures": [...]}."""
     from pbts_drake.cli import _scenarios_file
@@ -136,6 +172,26 @@ def RunBench(repeats: int = 3) -> dict:
     add("TacTip frames/s, head (11k-triangle mesh)",
         _sensor_fps("package://pbts_drake/objects/head.sdf", [0, 0, 0, 0, 0, 0], [0, 0, 47.01, 0, 0, 0], repeats),
         "frames/s", ">= 200")
+    from pbts_drake.paths import models_dir
+
+    add("collection, surface", _collect_rate("surface"), "samples/s", ">= 100")
+    for feature in ("surface", "edge"):
+        model = models_dir() / feature
+        if not (model / "model.pt").is_file():
+            continue
+        per_image, per_second = _inference(model, repeats)
+        add(f"PoseNet inference ({feature}), batch 1", per_image, "ms/image", "<= 2 ms")
+        add(f"PoseNet inference ({feature}), batch 64", per_second, "images/s")
+        meta = json.loads((model / "meta.json").read_text())
+        wall = (meta.get("metrics") or {}).get("train_wall_time_s") or meta.get("train_wall_time_s")
+        if wall:
+            add(f"PoseNet training wall time ({feature}, shipped model)", float(wall) / 60, "min", "<= 15 min")
+        learned = LoadScenario(filename=_scenarios_file(), scenario_name="sphere" if feature == "surface" else "disk")
+        learned.estimator = "posenet"
+        learned.record_contact_force = False
+        learned.steps = 60
+        add(f"learned servo step ({feature}; sensor, PoseNet, controller, kinematic arm)",
+            _servo_step_ms(learned, repeats), "ms", "<= 3.5 ms")
     return {
         "machine": {"platform": platform.platform(), "python": platform.python_version(),
                     "cpus": os.cpu_count()},

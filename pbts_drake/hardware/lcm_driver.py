@@ -318,7 +318,7 @@ class Irb120LcmDriver(LeafSystem):
             return
         book.X_last_seen = X_command
         state.get_mutable_abstract_state(self._book_index).set_value(book)  # a refusal is looked at once
-        q_guess = context.get_discrete_state(self._q_command_index).get_value() if book.X_goal is not None else q_measured
+        q_guess = q_measured if book.X_goal is None else context.get_discrete_state(self._q_command_index).get_value()
         try:
             q_goal = self._kinematics.Solve(X_command, q_guess)
         except UnreachablePoseError as e:
