@@ -22,4 +22,4 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
 
 
 def test_there_are_notebooks():
-    assert any(p.name == "01_tactip_sensor.ipynb" for p in NOTEBOOKS)
+    assert {"01_tactip_sensor.ipynb", "02_hardware.ipynb"} <= {p.name for p in NOTEBOOKS}
