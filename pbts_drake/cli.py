@@ -138,16 +138,21 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from pbts_drake.experiments.servo import RunServo
     from pbts_drake.scenario import LoadScenario
 
+    from pbts_drake.paths import models_dir
+
     status = 0
     meshcat = Meshcat()
     for name in ("sphere", "disk"):
         out = args.out / name
         scenario = LoadScenario(filename=_scenarios_file(), scenario_name=name)
+        # The learned loop where the shipped PoseNet exists, else the oracle.
+        if not args.oracle and (models_dir() / scenario.feature.name / "model.pt").is_file():
+            scenario.estimator = "posenet"
         meshcat.Delete()
         summary = RunServo(scenario, out, meshcat=meshcat, html_path=out / "replay.html",
                            diagram_path=out / "diagram.svg" if name == "sphere" else None)
         PlotDeviations(out / "trajectory.csv", out / "deviations.png", summary)
-        print(f"== {name} ==")
+        print(f"== {name} ({scenario.estimator}) ==")
         _print_summary(summary, out)
         print(f"wrote {out / 'deviations.png'} and {out / 'replay.html'}")
         status |= bool(summary["error"])
@@ -247,8 +252,9 @@ def build_parser() -> argparse.ArgumentParser:
     servo = sub.add_parser("servo", help="run the pose-based tactile servo loop in simulation")
     _add_servo_arguments(servo)
     servo.set_defaults(func=cmd_servo)
-    demo = sub.add_parser("demo", help="trace the sphere and the disk with the oracle estimator")
+    demo = sub.add_parser("demo", help="trace the sphere and the disk (learned loop, or --oracle)")
     demo.add_argument("--out", type=Path, default=Path("runs/demo"))
+    demo.add_argument("--oracle", action="store_true", help="close the loop on ground truth instead of PoseNet")
     demo.set_defaults(func=cmd_demo)
     render = sub.add_parser("render", help="render the simulated TacTip at a pose against an object")
     render.add_argument("--object", default="package://pbts_drake/objects/disk.sdf",
