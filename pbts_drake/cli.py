@@ -29,6 +29,7 @@ def _add_servo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--estimator", choices=["oracle", "posenet"], help="pose estimator (default: the scenario's)")
     p.add_argument("--model", type=Path, help="PoseNet model folder (default: the shipped one for the feature)")
     p.add_argument("--mode", choices=["kinematic", "dynamic"], help="simulated arm: kinematic or dynamic")
+    p.add_argument("--lcm", help="publish the tactile image, estimate and command on this LCM URL (e.g. udpm://...)")
     p.add_argument("--robot", help="a real (or emulated) arm: rapid://HOST:PORT (its RAPID socket server), "
                                    "with the simulated TacTip sensing the simulated object")
     p.add_argument("--seed", type=int, help="random seed")
@@ -67,6 +68,8 @@ def scenario_from_args(args: argparse.Namespace):
             setattr(scenario, attr, getattr(args, attr))
     if args.robot:
         scenario.driver = _robot_driver(args.robot, scenario.driver)
+    if args.lcm:
+        scenario.lcm_url = args.lcm
     if args.mode:
         if not hasattr(scenario.driver, "mode"):
             raise ValueError("--mode applies to the simulated arm, not to --robot")

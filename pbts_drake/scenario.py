@@ -113,6 +113,7 @@ class Scenario:
     seed: int = 0
     edge_probe_depth_mm: Optional[float] = None
     record_contact_force: bool = True  # fill trajectory.csv's force_n (about 1 ms per step)
+    lcm_url: Optional[str] = None  # publish TACTIP_IMAGE, PBTS_X_FS_ESTIMATED, PBTS_X_BS_COMMAND here
 
     def validate(self) -> "Scenario":
         """Raises ValueError naming the first malformed field; returns self."""

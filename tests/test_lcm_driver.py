@@ -308,3 +308,25 @@ def test_lcm_station_exports_the_sim_ports():
     scenario.driver = Irb120LcmDriver(lcm_url="memq://")
     inputs, outputs = _ports(MakeStation(scenario.validate()))
     assert inputs == EXPORTED_INPUTS and outputs == EXPORTED_OUTPUTS
+
+
+def test_servo_publishes_image_estimate_and_command_on_lcm(tmp_path):
+    from pydrake.lcm import DrakeLcm
+    from pydrake.systems.analysis import Simulator
+
+    from pbts_drake.cli import _scenarios_file
+    from pbts_drake.experiments.servo import BuildServoDiagram
+    from pbts_drake.scenario import LoadScenario
+
+    scenario = LoadScenario(filename=_scenarios_file(), scenario_name="sphere")
+    scenario.lcm_url = "memq://"
+    servo = BuildServoDiagram(scenario)
+    lcm = servo.lcm
+    received = {"TACTIP_IMAGE": 0, "PBTS_X_FS_ESTIMATED": 0, "PBTS_X_BS_COMMAND": 0}
+    for channel in received:
+        lcm.Subscribe(channel, lambda data, c=channel: received.__setitem__(c, received[c] + 1))
+    simulator = Simulator(servo.diagram)
+    simulator.AdvanceTo(0.45)
+    lcm.HandleSubscriptions(0)
+    assert all(n >= 4 for n in received.values()), received
+    assert isinstance(lcm, DrakeLcm)

@@ -62,6 +62,7 @@ class ServoDiagram:
     feature: Feature
     loggers: dict[str, VectorLogSink]
     visualizer: Optional[ServoVisualizer] = None
+    lcm: Optional[object] = None  # the DrakeLcm the run publishes on, if any
 
 
 def MakeGroundTruth(scenario: Scenario, station: Diagram, feature: Feature):
@@ -125,6 +126,20 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> 
     for name, sink in loggers.items():
         sink.set_name(f"log_{name}")
 
+    lcm = None
+    if scenario.lcm_url:
+        # Each control step's image, estimate and command on LCM (lcm-logger records, lcm-spy shows).
+        from pydrake.lcm import DrakeLcm
+
+        from pbts_drake.hardware.lcm_driver import AddTactipLcmPublishers
+
+        lcm = DrakeLcm(scenario.lcm_url)
+        publishers = AddTactipLcmPublishers(
+            builder, lcm, publish_period_sec=period, tactile_image=station.GetOutputPort("tactip.tactile_image"),
+            X_FS_estimated=estimator.GetOutputPort("X_FS_estimated"),
+            X_BS_command=controller.GetOutputPort("X_BS_command"))
+        del publishers
+
     visualizer = None
     if meshcat is not None:
         visualizer = builder.AddNamedSystem("servo_visualizer", ServoVisualizer(
@@ -133,7 +148,7 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> 
         builder.Connect(estimator.GetOutputPort("X_FS_estimated"), visualizer.GetInputPort("X_FS_estimated"))
     diagram = builder.Build()
     diagram.set_name("pbts_servo")
-    return ServoDiagram(diagram, station, controller, feature, loggers, visualizer)
+    return ServoDiagram(diagram, station, controller, feature, loggers, visualizer, lcm)
 
 
 def _recorded(servo: ServoDiagram, context) -> dict[str, np.ndarray]:

@@ -1,7 +1,8 @@
 """PoseNet: the paper's CNN from a processed tactile image to the pose components of a feature.
 
 The architecture follows the paper (Table "PoseNet parameters", after Lepora & Lloyd 2020):
-``conv_layers`` x [3x3 conv ("same" padding) -> activation -> 2x2 max pool], flatten,
+``conv_layers`` x [3x3 conv ("same" padding) -> activation -> 2x2 max pool] (computed as
+conv -> pool -> activation, which is identical for these monotonic activations), flatten,
 dropout, one dense layer -> activation, dropout, linear output of the predicted components
 (scaled to [-1, 1] by :class:`~pbts_drake.learning.dataset.LabelScaler`). No batch norm.
 Weights are initialised as Keras does (Glorot-uniform kernels, zero biases) and the L1/L2
@@ -26,6 +27,9 @@ from torch import nn
 ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU}
 #: Devices the config may name (besides explicit "cuda:N").
 DEVICES = ("cpu", "cuda", "auto")
+#: Arithmetic of the conv layers: float32, or bfloat16 autocast (weights stay float32; fast on
+#: CPUs with AMX/AVX512-BF16 and on GPUs).
+PRECISIONS = ("float32", "bfloat16")
 
 
 @dataclass(frozen=True)
@@ -41,7 +45,8 @@ class PoseNetConfig:
     restored); the learning rate is multiplied by ``lr_factor`` after ``lr_patience`` epochs without
     improvement, down to ``min_learning_rate``; ``max_train_time_s`` (optional) stops training
     after the epoch that passes that wall time. ``device``: "cpu" (default), "cuda[:N]", or
-    "auto" (CUDA when available).
+    "auto" (CUDA when available). ``precision``: "float32" (default) or "bfloat16" (autocast of
+    the conv layers; the dense layers and the loss stay float32).
     """
 
     conv_layers: int = 5
@@ -62,6 +67,7 @@ class PoseNetConfig:
     max_train_time_s: float | None = None
     seed: int = 0
     device: str = "cpu"
+    precision: str = "float32"
 
     def __post_init__(self):
         def positive_int(name):
@@ -97,6 +103,8 @@ class PoseNetConfig:
             raise ValueError(f"PoseNetConfig.lr_factor must be in (0, 1), got {self.lr_factor}")
         if self.max_train_time_s is not None and not self.max_train_time_s > 0:
             raise ValueError(f"PoseNetConfig.max_train_time_s must be positive or None, got {self.max_train_time_s}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"PoseNetConfig.precision must be one of {list(PRECISIONS)}, got {self.precision!r}")
         if self.device not in DEVICES and not self.device.startswith("cuda:"):
             raise ValueError(f"PoseNetConfig.device must be one of {list(DEVICES)} or 'cuda:N', got {self.device!r}")
 
@@ -190,8 +198,10 @@ class PoseNet(nn.Module):
         layers: list[nn.Module] = []
         channels = 1
         for width in config.layer_filters:
+            # conv -> pool -> activation equals the paper's conv -> activation -> pool exactly (a max
+            # commutes with a non-decreasing activation) at a quarter of the activation's cost.
             layers += [nn.Conv2d(channels, width, config.kernel_size, padding=config.kernel_size // 2),
-                       act(), nn.MaxPool2d(2)]
+                       nn.MaxPool2d(2), act()]
             channels = width
         self.features = nn.Sequential(*layers)
         self.head = nn.Sequential(
@@ -199,6 +209,8 @@ class PoseNet(nn.Module):
             nn.Linear(channels * side * side, config.dense_units), act(), nn.Dropout(config.dropout),
             nn.Linear(config.dense_units, n_outputs))
         self.reset_parameters()
+        # NHWC is much faster for oneDNN's convolutions with few channels (and the same for 1 channel).
+        self.features.to(memory_format=torch.channels_last)
 
     def reset_parameters(self) -> None:
         """Keras' defaults: Glorot-uniform kernels, zero biases."""
@@ -223,4 +235,11 @@ class PoseNet(nn.Module):
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         if images.dtype == torch.uint8:
             images = images.float().mul_(1.0 / 255.0)
-        return self.head(self.features(images))
+        images = images.contiguous(memory_format=torch.channels_last)
+        if self.config.precision == "bfloat16":
+            with torch.autocast(images.device.type, dtype=torch.bfloat16):
+                features = self.features(images)
+            features = features.float()
+        else:
+            features = self.features(images)
+        return self.head(features)
