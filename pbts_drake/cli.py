@@ -233,6 +233,19 @@ def cmd_shear_study(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    from pbts_drake.experiments.replay import ReplayLog
+    from pbts_drake.experiments.servo import ModelDir
+    from pbts_drake.features import resolve_feature
+
+    scenario = scenario_from_args(args)
+    model = args.model or ModelDir(scenario, resolve_feature(scenario.feature))
+    result = ReplayLog(args.log, scenario, model, args.out)
+    print(f"replayed {result['steps']} steps: max |estimate difference| {result['max_estimate_difference']:.2e}, "
+          f"max |command difference| {result['max_command_difference']:.2e} (mm, deg); wrote {args.out / 'replay.csv'}")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from pbts_drake.experiments.bench import RunBench
 
@@ -307,6 +320,10 @@ def build_parser() -> argparse.ArgumentParser:
     study.add_argument("--time-limit", type=float, help="training time limit per model (s)")
     study.add_argument("--with-data", type=Path, help="an existing dataset collected with displacement")
     study.set_defaults(func=cmd_shear_study)
+    replay = sub.add_parser("replay", help="re-run the estimator and controller on an LCM log of a run")
+    _add_servo_arguments(replay)
+    replay.add_argument("--log", type=Path, required=True, help="lcm-logger file of a `pbts servo --lcm` run")
+    replay.set_defaults(func=cmd_replay, out=Path("runs/replay"))
     from pbts_drake.hardware import rapid_cli
 
     emulator = sub.add_parser("rapid-emulator", help="serve the RAPID socket protocol for dry runs (loopback)")

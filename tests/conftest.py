@@ -3,3 +3,23 @@ from pathlib import Path
 
 # Test helpers (e.g. unshipped_objects) live beside the tests.
 sys.path.insert(0, str(Path(__file__).parent))
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tmp_path_factory):
+    """A PoseNet trained for a moment on a few edge samples collected through the station
+    (for plumbing tests; it is not accurate)."""
+    from pbts_drake.experiments.collect import Collect
+    from pbts_drake.learning.dataset import load_dataset, split
+    from pbts_drake.learning.model import preset
+    from pbts_drake.learning.train import train
+
+    root = tmp_path_factory.mktemp("posenet")
+    Collect("edge", 24, seed=5, out_dir=root / "data", progress=False)
+    train_set, val_set = split(load_dataset(root / "data"), 16, 8, seed=0)
+    config = preset("cpu", "edge").replace(max_epochs=1, batch_size=8)
+    train(train_set, val_set, config, root / "model", progress=False)
+    return root / "model", load_dataset(root / "data")

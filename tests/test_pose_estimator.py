@@ -4,23 +4,8 @@ import numpy as np
 import pytest
 from pydrake.systems.sensors import ImageGrey8U
 
-from pbts_drake.experiments.collect import Collect
-from pbts_drake.learning.dataset import load_dataset, split
-from pbts_drake.learning.model import preset
-from pbts_drake.learning.train import train
 from pbts_drake.sensor.config import TactipSensorConfig
 from pbts_drake.systems.pose_estimator import NoContactError, PoseEstimator
-
-
-@pytest.fixture(scope="module")
-def tiny_model(tmp_path_factory):
-    """A PoseNet trained for a moment on a few edge samples collected through the station."""
-    root = tmp_path_factory.mktemp("posenet")
-    Collect("edge", 24, seed=5, out_dir=root / "data", progress=False)
-    train_set, val_set = split(load_dataset(root / "data"), 16, 8, seed=0)
-    config = preset("cpu", "edge").replace(max_epochs=1, batch_size=8)
-    train(train_set, val_set, config, root / "model", progress=False)
-    return root / "model", load_dataset(root / "data")
 
 
 def _image(array):

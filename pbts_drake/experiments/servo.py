@@ -133,12 +133,16 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> 
 
         from pbts_drake.hardware.lcm_driver import AddTactipLcmPublishers
 
+        from pbts_drake.hardware.lcm_driver import X_BS_MEASURED_CHANNEL, PoseLcmPublisher
+
         lcm = DrakeLcm(scenario.lcm_url)
-        publishers = AddTactipLcmPublishers(
+        AddTactipLcmPublishers(
             builder, lcm, publish_period_sec=period, tactile_image=station.GetOutputPort("tactip.tactile_image"),
             X_FS_estimated=estimator.GetOutputPort("X_FS_estimated"),
             X_BS_command=controller.GetOutputPort("X_BS_command"))
-        del publishers
+        measured_publisher = builder.AddNamedSystem("X_BS_measured_lcm", PoseLcmPublisher(
+            lcm, X_BS_MEASURED_CHANNEL, "X_BS_measured", publish_period_sec=period))
+        builder.Connect(measured, measured_publisher.get_input_port())
 
     visualizer = None
     if meshcat is not None:

@@ -94,6 +94,7 @@ STATUS_CHANNEL = "IRB120_STATUS"
 IMAGE_CHANNEL = "TACTIP_IMAGE"
 X_FS_ESTIMATED_CHANNEL = "PBTS_X_FS_ESTIMATED"
 X_BS_COMMAND_CHANNEL = "PBTS_X_BS_COMMAND"
+X_BS_MEASURED_CHANNEL = "PBTS_X_BS_MEASURED"
 NUM_JOINTS = 6
 #: ``coord`` names of a pose ``lcmt_drake_signal``: the paper's components with their units.
 POSE_COORDS: tuple[str, ...] = COLUMN_SUFFIXES

@@ -1,0 +1,70 @@
+"""Data collection through the station: labels, determinism, resume, images."""
+
+import csv
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from pbts_drake.experiments.collect import LABEL_RANGES, Collect, SamplePoses
+
+
+def _rows(folder):
+    with open(folder / "labels.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.parametrize("feature", ["surface", "edge"])
+def test_collect_writes_labelled_images_within_the_paper_ranges(tmp_path, feature):
+    out = tmp_path / feature
+    Collect(feature, 6, seed=3, out_dir=out, progress=False)
+    rows = _rows(out)
+    assert len(rows) == 6
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["feature"] == feature and meta["seed"] == 3 and meta["image_size"] == 128
+    assert meta["label_ranges"] == LABEL_RANGES[feature]
+    for row in rows:
+        image = cv2.imread(str(out / row["image"]), cv2.IMREAD_GRAYSCALE)
+        assert image.shape == (128, 128) and set(np.unique(image)) <= {0, 255}
+        for c, unit in zip(("x", "y", "z", "alpha", "beta", "gamma"), ("mm", "mm", "mm", "deg", "deg", "deg")):
+            lo, hi = LABEL_RANGES[feature][c]
+            assert lo - 1e-9 <= float(row[f"{c}_{unit}"]) <= hi + 1e-9
+        assert abs(float(row["dx_mm"])) <= 5 and float(row["dz_mm"]) == 0
+    # Different samples give different images.
+    images = [cv2.imread(str(out / r["image"]), cv2.IMREAD_GRAYSCALE) for r in rows]
+    assert not np.array_equal(images[0], images[1])
+
+
+def test_same_seed_same_data_and_interrupted_runs_resume(tmp_path):
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    Collect("surface", 5, seed=7, out_dir=whole, progress=False)
+    Collect("surface", 2, seed=7, out_dir=part, progress=False)  # "interrupted" after 2
+    Collect("surface", 5, seed=7, out_dir=part, progress=False)  # resumes at 2
+    assert _rows(whole) == _rows(part)
+    for row in _rows(whole):
+        assert np.array_equal(cv2.imread(str(whole / row["image"])), cv2.imread(str(part / row["image"])))
+    other = tmp_path / "other"
+    Collect("surface", 2, seed=8, out_dir=other, progress=False)
+    assert _rows(other)[0]["z_mm"] != _rows(whole)[0]["z_mm"]
+
+
+def test_resume_refuses_a_different_collection(tmp_path):
+    Collect("surface", 2, seed=1, out_dir=tmp_path, progress=False)
+    with pytest.raises(ValueError, match="different collection"):
+        Collect("surface", 3, seed=2, out_dir=tmp_path, progress=False)
+
+
+def test_half_written_tail_is_redone(tmp_path):
+    Collect("edge", 3, seed=1, out_dir=tmp_path, progress=False)
+    expected = _rows(tmp_path)
+    (tmp_path / expected[-1]["image"]).unlink()  # the last image never reached the disk
+    Collect("edge", 3, seed=1, out_dir=tmp_path, progress=False)
+    assert _rows(tmp_path) == expected
+
+
+def test_without_displacement_there_is_no_slide():
+    label, shift = SamplePoses("edge", 1, 0, displacement=False)
+    assert np.all(shift == 0) and np.any(label != 0)
+    _, shift = SamplePoses("edge", 1, 0, displacement=True)
+    assert np.any(shift != 0)
