@@ -24,7 +24,7 @@ class ObjectSpec:
     """An object to touch: an SDF file (path or package:// URI) holding one model, posed in B."""
 
     file: str = "package://pbts_drake/objects/sphere.sdf"
-    pose: list[float] = field(default_factory=lambda: [370.0, 0.0, 100.0, 0.0, 0.0, 0.0])
+    pose: list[float] = field(default_factory=lambda: [375.0, 0.0, 60.0, 0.0, 0.0, 0.0])
 
 
 @dataclass
@@ -97,7 +97,7 @@ class Irb120LcmDriver:
 class Scenario:
     """Everything one servo run needs.
 
-    Defaults: the paper's sphere experiment (100 mm sphere, apex 200 mm above the robot base, the
+    Defaults: the paper's sphere experiment (150 mm-radius sphere, apex 210 mm above the base, the
     sensor starting on the apex 3 mm deep). Poses are paper 6-vectors (mm, deg) in B.
     """
 
@@ -105,7 +105,7 @@ class Scenario:
     sensor: SensorMount = field(default_factory=SensorMount)
     driver: Union[Irb120SimDriver, Irb120RapidDriver, Irb120LcmDriver] = field(default_factory=Irb120SimDriver)
     feature: FeatureConfig = field(default_factory=FeatureConfig)
-    start_pose: list[float] = field(default_factory=lambda: [370.0, 0.0, 197.0, 0.0, 0.0, 0.0])
+    start_pose: list[float] = field(default_factory=lambda: [375.0, 0.0, 207.0, 0.0, 0.0, 0.0])
     control_period_sec: float = 0.1
     steps: int = 80
     estimator: str = "oracle"  # or "posenet"

@@ -60,7 +60,7 @@ def test_surface_on_sphere_matches_analytic_depth_and_tilt(sphere):
         direction[2] = abs(direction[2]) + 0.5
         direction /= np.linalg.norm(direction)
         depth = rng.uniform(-5, 2) * 1e-3
-        p = SPHERE_CENTRE + (0.1 + depth) * direction
+        p = SPHERE_CENTRE + (0.15 + depth) * direction
         R = RotationMatrix(RollPitchYaw(rng.normal(size=3) * np.array([0.3, 0.3, 1.0])))  # tilt and yaw
         X_BS = RigidTransform(R, p)
         pose = _F_P_S(truth, query, X_BS)

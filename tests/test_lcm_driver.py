@@ -31,8 +31,8 @@ from pbts_drake.station import MakeKinematics, SolveStartConfiguration
 from pbts_drake.systems.sensor_pose import SensorPoseFromJoints
 
 PERIOD = 0.01
-START = [370.0, 0.0, 197.0, 0.0, 0.0, 0.0]  # the default scenario's start pose (mm, deg)
-NEARBY = [374.0, 2.0, 194.0, 3.0, -2.0, 4.0]  # a few mm and degrees away: an allowed step
+START = list(Scenario().start_pose)  # the default scenario's start pose (mm, deg)
+NEARBY = list(np.add(START, [4.0, 2.0, -3.0, 3.0, -2.0, 4.0]))  # a few mm and degrees away: an allowed step
 UDPM_URL = "udpm://239.255.76.67:7667?ttl=0"
 
 
@@ -116,7 +116,7 @@ def test_driver_publishes_the_ik_command_and_reports_the_status(kinematics, q_st
     assert commands[-1].utime == int(round(rig.context.get_time() * 1e6))
 
     # A second command is solved from the first and streamed in its place.
-    X_next = to_transform([376.0, 2.0, 194.0, 3.0, -2.0, 4.0])
+    X_next = to_transform(list(np.add(NEARBY, [2.0, 0, 0, 0, 0, 0])))
     rig.command(X_next)
     emulator.Step(PERIOD)
     rig.simulator.AdvanceTo(rig.context.get_time() + 2 * PERIOD)
@@ -139,8 +139,8 @@ def test_no_command_goes_out_before_a_status(kinematics, q_start):
 
 @pytest.mark.parametrize("pose, error, words", [
     ([900.0, 0.0, 197.0, 0.0, 0.0, 0.0], UnreachablePoseError, "unreachable"),
-    ([400.0, 0.0, 197.0, 0.0, 0.0, 0.0], CommandRefusedError, "30.0 mm"),  # reachable, too far
-    ([370.0, 0.0, 197.0, 0.0, 0.0, 25.0], CommandRefusedError, "deg"),  # a 25 deg twist
+    (list(np.add(START, [30.0, 0, 0, 0, 0, 0])), CommandRefusedError, "30.0 mm"),  # reachable, too far
+    (list(np.add(START, [0, 0, 0, 0, 0, 25.0])), CommandRefusedError, "deg"),  # a 25 deg twist
 ])
 def test_refused_commands_are_never_published(kinematics, q_start, pose, error, words):
     lcm = DrakeLcm("memq://")
@@ -158,12 +158,12 @@ def test_hold_mode_keeps_streaming_the_last_accepted_command(kinematics, q_start
     lcm = DrakeLcm("memq://")
     emulator = Irb120LcmEmulator(lcm, kinematics, q_start)
     commands = _recorder(lcm, COMMAND_CHANNEL, lcmt_iiwa_command)
-    X_good = to_transform([372.0, 0.0, 196.0, 0.0, 0.0, 1.0])
+    X_good = to_transform(list(np.add(START, [2.0, 0, -1.0, 0, 0, 1.0])))
     rig = Rig(kinematics, lcm, q_start, X_good, on_refusal="hold", max_joint_step_rad=np.radians(5.0))
     emulator.Step(0.0)
     rig.simulator.Initialize()
     q_good = rig.out("q_command").copy()
-    rig.command(to_transform([370.0, 0.0, 197.0, 0.0, 0.0, 9.0]))  # a 9 deg twist: joint 6 steps > 5 deg
+    rig.command(to_transform(list(np.add(START, [0, 0, 0, 0, 0, 9.0]))))  # a 9 deg twist: joint 6 steps > 5 deg
     for k in range(1, 6):
         emulator.Step(PERIOD)
         rig.simulator.AdvanceTo(k * PERIOD)

@@ -205,6 +205,34 @@ def test_config_validation():
         PoseNetConfig(device="tpu")
     with pytest.raises(ValueError, match="unknown fields"):
         PoseNetConfig.from_dict({"filters": 8, "bogus": 1})
+    with pytest.raises(ValueError, match="one per conv layer"):
+        PoseNetConfig(conv_layers=5, filters=(8, 16))
+    with pytest.raises(ValueError, match="precision"):
+        PoseNetConfig(precision="float16")
+    per_layer = PoseNetConfig(conv_layers=3, filters=[4, 8, 8])  # a JSON list becomes a tuple
+    assert per_layer.layer_filters == (4, 8, 8)
+    assert PoseNetConfig.from_dict(json.loads(json.dumps(per_layer.to_dict()))) == per_layer
+
+
+@pytest.mark.parametrize("activation", ["relu", "elu"])
+def test_model_is_the_papers_layer_order(activation):
+    """conv -> pool -> activation (as computed) equals the paper's conv -> activation -> pool."""
+    config = PoseNetConfig(conv_layers=3, filters=(4, 8, 8), dense_units=16, activation=activation)
+    model = PoseNet(config, 3, 32).eval()
+    act = torch.nn.ReLU() if activation == "relu" else torch.nn.ELU()
+    convs = [m for m in model.features if isinstance(m, torch.nn.Conv2d)]
+    x = torch.rand(5, 1, 32, 32)
+    y = x
+    for conv in convs:
+        y = torch.nn.functional.max_pool2d(act(conv(y)), 2)
+    with torch.inference_mode():
+        torch.testing.assert_close(model(x), model.head(y))
+    bf16 = PoseNet(config.replace(precision="bfloat16"), 3, 32).eval()
+    bf16.load_state_dict(model.state_dict())
+    with torch.inference_mode():
+        out = bf16(x)
+    assert out.dtype == torch.float32
+    torch.testing.assert_close(out, model(x), atol=0.05, rtol=0.05)
 
 
 def test_training_reduces_validation_loss(trained):

@@ -258,9 +258,9 @@ def _distance_to_point(url, p_WQ):
 
 
 @pytest.mark.parametrize("url,p_WQ,distance", [
-    ("objects/sphere.sdf", [0, 0, 0.2], 0.10),
-    ("objects/sphere.sdf", [0.12, 0, 0], 0.02),
-    ("objects/sphere.sdf", [0, 0, 0.09], -0.01),
+    ("objects/sphere.sdf", [0, 0, 0.2], 0.05),
+    ("objects/sphere.sdf", [0.17, 0, 0], 0.02),
+    ("objects/sphere.sdf", [0, 0, 0.14], -0.01),
     ("objects/disk.sdf", [0, 0, 0.2], 0.2),
     ("objects/disk.sdf", [0.03, 0.02, 0.005], 0.005),
     ("objects/disk.sdf", [0.055 + 0.03, 0, -0.01], 0.03),  # beside the rim
@@ -302,7 +302,7 @@ def _contact_query(fixed, free, X_WFree):
     return scene_graph.get_query_output_port().Eval(scene_graph.GetMyContextFromRoot(context))
 
 
-@pytest.mark.parametrize("obj,top_z", [(("objects/sphere.sdf", "sphere"), 0.10),
+@pytest.mark.parametrize("obj,top_z", [(("objects/sphere.sdf", "sphere"), 0.15),
                                        (("objects/disk.sdf", "disk"), 0.0)])
 def test_dome_is_compliant_and_objects_are_rigid(obj, top_z):
     # Sensor pointing straight down, dome apex pressed 3 mm into the object's top.
@@ -321,7 +321,7 @@ def test_dome_is_compliant_and_objects_are_rigid(obj, top_z):
 def test_objects_are_rigid_against_each_other():
     # Two rigid hydroelastic geometries cannot make a hydroelastic contact surface.
     query = _contact_query(("objects/sphere.sdf", "sphere"), ("objects/disk.sdf", "disk"),
-                           RigidTransform([0, 0, 0.105]))
+                           RigidTransform([0, 0, 0.155]))
     with pytest.raises(RuntimeError, match="two rigid objects"):
         query.ComputeContactSurfaces(HydroelasticContactRepresentation.kPolygon)
     (pair,) = query.ComputePointPairPenetration()

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from pbts_drake.hardware import rapid_cli
+from pbts_drake.scenario import Scenario
 from pbts_drake.hardware.rapid_emulator import FAULTS, Irb120Model, RapidEmulator
 from pbts_drake.hardware.rapid_protocol import (
     RapidClient, RapidCommandError, RapidConnectionError, RapidFaultedError, RapidTimeoutError,
@@ -21,7 +22,7 @@ from pbts_drake.hardware.rapid_protocol import (
 
 TCP = (0.0, 0.0, 89.1, 1.0, 0.0, 0.0, 0.0)  # the TacTip apex, z out of the flange (tool0)
 DOWN = (0.0, 0.0, 1.0, 0.0)  # tool z pointing down: 180 deg about y
-START_APEX = (370.0, 0.0, 197.0)  # the scenario's start pose of the apex
+START_APEX = tuple(Scenario().start_pose[:3])  # the default scenario's start pose of the apex
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,7 @@ from unshipped_objects import write_trefoil
 
 R = 0.02
 DISK = ObjectSpec("package://pbts_drake/objects/disk.sdf", [0, 0, 0, 0, 0, 0])  # top face at z = 0, r 55 mm
-SPHERE = ObjectSpec("package://pbts_drake/objects/sphere.sdf", [0, 0, 0, 0, 0, 0])  # r 100 mm at the origin
+SPHERE = ObjectSpec("package://pbts_drake/objects/sphere.sdf", [0, 0, 0, 0, 0, 0])  # r 150 mm at the origin
 ON_TOP = [-20, 0]  # well inside the disk's top face (mm)
 
 
@@ -209,7 +209,7 @@ def test_indentation_matches_a_plane(disk_rig, pose):
 
 def test_indentation_matches_a_sphere():
     rig = TactipRig([SPHERE])
-    for pose in ([0, 0, 97, 0, 0, 0], [30, -10, 0, 0, 0, 0]):
+    for pose in ([0, 0, 147, 0, 0, 0], [30, -10, 0, 0, 0, 0]):
         X = to_transform(pose)
         if pose[0]:  # on the sphere's flank, normal to it, 3 mm deep
             p = np.array([30, -10, 0.0])
@@ -217,11 +217,11 @@ def test_indentation_matches_a_sphere():
             z = n
             x = np.cross([0, 1.0, 0], z)
             x /= np.linalg.norm(x)
-            X = RigidTransform(RotationMatrix(np.column_stack([x, np.cross(z, x), z])), (100 - 3) * 1e-3 * n)
+            X = RigidTransform(RotationMatrix(np.column_stack([x, np.cross(z, x), z])), (150 - 3) * 1e-3 * n)
         C, u = _pin_rays(X)
-        # Ray from C (outside... or inside the big sphere) to the sphere |p| = 0.1: nearest t > 0.
+        # Ray from C (outside... or inside the big sphere) to the sphere |p| = 0.15: nearest t > 0.
         b = np.sum(u * C, axis=1)
-        c = C.dot(C) - 0.1 ** 2
+        c = C.dot(C) - 0.15 ** 2
         disc = b ** 2 - c
         t = np.where(disc > 0, -b - np.sqrt(np.maximum(disc, 0)), np.inf)
         t = np.where(t > 0, t, np.inf)

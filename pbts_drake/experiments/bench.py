@@ -167,7 +167,7 @@ def RunBench(repeats: int = 3) -> dict:
     dynamic_ms = _servo_step_ms(dynamic, 1)
     add("oracle servo step, sphere, dynamic", dynamic_ms, "ms")
     add("TacTip frames/s, sphere (primitive)",
-        _sensor_fps("package://pbts_drake/objects/sphere.sdf", [0, 0, 0, 0, 0, 0], [0, 0, 97, 0, 0, 0], repeats),
+        _sensor_fps("package://pbts_drake/objects/sphere.sdf", [0, 0, 0, 0, 0, 0], [0, 0, 147, 0, 0, 0], repeats),
         "frames/s", ">= 500")
     add("TacTip frames/s, head (11k-triangle mesh)",
         _sensor_fps("package://pbts_drake/objects/head.sdf", [0, 0, 0, 0, 0, 0], [0, 0, 47.01, 0, 0, 0], repeats),

@@ -2,17 +2,17 @@
 sphere:
   objects:
   - file: package://pbts_drake/objects/sphere.sdf
-    pose: [370, 0, 100, 0, 0, 0]      # 100 mm sphere, apex 200 mm above the base
+    pose: [375, 0, 60, 0, 0, 0]       # 150 mm-radius sphere, apex 210 mm above the base
   feature: {name: surface, reference: [1, 0, -3, 0, 0, 0]}
-  start_pose: [370, 0, 197, 0, 0, 0]  # on the apex, 3 mm deep
+  start_pose: [375, 0, 207, 0, 0, 0]  # on the apex, 3 mm deep
   steps: 80
 
 sphere_dynamic:
   objects:
   - file: package://pbts_drake/objects/sphere.sdf
-    pose: [370, 0, 100, 0, 0, 0]
+    pose: [375, 0, 60, 0, 0, 0]
   feature: {name: surface, reference: [1, 0, -3, 0, 0, 0]}
-  start_pose: [370, 0, 197, 0, 0, 0]
+  start_pose: [375, 0, 207, 0, 0, 0]
   driver: {mode: dynamic}
   steps: 80
 
