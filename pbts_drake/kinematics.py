@@ -135,6 +135,14 @@ class Irb120Kinematics:
         q, ok = self._newton(X_target, q_guess, clamp=True)
         if ok and self.CheckLimits(q) is None:
             return q
+        # Near the wrist singularity (joint 5 ~ 0) a small roll needs joints 4 and 6 to swing far
+        # in opposite directions: Newton from the guess stalls, so restart it there, nearest first.
+        swings = [np.array([0, 0, 0, a, 0, -a]) for a in np.radians([45, -45, 90, -90, 135, -135])]
+        for swing in swings:
+            q, ok = self._newton(X_target, np.clip(q_guess + swing, self._q_lower, self._q_upper), clamp=True,
+                                 max_iterations=100)
+            if ok and self.CheckLimits(q) is None:
+                return q
         starts = [q_guess, 0.5 * (self._q_lower + self._q_upper), np.radians([0, 20, 20, 0, 50, 0])]
         for start in starts:
             q = self._drake_ik(X_target, start)

@@ -175,3 +175,12 @@ def test_mounting_offset_moves_the_sensor_frame():
     expected = X_MS.inverse() @ to_transform(offset.sensor.mounting_offset) @ X_MS
     assert delta.IsNearlyEqualTo(expected, 1e-9)
     assert np.linalg.norm(delta.translation()) > 1e-3
+
+
+def test_ik_through_the_wrist_singularity(kinematics):
+    """At joint 5 ~ 0 a tiny roll needs joints 4 and 6 to swing ~90 deg: still solved."""
+    q_singular = kinematics.Solve(to_transform([302.1, 0, 187.6, 0, -28.8, 0]), np.radians([0, 10, 20, 0, 60, 0]))
+    assert abs(np.degrees(q_singular[4])) < 1
+    target = to_transform([302.1, -0.1, 187.6, -0.3, -28.8, 0.2])
+    q = kinematics.Solve(target, q_singular)
+    assert kinematics.CalcSensorPose(q).IsNearlyEqualTo(target, 1e-6)
