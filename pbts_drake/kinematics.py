@@ -137,9 +137,15 @@ class Irb120Kinematics:
             return q
         # Near the wrist singularity (joint 5 ~ 0) a small roll needs joints 4 and 6 to swing far
         # in opposite directions: Newton from the guess stalls, so restart it there, nearest first.
-        swings = [np.array([0, 0, 0, a, 0, -a]) for a in np.radians([45, -45, 90, -90, 135, -135])]
-        for swing in swings:
-            q, ok = self._newton(X_target, np.clip(q_guess + swing, self._q_lower, self._q_upper), clamp=True,
+        swings = [q_guess + np.array([0, 0, 0, a, 0, -a]) for a in np.radians([45, -45, 90, -90, 135, -135])]
+        # ... or the wrist flips (joint 4 turns half a turn, joint 5 changes sign) when joint 4
+        # would pass its limit.
+        flip = q_guess.copy()
+        flip[3] -= np.copysign(np.pi, q_guess[3])
+        flip[4] = -q_guess[4]
+        flip[5] -= np.copysign(np.pi, q_guess[5] if q_guess[5] != 0 else 1.0)
+        for start in swings + [flip]:
+            q, ok = self._newton(X_target, np.clip(start, self._q_lower, self._q_upper), clamp=True,
                                  max_iterations=100)
             if ok and self.CheckLimits(q) is None:
                 return q
