@@ -186,7 +186,7 @@ def test_feature_bounds_override_from_yaml():
         ("start_pose: [1, 2, .nan, 4, 5, 6]", ["finite"]),
         ("steps: 1.5", ["steps", "int"]),
         ("steps: -1", ["steps", ">= 0"]),
-        ("estimator: posenet", ["estimator", "posenet"]),
+        ("estimator: magic", ["estimator", "magic"]),
         ("- 1\n- 2\n", ["dict"]),
     ],
 )
