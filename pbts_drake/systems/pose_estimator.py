@@ -54,6 +54,13 @@ class PoseEstimator(LeafSystem):
     def __init__(self, model_dir: Path, feature: str, sensor_config: Optional[TactipSensorConfig] = None,
                  device: str = "cpu"):
         super().__init__()
+        # One image per control step: a single intra-op thread is faster, and torch's spinning
+        # worker threads would otherwise starve the renderer and the rest of the loop (measured:
+        # 150 ms a step with two threads on two cores, a few ms with one).
+        if device == "cpu":
+            import torch
+
+            torch.set_num_threads(1)
         self._predictor = PosePredictor(model_dir, device=device)
         size = sensor_config.image_processing.size if sensor_config else self._predictor.image_size
         self._predictor.check_compatible(feature, size,
