@@ -103,6 +103,11 @@ class LabelScaler:
     def n_outputs(self) -> int:
         return len(self.components)
 
+    @property
+    def centre(self) -> np.ndarray:
+        """(k,) the centre of each predicted component's label range (mm, deg)."""
+        return self._centre.copy()
+
     def select(self, poses6: np.ndarray) -> np.ndarray:
         """(N, 6) -> (N, k): the predicted components of each pose."""
         poses6 = np.asarray(poses6)

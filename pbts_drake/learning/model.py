@@ -46,7 +46,10 @@ class PoseNetConfig:
     improvement, down to ``min_learning_rate``; ``max_train_time_s`` (optional) stops training
     after the epoch that passes that wall time. ``device``: "cpu" (default), "cuda[:N]", or
     "auto" (CUDA when available). ``precision``: "float32" (default) or "bfloat16" (autocast of
-    the conv layers; the dense layers and the loss stay float32).
+    the conv layers; the dense layers and the loss stay float32). ``mirror_augmentation``: train on
+    randomly mirrored images with their labels' signs changed (the set-up's symmetries, see
+    :mod:`~pbts_drake.learning.augment`). ``ema_decay``: validate and keep an exponential moving
+    average of the weights with this decay per step (0: off; the raw weights).
     """
 
     conv_layers: int = 5
@@ -68,6 +71,8 @@ class PoseNetConfig:
     seed: int = 0
     device: str = "cpu"
     precision: str = "float32"
+    mirror_augmentation: bool = False
+    ema_decay: float = 0.0
 
     def __post_init__(self):
         def positive_int(name):
@@ -103,6 +108,10 @@ class PoseNetConfig:
             raise ValueError(f"PoseNetConfig.lr_factor must be in (0, 1), got {self.lr_factor}")
         if self.max_train_time_s is not None and not self.max_train_time_s > 0:
             raise ValueError(f"PoseNetConfig.max_train_time_s must be positive or None, got {self.max_train_time_s}")
+        if not isinstance(self.mirror_augmentation, bool):
+            raise ValueError(f"PoseNetConfig.mirror_augmentation must be true or false, got {self.mirror_augmentation!r}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"PoseNetConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"PoseNetConfig.precision must be one of {list(PRECISIONS)}, got {self.precision!r}")
         if self.device not in DEVICES and not self.device.startswith("cuda:"):
@@ -157,8 +166,8 @@ _CPU_COMMON = dict(conv_layers=5, filters=(16, 32, 32, 32, 32), kernel_size=3, d
 
 #: Small PoseNets that train on a 2-core CPU in minutes (measurements in TUNING.md), per feature.
 CPU_DEFAULT: dict[str, PoseNetConfig] = {
-    "surface": PoseNetConfig(**_CPU_COMMON, activation="relu", dropout=0.0, l1=0.0, l2=0.0),
-    "edge": PoseNetConfig(**_CPU_COMMON, activation="relu", dropout=0.0, l1=0.0, l2=0.0),
+    "surface": PoseNetConfig(**_CPU_COMMON, activation="relu", dropout=0.1, l1=0.0, l2=1e-5),
+    "edge": PoseNetConfig(**_CPU_COMMON, activation="relu", dropout=0.1, l1=0.0, l2=1e-5),
 }
 
 #: Named presets, for the command line.

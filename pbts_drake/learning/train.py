@@ -30,6 +30,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from pbts_drake.learning import COLUMN_NAMES
+from pbts_drake.learning.augment import MirrorAugmentation
 from pbts_drake.learning.dataset import TactileDataset
 from pbts_drake.learning.model import PoseNet, PoseNetConfig, resolve_device
 
@@ -137,6 +138,13 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
         optimizer, mode="min", factor=config.lr_factor, patience=config.lr_patience,
         min_lr=config.min_learning_rate)
     loss_fn = nn.MSELoss()
+    augment = (MirrorAugmentation(train_set.feature, scaler.components, scaler.centre)
+               if config.mirror_augmentation else None)
+    # The weights validated, kept and saved: the raw ones, or their moving average.
+    averaged = (torch.optim.swa_utils.AveragedModel(
+        model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(config.ema_decay))
+        if config.ema_decay > 0 else None)
+    evaluated = averaged.module if averaged is not None else model
     x_train, y_train = train_set.images, train_set.targets()
     x_val, y_val = val_set.images, val_set.targets()
     if device.type != "cpu":  # small enough to live on the accelerator
@@ -145,7 +153,7 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
     n = len(train_set)
 
     history: list[dict] = []
-    best_val, best_epoch, best_state = math.inf, 0, copy.deepcopy(model.state_dict())
+    best_val, best_epoch, best_state = math.inf, 0, copy.deepcopy(evaluated.state_dict())
     stop_reason = "max_epochs"
     start, cpu_start = time.perf_counter(), time.process_time()
     bar = tqdm(range(1, config.max_epochs + 1), desc=f"train {train_set.feature} PoseNet", unit="epoch",
@@ -158,11 +166,15 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
             rows = order[i:i + config.batch_size]
             xb, yb = x_train[rows.to(x_train.device)], y_train[rows.to(y_train.device)]
             xb, yb = xb.to(device, non_blocking=True), yb.to(device, non_blocking=True)
+            if augment is not None:
+                xb, yb = augment(xb, yb, generator)
             optimizer.zero_grad(set_to_none=True)
             mse = loss_fn(model(xb), yb)
             loss = mse + model.penalty() if (config.l1 > 0 or config.l2 > 0) else mse
             loss.backward()
             optimizer.step()
+            if averaged is not None:
+                averaged.update_parameters(model)
             total += float(mse.detach()) * len(rows)
             count += len(rows)
         train_loss = total / count
@@ -172,7 +184,7 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
             history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": math.nan,
                             "lr": optimizer.param_groups[0]["lr"], "time_s": time.perf_counter() - start})
             break
-        val_loss = float(loss_fn(predict_scaled(model, x_val, device), y_val))
+        val_loss = float(loss_fn(predict_scaled(evaluated, x_val, device), y_val))
         plateau.step(val_loss)
         elapsed = time.perf_counter() - start
         history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
@@ -180,7 +192,7 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
                         "cpu_s": time.process_time() - cpu_start})
         if val_loss < best_val:
             best_val, best_epoch = val_loss, epoch
-            best_state = copy.deepcopy(model.state_dict())
+            best_state = copy.deepcopy(evaluated.state_dict())
         bar.set_postfix(train=f"{train_loss:.2e}", val=f"{val_loss:.2e}", best=f"{best_val:.2e}",
                         lr=f"{optimizer.param_groups[0]['lr']:.1e}")
         if epoch_callback is not None:
