@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -69,7 +70,8 @@ class PosePredictor:
 
     Attributes: ``feature``, ``components`` (the predicted ones), ``label_ranges``,
     ``image_size``, ``sensor`` (the sensor parameters of the training data), ``meta`` (the whole
-    meta.json), ``config`` (:class:`PoseNetConfig`), ``model`` (the torch module, eval mode).
+    meta.json), ``config`` (:class:`PoseNetConfig`), ``model`` (the torch module, eval mode; predictions on a
+    CPU run a frozen TorchScript copy of it).
     """
 
     def __init__(self, model_dir: str | Path, device: str = "cpu", batch_size: int = 256):
@@ -116,6 +118,16 @@ class PosePredictor:
             raise ValueError(f"model weights {self.model_dir / MODEL_FILE} do not fit the network of "
                              f"{meta_path}: {str(e).splitlines()[0]}") from e
         self.model.to(self.device).eval()
+        self._network = self._compiled() if self.device.type == "cpu" and self.config.precision == "float32" \
+            else self.model
+
+    def _compiled(self) -> torch.nn.Module:
+        """The network frozen for inference (TorchScript, oneDNN weight layouts): the same outputs
+        (to float rounding) in about half the time of the eager module on a CPU."""
+        example = torch.zeros((1, 1, self.image_size, self.image_size), dtype=torch.uint8)
+        with torch.inference_mode(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # tracing notes the uint8 branch of forward: inputs are always uint8
+            return torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.trace(self.model, example)))
 
     @property
     def predicted_mask(self) -> np.ndarray:
@@ -162,7 +174,7 @@ class PosePredictor:
         if len(images) == 0:
             return np.zeros((0, 6))
         x = torch.from_numpy(np.ascontiguousarray(images)).unsqueeze(1)
-        outputs = [self.model(x[i:i + self.batch_size].to(self.device)).float().cpu()
+        outputs = [self._network(x[i:i + self.batch_size].to(self.device)).float().cpu()
                    for i in range(0, len(x), self.batch_size)]
         return self.scaler.unscale(torch.cat(outputs).numpy())
 
