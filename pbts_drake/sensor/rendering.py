@@ -39,8 +39,12 @@ class TactipCamera:
         self._base = self._draw_base()
         self._base_crop = np.ascontiguousarray(self._base[y:y + h, x:x + w])
         rng = np.random.default_rng(config.seed + 7919)
-        self._noise = [np.clip(rng.normal(0, config.noise_std, (h, w)), -127, 127).astype(np.int16)
-                       for _ in range(noise_bank_size if config.noise_std > 0 else 0)]
+        # Each noise frame as its positive and negative parts (uint8): adding one and subtracting the
+        # other with saturation is the signed addition, several times faster than a mixed-type add.
+        self._noise = []
+        for _ in range(noise_bank_size if config.noise_std > 0 else 0):
+            noise = np.clip(rng.normal(0, config.noise_std, (h, w)), -127, 127).astype(np.int16)
+            self._noise.append((np.maximum(noise, 0).astype(np.uint8), np.maximum(-noise, 0).astype(np.uint8)))
 
     def _draw_base(self) -> np.ndarray:
         image = np.full((self.height, self.width), _SURROUND, np.uint8)
@@ -80,8 +84,9 @@ class TactipCamera:
             ellipse(image, centre, (a, b), theta, 0, 360, _MARKER, -1, aa, _SHIFT)
         gain = 1.0 + self.config.brightness_variation * rng.standard_normal()
         if self._noise:
-            noise = self._noise[int(rng.integers(len(self._noise)))]
-            image = cv2.add(image, noise, dtype=cv2.CV_8U)
+            brighter, darker = self._noise[int(rng.integers(len(self._noise)))]
+            cv2.add(image, brighter, dst=image)
+            cv2.subtract(image, darker, dst=image)
         if gain != 1.0:
             image = cv2.convertScaleAbs(image, alpha=gain)
         return image, pixels
