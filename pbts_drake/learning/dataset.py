@@ -211,29 +211,36 @@ class TactileDataset(torch.utils.data.Dataset):
                               indices=self.indices[rows].contiguous(), meta=self.meta, root=self.root)
 
 
-def _read_meta(root: Path) -> dict:
-    path = root / "meta.json"
+def read_meta_json(path: Path, what: str, required: Sequence[str] = REQUIRED_META_KEYS) -> dict:
+    """Reads and validates a dataset's or a model's meta.json: a JSON object with ``required``
+    keys, a known feature, valid components and label ranges, a positive image size and (if
+    present) a sensor object. Errors are ValueErrors that start with ``what``."""
     if not path.is_file():
-        raise ValueError(f"dataset {root}: missing {path}")
+        raise ValueError(f"{what}: missing {path}")
     try:
         meta = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValueError(f"dataset {root}: cannot read {path}: {e}") from e
+        raise ValueError(f"{what}: cannot read {path}: {e}") from e
     if not isinstance(meta, dict):
-        raise ValueError(f"dataset {root}: {path} must hold a JSON object")
-    missing = [k for k in REQUIRED_META_KEYS if k not in meta]
+        raise ValueError(f"{what}: {path} must hold a JSON object")
+    missing = [k for k in required if k not in meta]
     if missing:
-        raise ValueError(f"dataset {root}: {path} lacks {missing}")
+        raise ValueError(f"{what}: {path} lacks {missing}")
     if meta["feature"] not in PREDICTED_COMPONENTS:
-        raise ValueError(f"dataset {root}: {path}: feature must be one of {list(PREDICTED_COMPONENTS)}, "
+        raise ValueError(f"{what}: {path}: feature must be one of {list(PREDICTED_COMPONENTS)}, "
                          f"got {meta['feature']!r}")
     meta["components"] = list(check_components(meta["components"], str(path)))
     meta["label_ranges"] = {c: list(r) for c, r in check_label_ranges(meta["label_ranges"], str(path)).items()}
-    if not isinstance(meta["image_size"], int) or meta["image_size"] <= 0:
-        raise ValueError(f"dataset {root}: {path}: image_size must be a positive integer, got {meta['image_size']!r}")
+    size = meta["image_size"]
+    if not isinstance(size, int) or isinstance(size, bool) or size <= 0:
+        raise ValueError(f"{what}: {path}: image_size must be a positive integer, got {size!r}")
     if "sensor" in meta and not isinstance(meta["sensor"], dict):
-        raise ValueError(f"dataset {root}: {path}: sensor must be an object")
+        raise ValueError(f"{what}: {path}: sensor must be an object")
     return meta
+
+
+def _read_meta(root: Path) -> dict:
+    return read_meta_json(root / "meta.json", f"dataset {root}")
 
 
 def _read_labels(root: Path) -> tuple[list[int], list[str], np.ndarray]:

@@ -8,7 +8,6 @@ fits the network described by meta.json is refused with ``ValueError``.
 
 from __future__ import annotations
 
-import json
 import math
 import warnings
 from pathlib import Path
@@ -18,7 +17,9 @@ import numpy as np
 import torch
 
 from pbts_drake.learning import COMPONENTS, PREDICTED_COMPONENTS
-from pbts_drake.learning.dataset import LabelScaler, check_components, check_label_ranges
+from pbts_drake.learning.dataset import (
+    REQUIRED_META_KEYS, LabelScaler, check_components, check_label_ranges, read_meta_json,
+)
 from pbts_drake.learning.model import PoseNet, PoseNetConfig, resolve_device
 from pbts_drake.learning.train import META_FILE, MODEL_FILE
 
@@ -77,22 +78,8 @@ class PosePredictor:
     def __init__(self, model_dir: str | Path, device: str = "cpu", batch_size: int = 256):
         self.model_dir = Path(model_dir)
         meta_path = self.model_dir / META_FILE
-        if not meta_path.is_file():
-            raise ValueError(f"missing model metadata file {meta_path}")
-        try:
-            meta = json.loads(meta_path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise ValueError(f"cannot read model metadata {meta_path}: {e}") from e
-        if not isinstance(meta, dict):
-            raise ValueError(f"model metadata {meta_path} must hold a JSON object")
-        for key in ("feature", "components", "label_ranges", "image_size", "config"):
-            if key not in meta:
-                raise ValueError(f"model metadata {meta_path} lacks {key!r}")
-        if meta["feature"] not in PREDICTED_COMPONENTS:
-            raise ValueError(f"model metadata {meta_path}: unknown feature {meta['feature']!r}")
+        meta = read_meta_json(meta_path, f"model {self.model_dir}", REQUIRED_META_KEYS + ("config",))
         image_size = meta["image_size"]
-        if not isinstance(image_size, int) or isinstance(image_size, bool) or image_size <= 0:
-            raise ValueError(f"model metadata {meta_path}: image_size must be a positive integer, got {image_size!r}")
         self.meta = meta
         self.feature: str = meta["feature"]
         self.components = check_components(meta["components"], str(meta_path))
