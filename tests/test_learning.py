@@ -253,6 +253,22 @@ def test_training_reduces_validation_loss(trained):
     assert set(meta["val_mae"]) == {"z_mm", "alpha_deg", "beta_deg"}
 
 
+def test_cosine_anneal_and_weight_average(surface_data, tmp_path):
+    """The annealed run ends at a small learning rate; the saved weights are the moving average."""
+    train_set, val_set = split(surface_data, 160, 40, seed=0)
+    config = TINY.replace(cosine_anneal=True, ema_decay=0.9, lr_patience=100)
+    metrics = train(train_set, val_set, config, tmp_path / "m", progress=False)
+    rates = [h["lr"] for h in metrics["history"]]
+    assert all(a >= b for a, b in zip(rates, rates[1:])) and rates[-1] < 0.05 * config.learning_rate
+    baseline = float(val_set.targets().square().mean())
+    assert metrics["best_val_loss"] < 0.3 * baseline
+    predicted = PosePredictor(tmp_path / "m").predict(val_set.images.numpy()[:, 0])
+    truth = val_set.poses.numpy()
+    # The saved weights reproduce the best validation loss: they are the averaged ones validated.
+    scaled = val_set.scaler.scale(predicted) - val_set.scaler.scale(truth)
+    assert float(np.mean(scaled ** 2)) == pytest.approx(metrics["best_val_loss"], rel=1e-3)
+
+
 def test_training_is_deterministic(surface_data, tmp_path):
     train_set, val_set = split(surface_data, 64, 32, seed=0)
     config = TINY.replace(max_epochs=2)

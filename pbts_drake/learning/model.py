@@ -49,7 +49,10 @@ class PoseNetConfig:
     the conv layers; the dense layers and the loss stay float32). ``mirror_augmentation``: train on
     randomly mirrored images with their labels' signs changed (the set-up's symmetries, see
     :mod:`~pbts_drake.learning.augment`). ``ema_decay``: validate and keep an exponential moving
-    average of the weights with this decay per step (0: off; the raw weights).
+    average of the weights with this decay per step (0: off; the raw weights). ``cosine_anneal``:
+    the learning rate (as the plateau rule leaves it) is also scaled by a cosine from 1 to 0 over
+    the training budget, whichever of ``max_epochs`` and ``max_train_time_s`` runs out first, so a
+    time-limited run ends at a small learning rate.
     """
 
     conv_layers: int = 5
@@ -73,6 +76,7 @@ class PoseNetConfig:
     precision: str = "float32"
     mirror_augmentation: bool = False
     ema_decay: float = 0.0
+    cosine_anneal: bool = False
 
     def __post_init__(self):
         def positive_int(name):
@@ -108,8 +112,9 @@ class PoseNetConfig:
             raise ValueError(f"PoseNetConfig.lr_factor must be in (0, 1), got {self.lr_factor}")
         if self.max_train_time_s is not None and not self.max_train_time_s > 0:
             raise ValueError(f"PoseNetConfig.max_train_time_s must be positive or None, got {self.max_train_time_s}")
-        if not isinstance(self.mirror_augmentation, bool):
-            raise ValueError(f"PoseNetConfig.mirror_augmentation must be true or false, got {self.mirror_augmentation!r}")
+        for name in ("mirror_augmentation", "cosine_anneal"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"PoseNetConfig.{name} must be true or false, got {getattr(self, name)!r}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"PoseNetConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.precision not in PRECISIONS:

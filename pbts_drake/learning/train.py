@@ -130,6 +130,14 @@ def train(train_set: TactileDataset, val_set: TactileDataset, config: PoseNetCon
         torch.use_deterministic_algorithms(deterministic_before)
 
 
+def _progress(config: PoseNetConfig, epochs_done: float, elapsed_s: float) -> float:
+    """How much of the training budget is spent (0..1): epochs or wall time, whichever is further."""
+    spent = epochs_done / config.max_epochs
+    if config.max_train_time_s is not None:
+        spent = max(spent, elapsed_s / config.max_train_time_s)
+    return min(1.0, spent)
+
+
 def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback) -> dict:
     scaler = train_set.scaler
     model = PoseNet(config, scaler.n_outputs, train_set.image_size).to(device)
@@ -158,11 +166,16 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
     start, cpu_start = time.perf_counter(), time.process_time()
     bar = tqdm(range(1, config.max_epochs + 1), desc=f"train {train_set.feature} PoseNet", unit="epoch",
                disable=not progress, leave=True)
+    plateau_lr = config.learning_rate  # the learning rate as the plateau rule sets it
     for epoch in bar:
         model.train()
         order = torch.randperm(n, generator=generator)
         total, count = 0.0, 0
         for i in range(0, n, config.batch_size):
+            if config.cosine_anneal:
+                progress = _progress(config, epoch - 1 + i / n, time.perf_counter() - start)
+                for group in optimizer.param_groups:
+                    group["lr"] = max(config.min_learning_rate, plateau_lr * 0.5 * (1 + math.cos(math.pi * progress)))
             rows = order[i:i + config.batch_size]
             xb, yb = x_train[rows.to(x_train.device)], y_train[rows.to(y_train.device)]
             xb, yb = xb.to(device, non_blocking=True), yb.to(device, non_blocking=True)
@@ -185,16 +198,20 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
                             "lr": optimizer.param_groups[0]["lr"], "time_s": time.perf_counter() - start})
             break
         val_loss = float(loss_fn(predict_scaled(evaluated, x_val, device), y_val))
+        used_lr = optimizer.param_groups[0]["lr"]  # the last step's (annealed) learning rate
+        for group in optimizer.param_groups:
+            group["lr"] = plateau_lr
         plateau.step(val_loss)
+        plateau_lr = optimizer.param_groups[0]["lr"]
         elapsed = time.perf_counter() - start
         history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
-                        "lr": optimizer.param_groups[0]["lr"], "time_s": elapsed,
+                        "lr": used_lr, "time_s": elapsed,
                         "cpu_s": time.process_time() - cpu_start})
         if val_loss < best_val:
             best_val, best_epoch = val_loss, epoch
             best_state = copy.deepcopy(evaluated.state_dict())
         bar.set_postfix(train=f"{train_loss:.2e}", val=f"{val_loss:.2e}", best=f"{best_val:.2e}",
-                        lr=f"{optimizer.param_groups[0]['lr']:.1e}")
+                        lr=f"{used_lr:.1e}")
         if epoch_callback is not None:
             epoch_callback(epoch, train_loss, val_loss)
         if epoch - best_epoch >= config.patience:
