@@ -171,7 +171,8 @@ _CPU_COMMON = dict(conv_layers=5, filters=(16, 32, 32, 32, 32), kernel_size=3, d
 
 #: Small PoseNets that train on a 2-core CPU in minutes (measurements in TUNING.md), per feature.
 CPU_DEFAULT: dict[str, PoseNetConfig] = {
-    "surface": PoseNetConfig(**_CPU_COMMON, activation="relu", dropout=0.1, l1=0.0, l2=1e-5),
+    "surface": PoseNetConfig(**_CPU_COMMON, activation="relu", dropout=0.1, l1=0.0, l2=1e-5,
+                             mirror_augmentation=True, ema_decay=0.998),
     "edge": PoseNetConfig(**_CPU_COMMON, activation="relu", dropout=0.1, l1=0.0, l2=1e-5),
 }
 
