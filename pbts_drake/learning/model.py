@@ -173,7 +173,8 @@ _CPU_COMMON = dict(conv_layers=5, filters=(16, 32, 32, 32, 32), kernel_size=3, d
 CPU_DEFAULT: dict[str, PoseNetConfig] = {
     "surface": PoseNetConfig(**_CPU_COMMON, activation="relu", dropout=0.1, l1=0.0, l2=1e-5,
                              mirror_augmentation=True, ema_decay=0.998),
-    "edge": PoseNetConfig(**_CPU_COMMON, activation="relu", dropout=0.1, l1=0.0, l2=1e-5),
+    "edge": PoseNetConfig(**dict(_CPU_COMMON, filters=(8, 16, 32, 64, 64), max_epochs=200), activation="relu",
+                          dropout=0.1, l1=0.0, l2=1e-5, mirror_augmentation=True, ema_decay=0.998),
 }
 
 #: Named presets, for the command line.
