@@ -16,14 +16,24 @@ from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
 logger = logging.getLogger(__name__)
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True)
 class _Motion:
-    """The straight-line segment being executed (an abstract state value)."""
+    """The straight-line segment being executed (an abstract state value).
+
+    Immutable (it holds its own copies of the poses), so Drake's state copies share it instead
+    of deep-copying it on every tick."""
 
     X_start: RigidTransform
     X_goal: RigidTransform
     t_start: float
     duration: float
+
+    def __post_init__(self):
+        object.__setattr__(self, "X_start", RigidTransform(self.X_start))
+        object.__setattr__(self, "X_goal", RigidTransform(self.X_goal))
+
+    def __deepcopy__(self, memo):
+        return self
 
     def pose_at(self, t: float) -> RigidTransform:
         s = 1.0 if self.duration <= 0 else min(max((t - self.t_start) / self.duration, 0.0), 1.0)
