@@ -301,6 +301,26 @@ def test_predictor_reproduces_the_trained_model(trained):
         p1.predict(images[:, :64])
 
 
+def test_mirror_averaged_prediction_is_equivariant(trained):
+    """Averaged over the mirrors, a mirrored image gets exactly the mirrored pose."""
+    from pbts_drake.learning.augment import MIRROR_X, MIRROR_Y
+
+    out, _, _, val_set = trained
+    plain, averaged = PosePredictor(out), PosePredictor(out, mirror_average=True)
+    assert not plain.mirror_average and averaged.mirror_average  # TINY trains without mirrors
+    images = val_set.images.numpy()[:8, 0]
+    base = averaged.predict(images)
+    for mirror in (MIRROR_Y, MIRROR_X):
+        flipped = np.ascontiguousarray(np.flip(images, axis=mirror.image_dim - 1))
+        np.testing.assert_allclose(averaged.predict(flipped), base * np.array(mirror.signs), atol=1e-4)
+    group = [images, images[:, :, ::-1], images[:, ::-1, :], images[:, ::-1, ::-1]]
+    signs = [np.ones(6), np.array(MIRROR_X.signs), np.array(MIRROR_Y.signs),
+             np.array(MIRROR_X.signs) * np.array(MIRROR_Y.signs)]
+    manual = np.mean([plain.predict(np.ascontiguousarray(g)) * s for g, s in zip(group, signs)], axis=0)
+    np.testing.assert_allclose(base, manual, atol=1e-5)
+    assert averaged.predict_one(images[0]) == pytest.approx(base[0], abs=1e-5)
+
+
 def test_check_compatible(trained):
     predictor = PosePredictor(trained[0])
     predictor.check_compatible("surface", SIZE, SENSOR)

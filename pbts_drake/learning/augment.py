@@ -18,6 +18,7 @@ label doubles (edge) or quadruples (surface) the data the network sees, at no co
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,6 +44,20 @@ FEATURE_MIRRORS: dict[str, tuple[Mirror, ...]] = {
     "surface": (MIRROR_Y, MIRROR_X),
     "edge": (MIRROR_Y,),
 }
+
+
+def mirror_group(feature: str) -> list[tuple[tuple[int, ...], np.ndarray]]:
+    """Every composition of the feature's mirrors, identity first: (image dims reversed, signs (6,))."""
+    if feature not in FEATURE_MIRRORS:
+        raise ValueError(f"mirror group: unknown feature {feature!r}")
+    group = []
+    mirrors = FEATURE_MIRRORS[feature]
+    for chosen in itertools.product((False, True), repeat=len(mirrors)):
+        dims = tuple(m.image_dim for m, c in zip(mirrors, chosen) if c)
+        signs = np.prod([np.array(m.signs, dtype=np.float64) for m, c in zip(mirrors, chosen) if c] or [np.ones(6)],
+                        axis=0)
+        group.append((dims, signs))
+    return group
 
 
 class MirrorAugmentation:

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from pbts_drake.learning import COMPONENTS, PREDICTED_COMPONENTS
+from pbts_drake.learning.augment import mirror_group
 from pbts_drake.learning.dataset import (
     REQUIRED_META_KEYS, LabelScaler, check_components, check_label_ranges, read_meta_json,
 )
@@ -75,7 +76,8 @@ class PosePredictor:
     CPU run a frozen TorchScript copy of it).
     """
 
-    def __init__(self, model_dir: str | Path, device: str = "cpu", batch_size: int = 256):
+    def __init__(self, model_dir: str | Path, device: str = "cpu", batch_size: int = 256,
+                 mirror_average: bool | None = None):
         self.model_dir = Path(model_dir)
         meta_path = self.model_dir / META_FILE
         meta = read_meta_json(meta_path, f"model {self.model_dir}", REQUIRED_META_KEYS + ("config",))
@@ -107,6 +109,10 @@ class PosePredictor:
         self.model.to(self.device).eval()
         self._network = self._compiled() if self.device.type == "cpu" and self.config.precision == "float32" \
             else self.model
+        # Test-time mirroring: by default where the network was trained with mirror augmentation.
+        self.mirror_average = self.config.mirror_augmentation if mirror_average is None else bool(mirror_average)
+        self._group = mirror_group(self.feature) if self.mirror_average else [((), np.ones(6))]
+        self._signs = np.array([signs for _, signs in self._group])
 
     def _compiled(self) -> torch.nn.Module:
         """The network frozen for inference (TorchScript, oneDNN weight layouts): the same outputs
@@ -155,15 +161,22 @@ class PosePredictor:
     def predict(self, images: np.ndarray) -> np.ndarray:
         """uint8 images (N, H, W) or (H, W) -> (N, 6) paper 6-vectors (mm, deg), float64.
 
-        The components the model does not predict are 0.
+        The components the model does not predict are 0. With ``mirror_average`` the prediction is
+        the mean over the image and its mirrors (the set-up's symmetries, signs undone).
         """
         images = self._as_batch(images)
         if len(images) == 0:
             return np.zeros((0, 6))
         x = torch.from_numpy(np.ascontiguousarray(images)).unsqueeze(1)
-        outputs = [self._network(x[i:i + self.batch_size].to(self.device)).float().cpu()
-                   for i in range(0, len(x), self.batch_size)]
-        return self.scaler.unscale(torch.cat(outputs).numpy())
+        step = max(1, self.batch_size // len(self._group))
+        poses = []
+        for i in range(0, len(x), step):
+            chunk = x[i:i + step]
+            stacked = torch.cat([chunk.flip(dims) if dims else chunk for dims, _ in self._group])
+            scaled = self._network(stacked.to(self.device)).float().cpu().numpy()
+            each = self.scaler.unscale(scaled).reshape(len(self._group), len(chunk), 6)
+            poses.append(np.mean(each * self._signs[:, None, :], axis=0))
+        return np.concatenate(poses)
 
     def predict_one(self, image: np.ndarray) -> np.ndarray:
         """One uint8 (H, W) image -> its (6,) pose 6-vector (mm, deg)."""
