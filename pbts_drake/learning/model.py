@@ -165,16 +165,16 @@ PAPER: dict[str, PoseNetConfig] = {
     "edge": PoseNetConfig(**_PAPER_COMMON, activation="relu", dropout=0.07, l1=1e-4, l2=0.0019),
 }
 
-_CPU_COMMON = dict(conv_layers=5, filters=(16, 32, 32, 32, 32), kernel_size=3, dense_units=128, batch_size=32,
-                   learning_rate=1e-3, max_epochs=60, patience=8, lr_patience=2, lr_factor=0.5,
+_CPU_COMMON = dict(conv_layers=5, filters=(8, 16, 32, 64, 64), kernel_size=3, dense_units=128, batch_size=32,
+                   learning_rate=1e-3, max_epochs=200, patience=8, lr_patience=2, lr_factor=0.5,
                    max_train_time_s=14 * 60.0)
 
 #: Small PoseNets that train on a 2-core CPU in minutes (measurements in TUNING.md), per feature.
 CPU_DEFAULT: dict[str, PoseNetConfig] = {
     "surface": PoseNetConfig(**_CPU_COMMON, activation="relu", dropout=0.1, l1=0.0, l2=1e-5,
                              mirror_augmentation=True, ema_decay=0.998),
-    "edge": PoseNetConfig(**dict(_CPU_COMMON, filters=(8, 16, 32, 64, 64), max_epochs=200), activation="relu",
-                          dropout=0.1, l1=0.0, l2=1e-5, mirror_augmentation=True, ema_decay=0.998),
+    "edge": PoseNetConfig(**_CPU_COMMON, activation="relu", dropout=0.1, l1=0.0, l2=1e-5,
+                          mirror_augmentation=True, ema_decay=0.998),
 }
 
 #: Named presets, for the command line.
