@@ -110,6 +110,7 @@ class Scenario:
     steps: int = 80
     estimator: str = "oracle"  # or "posenet"
     model: Optional[str] = None  # PoseNet model folder (default: the shipped models/<feature>)
+    mirror_average: Optional[bool] = None  # PoseNet test-time mirroring (default: if trained with mirrors)
     seed: int = 0
     edge_probe_depth_mm: Optional[float] = None
     record_contact_force: bool = True  # fill trajectory.csv's force_n (about 1 ms per step)

@@ -104,11 +104,15 @@ def _sensor_fps(object_file: str, object_pose6, sensor_pose6, repeats: int, n: i
     return max(run() for _ in range(max(1, repeats)))
 
 
-def _inference(model_dir, repeats: int) -> tuple[float, float]:
-    """PoseNet inference: ms per image at batch 1, images/s at batch 64."""
+def _inference(model_dir, repeats: int, mirror_average: bool) -> tuple[float, float]:
+    """PoseNet inference: ms per estimate at batch 1, estimates/s at batch 64 (one thread, as in
+    the loop)."""
+    import torch
+
     from pbts_drake.learning.predictor import PosePredictor
 
-    predictor = PosePredictor(model_dir)
+    torch.set_num_threads(1)
+    predictor = PosePredictor(model_dir, mirror_average=mirror_average)
     rng = np.random.default_rng(0)
     images = (rng.random((64, predictor.image_size, predictor.image_size)) > 0.7).astype(np.uint8) * 255
     predictor.predict(images[:1])
@@ -179,9 +183,11 @@ def RunBench(repeats: int = 3) -> dict:
         model = models_dir() / feature
         if not (model / "model.pt").is_file():
             continue
-        per_image, per_second = _inference(model, repeats)
+        per_image, per_second = _inference(model, repeats, mirror_average=False)
         add(f"PoseNet inference ({feature}), batch 1", per_image, "ms/image", "<= 2 ms")
         add(f"PoseNet inference ({feature}), batch 64", per_second, "images/s")
+        per_estimate, _ = _inference(model, repeats, mirror_average=True)
+        add(f"PoseNet estimate ({feature}), mirror-averaged (one image and its mirrors)", per_estimate, "ms")
         meta = json.loads((model / "meta.json").read_text())
         wall = (meta.get("metrics") or {}).get("train_wall_time_s") or meta.get("train_wall_time_s")
         if wall:
@@ -191,6 +197,9 @@ def RunBench(repeats: int = 3) -> dict:
         learned.record_contact_force = False
         learned.steps = 60
         add(f"learned servo step ({feature}; sensor, PoseNet, controller, kinematic arm)",
+            _servo_step_ms(learned, repeats), "ms", "<= 3.5 ms")
+        learned.mirror_average = False
+        add(f"learned servo step ({feature}), one image per estimate (no test-time mirroring)",
             _servo_step_ms(learned, repeats), "ms", "<= 3.5 ms")
     return {
         "machine": {"platform": platform.platform(), "python": platform.python_version(),

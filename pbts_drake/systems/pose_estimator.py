@@ -38,7 +38,8 @@ class PoseEstimator(LeafSystem):
     The model folder (``pbts train``) is checked against the feature and the sensor it is used
     with; a mismatch is refused with an error naming it. A frame without contact raises
     :class:`NoContactError` (the servo cannot continue without touch). The estimate is computed
-    once per new image.
+    once per new image. ``mirror_average`` (default: as the network was trained) averages each
+    estimate over the image's mirrors (see :class:`~pbts_drake.learning.predictor.PosePredictor`).
 
     .. pydrake_system::
 
@@ -52,7 +53,7 @@ class PoseEstimator(LeafSystem):
     """
 
     def __init__(self, model_dir: Path, feature: str, sensor_config: Optional[TactipSensorConfig] = None,
-                 device: str = "cpu"):
+                 device: str = "cpu", mirror_average: Optional[bool] = None):
         super().__init__()
         # One image per control step: a single intra-op thread is faster, and torch's spinning
         # worker threads would otherwise starve the renderer and the rest of the loop (measured:
@@ -61,7 +62,7 @@ class PoseEstimator(LeafSystem):
             import torch
 
             torch.set_num_threads(1)
-        self._predictor = PosePredictor(model_dir, device=device)
+        self._predictor = PosePredictor(model_dir, device=device, mirror_average=mirror_average)
         size = sensor_config.image_processing.size if sensor_config else self._predictor.image_size
         self._predictor.check_compatible(feature, size,
                                          compatibility_params(sensor_config) if sensor_config else None)
