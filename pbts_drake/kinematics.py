@@ -94,26 +94,40 @@ class Irb120Kinematics:
 
     def _newton(self, X_target: RigidTransform, q_guess: np.ndarray, clamp: bool,
                 max_iterations: int = 30) -> tuple[np.ndarray, bool]:
+        """Damped Newton (Levenberg-Marquardt): a step that does not reduce the pose error is
+        retried with ten times the damping, which keeps it converging next to the wrist
+        singularity, where the plain step overshoots along the near-singular direction."""
         q = np.array(q_guess, dtype=float)
         world = self._plant.world_frame()
         damping = 1e-6
+        residual = self._residual(X_target, q)
         for _ in range(max_iterations):
-            self._set(q)
-            residual = _pose_residual(X_target, self._frame_S.CalcPoseInWorld(self._context))
             if (np.linalg.norm(residual[3:]) < POSITION_TOLERANCE_M
                     and np.linalg.norm(residual[:3]) < ORIENTATION_TOLERANCE_RAD):
                 return q, True
+            self._set(q)
             J = self._plant.CalcJacobianSpatialVelocity(
                 self._context, JacobianWrtVariable.kQDot, self._frame_S, np.zeros(3), world, world)
             J = J[:, self._indices]
-            dq = J.T @ np.linalg.solve(J @ J.T + damping * np.eye(6), residual)
-            step = np.max(np.abs(dq))
-            if step > 0.3:  # keep each Newton step in the region where linearisation holds
-                dq *= 0.3 / step
-            q = q + dq
-            if clamp:
-                q = np.clip(q, self._q_lower, self._q_upper)
+            while True:
+                dq = J.T @ np.linalg.solve(J @ J.T + damping * np.eye(6), residual)
+                step = np.max(np.abs(dq))
+                if step > 0.3:  # keep each Newton step in the region where linearisation holds
+                    dq *= 0.3 / step
+                q_next = np.clip(q + dq, self._q_lower, self._q_upper) if clamp else q + dq
+                residual_next = self._residual(X_target, q_next)
+                if np.linalg.norm(residual_next) < np.linalg.norm(residual) or damping > 1.0:
+                    break
+                damping *= 10.0
+            if not np.linalg.norm(residual_next) < np.linalg.norm(residual):
+                return q, False  # no step reduces the error: stalled
+            q, residual = q_next, residual_next
+            damping = max(1e-12, damping / 10.0)
         return q, False
+
+    def _residual(self, X_target: RigidTransform, q: np.ndarray) -> np.ndarray:
+        self._set(q)
+        return _pose_residual(X_target, self._frame_S.CalcPoseInWorld(self._context))
 
     def _drake_ik(self, X_target: RigidTransform, q_guess: np.ndarray) -> Optional[np.ndarray]:
         ik = InverseKinematics(self._plant, with_joint_limits=True)
