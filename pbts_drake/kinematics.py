@@ -105,7 +105,7 @@ class Irb120Kinematics:
             if (np.linalg.norm(residual[3:]) < POSITION_TOLERANCE_M
                     and np.linalg.norm(residual[:3]) < ORIENTATION_TOLERANCE_RAD):
                 return q, True
-            self._set(q)
+            # The context holds q (its residual was the last one evaluated).
             J = self._plant.CalcJacobianSpatialVelocity(
                 self._context, JacobianWrtVariable.kQDot, self._frame_S, np.zeros(3), world, world)
             J = J[:, self._indices]
