@@ -153,8 +153,10 @@ class EdgeGroundTruth:
         if nearest is None:
             return None
         grad = np.asarray(nearest.grad_W).reshape(3)
-        if abs(grad.dot(n)) > 1e-6:
-            return None  # the probe's nearest surface is the top or bottom face, not a side wall.
+        # The nearest surface must be a side wall, not the top or bottom face (|grad . n| ~ 1). The
+        # bound allows for a probe that lies on a mesh wall itself, where the gradient tilts a little.
+        if abs(grad.dot(n)) > 1e-3:
+            return None
         wall_normal = _unit(grad - grad.dot(n) * n)
         if wall_normal is None:
             return None

@@ -26,6 +26,9 @@ logger = logging.getLogger(__name__)
 
 POSITION_TOLERANCE_M = 1e-9
 ORIENTATION_TOLERANCE_RAD = 1e-8
+# A solve that can no longer reduce its error is accepted within these (rounding near singularities).
+STALL_POSITION_TOLERANCE_M = 1e-7
+STALL_ORIENTATION_TOLERANCE_RAD = 1e-6
 
 
 class UnreachablePoseError(RuntimeError):
@@ -120,7 +123,9 @@ class Irb120Kinematics:
                     break
                 damping *= 10.0
             if not np.linalg.norm(residual_next) < np.linalg.norm(residual):
-                return q, False  # no step reduces the error: stalled
+                # No step reduces the error: converged to rounding, or stalled.
+                return q, bool(np.linalg.norm(residual[3:]) < STALL_POSITION_TOLERANCE_M
+                               and np.linalg.norm(residual[:3]) < STALL_ORIENTATION_TOLERANCE_RAD)
             q, residual = q_next, residual_next
             damping = max(1e-12, damping / 10.0)
         return q, False
