@@ -10,8 +10,8 @@ weight penalties are Keras' kernel regularisers: ``l1 * sum|W| + l2 * sum W^2`` 
 dense kernels (not the biases), added to the MSE loss during training.
 
 Two presets, each per feature: :data:`PAPER` (the paper's table; 256 filters; heavy on a CPU)
-and :data:`CPU_DEFAULT` (much smaller; trains to the paper's accuracy on a 2-core CPU in
-minutes, see ``TUNING.md``).
+and :data:`CPU_DEFAULT` (much smaller: 8-16-32-64-64 kernels, mirror augmentation, a moving
+average of the weights; 14 minutes on a 2-core CPU, the accuracy measured in ``TUNING.md``).
 """
 
 from __future__ import annotations
