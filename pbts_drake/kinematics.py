@@ -104,6 +104,7 @@ class Irb120Kinematics:
         world = self._plant.world_frame()
         damping = 1e-6
         residual = self._residual(X_target, q)
+        error = np.linalg.norm(residual)
         for _ in range(max_iterations):
             if (np.linalg.norm(residual[3:]) < POSITION_TOLERANCE_M
                     and np.linalg.norm(residual[:3]) < ORIENTATION_TOLERANCE_RAD):
@@ -119,14 +120,15 @@ class Irb120Kinematics:
                     dq *= 0.3 / step
                 q_next = np.clip(q + dq, self._q_lower, self._q_upper) if clamp else q + dq
                 residual_next = self._residual(X_target, q_next)
-                if np.linalg.norm(residual_next) < np.linalg.norm(residual) or damping > 1.0:
+                error_next = np.linalg.norm(residual_next)
+                if error_next < error or damping > 1.0:
                     break
                 damping *= 10.0
-            if not np.linalg.norm(residual_next) < np.linalg.norm(residual):
+            if not error_next < error:
                 # No step reduces the error: converged to rounding, or stalled.
                 return q, bool(np.linalg.norm(residual[3:]) < STALL_POSITION_TOLERANCE_M
                                and np.linalg.norm(residual[:3]) < STALL_ORIENTATION_TOLERANCE_RAD)
-            q, residual = q_next, residual_next
+            q, residual, error = q_next, residual_next, error_next
             damping = max(1e-12, damping / 10.0)
         return q, False
 
