@@ -16,11 +16,9 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
-from pbts_drake.learning import COMPONENTS, PREDICTED_COMPONENTS
+from pbts_drake.learning import COMPONENTS
 from pbts_drake.learning.augment import mirror_group
-from pbts_drake.learning.dataset import (
-    REQUIRED_META_KEYS, LabelScaler, check_components, check_label_ranges, read_meta_json,
-)
+from pbts_drake.learning.dataset import REQUIRED_META_KEYS, LabelScaler, read_meta_json
 from pbts_drake.learning.model import PoseNet, PoseNetConfig, resolve_device
 from pbts_drake.learning.train import META_FILE, MODEL_FILE
 
@@ -84,8 +82,8 @@ class PosePredictor:
         image_size = meta["image_size"]
         self.meta = meta
         self.feature: str = meta["feature"]
-        self.components = check_components(meta["components"], str(meta_path))
-        self.label_ranges = check_label_ranges(meta["label_ranges"], str(meta_path))
+        self.components = tuple(meta["components"])  # validated by read_meta_json
+        self.label_ranges = {c: (lo, hi) for c, (lo, hi) in meta["label_ranges"].items()}
         self.image_size: int = image_size
         self.sensor: dict = dict(meta.get("sensor") or {})
         self.scaler = LabelScaler(self.components, self.label_ranges)
