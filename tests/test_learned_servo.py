@@ -54,3 +54,32 @@ def test_learned_loop_goes_round_the_disk(tmp_path):
     assert summary["loop_closed_at_step"] is not None
     assert np.max(np.abs(data["true_x_mm"][SETTLE:])) < 0.6  # target 0.5 mm; measured 0.51
     assert np.max(np.abs(data["true_gamma_deg"][SETTLE:])) < 5  # the target; measured 4.1
+
+
+def test_the_loop_alone_runs_without_ground_truth_or_loggers():
+    from pydrake.systems.analysis import Simulator
+
+    from pbts_drake.experiments.servo import BuildServoDiagram
+    from pbts_drake.pose import transform_to_vector
+
+    scenario = _scenario("sphere", steps=5)
+    servo = BuildServoDiagram(scenario, record=False)
+    assert servo.loggers == {}
+    assert not servo.diagram.HasSubsystemNamed("ground_truth")
+    simulator = Simulator(servo.diagram)
+    simulator.Initialize()
+    measured = servo.station.GetOutputPort("irb120.X_BS_measured")
+    station_context = servo.station.GetMyContextFromRoot(simulator.get_context())
+    start = transform_to_vector(measured.Eval(station_context))
+    simulator.AdvanceTo(4 * scenario.control_period_sec)
+    moved = transform_to_vector(measured.Eval(station_context))
+    assert np.linalg.norm(moved[:3] - start[:3]) > 1e-3  # the loop slid the sensor (>1 mm)
+
+
+def test_the_oracle_loop_needs_the_ground_truth():
+    from pbts_drake.experiments.servo import BuildServoDiagram
+
+    scenario = _scenario("sphere", steps=5)
+    scenario.estimator = "oracle"
+    with pytest.raises(ValueError, match="ground truth"):
+        BuildServoDiagram(scenario, record=False)

@@ -209,6 +209,8 @@ def test_config_validation():
         PoseNetConfig(conv_layers=5, filters=(8, 16))
     with pytest.raises(ValueError, match="precision"):
         PoseNetConfig(precision="float16")
+    with pytest.raises(ValueError, match="loss"):
+        PoseNetConfig(loss="huber")
     per_layer = PoseNetConfig(conv_layers=3, filters=[4, 8, 8])  # a JSON list becomes a tuple
     assert per_layer.layer_filters == (4, 8, 8)
     assert PoseNetConfig.from_dict(json.loads(json.dumps(per_layer.to_dict()))) == per_layer
@@ -267,6 +269,34 @@ def test_cosine_anneal_and_weight_average(surface_data, tmp_path):
     # The saved weights reproduce the best validation loss: they are the averaged ones validated.
     scaled = val_set.scaler.scale(predicted) - val_set.scaler.scale(truth)
     assert float(np.mean(scaled ** 2)) == pytest.approx(metrics["best_val_loss"], rel=1e-3)
+
+
+def test_l1_loss_is_the_validation_mae(surface_data, tmp_path):
+    """With loss="l1" the network is fitted and early-stopped on the mean absolute error."""
+    train_set, val_set = split(surface_data, 160, 40, seed=0)
+    config = TINY.replace(loss="l1")
+    metrics = train(train_set, val_set, config, tmp_path / "m", progress=False)
+    baseline = float(val_set.targets().abs().mean())  # the MAE of predicting the range centres
+    assert metrics["best_val_loss"] < 0.6 * baseline, (metrics["best_val_loss"], baseline)
+    predicted = PosePredictor(tmp_path / "m", mirror_average=False).predict(val_set.images.numpy()[:, 0])
+    scaled = val_set.scaler.scale(predicted) - val_set.scaler.scale(val_set.poses.numpy())
+    assert float(np.mean(np.abs(scaled))) == pytest.approx(metrics["best_val_loss"], rel=1e-3)
+
+
+def test_bfloat16_trained_network_predicts_in_float32(surface_data, tmp_path):
+    """bfloat16 is a training precision: the weights are float32 and CPU predictions run float32."""
+    train_set, val_set = split(surface_data, 64, 32, seed=0)
+    train(train_set, val_set, TINY.replace(precision="bfloat16", max_epochs=2), tmp_path / "m", progress=False)
+    predictor = PosePredictor(tmp_path / "m", mirror_average=False)
+    images = val_set.images.numpy()[:, 0]
+    float32 = PoseNet(predictor.config.replace(precision="float32"), 3, SIZE).eval()
+    float32.load_state_dict(predictor.model.state_dict())
+    with torch.inference_mode():
+        expected = float32(torch.from_numpy(images[:, None])).numpy()
+        autocast = predictor.model(torch.from_numpy(images[:, None])).numpy()
+    got = predictor.scaler.scale(predictor.predict(images))
+    np.testing.assert_allclose(got, expected, atol=1e-5)
+    np.testing.assert_allclose(got, autocast, atol=0.05)
 
 
 def test_training_is_deterministic(surface_data, tmp_path):

@@ -73,11 +73,12 @@ def _driver_step_ms(scenario: Scenario, repeats: int, steps: int = 50) -> float:
     return _best_of(repeats, run)
 
 
-def _servo_step_ms(scenario: Scenario, repeats: int) -> float:
+def _servo_step_ms(scenario: Scenario, repeats: int, record: bool = True) -> float:
+    """Wall time per control step of a servo run (``record``: with ground truth and loggers)."""
     from pbts_drake.experiments.servo import BuildServoDiagram
 
     def run() -> float:
-        servo = BuildServoDiagram(scenario)
+        servo = BuildServoDiagram(scenario, record=record)
         simulator = Simulator(servo.diagram)
         simulator.Initialize()
         start = time.perf_counter()
@@ -196,11 +197,13 @@ def RunBench(repeats: int = 3) -> dict:
         learned.estimator = "posenet"
         learned.record_contact_force = False
         learned.steps = 60
-        add(f"learned servo step ({feature}; sensor, PoseNet, controller, kinematic arm)",
-            _servo_step_ms(learned, repeats), "ms", "<= 3.5 ms")
+        add(f"learned servo step ({feature}; the loop alone: sensor, PoseNet, controller, kinematic arm)",
+            _servo_step_ms(learned, repeats, record=False), "ms", "<= 3.5 ms")
+        add(f"learned servo step ({feature}), with the ground truth and the loggers of a servo run",
+            _servo_step_ms(learned, repeats), "ms")
         learned.mirror_average = False
-        add(f"learned servo step ({feature}), one image per estimate (no test-time mirroring)",
-            _servo_step_ms(learned, repeats), "ms", "<= 3.5 ms")
+        add(f"learned servo step ({feature}), the loop alone, one image per estimate (no test-time mirroring)",
+            _servo_step_ms(learned, repeats, record=False), "ms", "<= 3.5 ms")
     return {
         "machine": {"platform": platform.platform(), "python": platform.python_version(),
                     "cpus": os.cpu_count()},

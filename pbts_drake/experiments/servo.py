@@ -86,16 +86,22 @@ def ModelDir(scenario: Scenario, feature: Feature) -> Path:
     return shipped
 
 
-def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> ServoDiagram:
-    """Wires station, ground truth, estimator and controller for ``scenario``."""
+def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None, record: bool = True) -> ServoDiagram:
+    """Wires station, ground truth, estimator and controller for ``scenario``.
+
+    ``record=False`` builds the loop alone, as it runs on a robot: no ground truth and no loggers
+    (``loggers`` is empty), e.g. to time it; it needs the learned estimator."""
     feature = resolve_feature(scenario.feature)
+    if not record and scenario.estimator != "posenet":
+        raise ValueError(f"the {scenario.estimator!r} estimator reads the ground truth: it needs record=True")
     builder = DiagramBuilder()
     station = builder.AddNamedSystem("station", MakeStation(scenario, meshcat))
     measured = station.GetOutputPort("irb120.X_BS_measured")
 
-    truth = builder.AddNamedSystem("ground_truth", ContactFrameGroundTruth(MakeGroundTruth(scenario, station, feature)))
-    builder.Connect(station.GetOutputPort("query_object"), truth.GetInputPort("query_object"))
-    builder.Connect(measured, truth.GetInputPort("X_BS_measured"))
+    if record:
+        truth = builder.AddNamedSystem("ground_truth", ContactFrameGroundTruth(MakeGroundTruth(scenario, station, feature)))
+        builder.Connect(station.GetOutputPort("query_object"), truth.GetInputPort("query_object"))
+        builder.Connect(measured, truth.GetInputPort("X_BS_measured"))
 
     if scenario.estimator == "posenet":
         estimator = builder.AddNamedSystem("pose_estimator", PoseEstimator(
@@ -115,15 +121,16 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> 
 
     period = scenario.control_period_sec
     loggers = {}
-    for name, port in (("bs", measured), ("est", estimator.GetOutputPort("X_FS_estimated"))):
-        to_vector = builder.AddNamedSystem(f"{name}_vector", PoseToVector())
-        builder.Connect(port, to_vector.get_input_port())
-        loggers[name] = LogVectorOutput(to_vector.get_output_port(), builder, period)
-    loggers["true"] = LogVectorOutput(truth.GetOutputPort("X_FS_true_vector"), builder, period)
-    loggers["err"] = LogVectorOutput(controller.GetOutputPort("pose_error"), builder, period)
-    loggers["u"] = LogVectorOutput(controller.GetOutputPort("control_correction"), builder, period)
-    if scenario.record_contact_force:
-        loggers["force"] = LogVectorOutput(station.GetOutputPort("tactip.contact_force"), builder, period)
+    if record:
+        for name, port in (("bs", measured), ("est", estimator.GetOutputPort("X_FS_estimated"))):
+            to_vector = builder.AddNamedSystem(f"{name}_vector", PoseToVector())
+            builder.Connect(port, to_vector.get_input_port())
+            loggers[name] = LogVectorOutput(to_vector.get_output_port(), builder, period)
+        loggers["true"] = LogVectorOutput(truth.GetOutputPort("X_FS_true_vector"), builder, period)
+        loggers["err"] = LogVectorOutput(controller.GetOutputPort("pose_error"), builder, period)
+        loggers["u"] = LogVectorOutput(controller.GetOutputPort("control_correction"), builder, period)
+        if scenario.record_contact_force:
+            loggers["force"] = LogVectorOutput(station.GetOutputPort("tactip.contact_force"), builder, period)
     for name, sink in loggers.items():
         sink.set_name(f"log_{name}")
 

@@ -30,6 +30,9 @@ DEVICES = ("cpu", "cuda", "auto")
 #: Arithmetic of the conv layers: float32, or bfloat16 autocast (weights stay float32; fast on
 #: CPUs with AMX/AVX512-BF16 and on GPUs).
 PRECISIONS = ("float32", "bfloat16")
+#: Training losses the config may name, on the labels scaled to [-1, 1]: the mean squared error
+#: (the paper's) or the mean absolute error (the metric the accuracy targets are stated in).
+LOSSES = {"mse": nn.MSELoss, "l1": nn.L1Loss}
 
 
 @dataclass(frozen=True)
@@ -46,13 +49,15 @@ class PoseNetConfig:
     improvement, down to ``min_learning_rate``; ``max_train_time_s`` (optional) stops training
     after the epoch that passes that wall time. ``device``: "cpu" (default), "cuda[:N]", or
     "auto" (CUDA when available). ``precision``: "float32" (default) or "bfloat16" (autocast of
-    the conv layers; the dense layers and the loss stay float32). ``mirror_augmentation``: train on
+    the conv layers; the dense layers and the loss stay float32; AMX makes it about twice as fast
+    to train on this CPU; the weights are float32 and CPU predictions run in float32). ``mirror_augmentation``: train on
     randomly mirrored images with their labels' signs changed (the set-up's symmetries, see
     :mod:`~pbts_drake.learning.augment`). ``ema_decay``: validate and keep an exponential moving
     average of the weights with this decay per step (0: off; the raw weights). ``cosine_anneal``:
     the learning rate (as the plateau rule leaves it) is also scaled by a cosine from 1 to 0 over
     the training budget, whichever of ``max_epochs`` and ``max_train_time_s`` runs out first, so a
-    time-limited run ends at a small learning rate.
+    time-limited run ends at a small learning rate. ``loss``: the training and validation loss,
+    "mse" (the paper's) or "l1" (mean absolute error), see :data:`LOSSES`.
     """
 
     conv_layers: int = 5
@@ -77,6 +82,7 @@ class PoseNetConfig:
     mirror_augmentation: bool = False
     ema_decay: float = 0.0
     cosine_anneal: bool = False
+    loss: str = "mse"
 
     def __post_init__(self):
         def positive_int(name):
@@ -117,6 +123,8 @@ class PoseNetConfig:
                 raise ValueError(f"PoseNetConfig.{name} must be true or false, got {getattr(self, name)!r}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"PoseNetConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
+        if self.loss not in LOSSES:
+            raise ValueError(f"PoseNetConfig.loss must be one of {list(LOSSES)}, got {self.loss!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"PoseNetConfig.precision must be one of {list(PRECISIONS)}, got {self.precision!r}")
         if self.device not in DEVICES and not self.device.startswith("cuda:"):

@@ -105,20 +105,24 @@ class PosePredictor:
             raise ValueError(f"model weights {self.model_dir / MODEL_FILE} do not fit the network of "
                              f"{meta_path}: {str(e).splitlines()[0]}") from e
         self.model.to(self.device).eval()
-        self._network = self._compiled() if self.device.type == "cpu" and self.config.precision == "float32" \
-            else self.model
+        # On a CPU the predictions run in float32, also for a network trained with bfloat16
+        # autocast (a training-speed setting; the weights are float32).
+        self._network = self._compiled() if self.device.type == "cpu" else self.model
         # Test-time mirroring: by default where the network was trained with mirror augmentation.
         self.mirror_average = self.config.mirror_augmentation if mirror_average is None else bool(mirror_average)
         self._group = mirror_group(self.feature) if self.mirror_average else [((), np.ones(6))]
         self._signs = np.array([signs for _, signs in self._group])
 
     def _compiled(self) -> torch.nn.Module:
-        """The network frozen for inference (TorchScript, oneDNN weight layouts): the same outputs
-        (to float rounding) in about half the time of the eager module on a CPU."""
+        """The network frozen for inference in float32 (TorchScript, oneDNN weight layouts): the
+        same outputs (to float rounding) in about half the time of the eager module on a CPU."""
         example = torch.zeros((1, 1, self.image_size, self.image_size), dtype=torch.uint8)
+        float32 = PoseNet(self.config.replace(precision="float32"), self.scaler.n_outputs, self.image_size)
+        float32.load_state_dict(self.model.state_dict())
+        float32.eval()
         with torch.inference_mode(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # tracing notes the uint8 branch of forward: inputs are always uint8
-            return torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.trace(self.model, example)))
+            return torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.trace(float32, example)))
 
     @property
     def predicted_mask(self) -> np.ndarray:

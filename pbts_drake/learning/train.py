@@ -1,4 +1,4 @@
-"""Training a PoseNet: Adam on the MSE of scaled labels, early stopping, LR on plateau.
+"""Training a PoseNet: Adam on the MSE (or MAE) of scaled labels, early stopping, LR on plateau.
 
 :func:`train` writes a model folder::
 
@@ -26,13 +26,12 @@ from typing import Callable, Optional
 
 import numpy as np
 import torch
-from torch import nn
 from tqdm.auto import tqdm
 
 from pbts_drake.learning import COLUMN_NAMES
 from pbts_drake.learning.augment import MirrorAugmentation
 from pbts_drake.learning.dataset import TactileDataset
-from pbts_drake.learning.model import PoseNet, PoseNetConfig, resolve_device
+from pbts_drake.learning.model import LOSSES, PoseNet, PoseNetConfig, resolve_device
 
 logger = logging.getLogger(__name__)
 
@@ -88,15 +87,15 @@ def mae_per_component(dataset: TactileDataset, predicted6: np.ndarray) -> dict[s
             for c, i in zip(dataset.scaler.components, dataset.scaler.indices)}
 
 
-def _plot_losses(history: list[dict], best_epoch: int, path: Path, title: str) -> None:
+def _plot_losses(history: list[dict], best_epoch: int, path: Path, title: str, loss: str) -> None:
     import matplotlib
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
     epochs = [h["epoch"] for h in history]
     fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
-    ax.semilogy(epochs, [h["train_loss"] for h in history], label="train (MSE)")
-    ax.semilogy(epochs, [h["val_loss"] for h in history], label="validation (MSE)")
+    ax.semilogy(epochs, [h["train_loss"] for h in history], label=f"train ({loss.upper()})")
+    ax.semilogy(epochs, [h["val_loss"] for h in history], label=f"validation ({loss.upper()})")
     if best_epoch:
         ax.axvline(best_epoch, color="grey", linestyle=":", label=f"best (epoch {best_epoch})")
     ax.set_xlabel("epoch")
@@ -124,10 +123,14 @@ def train(train_set: TactileDataset, val_set: TactileDataset, config: PoseNetCon
     deterministic_before = torch.are_deterministic_algorithms_enabled()
     if device.type == "cpu":
         torch.use_deterministic_algorithms(True)
+    # Subnormal floats (tiny gradients and Adam moments late in training) are slow on x86 CPUs.
+    flush_denormal_set = torch.set_flush_denormal(True)
     try:
         return _train(train_set, val_set, config, out_dir, device, progress, epoch_callback)
     finally:
         torch.use_deterministic_algorithms(deterministic_before)
+        if flush_denormal_set:
+            torch.set_flush_denormal(False)
 
 
 def _progress(config: PoseNetConfig, epochs_done: float, elapsed_s: float) -> float:
@@ -145,7 +148,7 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
     plateau = torch.optim.lr_scheduler.ReduceLROnPlateau(
         optimizer, mode="min", factor=config.lr_factor, patience=config.lr_patience,
         min_lr=config.min_learning_rate)
-    loss_fn = nn.MSELoss()
+    loss_fn = LOSSES[config.loss]()
     augment = (MirrorAugmentation(train_set.feature, scaler.components, scaler.centre)
                if config.mirror_augmentation else None)
     # The weights validated, kept and saved: the raw ones, or their moving average.
@@ -182,13 +185,13 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
             if augment is not None:
                 xb, yb = augment(xb, yb, generator)
             optimizer.zero_grad(set_to_none=True)
-            mse = loss_fn(model(xb), yb)
-            loss = mse + model.penalty() if (config.l1 > 0 or config.l2 > 0) else mse
+            fit = loss_fn(model(xb), yb)
+            loss = fit + model.penalty() if (config.l1 > 0 or config.l2 > 0) else fit
             loss.backward()
             optimizer.step()
             if averaged is not None:
                 averaged.update_parameters(model)
-            total += float(mse.detach()) * len(rows)
+            total += float(fit.detach()) * len(rows)
             count += len(rows)
         train_loss = total / count
         if not math.isfinite(train_loss):
@@ -261,5 +264,5 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
     }
     (out_dir / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
     _plot_losses(history, best_epoch, out_dir / LOSS_FIGURE,
-                 f"{train_set.feature} PoseNet: best val {best_val:.3g} at epoch {best_epoch}")
+                 f"{train_set.feature} PoseNet: best val {best_val:.3g} at epoch {best_epoch}", config.loss)
     return metrics

@@ -51,14 +51,28 @@ from pbts_drake.sensor.pins import pin_directions, tangent_frames
 _GRADIENT_STEP = 1.0e-3  # arc length (m) of the finite differences for the skin slope
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True)
 class SkinState:
-    """The sensor's mechanical state between frames."""
+    """The sensor's mechanical state between frames.
+
+    Immutable (its shear array is read-only and it is never changed in place), so Drake's state
+    copies share it instead of deep-copying it on every tick."""
 
     shear: np.ndarray  # (2,) skin shear in S's xy-plane (m)
     torsion: float  # skin twist about S's z-axis (rad)
     X_BS_previous: RigidTransform
     in_contact: bool
+
+    def __post_init__(self):
+        shear = np.array(self.shear, dtype=float)
+        shear.flags.writeable = False
+        object.__setattr__(self, "shear", shear)
+
+    def __deepcopy__(self, memo):
+        return self
+
+    def __copy__(self):
+        return self
 
     @staticmethod
     def rest(X_BS: RigidTransform) -> "SkinState":
