@@ -190,7 +190,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
     from pbts_drake.experiments.collect import Collect
 
     meta = Collect(args.feature, args.samples, args.seed, args.out, displacement=not args.no_displacement,
-                   progress=sys.stderr.isatty())
+                   progress=sys.stderr.isatty(), curved=args.curved)
     print(f"{args.out}: {meta['samples']} {args.feature} samples (seed {args.seed})")
     return 0
 
@@ -292,6 +292,8 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--out", type=Path, required=True)
     collect.add_argument("--no-displacement", action="store_true",
                          help="no unlabelled displacement (no sliding: for the shear-insensitivity comparison)")
+    collect.add_argument("--curved", action="store_true",
+                         help="surface: spread the samples over the flat disk and two spheres (radius 80, 250 mm)")
     collect.set_defaults(func=cmd_collect)
     from pbts_drake.learning import cli as learning_cli
 

@@ -68,3 +68,31 @@ def test_without_displacement_there_is_no_slide():
     assert np.all(shift == 0) and np.any(label != 0)
     _, shift = SamplePoses("edge", 1, 0, displacement=True)
     assert np.any(shift != 0)
+
+
+def test_curved_collection_spreads_samples_over_the_disk_and_two_spheres(tmp_path):
+    from pbts_drake.experiments.collect import CURVED_OBJECTS, SampleObject
+
+    curved, flat = tmp_path / "curved", tmp_path / "flat"
+    n = 8
+    Collect("surface", n, seed=4, out_dir=curved, progress=False, curved=True)
+    Collect("surface", n, seed=4, out_dir=flat, progress=False)
+    meta = json.loads((curved / "meta.json").read_text())
+    assert meta["objects"][0].endswith("disk.sdf") and meta["objects"][1:] == [o.file for o in CURVED_OBJECTS]
+    assert "objects" not in json.loads((flat / "meta.json").read_text())
+    on = [SampleObject(4, i, 3) for i in range(n)]
+    assert len(set(on)) >= 2
+    assert _rows(curved) == _rows(flat)  # the same labels and displacements, on other objects
+    changes = []
+    for i, row in enumerate(_rows(curved)):
+        a = cv2.imread(str(curved / row["image"]), cv2.IMREAD_GRAYSCALE)
+        b = cv2.imread(str(flat / row["image"]), cv2.IMREAD_GRAYSCALE)
+        changes.append((on[i], float(np.mean(a != b))))
+    disk = [c for o, c in changes if o == 0]
+    spheres = [c for o, c in changes if o != 0]
+    assert disk and spheres
+    # On the disk the flat collection's image (but for the skin's history); on a sphere a smaller,
+    # rounder contact.
+    assert max(disk) < min(spheres), changes
+    with pytest.raises(ValueError, match="surface"):
+        Collect("edge", 2, seed=4, out_dir=tmp_path / "edge", progress=False, curved=True)

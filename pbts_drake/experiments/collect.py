@@ -9,9 +9,11 @@ through the station's ports exactly as the real IRB 120 would be, then
 3. slides in contact to the labelled pose F_P_S: the skin's shear comes from this motion;
 4. captures the processed tactile image there, and lifts off.
 
-The data are those of the paper: a flat disk's top face (surface) or its rim (edge). Each
-sample's random draws come from (seed, index), so the same seed gives the same data and an
-interrupted run resumes where it stopped. The folder holds ``images/{index:06d}.png``,
+The data are those of the paper: a flat disk's top face (surface) or its rim (edge). With
+``curved=True`` (surface only) each sample is taken, at random, on the flat disk or on the apex
+of one of two spheres (radius 80 and 250 mm), so that the network sees curvature as a nuisance
+too. Each sample's random draws come from (seed, index), so the same seed gives the same data
+and an interrupted run resumes where it stopped. The folder holds ``images/{index:06d}.png``,
 ``labels.csv`` (the label, then the displacement) and ``meta.json``.
 """
 
@@ -32,7 +34,7 @@ from pydrake.systems.analysis import Simulator
 
 import pbts_drake
 from pbts_drake.pose import COLUMN_SUFFIXES, COMPONENTS, PREDICTED_COMPONENTS, from_transform, to_transform
-from pbts_drake.scenario import LoadScenario, Scenario
+from pbts_drake.scenario import LoadScenario, ObjectSpec, Scenario
 from pbts_drake.station import MakeStation, StationTactip
 
 logger = logging.getLogger(__name__)
@@ -61,23 +63,44 @@ def SamplePoses(feature: str, seed: int, index: int, displacement: bool = True) 
     return label, shift
 
 
-def CollectionScenario(feature: str) -> Scenario:
-    """The paper's collection set-up: the flat disk, a stiff fast arm, frames taken on demand."""
+#: The curved surfaces of ``curved`` surface collections, beside the disk: apex-origin spheres
+#: (apex at the disk's height, clear of the disk and of each other).
+CURVED_OBJECTS = [
+    ObjectSpec("package://pbts_drake/objects/ball_r80.sdf", [350.0, 150.0, 200.0, 0.0, 0.0, 0.0]),
+    ObjectSpec("package://pbts_drake/objects/ball_r250.sdf", [350.0, -170.0, 200.0, 0.0, 0.0, 0.0]),
+]
+
+
+def SampleObject(seed: int, index: int, n_objects: int) -> int:
+    """Which of ``n_objects`` sample ``index`` is taken on (0 when there is one)."""
+    if n_objects <= 1:
+        return 0
+    return int(np.random.default_rng([seed, index, 1]).integers(n_objects))
+
+
+def CollectionScenario(feature: str, curved: bool = False) -> Scenario:
+    """The paper's collection set-up: the flat disk (and, ``curved``, two spheres), a stiff fast
+    arm, frames taken on demand."""
     from pbts_drake.cli import _scenarios_file
 
+    if curved and feature != "surface":
+        raise ValueError("curved collection is for the surface feature (the edge data are the disk's rim)")
     scenario = LoadScenario(filename=_scenarios_file(), scenario_name="disk")
+    if curved:
+        scenario.objects += [ObjectSpec(o.file, list(o.pose)) for o in CURVED_OBJECTS]
     scenario.feature.name = feature
     scenario.driver.interpolation_period_sec = 0.05
     scenario.driver.tcp_speed_mm_s = 200.0
     scenario.driver.angular_speed_deg_s = 200.0
     scenario.sensor.tactip.simulate_images = False  # no periodic frames: the procedure takes them
-    scenario.control_period_sec = 1.0  # moves are waited for (blocking, as over RAPID), not timed
+    scenario.control_period_sec = 5.0  # moves are waited for (blocking, as over RAPID), not timed
     return scenario.validate()
 
 
-def FeatureFrame(scenario: Scenario, feature: str) -> RigidTransform:
-    """X_BF of the disk feature the data are taken on: the top-face centre, or the rim at +x."""
-    X_BO = to_transform(scenario.objects[0].pose)
+def FeatureFrame(scenario: Scenario, feature: str, object_index: int = 0) -> RigidTransform:
+    """X_BF of the feature the data are taken on: an object's model frame (the disk's top-face
+    centre, a sphere's apex) for the surface, or the disk's rim at +x for the edge."""
+    X_BO = to_transform(scenario.objects[object_index].pose)
     if feature == "surface":
         return X_BO
     radius = 0.055
@@ -126,7 +149,8 @@ def _meta(feature: str, samples: int, seed: int, displacement: bool, scenario: S
         "sensor": dataclasses.asdict(scenario.sensor.tactip),
         "object": scenario.objects[0].file,
         "version": f"pbts-drake {pbts_drake.__version__}, dataset {DATASET_VERSION}",
-    }
+    } | ({"objects": [o.file for o in scenario.objects]} if feature == "surface" and len(scenario.objects) > 1
+         else {})
 
 
 def _comparable(meta: dict) -> dict:
@@ -154,13 +178,18 @@ def _completed(out_dir: Path) -> int:
 
 
 def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacement: bool = True,
-            scenario: Optional[Scenario] = None, progress: bool = True) -> dict:
-    """Collects (or resumes collecting) ``samples`` labelled tactile images into ``out_dir``."""
+            scenario: Optional[Scenario] = None, progress: bool = True, curved: bool = False) -> dict:
+    """Collects (or resumes collecting) ``samples`` labelled tactile images into ``out_dir``.
+
+    Surface samples are spread at random over the scenario's objects (each touched at its model
+    frame); ``curved`` uses :func:`CollectionScenario` with the curved objects."""
     if feature not in LABEL_RANGES:
         raise ValueError(f"unknown feature {feature!r}; expected 'surface' or 'edge'")
     if samples < 1:
         raise ValueError(f"--samples must be positive, got {samples}")
-    scenario = copy.deepcopy(scenario) if scenario is not None else CollectionScenario(feature)
+    if scenario is not None and curved:
+        raise ValueError("Collect: give either a scenario or curved=True, not both")
+    scenario = copy.deepcopy(scenario) if scenario is not None else CollectionScenario(feature, curved)
     out_dir = Path(out_dir)
     (out_dir / "images").mkdir(parents=True, exist_ok=True)
     meta = _meta(feature, samples, seed, displacement, scenario)
@@ -178,8 +207,9 @@ def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacemen
     if start:
         logger.info("resuming %s at sample %d of %d", out_dir, start, samples)
     rig = _Station(scenario)
-    X_BF = FeatureFrame(scenario, feature)
-    up = X_BF.rotation().col(2)
+    # The edge data are the disk's rim; surface data may be spread over several objects.
+    n_objects = len(scenario.objects) if feature == "surface" else 1
+    frames = [FeatureFrame(scenario, feature, i) for i in range(n_objects)]
     labels_path = out_dir / "labels.csv"
     new_file = not labels_path.exists() or start == 0
     with open(labels_path, "w" if new_file else "a", newline="") as f:
@@ -192,6 +222,8 @@ def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacemen
             indices = tqdm(indices, desc=f"collect {feature}", unit="sample", initial=start, total=samples)
         for index in indices:
             label, shift = SamplePoses(feature, seed, index, displacement)
+            X_BF = frames[SampleObject(seed, index, n_objects)]
+            up = X_BF.rotation().col(2)
             X_BS_label = X_BF @ to_transform(label)
             X_BS_touch = X_BS_label @ to_transform(shift)
             above = RigidTransform(X_BS_touch.rotation(), X_BS_touch.translation() + LIFT_MM * 1e-3 * up)

@@ -27,10 +27,17 @@ class _Motion:
     X_goal: RigidTransform
     t_start: float
     duration: float
+    q_goal: np.ndarray  # the joints at X_goal (solved when the move starts)
 
     def __post_init__(self):
         object.__setattr__(self, "X_start", RigidTransform(self.X_start))
         object.__setattr__(self, "X_goal", RigidTransform(self.X_goal))
+        q_goal = np.array(self.q_goal, dtype=float)
+        q_goal.flags.writeable = False
+        object.__setattr__(self, "q_goal", q_goal)
+
+    def reaches_goal_by(self, t: float) -> bool:
+        return t >= self.t_start + self.duration
 
     def __deepcopy__(self, memo):
         return self
@@ -85,7 +92,8 @@ class Irb120SimDriver(LeafSystem):
         X_initial = kinematics.CalcSensorPose(q_initial)
         self._command_port = self.DeclareAbstractInputPort("X_BS_command", AbstractValue.Make(X_initial))
         self._state_index = self.DeclareDiscreteState(np.concatenate([q_initial, np.zeros(6)]))
-        self._motion_index = self.DeclareAbstractState(AbstractValue.Make(_Motion(X_initial, X_initial, 0.0, 0.0)))
+        self._motion_index = self.DeclareAbstractState(
+            AbstractValue.Make(_Motion(X_initial, X_initial, 0.0, 0.0, q_initial)))
         self.DeclareVectorOutputPort("q_command", 6, self._calc_q, {self.xd_ticket()})
         self.DeclareVectorOutputPort("v_command", 6, self._calc_v, {self.xd_ticket()})
         self.DeclareAbstractOutputPort("X_BS_goal", lambda: AbstractValue.Make(RigidTransform()),
@@ -104,7 +112,7 @@ class Irb120SimDriver(LeafSystem):
             raise UnreachablePoseError(f"initial joint angles: {problem}")
         context.SetDiscreteState(self._state_index, np.concatenate([q, np.zeros(6)]))
         X = self._kinematics.CalcSensorPose(q)
-        context.SetAbstractState(self._motion_index, _Motion(X, X, context.get_time(), 0.0))
+        context.SetAbstractState(self._motion_index, _Motion(X, X, context.get_time(), 0.0, q))
 
     def _duration(self, X_from: RigidTransform, X_to: RigidTransform, q_from: np.ndarray,
                   q_to: np.ndarray) -> tuple[float, str]:
@@ -135,13 +143,15 @@ class Irb120SimDriver(LeafSystem):
                                "left in the control period: the arm lags its commands", t, duration,
                                limited_by, budget)
                 self._warned_slow = True
-            motion = _Motion(X_now, X_command, t, duration)
+            motion = _Motion(X_now, X_command, t, duration, q_goal)
             state.get_mutable_abstract_state(self._motion_index).set_value(motion)
-        if t >= motion.t_start + motion.duration:  # q is already on the goal: come to rest
+        if motion.reaches_goal_by(t):  # q is already on the goal: come to rest
             if np.any(qv[6:]):
                 state.get_mutable_discrete_state(self._state_index).set_value(np.concatenate([q, np.zeros(6)]))
             return
-        q_next = self._kinematics.Solve(motion.pose_at(t + self._h), q)
+        # The last sample of a move is its goal, solved already.
+        q_next = (motion.q_goal if motion.reaches_goal_by(t + self._h)
+                  else self._kinematics.Solve(motion.pose_at(t + self._h), q))
         state.get_mutable_discrete_state(self._state_index).set_value(np.concatenate([q_next, (q_next - q) / self._h]))
 
     def _calc_q(self, context: Context, output) -> None:
