@@ -211,7 +211,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                              "an independent test set needs another seed")
         data_dir = args.out / "test_data"
         Collect(predictor.feature, args.samples, args.seed, data_dir, progress=sys.stderr.isatty(),
-                displacement=not args.no_displacement)
+                displacement=not args.no_displacement, curved=args.curved)
     metrics = evaluate(predictor, load_dataset(data_dir), args.out)
     print(f"test MAE on {metrics['n']} {predictor.feature} samples ({data_dir}):")
     print(format_comparison(metrics))
@@ -307,6 +307,8 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--out", type=Path, required=True, help="folder for metrics.json, plots and the test data")
     evaluate.add_argument("--data", type=Path, help="use this test dataset instead of collecting one")
     evaluate.add_argument("--no-displacement", action="store_true", help="test data without sliding")
+    evaluate.add_argument("--curved", action="store_true",
+                          help="surface test data on the flat disk and two spheres (as collect --curved)")
     evaluate.set_defaults(func=cmd_evaluate)
     search = sub.add_parser("search", help="Optuna hyper-parameter search on validation loss")
     learning_cli.add_search_arguments(search)

@@ -21,3 +21,11 @@ def test_evaluate_refuses_the_training_seed(tiny_model, tmp_path, capsys):
     rc = main(["evaluate", "--model", str(model_dir), "--samples", "4", "--seed", "5", "--out", str(tmp_path)])
     assert rc == 2
     assert "seed of the model's training data" in capsys.readouterr().err
+
+
+def test_evaluate_curved_is_for_the_surface(tiny_model, tmp_path, capsys):
+    model_dir, _ = tiny_model  # an edge model: its data are the disk's rim
+    rc = main(["evaluate", "--model", str(model_dir), "--samples", "4", "--seed", "77", "--curved",
+               "--out", str(tmp_path)])
+    assert rc == 2
+    assert "curved collection is for the surface feature" in capsys.readouterr().err

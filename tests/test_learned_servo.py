@@ -39,10 +39,9 @@ def test_learned_loop_traces_the_sphere(tmp_path, phi_deg):
     assert summary["completed"], summary["error"]
     data = ReadTrajectory(tmp_path / "trajectory.csv")
     assert summary["contact_path_length_mm"] > 85
-    # Target 0.2 mm; measured 0.22-0.25: the estimate's bias while sliding on the curved surface
-    # (0.1-0.2 mm) grows as the tip tilts to 37 deg, beyond the training poses (gravity sag; the
-    # paper drifts to 0.4 mm).
-    assert np.max(np.abs(data["true_z_mm"][SETTLE:] + 3)) < 0.3
+    # The target; measured 0.12-0.16 mm (the surface model is trained on flat and curved
+    # surfaces: trained on the flat disk alone it reads the sphere 0.1-0.2 mm too shallow).
+    assert np.max(np.abs(data["true_z_mm"][SETTLE:] + 3)) < 0.2
     tilt = np.degrees(np.arccos(np.cos(np.radians(data["true_alpha_deg"])) * np.cos(np.radians(data["true_beta_deg"]))))
     assert np.max(tilt[SETTLE:]) < 5
 

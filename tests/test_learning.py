@@ -283,6 +283,18 @@ def test_l1_loss_is_the_validation_mae(surface_data, tmp_path):
     assert float(np.mean(np.abs(scaled))) == pytest.approx(metrics["best_val_loss"], rel=1e-3)
 
 
+def test_auto_precision_is_resolved_and_recorded(surface_data, tmp_path):
+    from pbts_drake.learning.model import resolve_precision
+
+    cpu = torch.device("cpu")
+    assert resolve_precision("float32", cpu) == "float32" and resolve_precision("bfloat16", cpu) == "bfloat16"
+    resolved = resolve_precision("auto", cpu)
+    assert resolved in ("float32", "bfloat16")
+    train_set, val_set = split(surface_data, 32, 16, seed=0)
+    train(train_set, val_set, TINY.replace(precision="auto", max_epochs=1), tmp_path / "m", progress=False)
+    assert json.loads((tmp_path / "m" / "meta.json").read_text())["config"]["precision"] == resolved
+
+
 def test_bfloat16_trained_network_predicts_in_float32(surface_data, tmp_path):
     """bfloat16 is a training precision: the weights are float32 and CPU predictions run float32."""
     train_set, val_set = split(surface_data, 64, 32, seed=0)

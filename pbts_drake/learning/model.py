@@ -29,7 +29,7 @@ ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU}
 DEVICES = ("cpu", "cuda", "auto")
 #: Arithmetic of the conv layers: float32, or bfloat16 autocast (weights stay float32; fast on
 #: CPUs with AMX/AVX512-BF16 and on GPUs).
-PRECISIONS = ("float32", "bfloat16")
+PRECISIONS = ("float32", "bfloat16", "auto")
 #: Training losses the config may name, on the labels scaled to [-1, 1]: the mean squared error
 #: (the paper's) or the mean absolute error (the metric the accuracy targets are stated in).
 LOSSES = {"mse": nn.MSELoss, "l1": nn.L1Loss}
@@ -48,7 +48,8 @@ class PoseNetConfig:
     restored); the learning rate is multiplied by ``lr_factor`` after ``lr_patience`` epochs without
     improvement, down to ``min_learning_rate``; ``max_train_time_s`` (optional) stops training
     after the epoch that passes that wall time. ``device``: "cpu" (default), "cuda[:N]", or
-    "auto" (CUDA when available). ``precision``: "float32" (default) or "bfloat16" (autocast of
+    "auto" (CUDA when available). ``precision``: "float32" (default), "auto" (bfloat16 where the
+    device computes it natively, see :func:`resolve_precision`) or "bfloat16" (autocast of
     the conv layers; the dense layers and the loss stay float32; AMX makes it about twice as fast
     to train on this CPU; the weights are float32 and CPU predictions run in float32). ``mirror_augmentation``: train on
     randomly mirrored images with their labels' signs changed (the set-up's symmetries, see
@@ -152,6 +153,20 @@ class PoseNetConfig:
         if unknown:
             raise ValueError(f"PoseNetConfig: unknown fields {unknown}")
         return cls(**dict(values))
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """``"auto"`` -> "bfloat16" on a CUDA device or a CPU with native bfloat16 (AVX512-BF16/AMX
+    through oneDNN), else "float32"; other values unchanged."""
+    if precision != "auto":
+        return precision
+    if device.type == "cuda":
+        return "bfloat16" if torch.cuda.is_bf16_supported() else "float32"
+    try:
+        native = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # a build without oneDNN
+        native = False
+    return "bfloat16" if native else "float32"
 
 
 def resolve_device(device: str) -> torch.device:
@@ -260,7 +275,7 @@ class PoseNet(nn.Module):
         if images.dtype == torch.uint8:
             images = images.float().mul_(1.0 / 255.0)
         images = images.contiguous(memory_format=torch.channels_last)
-        if self.config.precision == "bfloat16":
+        if self.config.precision != "float32" and resolve_precision(self.config.precision, images.device) == "bfloat16":
             with torch.autocast(images.device.type, dtype=torch.bfloat16):
                 features = self.features(images)
             features = features.float()

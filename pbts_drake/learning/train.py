@@ -31,7 +31,7 @@ from tqdm.auto import tqdm
 from pbts_drake.learning import COLUMN_NAMES
 from pbts_drake.learning.augment import MirrorAugmentation
 from pbts_drake.learning.dataset import TactileDataset
-from pbts_drake.learning.model import LOSSES, PoseNet, PoseNetConfig, resolve_device
+from pbts_drake.learning.model import LOSSES, PoseNet, PoseNetConfig, resolve_device, resolve_precision
 
 logger = logging.getLogger(__name__)
 
@@ -119,6 +119,7 @@ def train(train_set: TactileDataset, val_set: TactileDataset, config: PoseNetCon
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     device = resolve_device(config.device)
+    config = config.replace(precision=resolve_precision(config.precision, device))  # recorded as used
     seed_everything(config.seed)
     deterministic_before = torch.are_deterministic_algorithms_enabled()
     if device.type == "cpu":
