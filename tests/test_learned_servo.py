@@ -1,8 +1,7 @@
 """The loop closed on the shipped PoseNets (the paper's learned servo experiments).
 
-The bounds are the issue's where the shipped models meet them (sphere tilt; the disk loop
-closing); elsewhere they are regression bounds on what the shipped models measurably do, with
-the issue's target in a comment (see the README's PoseNet results)."""
+The bounds are the issue's targets, which the shipped models meet (measured values in the
+comments; see the README's PoseNet results)."""
 
 import numpy as np
 import pytest
@@ -51,8 +50,8 @@ def test_learned_loop_goes_round_the_disk(tmp_path):
     assert summary["completed"], summary["error"]
     data = ReadTrajectory(tmp_path / "trajectory.csv")
     assert summary["loop_closed_at_step"] is not None
-    assert np.max(np.abs(data["true_x_mm"][SETTLE:])) < 0.6  # target 0.5 mm; measured 0.51
-    assert np.max(np.abs(data["true_gamma_deg"][SETTLE:])) < 5  # the target; measured 4.1
+    assert np.max(np.abs(data["true_x_mm"][SETTLE:])) < 0.5  # the target; measured 0.39
+    assert np.max(np.abs(data["true_gamma_deg"][SETTLE:])) < 5  # the target; measured 2.8
 
 
 def test_the_loop_alone_runs_without_ground_truth_or_loggers():

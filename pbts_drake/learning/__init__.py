@@ -13,7 +13,7 @@ Modules (imported lazily so that ``import pbts_drake.learning`` stays cheap):
   ``LabelScaler``, ``split``.
 - :mod:`~pbts_drake.learning.model`: ``PoseNetConfig``, the ``PAPER`` and ``CPU_DEFAULT``
   presets, ``PoseNet``.
-- :mod:`~pbts_drake.learning.train`: ``train`` (Adam, MSE, early stopping, LR on plateau).
+- :mod:`~pbts_drake.learning.train`: ``train`` (Adam, MSE or MAE, early stopping, LR on plateau).
 - :mod:`~pbts_drake.learning.predictor`: ``PosePredictor`` (trained model -> 6-vectors).
 - :mod:`~pbts_drake.learning.evaluate`: ``evaluate`` and the paper's accuracy table.
 - :mod:`~pbts_drake.learning.search`: Optuna TPE search over activation/dropout/L1/L2/LR.

@@ -7,11 +7,12 @@ dropout, one dense layer -> activation, dropout, linear output of the predicted 
 (scaled to [-1, 1] by :class:`~pbts_drake.learning.dataset.LabelScaler`). No batch norm.
 Weights are initialised as Keras does (Glorot-uniform kernels, zero biases) and the L1/L2
 weight penalties are Keras' kernel regularisers: ``l1 * sum|W| + l2 * sum W^2`` over the conv and
-dense kernels (not the biases), added to the MSE loss during training.
+dense kernels (not the biases), added to the loss (MSE, or MAE) during training.
 
 Two presets, each per feature: :data:`PAPER` (the paper's table; 256 filters; heavy on a CPU)
-and :data:`CPU_DEFAULT` (much smaller: 8-16-32-64-64 kernels, mirror augmentation, a moving
-average of the weights; 14 minutes on a 2-core CPU, the accuracy measured in ``TUNING.md``).
+and :data:`CPU_DEFAULT` (much smaller: 16-16-32-64-64 (surface) or 16-32-64-64-64 (edge)
+kernels, the MAE loss, bfloat16 where the CPU has it, mirror augmentation, a moving average of the
+weights; 14 minutes on a 2-core CPU, the accuracy measured in ``TUNING.md``).
 """
 
 from __future__ import annotations
@@ -188,16 +189,15 @@ PAPER: dict[str, PoseNetConfig] = {
     "edge": PoseNetConfig(**_PAPER_COMMON, activation="relu", dropout=0.07, l1=1e-4, l2=0.0019),
 }
 
-_CPU_COMMON = dict(conv_layers=5, filters=(8, 16, 32, 64, 64), kernel_size=3, dense_units=128, batch_size=32,
-                   learning_rate=1e-3, max_epochs=200, patience=8, lr_patience=2, lr_factor=0.5,
-                   max_train_time_s=14 * 60.0)
+_CPU_COMMON = dict(conv_layers=5, kernel_size=3, batch_size=32, learning_rate=1e-3, max_epochs=200, patience=8,
+                   lr_patience=2, lr_factor=0.5, max_train_time_s=14 * 60.0, loss="l1", precision="auto",
+                   activation="relu", dropout=0.1, l1=0.0, l2=1e-5, mirror_augmentation=True, ema_decay=0.998)
 
 #: Small PoseNets that train on a 2-core CPU in minutes (measurements in TUNING.md), per feature.
 CPU_DEFAULT: dict[str, PoseNetConfig] = {
-    "surface": PoseNetConfig(**_CPU_COMMON, activation="relu", dropout=0.1, l1=0.0, l2=1e-5,
-                             mirror_augmentation=True, ema_decay=0.998),
-    "edge": PoseNetConfig(**_CPU_COMMON, activation="relu", dropout=0.1, l1=0.0, l2=1e-5,
-                          mirror_augmentation=True, ema_decay=0.998),
+    "surface": PoseNetConfig(**_CPU_COMMON, filters=(16, 16, 32, 64, 64), dense_units=128),
+    # The edge's x and gamma need more capacity, and the learning rate annealed to the budget's end.
+    "edge": PoseNetConfig(**_CPU_COMMON, filters=(16, 32, 64, 64, 64), dense_units=256, cosine_anneal=True),
 }
 
 #: Named presets, for the command line.
