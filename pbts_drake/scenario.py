@@ -111,6 +111,7 @@ class Scenario:
     estimator: str = "oracle"  # or "posenet"
     model: Optional[str] = None  # PoseNet model folder (default: the shipped models/<feature>)
     mirror_average: Optional[bool] = None  # PoseNet test-time mirroring (default: if trained with mirrors)
+    estimator_threads: int = 1  # PoseNet intra-op threads on a CPU (2 is faster on an idle 2-core machine)
     seed: int = 0
     edge_probe_depth_mm: Optional[float] = None
     record_contact_force: bool = True  # fill trajectory.csv's force_n (about 1 ms per step)
@@ -141,6 +142,8 @@ class Scenario:
             raise ValueError(f"scenario: edge_probe_depth_mm must be positive, got {self.edge_probe_depth_mm}")
         if self.steps < 0:
             raise ValueError(f"scenario: steps must be >= 0, got {self.steps}")
+        if not isinstance(self.estimator_threads, int) or self.estimator_threads < 1:
+            raise ValueError(f"scenario: estimator_threads must be a positive integer, got {self.estimator_threads!r}")
         if self.estimator not in ("oracle", "posenet"):
             raise ValueError(f"scenario: estimator {self.estimator!r} is unknown (expected 'oracle' or 'posenet')")
         d = self.driver

@@ -29,6 +29,23 @@ def test_estimate_from_an_image(tiny_model):
     np.testing.assert_allclose(X.translation() * 1e3, estimate[:3], atol=1e-9)
 
 
+def test_threads_set_torch_intra_op_threads(tiny_model):
+    import torch
+
+    model_dir, data = tiny_model
+    before = torch.get_num_threads()
+    try:
+        image = data.images[0, 0].numpy()
+        two = PoseEstimator(model_dir, "edge", TactipSensorConfig(), threads=2)
+        assert torch.get_num_threads() == 2
+        on_two = two.predictor.predict_one(image)
+        one = PoseEstimator(model_dir, "edge", TactipSensorConfig())
+        assert torch.get_num_threads() == 1
+        np.testing.assert_allclose(one.predictor.predict_one(image), on_two, atol=1e-5)
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_no_contact_is_a_clear_error(tiny_model):
     model_dir, data = tiny_model
     estimator = PoseEstimator(model_dir, "edge", TactipSensorConfig())

@@ -187,6 +187,7 @@ def test_feature_bounds_override_from_yaml():
         ("steps: 1.5", ["steps", "int"]),
         ("steps: -1", ["steps", ">= 0"]),
         ("estimator: magic", ["estimator", "magic"]),
+        ("estimator_threads: 0", ["estimator_threads", "positive"]),
         ("- 1\n- 2\n", ["dict"]),
     ],
 )

@@ -201,6 +201,10 @@ def RunBench(repeats: int = 3) -> dict:
             _servo_step_ms(learned, repeats, record=False), "ms", "<= 3.5 ms")
         add(f"learned servo step ({feature}), with the ground truth and the loggers of a servo run",
             _servo_step_ms(learned, repeats), "ms")
+        learned.estimator_threads = 2
+        add(f"learned servo step ({feature}), the loop alone, PoseNet on 2 threads (estimator_threads: 2)",
+            _servo_step_ms(learned, repeats, record=False), "ms", "<= 3.5 ms")
+        learned.estimator_threads = 1
         learned.mirror_average = False
         add(f"learned servo step ({feature}), the loop alone, one image per estimate (no test-time mirroring)",
             _servo_step_ms(learned, repeats, record=False), "ms", "<= 3.5 ms")

@@ -55,7 +55,7 @@ def ReplayLog(log_file: Path, scenario: Scenario, model_dir: Path, out_dir: Path
         raise ValueError(f"{log_file} holds no complete control step (channels {sorted(_TYPES)})")
     feature = resolve_feature(scenario.feature)
     estimator = PoseEstimator(model_dir, feature.name, scenario.sensor.tactip,
-                              mirror_average=scenario.mirror_average)
+                              mirror_average=scenario.mirror_average, threads=scenario.estimator_threads)
     e_context = estimator.CreateDefaultContext()
     estimator.GetInputPort("in_contact").FixValue(e_context, [1.0])
     first = steps[complete[0]]

@@ -106,7 +106,8 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None, rec
     if scenario.estimator == "posenet":
         estimator = builder.AddNamedSystem("pose_estimator", PoseEstimator(
             ModelDir(scenario, feature), feature.name, scenario.sensor.tactip,
-            mirror_average=scenario.mirror_average))
+            mirror_average=scenario.mirror_average,
+            threads=scenario.estimator_threads))
         builder.Connect(station.GetOutputPort("tactip.tactile_image"), estimator.GetInputPort("tactile_image"))
         builder.Connect(station.GetOutputPort("tactip.in_contact"), estimator.GetInputPort("in_contact"))
     else:

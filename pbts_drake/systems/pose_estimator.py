@@ -53,15 +53,16 @@ class PoseEstimator(LeafSystem):
     """
 
     def __init__(self, model_dir: Path, feature: str, sensor_config: Optional[TactipSensorConfig] = None,
-                 device: str = "cpu", mirror_average: Optional[bool] = None):
+                 device: str = "cpu", mirror_average: Optional[bool] = None, threads: int = 1):
         super().__init__()
-        # One image per control step: a single intra-op thread is faster, and torch's spinning
-        # worker threads would otherwise starve the renderer and the rest of the loop (measured:
-        # 150 ms a step with two threads on two cores, a few ms with one).
+        # torch's intra-op threads (process-wide). One is the safe default: the workers spin
+        # between calls and can starve the renderer and the rest of the loop when the machine is
+        # busy (measured once: 150 ms a step with two threads on two loaded cores). On an idle
+        # 2-core machine two are faster (a mirror-averaged edge step 5.7 -> 4.7 ms).
         if device == "cpu":
             import torch
 
-            torch.set_num_threads(1)
+            torch.set_num_threads(int(threads))
         self._predictor = PosePredictor(model_dir, device=device, mirror_average=mirror_average)
         size = sensor_config.image_processing.size if sensor_config else self._predictor.image_size
         self._predictor.check_compatible(feature, size,
