@@ -271,6 +271,12 @@ class PoseNet(nn.Module):
             total = total + self.config.l2 * sum(w.square().sum() for w in self.kernels())
         return total
 
+    def float32_inference_module(self) -> nn.Module:
+        """This network (sharing its weights) computed in float32 as conv -> activation -> pool,
+        the paper's order and the same function, so that freezing fuses each activation into its
+        convolution; eval mode."""
+        return _Float32InferenceOrder(self).eval()
+
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         if images.dtype == torch.uint8:
             images = images.float().mul_(1.0 / 255.0)
@@ -282,3 +288,20 @@ class PoseNet(nn.Module):
         else:
             features = self.features(images)
         return self.head(features)
+
+
+class _Float32InferenceOrder(nn.Module):
+    """See :meth:`PoseNet.float32_inference_module`."""
+
+    def __init__(self, model: PoseNet):
+        super().__init__()
+        layers = list(model.features)  # conv, pool, activation per layer (see PoseNet.__init__)
+        reordered: list[nn.Module] = []
+        for conv, pool, activation in zip(layers[0::3], layers[1::3], layers[2::3]):
+            reordered += [conv, activation, pool]
+        self.features = nn.Sequential(*reordered)
+        self.head = model.head
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        images = images.float().mul_(1.0 / 255.0).contiguous(memory_format=torch.channels_last)
+        return self.head(self.features(images))

@@ -65,25 +65,6 @@ def _sensor_mismatches(expected: Mapping, actual: Mapping, prefix: str = "") -> 
     return out
 
 
-class _FusableLayerOrder(torch.nn.Module):
-    """A PoseNet computed as conv -> activation -> pool (the paper's order; the same function as
-    the training order, see :class:`PoseNet`), so that freezing fuses each activation into its
-    convolution."""
-
-    def __init__(self, model: PoseNet):
-        super().__init__()
-        layers = list(model.features)
-        reordered = []
-        for conv, pool, activation in zip(layers[0::3], layers[1::3], layers[2::3]):
-            reordered += [conv, activation, pool]
-        self.features = torch.nn.Sequential(*reordered)
-        self.head = model.head
-
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        images = images.float().mul_(1.0 / 255.0).contiguous(memory_format=torch.channels_last)
-        return self.head(self.features(images))
-
-
 class PosePredictor:
     """Loads a trained PoseNet folder and predicts paper 6-vectors from tactile images.
 
@@ -136,11 +117,9 @@ class PosePredictor:
         """The network frozen for inference in float32 (TorchScript, oneDNN weight layouts): the
         same outputs (to float rounding) in about half the time of the eager module on a CPU."""
         example = torch.zeros((1, 1, self.image_size, self.image_size), dtype=torch.uint8)
-        float32 = PoseNet(self.config.replace(precision="float32"), self.scaler.n_outputs, self.image_size)
-        float32.load_state_dict(self.model.state_dict())
         with torch.inference_mode(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # tracing notes the uint8 branch of forward: inputs are always uint8
-            traced = torch.jit.trace(_FusableLayerOrder(float32).eval(), example)
+            traced = torch.jit.trace(self.model.float32_inference_module(), example)
             return torch.jit.optimize_for_inference(torch.jit.freeze(traced))
 
     @property
