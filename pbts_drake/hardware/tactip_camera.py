@@ -70,6 +70,7 @@ from pydrake.systems.sensors import ImageGrey8U
 
 from pbts_drake.sensor.config import ImageProcessingConfig
 from pbts_drake.sensor.image_processing import process_frame
+from pbts_drake.shared_value import SharedWhenCopied
 
 logger = logging.getLogger(__name__)
 
@@ -103,7 +104,7 @@ class TactipCameraConfig:
         return self
 
 
-class CameraFrame:
+class CameraFrame(SharedWhenCopied):
     """One captured frame and what was measured on it (immutable; copies share the arrays)."""
 
     def __init__(self, camera_image: np.ndarray, tactile_image: np.ndarray, marker_px: np.ndarray,
@@ -113,12 +114,6 @@ class CameraFrame:
         self.marker_px = marker_px  # (N, 2) camera pixels, NaN where not found
         self.in_contact = in_contact
         self.index = index
-
-    def __deepcopy__(self, memo):
-        return self
-
-    def __copy__(self):
-        return self
 
 
 @dataclass(frozen=True)

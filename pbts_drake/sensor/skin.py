@@ -47,12 +47,13 @@ from pydrake.math import RigidTransform, RollPitchYaw
 from pbts_drake.sensor.config import TactipSensorConfig
 from pbts_drake.sensor.contact import DepthProbe
 from pbts_drake.sensor.pins import pin_directions, tangent_frames
+from pbts_drake.shared_value import SharedWhenCopied
 
 _GRADIENT_STEP = 1.0e-3  # arc length (m) of the finite differences for the skin slope
 
 
 @dataclasses.dataclass(frozen=True)
-class SkinState:
+class SkinState(SharedWhenCopied):
     """The sensor's mechanical state between frames.
 
     Immutable (its shear array is read-only and it is never changed in place), so Drake's state
@@ -67,12 +68,6 @@ class SkinState:
         shear = np.array(self.shear, dtype=float)
         shear.flags.writeable = False
         object.__setattr__(self, "shear", shear)
-
-    def __deepcopy__(self, memo):
-        return self
-
-    def __copy__(self):
-        return self
 
     @staticmethod
     def rest(X_BS: RigidTransform) -> "SkinState":

@@ -12,12 +12,13 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import Context, LeafSystem, State
 
 from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
+from pbts_drake.shared_value import SharedWhenCopied
 
 logger = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass(frozen=True)
-class _Motion:
+class _Motion(SharedWhenCopied):
     """The straight-line segment being executed (an abstract state value).
 
     Immutable (it holds its own copies of the poses), so Drake's state copies share it instead
@@ -38,9 +39,6 @@ class _Motion:
 
     def reaches_goal_by(self, t: float) -> bool:
         return t >= self.t_start + self.duration
-
-    def __deepcopy__(self, memo):
-        return self
 
     def pose_at(self, t: float) -> RigidTransform:
         s = 1.0 if self.duration <= 0 else min(max((t - self.t_start) / self.duration, 0.0), 1.0)

@@ -14,6 +14,7 @@ from pbts_drake.sensor.contact import DepthProbe, contact_force, refine_along_ra
 from pbts_drake.sensor.image_processing import process_cropped
 from pbts_drake.sensor.rendering import TactipCamera
 from pbts_drake.sensor.skin import SkinModel, SkinState
+from pbts_drake.shared_value import SharedWhenCopied
 
 
 def _grey_image(array: np.ndarray) -> ImageGrey8U:
@@ -22,7 +23,7 @@ def _grey_image(array: np.ndarray) -> ImageGrey8U:
     return image
 
 
-class TactipFrame:
+class TactipFrame(SharedWhenCopied):
     """One sensor frame: everything the outputs show until the next frame.
 
     A frame is immutable once made, so copies (Drake clones abstract state) share its arrays."""
@@ -35,12 +36,6 @@ class TactipFrame:
         self.indentation_max = indentation_max  # m
         self.index = index
         self._camera = camera
-
-    def __deepcopy__(self, memo):
-        return self
-
-    def __copy__(self):
-        return self
 
     @property
     def camera_image(self) -> np.ndarray:
