@@ -283,6 +283,48 @@ def test_l1_loss_is_the_validation_mae(surface_data, tmp_path):
     assert float(np.mean(np.abs(scaled))) == pytest.approx(metrics["best_val_loss"], rel=1e-3)
 
 
+def test_loss_weights_weigh_each_component(surface_data, tmp_path):
+    """The validation loss is the weighted mean absolute error; the weights' mean is 1."""
+    train_set, val_set = split(surface_data, 160, 40, seed=0)
+    config = TINY.replace(loss="l1", loss_weights={"z": 3.0})
+    weights = config.component_weights(train_set.scaler.components)
+    torch.testing.assert_close(weights, torch.tensor([1.8, 0.6, 0.6]))
+    metrics = train(train_set, val_set, config, tmp_path / "m", progress=False)
+    predicted = PosePredictor(tmp_path / "m", mirror_average=False).predict(val_set.images.numpy()[:, 0])
+    scaled = np.abs(val_set.scaler.scale(predicted) - val_set.scaler.scale(val_set.poses.numpy()))
+    assert float(np.mean(scaled * weights.numpy())) == pytest.approx(metrics["best_val_loss"], rel=1e-3)
+    assert json.loads((tmp_path / "m" / "meta.json").read_text())["config"]["loss_weights"] == {"z": 3.0}
+    with pytest.raises(ValueError, match="loss_weights"):
+        PoseNetConfig(loss_weights={"zz": 1.0})
+    with pytest.raises(ValueError, match="loss_weights"):
+        PoseNetConfig(loss_weights={"z": 0.0})
+
+
+def test_coord_channels_tell_the_network_where_it_looks(surface_data, tmp_path):
+    """With coordinate channels the first layer reads (image, column, row); the frozen predictor
+    gives the eager network's answers at any batch size."""
+    config = TINY.replace(coord_channels=True)
+    model = PoseNet(config, 3, SIZE).eval()
+    first = next(m for m in model.features if isinstance(m, torch.nn.Conv2d))
+    assert first.in_channels == 3
+    assert "coords" not in model.state_dict()  # fixed, not a weight
+    # A kernel that reads only the column channel sees the column, whatever the image.
+    with torch.no_grad():
+        first.weight.zero_()
+        first.bias.zero_()
+        first.weight[0, 1, 1, 1] = 1.0
+        columns = first(model.with_coords(torch.zeros(1, 1, SIZE, SIZE)))[0, 0]
+    torch.testing.assert_close(columns[0], torch.linspace(-1, 1, SIZE))
+    train_set, val_set = split(surface_data, 64, 32, seed=0)
+    train(train_set, val_set, config.replace(max_epochs=2), tmp_path / "m", progress=False)
+    predictor = PosePredictor(tmp_path / "m", mirror_average=False)
+    images = val_set.images.numpy()[:, 0]
+    with torch.inference_mode():
+        eager = predictor.model(torch.from_numpy(images[:, None])).numpy()
+    np.testing.assert_allclose(predictor.scaler.scale(predictor.predict(images)), eager, atol=1e-5)
+    np.testing.assert_allclose(predictor.predict(images[:1]), predictor.predict(images)[:1], atol=1e-4)
+
+
 def test_auto_precision_is_resolved_and_recorded(surface_data, tmp_path):
     from pbts_drake.learning.model import resolve_precision
 

@@ -18,11 +18,13 @@ weights; 14 minutes on a 2-core CPU, the accuracy measured in ``TUNING.md``).
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import torch
 from torch import nn
+
+from pbts_drake.learning import COMPONENTS
 
 #: Activations the config may name.
 ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU}
@@ -34,6 +36,18 @@ PRECISIONS = ("float32", "bfloat16", "auto")
 #: Training losses the config may name, on the labels scaled to [-1, 1]: the mean squared error
 #: (the paper's) or the mean absolute error (the metric the accuracy targets are stated in).
 LOSSES = {"mse": nn.MSELoss, "l1": nn.L1Loss}
+
+
+class WeightedLoss(nn.Module):
+    """One of :data:`LOSSES` with a weight per output column (the mean over all elements)."""
+
+    def __init__(self, loss: str, weights: torch.Tensor):
+        super().__init__()
+        self.elementwise = LOSSES[loss](reduction="none")
+        self.register_buffer("weights", weights.reshape(1, -1))
+
+    def forward(self, predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        return (self.elementwise(predicted, target) * self.weights).mean()
 
 
 @dataclass(frozen=True)
@@ -59,7 +73,13 @@ class PoseNetConfig:
     the learning rate (as the plateau rule leaves it) is also scaled by a cosine from 1 to 0 over
     the training budget, whichever of ``max_epochs`` and ``max_train_time_s`` runs out first, so a
     time-limited run ends at a small learning rate. ``loss``: the training and validation loss,
-    "mse" (the paper's) or "l1" (mean absolute error), see :data:`LOSSES`.
+    "mse" (the paper's) or "l1" (mean absolute error), see :data:`LOSSES`. ``coord_channels``:
+    the first conv layer also reads two fixed channels of the pixel's column and row, scaled to
+    [-1, 1] ("CoordConv", Liu et al. 2018), so that its features can carry where in the image
+    they are, not only what they see (an addition to the paper's network; off in PAPER).
+    ``loss_weights``: per-component weights of the loss, e.g. ``{"x": 2.0}`` (components not
+    named weigh 1; the weights of the predicted components are normalised to a mean of 1), to
+    spend the network's capacity where the accuracy target is tightest.
     """
 
     conv_layers: int = 5
@@ -85,6 +105,8 @@ class PoseNetConfig:
     ema_decay: float = 0.0
     cosine_anneal: bool = False
     loss: str = "mse"
+    coord_channels: bool = False
+    loss_weights: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self):
         def positive_int(name):
@@ -120,13 +142,19 @@ class PoseNetConfig:
             raise ValueError(f"PoseNetConfig.lr_factor must be in (0, 1), got {self.lr_factor}")
         if self.max_train_time_s is not None and not self.max_train_time_s > 0:
             raise ValueError(f"PoseNetConfig.max_train_time_s must be positive or None, got {self.max_train_time_s}")
-        for name in ("mirror_augmentation", "cosine_anneal"):
+        for name in ("mirror_augmentation", "cosine_anneal", "coord_channels"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"PoseNetConfig.{name} must be true or false, got {getattr(self, name)!r}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"PoseNetConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.loss not in LOSSES:
             raise ValueError(f"PoseNetConfig.loss must be one of {list(LOSSES)}, got {self.loss!r}")
+        if not isinstance(self.loss_weights, Mapping) or any(
+                k not in COMPONENTS or isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0
+                for k, v in self.loss_weights.items()):
+            raise ValueError(f"PoseNetConfig.loss_weights must map components {list(COMPONENTS)} to positive "
+                             f"numbers, got {self.loss_weights!r}")
+        object.__setattr__(self, "loss_weights", {k: float(v) for k, v in self.loss_weights.items()})
         if self.precision not in PRECISIONS:
             raise ValueError(f"PoseNetConfig.precision must be one of {list(PRECISIONS)}, got {self.precision!r}")
         if self.device not in DEVICES and not self.device.startswith("cuda:"):
@@ -138,6 +166,11 @@ class PoseNetConfig:
         if isinstance(self.filters, tuple):
             return self.filters
         return (self.filters,) * self.conv_layers
+
+    def component_weights(self, components: tuple[str, ...]) -> torch.Tensor:
+        """The loss weight of each of ``components`` (in order), normalised to a mean of 1."""
+        weights = torch.tensor([self.loss_weights.get(c, 1.0) for c in components], dtype=torch.float32)
+        return weights * (len(components) / weights.sum())
 
     def replace(self, **changes: Any) -> "PoseNetConfig":
         """A copy with some fields changed (validated)."""
@@ -235,7 +268,13 @@ class PoseNet(nn.Module):
         self.image_size = image_size
         act = ACTIVATIONS[config.activation]
         layers: list[nn.Module] = []
-        channels = 1
+        channels = 3 if config.coord_channels else 1
+        if config.coord_channels:
+            ramp = torch.linspace(-1.0, 1.0, image_size)
+            coords = torch.stack([ramp.expand(image_size, image_size), ramp[:, None].expand(image_size, image_size)])
+            self.register_buffer("coords", coords[None].contiguous(), persistent=False)  # (1, 2, H, W): column, row
+        else:
+            self.coords = None
         for width in config.layer_filters:
             # conv -> pool -> activation equals the paper's conv -> activation -> pool exactly (a max
             # commutes with a non-decreasing activation) at a quarter of the activation's cost.
@@ -277,10 +316,17 @@ class PoseNet(nn.Module):
         convolution; eval mode."""
         return _Float32InferenceOrder(self).eval()
 
+    def with_coords(self, images: torch.Tensor) -> torch.Tensor:
+        """(N, 1, H, W) float images -> the first layer's input (the coordinate channels appended
+        where the config asks for them), channels-last."""
+        if self.coords is not None:
+            images = torch.cat([images, self.coords.expand(images.size(0), -1, -1, -1)], dim=1)  # size(0): traced as dynamic
+        return images.contiguous(memory_format=torch.channels_last)
+
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         if images.dtype == torch.uint8:
             images = images.float().mul_(1.0 / 255.0)
-        images = images.contiguous(memory_format=torch.channels_last)
+        images = self.with_coords(images)
         if self.config.precision != "float32" and resolve_precision(self.config.precision, images.device) == "bfloat16":
             with torch.autocast(images.device.type, dtype=torch.bfloat16):
                 features = self.features(images)
@@ -301,7 +347,8 @@ class _Float32InferenceOrder(nn.Module):
             reordered += [conv, activation, pool]
         self.features = nn.Sequential(*reordered)
         self.head = model.head
+        self.with_coords = model.with_coords
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        images = images.float().mul_(1.0 / 255.0).contiguous(memory_format=torch.channels_last)
+        images = self.with_coords(images.float().mul_(1.0 / 255.0))
         return self.head(self.features(images))

@@ -31,7 +31,7 @@ from tqdm.auto import tqdm
 from pbts_drake.learning import COLUMN_NAMES
 from pbts_drake.learning.augment import MirrorAugmentation
 from pbts_drake.learning.dataset import TactileDataset
-from pbts_drake.learning.model import LOSSES, PoseNet, PoseNetConfig, resolve_device, resolve_precision
+from pbts_drake.learning.model import PoseNet, PoseNetConfig, WeightedLoss, resolve_device, resolve_precision
 
 logger = logging.getLogger(__name__)
 
@@ -149,7 +149,7 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
     plateau = torch.optim.lr_scheduler.ReduceLROnPlateau(
         optimizer, mode="min", factor=config.lr_factor, patience=config.lr_patience,
         min_lr=config.min_learning_rate)
-    loss_fn = LOSSES[config.loss]()
+    loss_fn = WeightedLoss(config.loss, config.component_weights(scaler.components)).to(device)
     augment = (MirrorAugmentation(train_set.feature, scaler.components, scaler.centre)
                if config.mirror_augmentation else None)
     # The weights validated, kept and saved: the raw ones, or their moving average.
