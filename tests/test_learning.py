@@ -337,20 +337,36 @@ def test_auto_precision_is_resolved_and_recorded(surface_data, tmp_path):
     assert json.loads((tmp_path / "m" / "meta.json").read_text())["config"]["precision"] == resolved
 
 
-def test_bfloat16_trained_network_predicts_in_float32(surface_data, tmp_path):
-    """bfloat16 is a training precision: the weights are float32 and CPU predictions run float32."""
+def test_bfloat16_trained_network_predicts_in_its_training_precision(surface_data, tmp_path):
+    """A network trained with bfloat16 autocast predicts in bfloat16 where the CPU has it natively
+    (fused by oneDNN Graph), close to the eager autocast network and the same on every call;
+    ``precision="float32"`` predicts in float32. The weights are float32 either way."""
+    from pbts_drake.learning.model import resolve_precision
+
     train_set, val_set = split(surface_data, 64, 32, seed=0)
     train(train_set, val_set, TINY.replace(precision="bfloat16", max_epochs=2), tmp_path / "m", progress=False)
-    predictor = PosePredictor(tmp_path / "m", mirror_average=False)
+    assert all(v.dtype == torch.float32 for v in torch.load(tmp_path / "m/model.pt", weights_only=True).values())
+    exact = PosePredictor(tmp_path / "m", mirror_average=False, precision="float32")
+    assert exact.precision == "float32"
     images = val_set.images.numpy()[:, 0]
-    float32 = PoseNet(predictor.config.replace(precision="float32"), 3, SIZE).eval()
-    float32.load_state_dict(predictor.model.state_dict())
+    float32 = PoseNet(exact.config.replace(precision="float32"), 3, SIZE).eval()
+    float32.load_state_dict(exact.model.state_dict())
     with torch.inference_mode():
         expected = float32(torch.from_numpy(images[:, None])).numpy()
-        autocast = predictor.model(torch.from_numpy(images[:, None])).numpy()
-    got = predictor.scaler.scale(predictor.predict(images))
-    np.testing.assert_allclose(got, expected, atol=1e-5)
-    np.testing.assert_allclose(got, autocast, atol=0.05)
+        autocast = exact.model(torch.from_numpy(images[:, None])).numpy()
+    np.testing.assert_allclose(exact.scaler.scale(exact.predict(images)), expected, atol=1e-5)
+
+    auto = PosePredictor(tmp_path / "m", mirror_average=False)
+    assert auto.precision == resolve_precision("auto", torch.device("cpu"))
+    got = auto.predict(images)
+    np.testing.assert_allclose(auto.scaler.scale(got), autocast, atol=0.05)
+    np.testing.assert_array_equal(auto.predict(images), got)  # the same fused graph every time
+    single = np.array([auto.predict_one(image) for image in images[:5]])
+    np.testing.assert_array_equal(single, np.array([auto.predict_one(image) for image in images[:5]]))
+    other = PosePredictor(tmp_path / "m", mirror_average=False)
+    np.testing.assert_array_equal(np.array([other.predict_one(image) for image in images[:5]]), single)
+    with pytest.raises(ValueError, match="precision"):
+        PosePredictor(tmp_path / "m", precision="float16")
 
 
 def test_training_is_deterministic(surface_data, tmp_path):

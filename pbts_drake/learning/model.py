@@ -17,6 +17,7 @@ weights; 14 minutes on a 2-core CPU, the accuracy measured in ``TUNING.md``).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Mapping
@@ -66,7 +67,8 @@ class PoseNetConfig:
     "auto" (CUDA when available). ``precision``: "float32" (default), "auto" (bfloat16 where the
     device computes it natively, see :func:`resolve_precision`) or "bfloat16" (autocast of
     the conv layers; the dense layers and the loss stay float32; AMX makes it about twice as fast
-    to train on this CPU; the weights are float32 and CPU predictions run in float32). ``mirror_augmentation``: train on
+    to train on this CPU; the weights are float32, and a CPU predicts in the precision trained in
+    where it can, see :class:`~pbts_drake.learning.predictor.PosePredictor`). ``mirror_augmentation``: train on
     randomly mirrored images with their labels' signs changed (the set-up's symmetries, see
     :mod:`~pbts_drake.learning.augment`). ``ema_decay``: validate and keep an exponential moving
     average of the weights with this decay per step (0: off; the raw weights). ``cosine_anneal``:
@@ -310,11 +312,15 @@ class PoseNet(nn.Module):
             total = total + self.config.l2 * sum(w.square().sum() for w in self.kernels())
         return total
 
-    def float32_inference_module(self) -> nn.Module:
-        """This network (sharing its weights) computed in float32 as conv -> activation -> pool,
-        the paper's order and the same function, so that freezing fuses each activation into its
-        convolution; eval mode."""
-        return _Float32InferenceOrder(self).eval()
+    def inference_module(self, precision: str = "float32") -> nn.Module:
+        """This network for inference, computed as conv -> activation -> pool (the paper's order
+        and the same function, so that freezing fuses each activation into its convolution), in
+        eval mode. ``"float32"`` shares this network's weights; ``"bfloat16"`` runs the conv
+        layers on a bfloat16 copy of their weights (the precision autocast trains them in), the
+        dense head in float32."""
+        if precision not in ("float32", "bfloat16"):
+            raise ValueError(f"PoseNet.inference_module: precision must be float32 or bfloat16, got {precision!r}")
+        return _InferenceOrder(self, torch.float32 if precision == "float32" else torch.bfloat16).eval()
 
     def with_coords(self, images: torch.Tensor) -> torch.Tensor:
         """(N, 1, H, W) float images -> the first layer's input (the coordinate channels appended
@@ -336,19 +342,22 @@ class PoseNet(nn.Module):
         return self.head(features)
 
 
-class _Float32InferenceOrder(nn.Module):
-    """See :meth:`PoseNet.float32_inference_module`."""
+class _InferenceOrder(nn.Module):
+    """See :meth:`PoseNet.inference_module`."""
 
-    def __init__(self, model: PoseNet):
+    def __init__(self, model: PoseNet, dtype: torch.dtype):
         super().__init__()
         layers = list(model.features)  # conv, pool, activation per layer (see PoseNet.__init__)
+        if dtype != torch.float32:
+            layers = [copy.deepcopy(layer).to(dtype) for layer in layers]
         reordered: list[nn.Module] = []
         for conv, pool, activation in zip(layers[0::3], layers[1::3], layers[2::3]):
             reordered += [conv, activation, pool]
         self.features = nn.Sequential(*reordered)
         self.head = model.head
         self.with_coords = model.with_coords
+        self.dtype = dtype
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         images = self.with_coords(images.float().mul_(1.0 / 255.0))
-        return self.head(self.features(images))
+        return self.head(self.features(images.to(self.dtype)).float())

@@ -8,6 +8,7 @@ fits the network described by meta.json is refused with ``ValueError``.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import warnings
 from pathlib import Path
@@ -19,7 +20,7 @@ import torch
 from pbts_drake.learning import COMPONENTS
 from pbts_drake.learning.augment import mirror_group
 from pbts_drake.learning.dataset import REQUIRED_META_KEYS, LabelScaler, read_meta_json
-from pbts_drake.learning.model import PoseNet, PoseNetConfig, resolve_device
+from pbts_drake.learning.model import PRECISIONS, PoseNet, PoseNetConfig, resolve_device, resolve_precision
 from pbts_drake.learning.train import META_FILE, MODEL_FILE
 
 
@@ -65,17 +66,35 @@ def _sensor_mismatches(expected: Mapping, actual: Mapping, prefix: str = "") -> 
     return out
 
 
+@contextlib.contextmanager
+def _onednn_fusion(enabled: bool):
+    """oneDNN Graph fusion of TorchScript graphs (a process-wide switch) on, inside the block."""
+    before = torch.jit.onednn_fusion_enabled()
+    torch.jit.enable_onednn_fusion(enabled)
+    try:
+        yield
+    finally:
+        torch.jit.enable_onednn_fusion(before)
+
+
 class PosePredictor:
     """Loads a trained PoseNet folder and predicts paper 6-vectors from tactile images.
 
+    On a CPU the predictions run a frozen TorchScript copy of the network. ``precision``:
+    ``"auto"`` (default) predicts in the precision the network was trained in: a network trained
+    with bfloat16 autocast runs its conv layers in bfloat16 where the CPU computes it natively
+    (AMX / AVX512-BF16), fused by oneDNN Graph (about 3x faster for one image than float32 on
+    this machine, the same test MAE); anything else runs in float32. ``"float32"`` always
+    predicts in float32 (the same numbers on any CPU).
+
     Attributes: ``feature``, ``components`` (the predicted ones), ``label_ranges``,
     ``image_size``, ``sensor`` (the sensor parameters of the training data), ``meta`` (the whole
-    meta.json), ``config`` (:class:`PoseNetConfig`), ``model`` (the torch module, eval mode; predictions on a
-    CPU run a frozen TorchScript copy of it).
+    meta.json), ``config`` (:class:`PoseNetConfig`), ``model`` (the torch module, eval mode),
+    ``precision`` (the one predictions run in).
     """
 
     def __init__(self, model_dir: str | Path, device: str = "cpu", batch_size: int = 256,
-                 mirror_average: bool | None = None):
+                 mirror_average: bool | None = None, precision: str = "auto"):
         self.model_dir = Path(model_dir)
         meta_path = self.model_dir / META_FILE
         meta = read_meta_json(meta_path, f"model {self.model_dir}", REQUIRED_META_KEYS + ("config",))
@@ -105,22 +124,41 @@ class PosePredictor:
             raise ValueError(f"model weights {self.model_dir / MODEL_FILE} do not fit the network of "
                              f"{meta_path}: {str(e).splitlines()[0]}") from e
         self.model.to(self.device).eval()
-        # On a CPU the predictions run in float32, also for a network trained with bfloat16
-        # autocast (a training-speed setting; the weights are float32).
-        self._network = self._compiled() if self.device.type == "cpu" else self.model
         # Test-time mirroring: by default where the network was trained with mirror augmentation.
         self.mirror_average = self.config.mirror_augmentation if mirror_average is None else bool(mirror_average)
         self._group = mirror_group(self.feature) if self.mirror_average else [((), np.ones(6))]
         self._signs = np.array([signs for _, signs in self._group])
+        if precision not in PRECISIONS:
+            raise ValueError(f"PosePredictor: precision must be one of {list(PRECISIONS)}, got {precision!r}")
+        self.precision = "float32"
+        if (precision != "float32" and self.device.type == "cpu" and self.config.precision == "bfloat16"
+                and resolve_precision("auto", self.device) == "bfloat16"):
+            self.precision = "bfloat16"
+        self._fused = self.precision == "bfloat16"
+        self._network = self._compiled() if self.device.type == "cpu" else self.model
 
     def _compiled(self) -> torch.nn.Module:
-        """The network frozen for inference in float32 (TorchScript, oneDNN weight layouts): the
-        same outputs (to float rounding) in about half the time of the eager module on a CPU."""
+        """The network frozen for inference (TorchScript): in float32 with oneDNN weight layouts
+        (the same outputs, to float rounding, in about half the time of the eager module), or in
+        bfloat16 fused by oneDNN Graph, warmed up here for the batch sizes of single estimates."""
         example = torch.zeros((1, 1, self.image_size, self.image_size), dtype=torch.uint8)
         with torch.inference_mode(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # tracing notes the uint8 branch of forward: inputs are always uint8
-            traced = torch.jit.trace(self.model.float32_inference_module(), example)
-            return torch.jit.optimize_for_inference(torch.jit.freeze(traced))
+            traced = torch.jit.freeze(torch.jit.trace(self.model.inference_module(self.precision), example))
+            if not self._fused:
+                return torch.jit.optimize_for_inference(traced)
+            self._warm: set[int] = set()
+            for n in sorted({1, len(self._group)}):
+                self._warm_up(traced, example.expand(n, -1, -1, -1).contiguous())
+            return traced
+
+    def _warm_up(self, network, batch: torch.Tensor) -> None:
+        """The graph executor profiles the first runs of a batch shape before it fuses the graph:
+        make them, so that every prediction of that shape comes from the same fused graph."""
+        with _onednn_fusion(True):
+            for _ in range(3):
+                network(batch)
+        self._warm.add(len(batch))
 
     @property
     def predicted_mask(self) -> np.ndarray:
@@ -173,7 +211,10 @@ class PosePredictor:
         for i in range(0, len(x), step):
             chunk = x[i:i + step]
             stacked = torch.cat([chunk.flip(dims) if dims else chunk for dims, _ in self._group])
-            scaled = self._network(stacked.to(self.device)).float().cpu().numpy()
+            if self._fused and len(stacked) not in self._warm:
+                self._warm_up(self._network, stacked)
+            with _onednn_fusion(self._fused):
+                scaled = self._network(stacked.to(self.device)).float().cpu().numpy()
             each = self.scaler.unscale(scaled).reshape(len(self._group), len(chunk), 6)
             poses.append(np.mean(each * self._signs[:, None, :], axis=0))
         return np.concatenate(poses)
