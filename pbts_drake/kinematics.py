@@ -95,8 +95,9 @@ class Irb120Kinematics:
                         f"[{np.degrees(lo):.0f}, {np.degrees(hi):.0f}] deg")
         return None
 
-    def _newton(self, X_target: RigidTransform, q_guess: np.ndarray, clamp: bool,
-                max_iterations: int = 30) -> tuple[np.ndarray, bool]:
+    def _newton(self, X_target: RigidTransform, q_guess: np.ndarray, clamp: bool, max_iterations: int = 30,
+                position_tolerance: float = POSITION_TOLERANCE_M,
+                orientation_tolerance: float = ORIENTATION_TOLERANCE_RAD) -> tuple[np.ndarray, bool]:
         """Damped Newton (Levenberg-Marquardt): a step that does not reduce the pose error is
         retried with ten times the damping, which keeps it converging next to the wrist
         singularity, where the plain step overshoots along the near-singular direction."""
@@ -106,8 +107,8 @@ class Irb120Kinematics:
         residual = self._residual(X_target, q)
         error = np.linalg.norm(residual)
         for _ in range(max_iterations):
-            if (np.linalg.norm(residual[3:]) < POSITION_TOLERANCE_M
-                    and np.linalg.norm(residual[:3]) < ORIENTATION_TOLERANCE_RAD):
+            if (np.linalg.norm(residual[3:]) < position_tolerance
+                    and np.linalg.norm(residual[:3]) < orientation_tolerance):
                 return q, True
             # The context holds q (its residual was the last one evaluated).
             J = self._plant.CalcJacobianSpatialVelocity(
@@ -149,6 +150,15 @@ class Irb120Kinematics:
         if not result.is_success():
             return None
         return np.clip(result.GetSolution(ik.q()), self._q_lower, self._q_upper)
+
+    def Refine(self, X_target: RigidTransform, q_guess: np.ndarray, position_tolerance: float,
+               orientation_tolerance: float) -> Optional[np.ndarray]:
+        """Newton from a guess already close to X_target, to the given tolerances (m, rad): the
+        joints within limits, or None where that does not converge (then use :meth:`Solve`)."""
+        q, ok = self._newton(X_target, np.clip(np.asarray(q_guess, dtype=float), self._q_lower, self._q_upper),
+                             clamp=True, max_iterations=10, position_tolerance=position_tolerance,
+                             orientation_tolerance=orientation_tolerance)
+        return q if ok and self.CheckLimits(q) is None else None
 
     def Solve(self, X_target: RigidTransform, q_guess: np.ndarray) -> np.ndarray:
         """Joint angles (rad, within limits) putting S at X_target, near q_guess."""

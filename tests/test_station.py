@@ -9,6 +9,7 @@ from pbts_drake.kinematics import UnreachablePoseError
 from pbts_drake.pose import from_transform, to_transform
 from pbts_drake.scenario import Scenario
 from pbts_drake.station import MakeKinematics, MakeStation, ObjectGeometryIds, StationKinematics, StationPlant
+from pbts_drake.systems.irb120_sim_driver import PATH_ORIENTATION_TOLERANCE_RAD, PATH_POSITION_TOLERANCE_M
 
 EXPORTED_INPUTS = {"irb120.X_BS_command"}
 EXPORTED_OUTPUTS = {"irb120.X_BS_measured", "irb120.q_measured", "irb120.q_command", "irb120.X_BS_goal",
@@ -119,10 +120,11 @@ def test_straight_line_motion_at_tcp_speed():
         offset = pose[:3] - start[:3]
         s = offset[0] / 20
         progress.append(s)
-        # On the straight line between the start and goal positions.
-        np.testing.assert_allclose(offset[1:], 0, atol=1e-5)
+        # On the straight line between the start and goal positions, to the driver's path
+        # tolerance (1 um; its goals are solved exactly).
+        np.testing.assert_allclose(offset[1:], 0, atol=PATH_POSITION_TOLERANCE_M * 1e3)
         # The orientation is interpolated with the position (same fraction of the move).
-        assert pose[5] == pytest.approx(10 * s, abs=1e-4)
+        assert pose[5] == pytest.approx(10 * s, abs=np.degrees(PATH_ORIENTATION_TOLERANCE_RAD) + 1e-4)
     assert np.all(np.diff(progress) >= -1e-12)
     # 20 mm at 100 mm/s: 0.2 s from the tick at t = 0 that saw the command; the tick at 0.18 s
     # already holds the pose for 0.2 s.

@@ -16,6 +16,11 @@ from pbts_drake.shared_value import SharedWhenCopied
 
 logger = logging.getLogger(__name__)
 
+#: How close to the straight line a move's intermediate samples are solved (m, rad); its goal is
+#: solved exactly (:data:`~pbts_drake.kinematics.POSITION_TOLERANCE_M`).
+PATH_POSITION_TOLERANCE_M = 1e-6
+PATH_ORIENTATION_TOLERANCE_RAD = 1e-5
+
 
 @dataclasses.dataclass(frozen=True)
 class _Motion(SharedWhenCopied):
@@ -28,20 +33,31 @@ class _Motion(SharedWhenCopied):
     X_goal: RigidTransform
     t_start: float
     duration: float
+    q_start: np.ndarray  # the joints at X_start
     q_goal: np.ndarray  # the joints at X_goal (solved when the move starts)
 
     def __post_init__(self):
         object.__setattr__(self, "X_start", RigidTransform(self.X_start))
         object.__setattr__(self, "X_goal", RigidTransform(self.X_goal))
-        q_goal = np.array(self.q_goal, dtype=float)
-        q_goal.flags.writeable = False
-        object.__setattr__(self, "q_goal", q_goal)
+        for name in ("q_start", "q_goal"):
+            q = np.array(getattr(self, name), dtype=float)
+            q.flags.writeable = False
+            object.__setattr__(self, name, q)
 
     def reaches_goal_by(self, t: float) -> bool:
         return t >= self.t_start + self.duration
 
+    def progress(self, t: float) -> float:
+        """The fraction of the segment done at t (0..1)."""
+        return 1.0 if self.duration <= 0 else min(max((t - self.t_start) / self.duration, 0.0), 1.0)
+
+    def joints_guess(self, t: float) -> np.ndarray:
+        """The joints interpolated linearly between the segment's ends: close to the IK solution
+        of ``pose_at(t)`` on a short segment."""
+        return self.q_start + self.progress(t) * (self.q_goal - self.q_start)
+
     def pose_at(self, t: float) -> RigidTransform:
-        s = 1.0 if self.duration <= 0 else min(max((t - self.t_start) / self.duration, 0.0), 1.0)
+        s = self.progress(t)
         p = (1 - s) * self.X_start.translation() + s * self.X_goal.translation()
         R = self.X_start.rotation().ToQuaternion().slerp(s, self.X_goal.rotation().ToQuaternion())
         return RigidTransform(R, p)
@@ -91,7 +107,7 @@ class Irb120SimDriver(LeafSystem):
         self._command_port = self.DeclareAbstractInputPort("X_BS_command", AbstractValue.Make(X_initial))
         self._state_index = self.DeclareDiscreteState(np.concatenate([q_initial, np.zeros(6)]))
         self._motion_index = self.DeclareAbstractState(
-            AbstractValue.Make(_Motion(X_initial, X_initial, 0.0, 0.0, q_initial)))
+            AbstractValue.Make(_Motion(X_initial, X_initial, 0.0, 0.0, q_initial, q_initial)))
         self.DeclareVectorOutputPort("q_command", 6, self._calc_q, {self.xd_ticket()})
         self.DeclareVectorOutputPort("v_command", 6, self._calc_v, {self.xd_ticket()})
         self.DeclareAbstractOutputPort("X_BS_goal", lambda: AbstractValue.Make(RigidTransform()),
@@ -110,7 +126,7 @@ class Irb120SimDriver(LeafSystem):
             raise UnreachablePoseError(f"initial joint angles: {problem}")
         context.SetDiscreteState(self._state_index, np.concatenate([q, np.zeros(6)]))
         X = self._kinematics.CalcSensorPose(q)
-        context.SetAbstractState(self._motion_index, _Motion(X, X, context.get_time(), 0.0, q))
+        context.SetAbstractState(self._motion_index, _Motion(X, X, context.get_time(), 0.0, q, q))
 
     def _duration(self, X_from: RigidTransform, X_to: RigidTransform, q_from: np.ndarray,
                   q_to: np.ndarray) -> tuple[float, str]:
@@ -141,15 +157,22 @@ class Irb120SimDriver(LeafSystem):
                                "left in the control period: the arm lags its commands", t, duration,
                                limited_by, budget)
                 self._warned_slow = True
-            motion = _Motion(X_now, X_command, t, duration, q_goal)
+            motion = _Motion(X_now, X_command, t, duration, q, q_goal)
             state.get_mutable_abstract_state(self._motion_index).set_value(motion)
         if motion.reaches_goal_by(t):  # q is already on the goal: come to rest
             if np.any(qv[6:]):
                 state.get_mutable_discrete_state(self._state_index).set_value(np.concatenate([q, np.zeros(6)]))
             return
-        # The last sample of a move is its goal, solved already.
-        q_next = (motion.q_goal if motion.reaches_goal_by(t + self._h)
-                  else self._kinematics.Solve(motion.pose_at(t + self._h), q))
+        # The last sample of a move is its goal, solved already; the others are refined from the
+        # joints interpolated between the ends (within a micron of the line), or solved afresh.
+        if motion.reaches_goal_by(t + self._h):
+            q_next = motion.q_goal
+        else:
+            X_next = motion.pose_at(t + self._h)
+            q_next = self._kinematics.Refine(X_next, motion.joints_guess(t + self._h), PATH_POSITION_TOLERANCE_M,
+                                             PATH_ORIENTATION_TOLERANCE_RAD)
+            if q_next is None:
+                q_next = self._kinematics.Solve(X_next, q)
         state.get_mutable_discrete_state(self._state_index).set_value(np.concatenate([q_next, (q_next - q) / self._h]))
 
     def _calc_q(self, context: Context, output) -> None:
