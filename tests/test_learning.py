@@ -480,6 +480,7 @@ def test_evaluate_writes_metrics(trained, tmp_path):
     assert set(metrics["mae"]) == {"z_mm", "alpha_deg", "beta_deg"}
     saved = json.loads((tmp_path / "eval/metrics.json").read_text())
     assert saved["mae"] == metrics["mae"] and saved["n"] == len(val_set)
+    assert saved["precision"] == "float32"  # TINY trains in float32, so it predicts in float32
     assert set(saved["paper_mae"]) == set(PAPER_MAE["surface"])
     assert (tmp_path / "eval/predictions.png").is_file()
     assert "alpha_deg" in format_comparison(metrics)

@@ -92,6 +92,7 @@ def evaluate(predictor: PosePredictor, test_set: TactileDataset, out_dir: str | 
         "meets_paper": {k: mae[k] <= v for k, v in paper.items() if k in mae},
         "predict_time_s": seconds,
         "mirror_average": predictor.mirror_average,
+        "precision": predictor.precision,
     }
     (out_dir / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + "\n")
     _plot(truth, predicted, predictor.components, mae, out_dir / PREDICTIONS_FIGURE,

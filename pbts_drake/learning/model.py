@@ -10,9 +10,10 @@ weight penalties are Keras' kernel regularisers: ``l1 * sum|W| + l2 * sum W^2`` 
 dense kernels (not the biases), added to the loss (MSE, or MAE) during training.
 
 Two presets, each per feature: :data:`PAPER` (the paper's table; 256 filters; heavy on a CPU)
-and :data:`CPU_DEFAULT` (much smaller: 16-16-32-64-64 (surface) or 16-32-64-64-64 (edge)
-kernels, the MAE loss, bfloat16 where the CPU has it, mirror augmentation, a moving average of the
-weights; 14 minutes on a 2-core CPU, the accuracy measured in ``TUNING.md``).
+and :data:`CPU_DEFAULT` (much smaller: 16-16-32-64-64 (surface) or 16-32-64-64-64 (edge, with coordinate channels and
+x weighted up in the loss) kernels, the MAE loss, bfloat16 where the CPU has it, mirror
+augmentation, a moving average of the weights; 14 minutes on a 2-core CPU, the accuracy measured
+in ``TUNING.md``).
 """
 
 from __future__ import annotations
@@ -231,8 +232,10 @@ _CPU_COMMON = dict(conv_layers=5, kernel_size=3, batch_size=32, learning_rate=1e
 #: Small PoseNets that train on a 2-core CPU in minutes (measurements in TUNING.md), per feature.
 CPU_DEFAULT: dict[str, PoseNetConfig] = {
     "surface": PoseNetConfig(**_CPU_COMMON, filters=(16, 16, 32, 64, 64), dense_units=128),
-    # The edge's x and gamma need more capacity, and the learning rate annealed to the budget's end.
-    "edge": PoseNetConfig(**_CPU_COMMON, filters=(16, 32, 64, 64, 64), dense_units=256, cosine_anneal=True),
+    # The edge's x and gamma need more capacity, the learning rate annealed to the budget's end, and
+    # x (the tightest target) more of the loss than beta (the loosest), with the pixel coordinates.
+    "edge": PoseNetConfig(**_CPU_COMMON, filters=(16, 32, 64, 64, 64), dense_units=256, cosine_anneal=True,
+                          coord_channels=True, loss_weights={"x": 2.0, "beta": 0.5}),
 }
 
 #: Named presets, for the command line.
