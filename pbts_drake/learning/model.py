@@ -351,16 +351,32 @@ class _InferenceOrder(nn.Module):
     def __init__(self, model: PoseNet, dtype: torch.dtype):
         super().__init__()
         layers = list(model.features)  # conv, pool, activation per layer (see PoseNet.__init__)
+        position_bias = None
+        if model.coords is not None:
+            # The first layer's response to the fixed coordinate channels is a fixed map: add it to
+            # a one-channel convolution of the image (the same function, no concatenation).
+            first = layers[0]
+            with torch.no_grad():
+                image_conv = nn.Conv2d(1, first.out_channels, first.kernel_size, padding=first.padding)
+                image_conv.weight.copy_(first.weight[:, :1])
+                image_conv.bias.copy_(first.bias)
+                bias = nn.functional.conv2d(model.coords, first.weight[:, 1:], padding=first.padding)
+            layers[0] = image_conv
+            position_bias = bias.to(dtype).contiguous(memory_format=torch.channels_last)
+        self.register_buffer("position_bias", position_bias)
         if dtype != torch.float32:
             layers = [copy.deepcopy(layer).to(dtype) for layer in layers]
-        reordered: list[nn.Module] = []
-        for conv, pool, activation in zip(layers[0::3], layers[1::3], layers[2::3]):
+        self.first_conv = layers[0]
+        reordered: list[nn.Module] = [layers[2], layers[1]]  # the first layer's activation, pool
+        for conv, pool, activation in zip(layers[3::3], layers[4::3], layers[5::3]):
             reordered += [conv, activation, pool]
         self.features = nn.Sequential(*reordered)
         self.head = model.head
-        self.with_coords = model.with_coords
         self.dtype = dtype
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        images = self.with_coords(images.float().mul_(1.0 / 255.0))
-        return self.head(self.features(images.to(self.dtype)).float())
+        images = images.float().mul_(1.0 / 255.0).contiguous(memory_format=torch.channels_last).to(self.dtype)
+        first = self.first_conv(images)
+        if self.position_bias is not None:
+            first = first + self.position_bias
+        return self.head(self.features(first).float())
