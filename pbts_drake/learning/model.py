@@ -109,7 +109,7 @@ class PoseNetConfig:
     cosine_anneal: bool = False
     loss: str = "mse"
     coord_channels: bool = False
-    loss_weights: dict[str, float] = field(default_factory=dict)
+    loss_weights: dict[str, float] = field(default_factory=dict, hash=False)  # a dict: not hashed
 
     def __post_init__(self):
         def positive_int(name):

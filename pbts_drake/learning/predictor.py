@@ -135,6 +135,7 @@ class PosePredictor:
                 and resolve_precision("auto", self.device) == "bfloat16"):
             self.precision = "bfloat16"
         self._fused = self.precision == "bfloat16"
+        self._warm: set[int] = set()  # batch sizes the fused graph has been profiled for
         self._network = self._compiled() if self.device.type == "cpu" else self.model
 
     def _compiled(self) -> torch.nn.Module:
@@ -147,7 +148,6 @@ class PosePredictor:
             traced = torch.jit.freeze(torch.jit.trace(self.model.inference_module(self.precision), example))
             if not self._fused:
                 return torch.jit.optimize_for_inference(traced)
-            self._warm: set[int] = set()
             for n in sorted({1, len(self._group)}):
                 self._warm_up(traced, example.expand(n, -1, -1, -1).contiguous())
             return traced
