@@ -320,7 +320,8 @@ class PoseNet(nn.Module):
         and the same function, so that freezing fuses each activation into its convolution), in
         eval mode. ``"float32"`` shares this network's weights; ``"bfloat16"`` runs the conv
         layers on a bfloat16 copy of their weights (the precision autocast trains them in), the
-        dense head in float32."""
+        dense head in float32. With coordinate channels the first layer becomes a one-channel
+        convolution of the image plus the fixed map of its response to the coordinates."""
         if precision not in ("float32", "bfloat16"):
             raise ValueError(f"PoseNet.inference_module: precision must be float32 or bfloat16, got {precision!r}")
         return _InferenceOrder(self, torch.float32 if precision == "float32" else torch.bfloat16).eval()
