@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -197,13 +198,19 @@ def resolve_precision(precision: str, device: torch.device) -> str:
     through oneDNN), else "float32"; other values unchanged."""
     if precision != "auto":
         return precision
-    if device.type == "cuda":
-        return "bfloat16" if torch.cuda.is_bf16_supported() else "float32"
+    return "bfloat16" if _native_bfloat16(device.type) else "float32"
+
+
+@functools.lru_cache(maxsize=None)
+def _native_bfloat16(device_type: str) -> bool:
+    """Whether this machine's CUDA device or CPU computes bfloat16 natively (asked once: a
+    network with ``precision="auto"`` resolves it on every forward pass)."""
+    if device_type == "cuda":
+        return bool(torch.cuda.is_bf16_supported())
     try:
-        native = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     except (AttributeError, RuntimeError):  # a build without oneDNN
-        native = False
-    return "bfloat16" if native else "float32"
+        return False
 
 
 def resolve_device(device: str) -> torch.device:
