@@ -213,7 +213,7 @@ class PosePredictor:
             stacked = torch.cat([chunk.flip(dims) if dims else chunk for dims, _ in self._group])
             if self._fused and len(stacked) not in self._warm:
                 self._warm_up(self._network, stacked)
-            with _onednn_fusion(self._fused):
+            with _onednn_fusion(True) if self._fused else contextlib.nullcontext():
                 scaled = self._network(stacked.to(self.device)).float().cpu().numpy()
             each = self.scaler.unscale(scaled).reshape(len(self._group), len(chunk), 6)
             poses.append(np.mean(each * self._signs[:, None, :], axis=0))
