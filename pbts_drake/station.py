@@ -34,7 +34,7 @@ from typing import Optional
 
 import numpy as np
 from pydrake.geometry import (
-    GeometryId, MakeRenderEngineVtk, Meshcat, MeshcatVisualizer, MeshcatVisualizerParams, RenderEngineVtkParams, Role,
+    GeometryId, Meshcat, MeshcatVisualizer, MeshcatVisualizerParams, Role,
     SceneGraph,
 )
 from pydrake.math import RigidTransform
@@ -55,7 +55,7 @@ from pbts_drake.scenario import Irb120LcmDriver as Irb120LcmDriverConfig
 from pbts_drake.scenario import Irb120RapidDriver as Irb120RapidDriverConfig
 from pbts_drake.scenario import Scenario
 from pbts_drake.systems.irb120_sim_driver import Irb120SimDriver
-from pbts_drake.sensor.contact import TACTIP_RENDERER, EnsureHydroelastic, primitive_ids
+from pbts_drake.sensor.contact import TACTIP_RENDERER, EnsureHydroelastic, MakeTactipRenderEngine, primitive_ids
 from pbts_drake.systems.sensor_pose import SensorPoseFromJoints
 from pbts_drake.systems.tactip_sensor import TactipSensor
 
@@ -189,7 +189,7 @@ def MakeStation(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> Diagra
         plant.RegisterAsSourceForSceneGraph(scene_graph)
     plant.set_name("plant")
     scene_graph.set_name("scene_graph")
-    scene_graph.AddRenderer(TACTIP_RENDERER, MakeRenderEngineVtk(RenderEngineVtkParams()))
+    scene_graph.AddRenderer(TACTIP_RENDERER, MakeTactipRenderEngine())
     arm, tactip = _add_arm_and_sensor(plant, scenario)
     # The TacTip's contact renderer must see the objects alone: the arm and sensor keep their
     # illustration role (Meshcat) but lose the perception role.

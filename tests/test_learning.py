@@ -365,6 +365,14 @@ def test_bfloat16_trained_network_predicts_in_its_training_precision(surface_dat
     np.testing.assert_array_equal(single, np.array([auto.predict_one(image) for image in images[:5]]))
     other = PosePredictor(tmp_path / "m", mirror_average=False)
     np.testing.assert_array_equal(np.array([other.predict_one(image) for image in images[:5]]), single)
+    # Each batch size has its own fused graph; evicted and made again, it gives the same numbers.
+    from pbts_drake.learning.predictor import MAX_FUSED_GRAPHS
+
+    for n in range(2, MAX_FUSED_GRAPHS + 3):
+        np.testing.assert_allclose(auto.scaler.scale(auto.predict(images[:n])), autocast[:n], atol=0.05)
+    if auto.precision == "bfloat16":
+        assert 0 < len(auto._fused_graphs) <= MAX_FUSED_GRAPHS
+    np.testing.assert_array_equal(np.array([auto.predict_one(image) for image in images[:5]]), single)
     with pytest.raises(ValueError, match="precision"):
         PosePredictor(tmp_path / "m", precision="float16")
 

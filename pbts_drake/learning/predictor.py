@@ -8,6 +8,7 @@ fits the network described by meta.json is refused with ``ValueError``.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import math
 import warnings
@@ -22,6 +23,9 @@ from pbts_drake.learning.augment import mirror_group
 from pbts_drake.learning.dataset import REQUIRED_META_KEYS, LabelScaler, read_meta_json
 from pbts_drake.learning.model import PRECISIONS, PoseNet, PoseNetConfig, resolve_device, resolve_precision
 from pbts_drake.learning.train import META_FILE, MODEL_FILE
+
+#: How many batch sizes' fused bfloat16 graphs a predictor keeps (see PosePredictor._graph).
+MAX_FUSED_GRAPHS = 6
 
 
 def load_state_dict(path: str | Path, device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
@@ -135,30 +139,48 @@ class PosePredictor:
                 and resolve_precision("auto", self.device) == "bfloat16"):
             self.precision = "bfloat16"
         self._fused = self.precision == "bfloat16"
-        self._warm: set[int] = set()  # batch sizes the fused graph has been profiled for
+        # The fused graphs, one per batch size, most recently used last (see _graph).
+        self._fused_graphs: "collections.OrderedDict[int, torch.jit.ScriptModule]" = collections.OrderedDict()
         self._network = self._compiled() if self.device.type == "cpu" else self.model
 
-    def _compiled(self) -> torch.nn.Module:
-        """The network frozen for inference (TorchScript): in float32 with oneDNN weight layouts
-        (the same outputs, to float rounding, in about half the time of the eager module), or in
-        bfloat16 fused by oneDNN Graph, warmed up here for the batch sizes of single estimates."""
-        example = torch.zeros((1, 1, self.image_size, self.image_size), dtype=torch.uint8)
+    def _compiled(self) -> torch.nn.Module | None:
+        """The network frozen for inference (TorchScript) in float32 with oneDNN weight layouts
+        (the same outputs, to float rounding, in about half the time of the eager module); for a
+        bfloat16 network, the fused graphs of single estimates' batch sizes (see :meth:`_graph`)."""
+        if self._fused:
+            for n in sorted({1, len(self._group)}):
+                self._graph(n)
+            return None
         with torch.inference_mode(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # tracing notes the uint8 branch of forward: inputs are always uint8
-            traced = torch.jit.freeze(torch.jit.trace(self.model.inference_module(self.precision), example))
-            if not self._fused:
-                return torch.jit.optimize_for_inference(traced)
-            for n in sorted({1, len(self._group)}):
-                self._warm_up(traced, example.expand(n, -1, -1, -1).contiguous())
-            return traced
+            return torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.trace(
+                self.model.inference_module(self.precision), self._example(1))))
 
-    def _warm_up(self, network, batch: torch.Tensor) -> None:
-        """The graph executor profiles the first runs of a batch shape before it fuses the graph:
-        make them, so that every prediction of that shape comes from the same fused graph."""
-        with _onednn_fusion(True):
+    def _example(self, batch_size: int) -> torch.Tensor:
+        return torch.zeros((batch_size, 1, self.image_size, self.image_size), dtype=torch.uint8)
+
+    def _graph(self, batch_size: int) -> torch.jit.ScriptModule:
+        """The bfloat16 network frozen and fused by oneDNN Graph for one batch size.
+
+        The graph executor profiles a graph's first runs and fuses it for the shape it saw; other
+        shapes then take a slower path (an edge estimate of two images: 1.4 against 0.8 ms). So each
+        batch size gets its own graph, warmed up by three runs before its first prediction, and a
+        given image gets the same estimate on every call. The last ``MAX_FUSED_GRAPHS`` sizes are kept.
+        """
+        graph = self._fused_graphs.get(batch_size)
+        if graph is not None:
+            self._fused_graphs.move_to_end(batch_size)
+            return graph
+        example = self._example(batch_size)
+        with torch.inference_mode(), warnings.catch_warnings(), _onednn_fusion(True):
+            warnings.simplefilter("ignore")  # tracing notes the uint8 branch of forward: inputs are always uint8
+            graph = torch.jit.freeze(torch.jit.trace(self.model.inference_module(self.precision), example))
             for _ in range(3):
-                network(batch)
-        self._warm.add(len(batch))
+                graph(example)
+        self._fused_graphs[batch_size] = graph
+        while len(self._fused_graphs) > MAX_FUSED_GRAPHS:
+            self._fused_graphs.popitem(last=False)
+        return graph
 
     @property
     def predicted_mask(self) -> np.ndarray:
@@ -211,9 +233,11 @@ class PosePredictor:
         for i in range(0, len(x), step):
             chunk = x[i:i + step]
             stacked = torch.cat([chunk.flip(dims) if dims else chunk for dims, _ in self._group])
-            if self._fused and len(stacked) not in self._warm:
-                self._warm_up(self._network, stacked)
-            with _onednn_fusion(True) if self._fused else contextlib.nullcontext():
+            if self._fused:
+                network = self._graph(len(stacked))
+                with _onednn_fusion(True):
+                    scaled = network(stacked).float().numpy()
+            else:
                 scaled = self._network(stacked.to(self.device)).float().cpu().numpy()
             each = self.scaler.unscale(scaled).reshape(len(self._group), len(chunk), 6)
             poses.append(np.mean(each * self._signs[:, None, :], axis=0))

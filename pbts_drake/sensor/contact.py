@@ -25,12 +25,13 @@ Contact force
 from __future__ import annotations
 
 import logging
+import os
 from typing import Iterable
 
 import numpy as np
 from pydrake.geometry import (
     ClippingRange, DepthRange, DepthRenderCamera, GeometryId, HydroelasticContactRepresentation,
-    QueryObject, RenderCameraCore,
+    MakeRenderEngineVtk, QueryObject, RenderCameraCore, RenderEngine, RenderEngineVtkParams,
 )
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.sensors import CameraInfo
@@ -39,6 +40,17 @@ logger = logging.getLogger(__name__)
 
 #: The name of the SceneGraph renderer the TacTip's depth probe uses.
 TACTIP_RENDERER = "tactip_contact"
+
+
+def MakeTactipRenderEngine() -> RenderEngine:
+    """The VTK engine of the depth probe (add it to SceneGraph as :data:`TACTIP_RENDERER`).
+
+    Where OpenGL is Mesa's software rasteriser (llvmpipe, as on headless machines), a 64x64 depth
+    image renders faster in the calling thread than split over rasteriser threads (0.6 against
+    0.75-0.85 ms a frame on 2 cores), so ``LP_NUM_THREADS`` defaults to 0 here; a value already in
+    the environment is kept. It takes effect where this process has not yet made a GL context."""
+    os.environ.setdefault("LP_NUM_THREADS", "0")
+    return MakeRenderEngineVtk(RenderEngineVtkParams())
 
 
 class DepthProbe:

@@ -10,7 +10,7 @@ from __future__ import annotations
 from typing import Iterable, Optional, Sequence
 
 import numpy as np
-from pydrake.geometry import MakeRenderEngineVtk, RenderEngineVtkParams, Role
+from pydrake.geometry import Role
 from pydrake.math import RigidTransform
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
@@ -21,7 +21,7 @@ from pbts_drake.paths import add_package
 from pbts_drake.pose import to_transform
 from pbts_drake.scenario import ObjectSpec
 from pbts_drake.sensor.config import TactipSensorConfig
-from pbts_drake.sensor.contact import TACTIP_RENDERER, EnsureHydroelastic, primitive_ids
+from pbts_drake.sensor.contact import TACTIP_RENDERER, EnsureHydroelastic, MakeTactipRenderEngine, primitive_ids
 from pbts_drake.sensor.skin import SkinState
 from pbts_drake.systems.tactip_sensor import TactipFrame, TactipSensor
 
@@ -36,7 +36,7 @@ class TactipRig:
         self.config = (config or TactipSensorConfig()).validate()
         builder = DiagramBuilder()
         plant, scene_graph = AddMultibodyPlantSceneGraph(builder, 0.0)
-        scene_graph.AddRenderer(TACTIP_RENDERER, MakeRenderEngineVtk(RenderEngineVtkParams()))
+        scene_graph.AddRenderer(TACTIP_RENDERER, MakeTactipRenderEngine())
         parser = Parser(plant)
         add_package(parser.package_map())
         (tactip,) = _add_models(parser, sensor_file, "sensor")
