@@ -365,13 +365,13 @@ def test_bfloat16_trained_network_predicts_in_its_training_precision(surface_dat
     np.testing.assert_array_equal(single, np.array([auto.predict_one(image) for image in images[:5]]))
     other = PosePredictor(tmp_path / "m", mirror_average=False)
     np.testing.assert_array_equal(np.array([other.predict_one(image) for image in images[:5]]), single)
-    # Each batch size has its own fused graph; evicted and made again, it gives the same numbers.
-    from pbts_drake.learning.predictor import MAX_FUSED_GRAPHS
+    # Each batch size has its own graph; evicted and made again, it gives the same numbers.
+    from pbts_drake.learning.predictor import MAX_GRAPHS
 
-    for n in range(2, MAX_FUSED_GRAPHS + 3):
+    for n in range(2, MAX_GRAPHS + 3):
         np.testing.assert_allclose(auto.scaler.scale(auto.predict(images[:n])), autocast[:n], atol=0.05)
     if auto.precision == "bfloat16":
-        assert 0 < len(auto._fused_graphs) <= MAX_FUSED_GRAPHS
+        assert 0 < len(auto._graphs) <= MAX_GRAPHS
     np.testing.assert_array_equal(np.array([auto.predict_one(image) for image in images[:5]]), single)
     with pytest.raises(ValueError, match="precision"):
         PosePredictor(tmp_path / "m", precision="float16")
@@ -541,3 +541,19 @@ def test_learning_does_not_import_drake():
             "pbts_drake.learning.evaluate, pbts_drake.learning.search, pbts_drake.learning.dataset; "
             "assert not [m for m in sys.modules if m.startswith('pydrake')], 'pydrake imported'")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def test_predictor_reads_binary_images_through_the_table(trained):
+    """Binary images go through the first-layer table, others through the convolution: both give
+    the network's outputs."""
+    out, _, _, val_set = trained
+    predictor = PosePredictor(out, mirror_average=False, precision="float32")
+    binary = val_set.images.numpy()[:8, 0]
+    grey = binary // 2  # 0 / 127: not binary
+    _, through_table = predictor._inputs(binary)
+    _, through_table_grey = predictor._inputs(grey)
+    assert through_table and not through_table_grey
+    for images in (binary, grey):
+        with torch.inference_mode():
+            eager = predictor.model(torch.from_numpy(images[:, None])).numpy()
+        np.testing.assert_allclose(predictor.scaler.scale(predictor.predict(images)), eager, atol=1e-5)

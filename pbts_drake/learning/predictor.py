@@ -20,12 +20,13 @@ import torch
 
 from pbts_drake.learning import COMPONENTS
 from pbts_drake.learning.augment import mirror_group
+from pbts_drake.learning.binary_input import mirror_codes, window_codes
 from pbts_drake.learning.dataset import REQUIRED_META_KEYS, LabelScaler, read_meta_json
 from pbts_drake.learning.model import PRECISIONS, PoseNet, PoseNetConfig, resolve_device, resolve_precision
 from pbts_drake.learning.train import META_FILE, MODEL_FILE
 
-#: How many batch sizes' fused bfloat16 graphs a predictor keeps (see PosePredictor._graph).
-MAX_FUSED_GRAPHS = 6
+#: How many frozen graphs (by input kind and batch size) a predictor keeps (see PosePredictor._graph).
+MAX_GRAPHS = 6
 
 
 def load_state_dict(path: str | Path, device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
@@ -139,48 +140,62 @@ class PosePredictor:
                 and resolve_precision("auto", self.device) == "bfloat16"):
             self.precision = "bfloat16"
         self._fused = self.precision == "bfloat16"
-        # The fused graphs, one per batch size, most recently used last (see _graph).
-        self._fused_graphs: "collections.OrderedDict[int, torch.jit.ScriptModule]" = collections.OrderedDict()
-        self._network = self._compiled() if self.device.type == "cpu" else self.model
-
-    def _compiled(self) -> torch.nn.Module | None:
-        """The network frozen for inference (TorchScript) in float32 with oneDNN weight layouts
-        (the same outputs, to float rounding, in about half the time of the eager module); for a
-        bfloat16 network, the fused graphs of single estimates' batch sizes (see :meth:`_graph`)."""
-        if self._fused:
+        # Binary tactile images skip the first convolution (a table; 3x3 kernels, on a CPU).
+        self._binary_input = None
+        if self.device.type == "cpu" and self.config.kernel_size == 3 and image_size % 2 == 0:
+            self._binary_input = self.model.inference_module(self.precision, binary_input=True)
+        # The frozen graphs by input kind and batch size, most recently used last (see _graph).
+        self._graphs: "collections.OrderedDict[tuple[bool, int], torch.jit.ScriptModule]" = collections.OrderedDict()
+        if self.device.type == "cpu":
             for n in sorted({1, len(self._group)}):
-                self._graph(n)
-            return None
-        with torch.inference_mode(), warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # tracing notes the uint8 branch of forward: inputs are always uint8
-            return torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.trace(
-                self.model.inference_module(self.precision), self._example(1))))
+                self._graph(n, binary=self._binary_input is not None)
 
-    def _example(self, batch_size: int) -> torch.Tensor:
-        return torch.zeros((batch_size, 1, self.image_size, self.image_size), dtype=torch.uint8)
+    def _graph(self, batch_size: int, binary: bool) -> torch.jit.ScriptModule:
+        """The network frozen for inference (TorchScript) for one batch size, reading images or
+        (``binary``) window codes (:mod:`~pbts_drake.learning.binary_input`).
 
-    def _graph(self, batch_size: int) -> torch.jit.ScriptModule:
-        """The bfloat16 network frozen and fused by oneDNN Graph for one batch size.
-
-        The graph executor profiles a graph's first runs and fuses it for the shape it saw; other
-        shapes then take a slower path (an edge estimate of two images: 1.4 against 0.8 ms). So each
-        batch size gets its own graph, warmed up by three runs before its first prediction, and a
-        given image gets the same estimate on every call. The last ``MAX_FUSED_GRAPHS`` sizes are kept.
+        In float32 with oneDNN weight layouts (the same outputs, to float rounding, in about half
+        the time of the eager module); a bfloat16 network fused by oneDNN Graph. The graph executor
+        profiles a graph's first runs and fuses it for the shape it saw; other shapes then take a
+        slower path (an edge estimate of two images: 1.4 against 0.8 ms). So each batch size gets
+        its own graph, warmed up by three runs before its first prediction, and a given image gets
+        the same estimate on every call. The last ``MAX_GRAPHS`` are kept.
         """
-        graph = self._fused_graphs.get(batch_size)
+        key = (binary, batch_size)
+        graph = self._graphs.get(key)
         if graph is not None:
-            self._fused_graphs.move_to_end(batch_size)
+            self._graphs.move_to_end(key)
             return graph
-        example = self._example(batch_size)
-        with torch.inference_mode(), warnings.catch_warnings(), _onednn_fusion(True):
+        side = self.image_size
+        if binary:
+            module, example = self._binary_input, torch.zeros((batch_size, side // 2, side // 2), dtype=torch.int64)
+        else:
+            module, example = (self.model.inference_module(self.precision),
+                               torch.zeros((batch_size, 1, side, side), dtype=torch.uint8))
+        with torch.inference_mode(), warnings.catch_warnings(), _onednn_fusion(self._fused):
             warnings.simplefilter("ignore")  # tracing notes the uint8 branch of forward: inputs are always uint8
-            graph = torch.jit.freeze(torch.jit.trace(self.model.inference_module(self.precision), example))
+            graph = torch.jit.freeze(torch.jit.trace(module, example))
+            if not self._fused:
+                graph = torch.jit.optimize_for_inference(graph)
             for _ in range(3):
                 graph(example)
-        self._fused_graphs[batch_size] = graph
-        while len(self._fused_graphs) > MAX_FUSED_GRAPHS:
-            self._fused_graphs.popitem(last=False)
+        self._graphs[key] = graph
+        while len(self._graphs) > MAX_GRAPHS:
+            self._graphs.popitem(last=False)
         return graph
+
+    def _inputs(self, chunk: np.ndarray) -> tuple[torch.Tensor, bool]:
+        """The network's input for ``chunk`` (N, H, W) uint8 and its mirrors (stacked in the order
+        of the mirror group): window codes where the images are binary and the table is exact for
+        them, else the images."""
+        if self._binary_input is not None and np.all((chunk == 0) | (chunk == 255)):
+            codes = window_codes(chunk)
+            if self._binary_input.accepts(codes):
+                # The group's dims are of (N, 1, H, W) tensors; the codes are (N, H/2, W/2).
+                mirrored = [mirror_codes(codes, tuple(d - 1 for d in dims)) for dims, _ in self._group]
+                return torch.from_numpy(np.concatenate(mirrored)), True
+        x = torch.from_numpy(np.ascontiguousarray(chunk)).unsqueeze(1)
+        return torch.cat([x.flip(dims) if dims else x for dims, _ in self._group]), False
 
     @property
     def predicted_mask(self) -> np.ndarray:
@@ -227,18 +242,18 @@ class PosePredictor:
         images = self._as_batch(images)
         if len(images) == 0:
             return np.zeros((0, 6))
-        x = torch.from_numpy(np.ascontiguousarray(images)).unsqueeze(1)
         step = max(1, self.batch_size // len(self._group))
         poses = []
-        for i in range(0, len(x), step):
-            chunk = x[i:i + step]
-            stacked = torch.cat([chunk.flip(dims) if dims else chunk for dims, _ in self._group])
-            if self._fused:
-                network = self._graph(len(stacked))
-                with _onednn_fusion(True):
-                    scaled = network(stacked).float().numpy()
+        for i in range(0, len(images), step):
+            chunk = images[i:i + step]
+            if self.device.type == "cpu":
+                inputs, binary = self._inputs(chunk)
+                with _onednn_fusion(True) if self._fused else contextlib.nullcontext():
+                    scaled = self._graph(len(inputs), binary)(inputs).float().numpy()
             else:
-                scaled = self._network(stacked.to(self.device)).float().cpu().numpy()
+                x = torch.from_numpy(np.ascontiguousarray(chunk)).unsqueeze(1).to(self.device)
+                stacked = torch.cat([x.flip(dims) if dims else x for dims, _ in self._group])
+                scaled = self.model(stacked).float().cpu().numpy()
             each = self.scaler.unscale(scaled).reshape(len(self._group), len(chunk), 6)
             poses.append(np.mean(each * self._signs[:, None, :], axis=0))
         return np.concatenate(poses)

@@ -1,0 +1,120 @@
+"""PoseNet's first layer as a table, for binary tactile images.
+
+The processed tactile image is binary (0 or 255, see ``sensor/image_processing.py``). The first
+layer, a 3x3 convolution ("same" padding), its activation and a 2x2 max pool, then gives each
+pooled output pixel (i, j) from the 16 input pixels of one 4x4 window (rows 2i-1 .. 2i+2,
+columns 2j-1 .. 2j+2, zero outside the image). So the whole layer is a table of its 2**16
+possible windows: :func:`window_codes` numbers each window, and :class:`BinaryInputPoseNet`
+looks the pooled activations up instead of convolving the full-resolution image (the layer is
+about half of a small network's inference).
+
+Coordinate channels add a fixed map P to the convolution before the activation. P is affine in the
+pixel position wherever its 3x3 neighbourhood lies inside the image, so within a pooling block it
+is the block's own offset plus a per-channel step for each of the four positions in the block. The
+steps go into the table and the offsets are added after the look-up: exact, because the activation
+and the max are non-decreasing. In the outermost ring of blocks P is not affine; there the table
+holds only for all-zero windows. The circular mask of the tactile image makes those windows zero,
+and :meth:`BinaryInputPoseNet.accepts` checks it per image.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+#: The bit of each pixel (row, column) of a 4x4 window in its code: the 2x2 blocks of the window
+#: (top left, top right, bottom left, bottom right) each take 4 bits, row-major within a block.
+_WINDOW_BITS = np.array([[(r % 2) * 2 + (c % 2) + 4 * ((c // 2) + 2 * (r // 2)) for c in range(4)]
+                         for r in range(4)])
+#: Deviation of the coordinate map from affine (per unit of its values) below which a block counts as
+#: interior.
+_AFFINE_TOLERANCE = 1e-4
+
+
+def window_codes(images: np.ndarray) -> np.ndarray:
+    """(N, H, W) binary uint8 images (0 or 255; H and W even) -> (N, H/2, W/2) int64 window codes."""
+    n, h, w = images.shape
+    padded = np.zeros((n, h + 2, w + 2), np.uint8)
+    np.right_shift(images, 7, out=padded[:, 1:-1, 1:-1])
+    blocks = padded.reshape(n, h // 2 + 1, 2, w // 2 + 1, 2)
+    block_code = (blocks[:, :, 0, :, 0] | (blocks[:, :, 0, :, 1] << 1) | (blocks[:, :, 1, :, 0] << 2)
+                  | (blocks[:, :, 1, :, 1] << 3)).astype(np.int64)
+    return (block_code[:, :-1, :-1] | (block_code[:, :-1, 1:] << 4) | (block_code[:, 1:, :-1] << 8)
+            | (block_code[:, 1:, 1:] << 12))
+
+
+def _all_windows() -> np.ndarray:
+    """(65536, 4, 4) uint8: the window of each code."""
+    return ((np.arange(1 << 16)[:, None, None] >> _WINDOW_BITS) & 1).astype(np.uint8)
+
+
+def _codes_of(windows: np.ndarray) -> np.ndarray:
+    return (windows.astype(np.int64) << _WINDOW_BITS).sum(axis=(1, 2))
+
+
+#: The code of each window mirrored top to bottom (axis 0) and left to right (axis 1).
+_MIRRORED_CODES = {axis: _codes_of(np.flip(_all_windows(), axis + 1)) for axis in (0, 1)}
+
+
+def mirror_codes(codes: np.ndarray, axes: tuple[int, ...]) -> np.ndarray:
+    """The window codes of the images mirrored along ``axes`` (1: rows, 2: columns, of (N, H, W)),
+    from the codes of the images: the window grid maps onto itself under a mirror."""
+    for axis in axes:
+        codes = _MIRRORED_CODES[axis - 1][np.flip(codes, axis)]
+    return codes
+
+
+class BinaryInputPoseNet(nn.Module):
+    """An inference-order PoseNet (``PoseNet.inference_module``) reading window codes.
+
+    ``forward`` takes the (N, H/2, W/2) :func:`window_codes` of binarised images and returns what
+    the network returns for the images. ``conv`` is the first convolution (image channel only),
+    ``position_bias`` its fixed response to the coordinate channels (or None), ``rest`` the layers
+    after the first pool, ``head`` the dense head.
+    """
+
+    def __init__(self, conv: nn.Conv2d, activation: nn.Module, position_bias: "torch.Tensor | None",
+                 rest: nn.Module, head: nn.Module, dtype: torch.dtype):
+        super().__init__()
+        if conv.kernel_size != (3, 3) or conv.padding != (1, 1) or conv.stride != (1, 1) or conv.in_channels != 1:
+            raise ValueError("BinaryInputPoseNet: the first layer must be a 3x3, stride-1 convolution of one channel")
+        weight, bias = conv.weight.detach().float(), conv.bias.detach().float()
+        with torch.no_grad():
+            # Each window's convolution at the four positions of its pooling block: (65536, C, 2, 2).
+            responses = nn.functional.conv2d(torch.from_numpy(_all_windows()).float()[:, None], weight)
+            interior = torch.ones(1, 1, 1, 1, dtype=torch.bool)
+            offset = None
+            if position_bias is not None:
+                p = position_bias.detach().float()[0]  # (C, H, W)
+                blocks = p.reshape(p.shape[0], p.shape[1] // 2, 2, p.shape[2] // 2, 2)  # (C, i, a, j, b)
+                steps = blocks - blocks[:, :, :1, :, :1]
+                typical = steps[:, steps.shape[1] // 2, :, steps.shape[3] // 2, :]  # (C, a, b) in the middle
+                deviation = (steps - typical[:, None, :, None, :]).abs().amax(dim=(0, 2, 4))  # (i, j)
+                interior = deviation <= _AFFINE_TOLERANCE * max(1.0, float(p.abs().max()))
+                responses = responses + typical[None]
+                offset = blocks[:, :, 0, :, 0].clone()  # (C, i, j): P at each block's top-left pixel
+            table = responses.amax(dim=(2, 3)) + bias  # before the activation, applied after the offset
+            if offset is not None:
+                # Outer blocks: exact for the all-zero window, whose response is the bias alone.
+                zero_window = (bias[:, None, None, None, None] + blocks).amax(dim=(2, 4))  # (C, i, j)
+                offset = torch.where(interior[None], offset, zero_window - table[0][:, None, None])
+        self.register_buffer("table", table.to(dtype).contiguous())
+        self.register_buffer("offset", None if offset is None else
+                             offset.permute(1, 2, 0).to(dtype).contiguous())  # (i, j, C)
+        self.outer_blocks = None if offset is None else np.nonzero(~interior.numpy())  # (rows, columns)
+        self.activation = activation
+        self.rest = rest
+        self.head = head
+
+    def accepts(self, codes: np.ndarray) -> bool:
+        """Whether the table is exact for images of these (N, H/2, W/2) window codes: always
+        without coordinate channels; with them, where every window of the outer blocks is zero."""
+        return self.outer_blocks is None or not codes[:, self.outer_blocks[0], self.outer_blocks[1]].any()
+
+    def forward(self, codes: torch.Tensor) -> torch.Tensor:
+        first = nn.functional.embedding(codes, self.table)  # (N, H/2, W/2, C)
+        if self.offset is not None:
+            first = first + self.offset
+        first = self.activation(first).permute(0, 3, 1, 2)  # channels-last (N, C, H/2, W/2)
+        return self.head(self.rest(first).float())
