@@ -6,14 +6,14 @@ import torch
 
 from pbts_drake.learning.binary_input import _WINDOW_BITS, mirror_codes, window_codes
 from pbts_drake.learning.model import PoseNet, PoseNetConfig
-from pbts_drake.sensor.image_processing import _circular_mask
+from pbts_drake.sensor.image_processing import circular_mask
 
 SIZE = 64
 
 
 def _binary_images(n: int, seed: int, masked: bool = True) -> np.ndarray:
     images = ((np.random.default_rng(seed).random((n, SIZE, SIZE)) > 0.75) * 255).astype(np.uint8)
-    return images & _circular_mask(SIZE, 0.85) if masked else images  # the mask clears the outer ring
+    return images & circular_mask(SIZE, 0.85) if masked else images  # the mask clears the outer ring
 
 
 def test_window_codes_number_each_4x4_window_at_stride_2():

@@ -107,15 +107,19 @@ def _sensor_fps(object_file: str, object_pose6, sensor_pose6, repeats: int, n: i
 
 def _inference(model_dir, repeats: int, mirror_average: bool) -> tuple[float, float]:
     """PoseNet inference: ms per estimate at batch 1, estimates/s at batch 64 (one thread, as in
-    the loop)."""
+    the loop), on random binary images inside the tactile image's circular mask."""
     import torch
 
     from pbts_drake.learning.predictor import PosePredictor
+    from pbts_drake.sensor.config import ImageProcessingConfig
+    from pbts_drake.sensor.image_processing import circular_mask
 
     torch.set_num_threads(1)
     predictor = PosePredictor(model_dir, mirror_average=mirror_average)
     rng = np.random.default_rng(0)
-    images = (rng.random((64, predictor.image_size, predictor.image_size)) > 0.7).astype(np.uint8) * 255
+    size = predictor.image_size
+    images = (rng.random((64, size, size)) > 0.7).astype(np.uint8) * 255
+    images &= circular_mask(size, ImageProcessingConfig().mask_radius_fraction)
     predictor.predict(images[:1])
 
     def one() -> float:

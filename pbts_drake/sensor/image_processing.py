@@ -17,7 +17,8 @@ from pbts_drake.sensor.config import ImageProcessingConfig
 
 
 @lru_cache(maxsize=8)
-def _circular_mask(size: int, radius_fraction: float) -> np.ndarray:
+def circular_mask(size: int, radius_fraction: float) -> np.ndarray:
+    """The tactile image's circular mask (uint8 0/255, shared: do not modify)."""
     mask = np.zeros((size, size), np.uint8)
     centre = (size - 1) / 2
     cv2.circle(mask, (int(round(centre * 16)), int(round(centre * 16))),
@@ -46,4 +47,4 @@ def process_cropped(cropped: np.ndarray, config: ImageProcessingConfig) -> np.nd
     small = cv2.resize(cropped, (config.size, config.size), interpolation=cv2.INTER_AREA)
     binary = cv2.adaptiveThreshold(small, 255, cv2.ADAPTIVE_THRESH_MEAN_C, cv2.THRESH_BINARY,
                                    config.threshold_block_size, config.threshold_offset)
-    return cv2.bitwise_and(binary, _circular_mask(config.size, config.mask_radius_fraction))
+    return cv2.bitwise_and(binary, circular_mask(config.size, config.mask_radius_fraction))
