@@ -90,7 +90,9 @@ class PosePredictor:
     with bfloat16 autocast runs its conv layers in bfloat16 where the CPU computes it natively
     (AMX / AVX512-BF16), fused by oneDNN Graph (about 3x faster for one image than float32 on
     this machine, the same test MAE); anything else runs in float32. ``"float32"`` always
-    predicts in float32 (the same numbers on any CPU).
+    predicts in float32 (the same numbers on any CPU). Binary images (0/255, as the tactile image
+    pipeline makes them) skip the first convolution: it is looked up in a table of 4x4 windows
+    (:mod:`~pbts_drake.learning.binary_input`, the same outputs); other images are convolved.
 
     Attributes: ``feature``, ``components`` (the predicted ones), ``label_ranges``,
     ``image_size``, ``sensor`` (the sensor parameters of the training data), ``meta`` (the whole
