@@ -19,6 +19,8 @@ and :meth:`BinaryInputPoseNet.accepts` checks it per image.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import torch
 from torch import nn
@@ -44,24 +46,26 @@ def window_codes(images: np.ndarray) -> np.ndarray:
             | (block_code[:, 1:, 1:] << 12))
 
 
+@functools.lru_cache(maxsize=None)
 def _all_windows() -> np.ndarray:
-    """(65536, 4, 4) uint8: the window of each code."""
-    return ((np.arange(1 << 16)[:, None, None] >> _WINDOW_BITS) & 1).astype(np.uint8)
+    """(65536, 4, 4) uint8: the window of each code (made once, read-only)."""
+    windows = ((np.arange(1 << 16)[:, None, None] >> _WINDOW_BITS) & 1).astype(np.uint8)
+    windows.flags.writeable = False
+    return windows
 
 
-def _codes_of(windows: np.ndarray) -> np.ndarray:
-    return (windows.astype(np.int64) << _WINDOW_BITS).sum(axis=(1, 2))
-
-
-#: The code of each window mirrored top to bottom (axis 0) and left to right (axis 1).
-_MIRRORED_CODES = {axis: _codes_of(np.flip(_all_windows(), axis + 1)) for axis in (0, 1)}
+@functools.lru_cache(maxsize=None)
+def _mirrored_codes(axis: int) -> np.ndarray:
+    """The code of each window mirrored top to bottom (axis 0) or left to right (axis 1)."""
+    mirrored = np.flip(_all_windows(), axis + 1).astype(np.int64)
+    return (mirrored << _WINDOW_BITS).sum(axis=(1, 2))
 
 
 def mirror_codes(codes: np.ndarray, axes: tuple[int, ...]) -> np.ndarray:
     """The window codes of the images mirrored along ``axes`` (1: rows, 2: columns, of (N, H, W)),
     from the codes of the images: the window grid maps onto itself under a mirror."""
     for axis in axes:
-        codes = _MIRRORED_CODES[axis - 1][np.flip(codes, axis)]
+        codes = _mirrored_codes(axis - 1)[np.flip(codes, axis)]
     return codes
 
 
@@ -82,7 +86,7 @@ class BinaryInputPoseNet(nn.Module):
         weight, bias = conv.weight.detach().float(), conv.bias.detach().float()
         with torch.no_grad():
             # Each window's convolution at the four positions of its pooling block: (65536, C, 2, 2).
-            responses = nn.functional.conv2d(torch.from_numpy(_all_windows()).float()[:, None], weight)
+            responses = nn.functional.conv2d(torch.tensor(_all_windows(), dtype=torch.float32)[:, None], weight)
             interior = torch.ones(1, 1, 1, 1, dtype=torch.bool)
             offset = None
             if position_bias is not None:
