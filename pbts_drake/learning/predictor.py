@@ -247,16 +247,13 @@ class PosePredictor:
         step = max(1, self.batch_size // len(self._group))
         poses = []
         for i in range(0, len(images), step):
-            chunk = images[i:i + step]
+            inputs, binary = self._inputs(images[i:i + step])
             if self.device.type == "cpu":
-                inputs, binary = self._inputs(chunk)
                 with _onednn_fusion(True) if self._fused else contextlib.nullcontext():
                     scaled = self._graph(len(inputs), binary)(inputs).float().numpy()
-            else:
-                x = torch.from_numpy(np.ascontiguousarray(chunk)).unsqueeze(1).to(self.device)
-                stacked = torch.cat([x.flip(dims) if dims else x for dims, _ in self._group])
-                scaled = self.model(stacked).float().cpu().numpy()
-            each = self.scaler.unscale(scaled).reshape(len(self._group), len(chunk), 6)
+            else:  # the eager network (no tables off the CPU: the inputs are images)
+                scaled = self.model(inputs.to(self.device)).float().cpu().numpy()
+            each = self.scaler.unscale(scaled).reshape(len(self._group), -1, 6)
             poses.append(np.mean(each * self._signs[:, None, :], axis=0))
         return np.concatenate(poses)
 
