@@ -44,7 +44,8 @@ def _mirrored(mirror_signs, label, shift):
 
 @pytest.mark.parametrize("feature", ["edge", "surface"])
 def test_the_simulated_sensor_is_mirror_symmetric(feature):
-    """A mirrored touch (pose and displacement) gives the mirrored image, up to a few pixels."""
+    """A mirrored touch (pose and displacement) gives the mirrored image, up to a few pixels
+    (the noise-free sensor; 0.2 % of the pixels)."""
     scenario = CollectionScenario(feature)
     scenario.sensor.tactip.noise_std = 0.0
     scenario.sensor.tactip.brightness_variation = 0.0
@@ -64,11 +65,16 @@ def test_the_simulated_sensor_is_mirror_symmetric(feature):
         station.move(RigidTransform(X_BS_label.rotation(), X_BS_label.translation() + 0.008 * up))
         return image
 
-    x, gamma = (2.0, 20.0) if feature == "edge" else (0.0, 0.0)
+    # Off-centre and yawed: a sensing grid offset from the pins' rays (the depth render had been half
+    # a pixel off) shows here as an edge shifted across itself, differently in the mirror.
+    x, gamma = (1.4, 40.0) if feature == "edge" else (0.0, 0.0)
     label, shift = [x, 0, -3, 8, -6, gamma], [1, 2, 0, 1, 2, 3]
     image = touch(label, shift)
     for mirror in FEATURE_MIRRORS[feature]:
         mirrored = touch(*_mirrored(mirror.signs, label, shift))
         flipped_back = np.flip(mirrored, axis=mirror.image_dim - 2)
-        assert np.mean(image != flipped_back) < 0.02, mirror.name
+        assert np.mean(image != flipped_back) < 0.002, mirror.name
         assert np.mean(image != mirrored) > 0.1, mirror.name  # the pose matters: not trivially equal
+    if feature == "edge":  # ... where the same touch 0.3 mm further out is clearly another image
+        further = touch([x + 0.3] + label[1:], shift)
+        assert np.mean(image != further) > 0.002

@@ -48,7 +48,9 @@ DISPLACEMENT_RANGES = {"x": [-5, 5], "y": [-5, 5], "z": [0, 0], "alpha": [-5, 5]
 NO_DISPLACEMENT = {c: [0, 0] for c in COMPONENTS}
 LIFT_MM = 8.0  # clearance above the touch pose between samples
 LABEL_COLUMNS = ["index", "image"] + list(COLUMN_SUFFIXES) + [f"d{s}" for s in COLUMN_SUFFIXES]
-DATASET_VERSION = "1"
+#: Bumped whenever the simulated sensor's images change (2: the depth render aligned with the pins'
+#: rays, half a depth pixel). A collection resumes only into a folder of the same version.
+DATASET_VERSION = "2"
 
 
 def _draw(ranges: dict, rng: np.random.Generator) -> np.ndarray:
@@ -149,6 +151,7 @@ def _meta(feature: str, samples: int, seed: int, displacement: bool, scenario: S
         "sensor": dataclasses.asdict(scenario.sensor.tactip),
         "object": scenario.objects[0].file,
         "version": f"pbts-drake {pbts_drake.__version__}, dataset {DATASET_VERSION}",
+        "dataset_version": DATASET_VERSION,
     } | ({"objects": [o.file for o in scenario.objects]} if feature == "surface" and len(scenario.objects) > 1
          else {})
 

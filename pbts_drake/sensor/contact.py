@@ -40,6 +40,9 @@ logger = logging.getLogger(__name__)
 
 #: The name of the SceneGraph renderer the TacTip's depth probe uses.
 TACTIP_RENDERER = "tactip_contact"
+#: Where the VTK engine's pixel rays pass, in pixels along u and v, relative to the pixel centres
+#: of Drake's documented camera model (see DepthProbe; checked by tests/test_contact_geometry.py).
+RENDER_PIXEL_OFFSET = 0.5
 
 
 def MakeTactipRenderEngine() -> RenderEngine:
@@ -60,10 +63,15 @@ class DepthProbe:
         self.radius = float(dome_radius)
         self.size = int(size)
         info = CameraInfo(self.size, self.size, np.radians(fov_deg))
-        self.info = info
+        self.info = info  # the pixel rays everything here uses: pixel (u, v) centred at (u, v)
+        # The VTK engine puts pixel (u, v)'s ray through (u + 1/2, v + 1/2) of the principal-point
+        # model (measured on tilted planes: RenderEngineVtk, drake 1.51), so it is asked for the
+        # principal point moved by that half pixel; then the rendered pixels are the rays of `info`.
+        render_info = CameraInfo(self.size, self.size, info.focal_x(), info.focal_y(),
+                                 info.center_x() + RENDER_PIXEL_OFFSET, info.center_y() + RENDER_PIXEL_OFFSET)
         near, far = 0.1 * self.radius, 1.25 * self.radius
         self.camera = DepthRenderCamera(
-            RenderCameraCore(renderer, info, ClippingRange(0.5 * near, 1.1 * far), RigidTransform()),
+            RenderCameraCore(renderer, render_info, ClippingRange(0.5 * near, 1.1 * far), RigidTransform()),
             DepthRange(near, far))
         # The camera frame D: z out through the apex (-z_S), x = x_S, y = -y_S, origin at C.
         self.X_SD = RigidTransform(RotationMatrix.MakeXRotation(np.pi), [0.0, 0.0, self.radius])
