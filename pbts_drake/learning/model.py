@@ -238,7 +238,8 @@ _CPU_COMMON = dict(conv_layers=5, kernel_size=3, batch_size=32, learning_rate=1e
 
 #: Small PoseNets that train on a 2-core CPU in minutes (measurements in TUNING.md), per feature.
 CPU_DEFAULT: dict[str, PoseNetConfig] = {
-    "surface": PoseNetConfig(**_CPU_COMMON, filters=(16, 16, 32, 64, 64), dense_units=128),
+    # The surface's depth weighed twice: the sphere loop's bound (0.2 mm) is its tightest (TUNING.md, fifth round).
+    "surface": PoseNetConfig(**_CPU_COMMON, filters=(16, 16, 32, 64, 64), dense_units=128, loss_weights={"z": 2.0}),
     # The edge's x and gamma need more capacity, the learning rate annealed to the budget's end, and
     # x (the tightest target) more of the loss than beta (the loosest), with the pixel coordinates.
     "edge": PoseNetConfig(**_CPU_COMMON, filters=(16, 32, 64, 64, 64), dense_units=256, cosine_anneal=True,
