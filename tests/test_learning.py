@@ -557,3 +557,58 @@ def test_predictor_reads_binary_images_through_the_table(trained):
         with torch.inference_mode():
             eager = predictor.model(torch.from_numpy(images[:, None])).numpy()
         np.testing.assert_allclose(predictor.scaler.scale(predictor.predict(images)), eager, atol=1e-5)
+
+
+def test_skin_targets_are_the_displacement_clipped_at_the_friction_limits():
+    from pbts_drake.learning.dataset import TactileDataset
+
+    meta = {"feature": "edge", "components": list(PREDICTED_COMPONENTS["edge"]), "label_ranges": RANGES["edge"],
+            "image_size": SIZE, "sensor": {"shear_limit_per_depth": 0.35, "torsion_limit_deg_per_depth": 1.5}}
+    poses = torch.tensor([[0, 0, -2, 0, 0, 0], [0, 0, -4, 0, 0, 10]], dtype=torch.float32)
+    displacements = torch.tensor([[3, 4, 0, 0, 0, 5], [0.5, -0.5, 0, 2, 2, -1]], dtype=torch.float32)
+    data = TactileDataset(images=torch.zeros((2, 1, SIZE, SIZE), dtype=torch.uint8), poses=poses,
+                          displacements=displacements, indices=torch.arange(2), meta=meta)
+    # Depth 2 mm: shear limit 0.7 mm (the 5 mm slide slips), twist limit 3 deg; depth 4 mm: both stick.
+    # Scaled by the limits at the deepest label, 5 mm: 1.75 mm and 7.5 deg.
+    expected = [[0.42 / 1.75, 0.56 / 1.75, 3 / 7.5], [0.5 / 1.75, -0.5 / 1.75, -1 / 7.5]]
+    torch.testing.assert_close(data.skin_targets(), torch.tensor(expected))
+    data.meta = {**meta, "sensor": {"pins": 127}}
+    with pytest.raises(ValueError, match="friction limits"):
+        data.skin_targets()
+
+
+def test_mirrors_give_the_skin_outputs_the_signs_of_x_y_and_gamma():
+    from pbts_drake.learning.augment import MirrorAugmentation
+
+    components = PREDICTED_COMPONENTS["edge"]
+    augment = MirrorAugmentation("edge", components, np.zeros(len(components)), sign_like=("x", "y", "gamma"))
+    images = torch.arange(64 * SIZE * SIZE, dtype=torch.float32).reshape(64, 1, SIZE, SIZE)
+    targets = torch.ones((64, len(components) + 3))
+    mirrored_images, mirrored = augment(images, targets, torch.Generator().manual_seed(0))
+    flipped = (mirrored_images != images).flatten(1).any(dim=1)
+    assert 0 < int(flipped.sum()) < 64
+    # y -> -y: x, z, beta keep their sign, alpha and gamma change it; shear x keeps, shear y and twist change.
+    torch.testing.assert_close(mirrored[flipped], torch.tensor([1, 1, -1, 1, -1, 1, -1, -1.0]).expand(int(flipped.sum()), 8))
+    torch.testing.assert_close(mirrored[~flipped], targets[~flipped])
+
+
+def test_skin_aux_outputs_are_trained_and_dropped(tmp_path):
+    root = tmp_path / "edge"
+    write_dataset(root, n=120, feature="edge", seed=3)
+    meta = json.loads((root / "meta.json").read_text())
+    meta["sensor"] = {**SENSOR, "shear_limit_per_depth": 0.35, "torsion_limit_deg_per_depth": 1.5}
+    (root / "meta.json").write_text(json.dumps(meta))
+    train_set, val_set = split(load_dataset(root), 90, 30, seed=0)
+    config = TINY.replace(max_epochs=3, skin_aux_weight=1.0, mirror_augmentation=True, loss="l1")
+    plain = train(train_set, val_set, config.replace(skin_aux_weight=0.0), tmp_path / "plain", progress=False)
+    metrics = train(train_set, val_set, config, tmp_path / "aux", progress=False)
+    # The validation loss also counts the three skin outputs, so it is not the plain network's.
+    assert metrics["best_val_loss"] != pytest.approx(plain["best_val_loss"], rel=1e-6)
+    state = torch.load(tmp_path / "aux" / "model.pt", weights_only=True)
+    assert state["head.5.weight"].shape[0] == len(PREDICTED_COMPONENTS["edge"])  # the aux outputs dropped
+    assert json.loads((tmp_path / "aux" / "meta.json").read_text())["config"]["skin_aux_weight"] == 1.0
+    predicted = PosePredictor(tmp_path / "aux").predict(val_set.images.numpy()[:, 0])
+    assert predicted.shape == (30, 6) and np.all(np.isfinite(predicted))
+    assert set(metrics["val_mae"]) == {"x_mm", "z_mm", "alpha_deg", "beta_deg", "gamma_deg"}
+    with pytest.raises(ValueError, match="skin_aux_weight"):
+        PoseNetConfig(skin_aux_weight=-1.0)

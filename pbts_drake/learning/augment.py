@@ -67,7 +67,10 @@ class MirrorAugmentation:
     on zero (as the paper's are), so that negating a component negates its scaled value.
     """
 
-    def __init__(self, feature: str, components: tuple[str, ...], centres: np.ndarray):
+    def __init__(self, feature: str, components: tuple[str, ...], centres: np.ndarray,
+                 sign_like: tuple[str, ...] = ()):
+        """``sign_like``: for extra target columns after the components (e.g. the skin outputs,
+        centred on zero), the component whose sign each takes under a mirror."""
         if feature not in FEATURE_MIRRORS:
             raise ValueError(f"mirror augmentation: unknown feature {feature!r}")
         self.mirrors = FEATURE_MIRRORS[feature]
@@ -78,7 +81,8 @@ class MirrorAugmentation:
             if off_centre:
                 raise ValueError(f"mirror augmentation ({mirror.name}) needs label ranges centred on zero for "
                                  f"{off_centre}: the mirror negates them")
-            self._signs.append(torch.from_numpy(signs))
+            extra = np.array([mirror.signs[COMPONENTS.index(c)] for c in sign_like], dtype=np.float32)
+            self._signs.append(torch.from_numpy(np.concatenate([signs, extra])))
 
     def __call__(self, images: torch.Tensor, targets: torch.Tensor,
                  generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:

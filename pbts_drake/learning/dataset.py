@@ -41,6 +41,10 @@ DISPLACEMENT_COLUMNS: tuple[str, ...] = tuple("d" + COLUMN_NAMES[c] for c in COM
 #: The exact header of labels.csv.
 LABELS_HEADER: tuple[str, ...] = ("index", "image") + POSE_COLUMNS + DISPLACEMENT_COLUMNS
 #: The keys meta.json must have.
+#: The auxiliary outputs a PoseNet may learn beside the pose (``PoseNetConfig.skin_aux_weight``):
+#: the skin's shear along S's x and y and its twist about z, each with the pose component whose
+#: sign a mirror of the sensor gives it (see :mod:`~pbts_drake.learning.augment`).
+SKIN_OUTPUTS: dict[str, str] = {"shear_x": "x", "shear_y": "y", "twist": "gamma"}
 REQUIRED_META_KEYS: tuple[str, ...] = ("feature", "components", "label_ranges", "image_size")
 
 
@@ -195,6 +199,32 @@ class TactileDataset(torch.utils.data.Dataset):
     def targets(self) -> torch.Tensor:
         """(N, k) float32 scaled targets in [-1, 1] of the predicted components."""
         return torch.from_numpy(self.scaler.scale(self.poses.numpy()))
+
+    def skin_targets(self) -> torch.Tensor:
+        """(N, 3) float32 targets of the auxiliary outputs :data:`SKIN_OUTPUTS`, in [-1, 1].
+
+        The skin's shear (x, y) and twist that the slide from the touch-down to the labelled pose
+        leaves: the displacement's x, y and gamma, clipped at the sensor's friction limits
+        (``shear_limit_per_depth``, ``torsion_limit_deg_per_depth`` of the dataset's sensor) for
+        the label's depth |z|, each divided by its limit at the deepest labelled depth."""
+        sensor = self.sensor
+        missing = [k for k in ("shear_limit_per_depth", "torsion_limit_deg_per_depth") if k not in sensor]
+        if missing:
+            raise ValueError(f"skin targets: the dataset's meta.json sensor lacks {missing} (the friction limits)")
+        depth = np.abs(self.poses.numpy()[:, 2].astype(np.float64))
+        deepest = max(abs(float(v)) for v in self.label_ranges["z"])
+        if not deepest > 0:
+            raise ValueError("skin targets: the label range of z must reach below 0 (the contact depth)")
+        shear_limit = float(sensor["shear_limit_per_depth"]) * depth
+        twist_limit = float(sensor["torsion_limit_deg_per_depth"]) * depth
+        displacement = self.displacements.numpy().astype(np.float64)
+        shear = displacement[:, :2]
+        norm = np.linalg.norm(shear, axis=1)
+        shear = shear * np.minimum(1.0, shear_limit / np.maximum(norm, 1e-12))[:, None]
+        twist = np.clip(displacement[:, 5], -twist_limit, twist_limit)
+        scale_shear = max(float(sensor["shear_limit_per_depth"]) * deepest, 1e-12)
+        scale_twist = max(float(sensor["torsion_limit_deg_per_depth"]) * deepest, 1e-12)
+        return torch.from_numpy(np.column_stack([shear / scale_shear, twist / scale_twist]).astype(np.float32))
 
     def __len__(self) -> int:
         return int(self.images.shape[0])

@@ -83,7 +83,11 @@ class PoseNetConfig:
     they are, not only what they see (an addition to the paper's network; off in PAPER).
     ``loss_weights``: per-component weights of the loss, e.g. ``{"x": 2.0}`` (components not
     named weigh 1; the weights of the predicted components are normalised to a mean of 1), to
-    spend the network's capacity where the accuracy target is tightest.
+    spend the network's capacity where the accuracy target is tightest. ``skin_aux_weight``: also
+    learn the skin's shear and twist (``TactileDataset.skin_targets``) as three auxiliary outputs
+    with this loss weight each (0: none). They make the network tell the skin's state apart from
+    the pose it resembles (a twisted skin from a yawed edge); they are trained only, and dropped
+    from the saved network.
     """
 
     conv_layers: int = 5
@@ -111,6 +115,7 @@ class PoseNetConfig:
     loss: str = "mse"
     coord_channels: bool = False
     loss_weights: dict[str, float] = field(default_factory=dict, hash=False)  # a dict: not hashed
+    skin_aux_weight: float = 0.0
 
     def __post_init__(self):
         def positive_int(name):
@@ -149,6 +154,9 @@ class PoseNetConfig:
         for name in ("mirror_augmentation", "cosine_anneal", "coord_channels"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"PoseNetConfig.{name} must be true or false, got {getattr(self, name)!r}")
+        if isinstance(self.skin_aux_weight, bool) or not isinstance(self.skin_aux_weight, (int, float)) \
+                or not self.skin_aux_weight >= 0.0:
+            raise ValueError(f"PoseNetConfig.skin_aux_weight must be a number >= 0, got {self.skin_aux_weight!r}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"PoseNetConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.loss not in LOSSES:
@@ -322,6 +330,20 @@ class PoseNet(nn.Module):
         if self.config.l2 > 0:
             total = total + self.config.l2 * sum(w.square().sum() for w in self.kernels())
         return total
+
+    def keep_outputs(self, n: int) -> None:
+        """Drops every output after the first ``n`` (e.g. the auxiliary ones after training)."""
+        last = self.head[-1]
+        if not 0 < n <= last.out_features:
+            raise ValueError(f"PoseNet.keep_outputs: {n} of {last.out_features} outputs")
+        if n == last.out_features:
+            return
+        kept = nn.Linear(last.in_features, n).to(last.weight.device)
+        with torch.no_grad():
+            kept.weight.copy_(last.weight[:n])
+            kept.bias.copy_(last.bias[:n])
+        self.head[-1] = kept
+        self.n_outputs = n
 
     def inference_module(self, precision: str = "float32", binary_input: bool = False) -> nn.Module:
         """This network for inference, computed as conv -> activation -> pool (the paper's order

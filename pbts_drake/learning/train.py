@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 
 from pbts_drake.learning import COLUMN_NAMES
 from pbts_drake.learning.augment import MirrorAugmentation
-from pbts_drake.learning.dataset import TactileDataset
+from pbts_drake.learning.dataset import SKIN_OUTPUTS, TactileDataset
 from pbts_drake.learning.model import PoseNet, PoseNetConfig, WeightedLoss, resolve_device, resolve_precision
 
 logger = logging.getLogger(__name__)
@@ -148,13 +148,16 @@ def _progress(config: PoseNetConfig, epochs_done: float, elapsed_s: float) -> fl
 
 def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback) -> dict:
     scaler = train_set.scaler
-    model = PoseNet(config, scaler.n_outputs, train_set.image_size).to(device)
+    n_skin = len(SKIN_OUTPUTS) if config.skin_aux_weight > 0 else 0  # auxiliary outputs, trained only
+    model = PoseNet(config, scaler.n_outputs + n_skin, train_set.image_size).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
     plateau = torch.optim.lr_scheduler.ReduceLROnPlateau(
         optimizer, mode="min", factor=config.lr_factor, patience=config.lr_patience,
         min_lr=config.min_learning_rate)
-    loss_fn = WeightedLoss(config.loss, config.component_weights(scaler.components)).to(device)
-    augment = (MirrorAugmentation(train_set.feature, scaler.components, scaler.centre)
+    weights = torch.cat([config.component_weights(scaler.components), torch.full((n_skin,), config.skin_aux_weight)])
+    loss_fn = WeightedLoss(config.loss, weights).to(device)
+    augment = (MirrorAugmentation(train_set.feature, scaler.components, scaler.centre,
+                                  tuple(SKIN_OUTPUTS.values()) if n_skin else ())
                if config.mirror_augmentation else None)
     # The weights validated, kept and saved: the raw ones, or their moving average.
     averaged = (torch.optim.swa_utils.AveragedModel(
@@ -163,6 +166,9 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
     evaluated = averaged.module if averaged is not None else model
     x_train, y_train = train_set.images, train_set.targets()
     x_val, y_val = val_set.images, val_set.targets()
+    if n_skin:
+        y_train = torch.cat([y_train, train_set.skin_targets()], dim=1)
+        y_val = torch.cat([y_val, val_set.skin_targets()], dim=1)
     if device.type != "cpu":  # small enough to live on the accelerator
         x_train, y_train = x_train.to(device), y_train.to(device)
     generator = torch.Generator().manual_seed(config.seed)
@@ -231,6 +237,7 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
     bar.close()
     wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
     model.load_state_dict(best_state)
+    model.keep_outputs(scaler.n_outputs)  # the saved network predicts the pose alone
     model.eval()
 
     predicted = scaler.unscale(predict_scaled(model, val_set.images, device).numpy())
