@@ -96,3 +96,22 @@ def test_curved_collection_spreads_samples_over_the_disk_and_two_spheres(tmp_pat
     assert max(disk) < min(spheres), changes
     with pytest.raises(ValueError, match="surface"):
         Collect("edge", 2, seed=4, out_dir=tmp_path / "edge", progress=False, curved=True)
+
+
+def test_the_skin_state_at_capture_is_recorded_and_read_as_the_skin_targets(tmp_path):
+    from pbts_drake.learning.dataset import load_dataset
+
+    Collect("edge", 6, seed=5, out_dir=tmp_path, progress=False)
+    data = load_dataset(tmp_path)
+    assert data.skin is not None and data.skin.shape == (6, 3)
+    skin = data.skin.numpy()
+    displacement = data.displacements.numpy()
+    depth = np.abs(data.poses.numpy()[:, 2])
+    # Within the friction limits for (about) the label's depth, and left by the slide back from the
+    # touch-down: the twist has the yaw displacement's sign, and so has the shear where it is large.
+    assert np.all(np.linalg.norm(skin[:, :2], axis=1) <= 0.35 * (depth + 0.5))
+    assert np.all(np.abs(skin[:, 2]) <= 1.5 * (depth + 0.5))
+    moved = np.abs(displacement[:, 5]) > 1
+    assert np.all(np.sign(skin[moved, 2]) == np.sign(displacement[moved, 5]))
+    targets = data.skin_targets().numpy()
+    np.testing.assert_allclose(targets[:, 2], skin[:, 2] / (1.5 * 5), rtol=1e-5)

@@ -572,6 +572,9 @@ def test_skin_targets_are_the_displacement_clipped_at_the_friction_limits():
     # Scaled by the limits at the deepest label, 5 mm: 1.75 mm and 7.5 deg.
     expected = [[0.42 / 1.75, 0.56 / 1.75, 3 / 7.5], [0.5 / 1.75, -0.5 / 1.75, -1 / 7.5]]
     torch.testing.assert_close(data.skin_targets(), torch.tensor(expected))
+    # A recorded skin state (the simulated sensor's, at capture) is used as it is.
+    data.skin = torch.tensor([[0.35, -0.7, 2.5], [0.0, 0.1, -6.0]])
+    torch.testing.assert_close(data.skin_targets(), torch.tensor([[0.2, -0.4, 2.5 / 7.5], [0.0, 0.1 / 1.75, -0.8]]))
     data.meta = {**meta, "sensor": {"pins": 127}}
     with pytest.raises(ValueError, match="friction limits"):
         data.skin_targets()

@@ -14,7 +14,7 @@ The data are those of the paper: a flat disk's top face (surface) or its rim (ed
 of one of two spheres (radius 80 and 250 mm), so that the network sees curvature as a nuisance
 too. Each sample's random draws come from (seed, index), so the same seed gives the same data
 and an interrupted run resumes where it stopped. The folder holds ``images/{index:06d}.png``,
-``labels.csv`` (the label, then the displacement) and ``meta.json``.
+``labels.csv`` (the label, the displacement, the skin's shear and twist at capture) and ``meta.json``.
 """
 
 from __future__ import annotations
@@ -47,10 +47,13 @@ LABEL_RANGES = {
 DISPLACEMENT_RANGES = {"x": [-5, 5], "y": [-5, 5], "z": [0, 0], "alpha": [-5, 5], "beta": [-5, 5], "gamma": [-5, 5]}
 NO_DISPLACEMENT = {c: [0, 0] for c in COMPONENTS}
 LIFT_MM = 8.0  # clearance above the touch pose between samples
-LABEL_COLUMNS = ["index", "image"] + list(COLUMN_SUFFIXES) + [f"d{s}" for s in COLUMN_SUFFIXES]
-#: Bumped whenever the simulated sensor's images change (2: the depth render aligned with the pins'
-#: rays, half a depth pixel). A collection resumes only into a folder of the same version.
-DATASET_VERSION = "2"
+#: The label, the displacement, then the skin's shear (mm, in S) and twist (deg) at capture.
+LABEL_COLUMNS = (["index", "image"] + list(COLUMN_SUFFIXES) + [f"d{s}" for s in COLUMN_SUFFIXES]
+                 + ["shear_x_mm", "shear_y_mm", "twist_deg"])
+#: Bumped whenever the simulated sensor's images or the labels' columns change (2: the depth render
+#: aligned with the pins' rays, half a depth pixel; 3: the skin's state recorded). A collection
+#: resumes only into a folder of the same version.
+DATASET_VERSION = "3"
 
 
 def _draw(ranges: dict, rng: np.random.Generator) -> np.ndarray:
@@ -137,6 +140,15 @@ class _Station:
 
     def frame(self, draw: bool, noise_key: Optional[int] = None):
         return self.tactip.CaptureFrame(self.tactip_context, draw=draw, noise_key=noise_key)
+
+    def relax(self) -> None:
+        """Lets the skin come fully to rest (out of contact). A frame out of contact leaves
+        e^-10 of the shear, which would carry one sample's history into the next (and a resumed
+        run's first sample would differ from the uninterrupted run's by that much)."""
+        self.tactip.ResetSkin(self.tactip_context)
+
+    def skin_state(self):
+        return self.tactip.GetSkinState(self.tactip_context)
 
 
 def _meta(feature: str, samples: int, seed: int, displacement: bool, scenario: Scenario) -> dict:
@@ -232,6 +244,7 @@ def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacemen
             above = RigidTransform(X_BS_touch.rotation(), X_BS_touch.translation() + LIFT_MM * 1e-3 * up)
             rig.move(above)
             rig.frame(draw=False)  # out of contact: the skin relaxes
+            rig.relax()
             rig.move(X_BS_touch)
             rig.frame(draw=False)  # touch down: contact, no shear yet
             rig.move(X_BS_label)  # slide in contact to the labelled pose
@@ -240,7 +253,10 @@ def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacemen
                 logger.debug("sample %d: no contact at the labelled pose %s", index, label.round(2))
             name = f"images/{index:06d}.png"
             cv2.imwrite(str(out_dir / name), frame.tactile_image)
-            writer.writerow([index, name] + [f"{v:.6f}" for v in label] + [f"{v:.6f}" for v in shift])
+            skin = rig.skin_state()
+            skin_values = [skin.shear[0] * 1e3, skin.shear[1] * 1e3, np.degrees(skin.torsion)]
+            writer.writerow([index, name] + [f"{v:.6f}" for v in label] + [f"{v:.6f}" for v in shift]
+                            + [f"{v:.6f}" for v in skin_values])
             f.flush()
             lift = RigidTransform(X_BS_label.rotation(), X_BS_label.translation() + LIFT_MM * 1e-3 * up)
             rig.move(lift)

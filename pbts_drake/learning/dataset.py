@@ -7,10 +7,13 @@ A dataset is a folder written by ``pbts collect``::
                            "image_size": 128, "sensor": {...}, "seed": int, "version": str, ...}
     DIR/labels.csv        index,image,x_mm,y_mm,z_mm,alpha_deg,beta_deg,gamma_deg,
                           dx_mm,dy_mm,dz_mm,dalpha_deg,dbeta_deg,dgamma_deg
+                          [,shear_x_mm,shear_y_mm,twist_deg]
     DIR/images/000000.png 128x128 uint8 processed tactile images (0/255), one per row
 
-Each row holds the labelled pose ``F_P_S`` (the paper's 6-vector) and then the unlabelled random
-displacement applied before the image was taken (kept for analysis; never a network target).
+Each row holds the labelled pose ``F_P_S`` (the paper's 6-vector), then the unlabelled random
+displacement applied before the image was taken (never a pose target), and, where the sensor is
+simulated, the skin's shear and twist at capture (the optional auxiliary targets, see
+:meth:`TactileDataset.skin_targets`).
 The ``image`` column is the image's path relative to ``DIR`` (``images/{index:06d}.png``).
 
 :func:`load_dataset` reads everything once (images with OpenCV into one uint8 tensor) and
@@ -45,6 +48,8 @@ LABELS_HEADER: tuple[str, ...] = ("index", "image") + POSE_COLUMNS + DISPLACEMEN
 #: the skin's shear along S's x and y and its twist about z, each with the pose component whose
 #: sign a mirror of the sensor gives it (see :mod:`~pbts_drake.learning.augment`).
 SKIN_OUTPUTS: dict[str, str] = {"shear_x": "x", "shear_y": "y", "twist": "gamma"}
+#: The optional columns after the displacement: the skin's state at capture (simulated sensor).
+SKIN_COLUMNS: tuple[str, ...] = ("shear_x_mm", "shear_y_mm", "twist_deg")
 REQUIRED_META_KEYS: tuple[str, ...] = ("feature", "components", "label_ranges", "image_size")
 
 
@@ -153,6 +158,7 @@ class TactileDataset(torch.utils.data.Dataset):
         indices: int64 tensor (N,), the ``index`` column.
         meta: the dataset's meta.json.
         root: the dataset folder (None for an in-memory dataset).
+        skin: float32 tensor (N, 3), the skin's shear (mm) and twist (deg) at capture, or None.
     """
 
     images: torch.Tensor
@@ -161,6 +167,7 @@ class TactileDataset(torch.utils.data.Dataset):
     indices: torch.Tensor
     meta: dict
     root: Path | None = None
+    skin: torch.Tensor | None = None
     scaler: LabelScaler = field(init=False, repr=False)
 
     def __post_init__(self):
@@ -172,6 +179,8 @@ class TactileDataset(torch.utils.data.Dataset):
             t = getattr(self, name)
             if tuple(t.shape) != (n, 6):
                 raise ValueError(f"TactileDataset: {name} must be ({n}, 6), got {tuple(t.shape)}")
+        if self.skin is not None and tuple(self.skin.shape) != (n, len(SKIN_COLUMNS)):
+            raise ValueError(f"TactileDataset: skin must be ({n}, {len(SKIN_COLUMNS)}), got {tuple(self.skin.shape)}")
         if tuple(self.indices.shape) != (n,):
             raise ValueError(f"TactileDataset: indices must be ({n},), got {tuple(self.indices.shape)}")
         self.scaler = LabelScaler(self.components, self.label_ranges)
@@ -203,10 +212,11 @@ class TactileDataset(torch.utils.data.Dataset):
     def skin_targets(self) -> torch.Tensor:
         """(N, 3) float32 targets of the auxiliary outputs :data:`SKIN_OUTPUTS`, in [-1, 1].
 
-        The skin's shear (x, y) and twist that the slide from the touch-down to the labelled pose
-        leaves: the displacement's x, y and gamma, clipped at the sensor's friction limits
-        (``shear_limit_per_depth``, ``torsion_limit_deg_per_depth`` of the dataset's sensor) for
-        the label's depth |z|, each divided by its limit at the deepest labelled depth."""
+        The skin's shear (x, y) and twist at capture: as recorded (``skin``), or else as the slide
+        from the touch-down to the labelled pose leaves them, the displacement's x, y and gamma
+        clipped at the sensor's friction limits (``shear_limit_per_depth``,
+        ``torsion_limit_deg_per_depth`` of the dataset's sensor) for the label's depth |z|. Each
+        is divided by its limit at the deepest labelled depth."""
         sensor = self.sensor
         missing = [k for k in ("shear_limit_per_depth", "torsion_limit_deg_per_depth") if k not in sensor]
         if missing:
@@ -217,11 +227,15 @@ class TactileDataset(torch.utils.data.Dataset):
             raise ValueError("skin targets: the label range of z must reach below 0 (the contact depth)")
         shear_limit = float(sensor["shear_limit_per_depth"]) * depth
         twist_limit = float(sensor["torsion_limit_deg_per_depth"]) * depth
-        displacement = self.displacements.numpy().astype(np.float64)
-        shear = displacement[:, :2]
-        norm = np.linalg.norm(shear, axis=1)
-        shear = shear * np.minimum(1.0, shear_limit / np.maximum(norm, 1e-12))[:, None]
-        twist = np.clip(displacement[:, 5], -twist_limit, twist_limit)
+        if self.skin is not None:
+            recorded = self.skin.numpy().astype(np.float64)
+            shear, twist = recorded[:, :2], recorded[:, 2]
+        else:
+            displacement = self.displacements.numpy().astype(np.float64)
+            shear = displacement[:, :2]
+            norm = np.linalg.norm(shear, axis=1)
+            shear = shear * np.minimum(1.0, shear_limit / np.maximum(norm, 1e-12))[:, None]
+            twist = np.clip(displacement[:, 5], -twist_limit, twist_limit)
         scale_shear = max(float(sensor["shear_limit_per_depth"]) * deepest, 1e-12)
         scale_twist = max(float(sensor["torsion_limit_deg_per_depth"]) * deepest, 1e-12)
         return torch.from_numpy(np.column_stack([shear / scale_shear, twist / scale_twist]).astype(np.float32))
@@ -238,7 +252,8 @@ class TactileDataset(torch.utils.data.Dataset):
         rows = torch.as_tensor(np.asarray(rows, dtype=np.int64))
         return TactileDataset(images=self.images[rows].contiguous(), poses=self.poses[rows].contiguous(),
                               displacements=self.displacements[rows].contiguous(),
-                              indices=self.indices[rows].contiguous(), meta=self.meta, root=self.root)
+                              indices=self.indices[rows].contiguous(), meta=self.meta, root=self.root,
+                              skin=None if self.skin is None else self.skin[rows].contiguous())
 
 
 def read_meta_json(path: Path, what: str, required: Sequence[str] = REQUIRED_META_KEYS) -> dict:
@@ -282,14 +297,16 @@ def _read_labels(root: Path) -> tuple[list[int], list[str], np.ndarray]:
             rows = list(csv.reader(f))
     except (OSError, UnicodeDecodeError, csv.Error) as e:
         raise ValueError(f"dataset {root}: cannot read {path}: {e}") from e
-    if not rows or tuple(h.strip() for h in rows[0]) != LABELS_HEADER:
-        raise ValueError(f"dataset {root}: {path} must start with the header {','.join(LABELS_HEADER)}")
+    header = tuple(h.strip() for h in rows[0]) if rows else ()
+    if header not in (LABELS_HEADER, LABELS_HEADER + SKIN_COLUMNS):
+        raise ValueError(f"dataset {root}: {path} must start with the header {','.join(LABELS_HEADER)} "
+                         f"(optionally followed by {','.join(SKIN_COLUMNS)})")
     indices, images, values = [], [], []
     for line, row in enumerate(rows[1:], start=2):
         if not row:
             continue
-        if len(row) != len(LABELS_HEADER):
-            raise ValueError(f"dataset {root}: {path} line {line}: expected {len(LABELS_HEADER)} fields, got {len(row)}")
+        if len(row) != len(header):
+            raise ValueError(f"dataset {root}: {path} line {line}: expected {len(header)} fields, got {len(row)}")
         try:
             indices.append(int(row[0]))
             numbers = [float(v) for v in row[2:]]
@@ -358,8 +375,9 @@ def load_dataset(root: str | Path, threads: int = 4) -> TactileDataset:
             read(i)
     return TactileDataset(images=torch.from_numpy(images),
                           poses=torch.from_numpy(values[:, :6].astype(np.float32)),
-                          displacements=torch.from_numpy(values[:, 6:].astype(np.float32)),
-                          indices=torch.as_tensor(indices, dtype=torch.int64), meta=meta, root=root)
+                          displacements=torch.from_numpy(values[:, 6:12].astype(np.float32)),
+                          indices=torch.as_tensor(indices, dtype=torch.int64), meta=meta, root=root,
+                          skin=torch.from_numpy(values[:, 12:].astype(np.float32)) if values.shape[1] > 12 else None)
 
 
 def split(dataset: TactileDataset, n_train: int, n_val: int, seed: int = 0) -> tuple[TactileDataset, TactileDataset]:
