@@ -18,11 +18,12 @@ from pbts_drake.sensor.config import ImageProcessingConfig
 
 @lru_cache(maxsize=8)
 def circular_mask(size: int, radius_fraction: float) -> np.ndarray:
-    """The tactile image's circular mask (uint8 0/255, shared: do not modify)."""
+    """The tactile image's circular mask (uint8 0/255; cached and shared, so read-only)."""
     mask = np.zeros((size, size), np.uint8)
     centre = (size - 1) / 2
     cv2.circle(mask, (int(round(centre * 16)), int(round(centre * 16))),
                int(round(radius_fraction * size / 2 * 16)), 255, -1, cv2.LINE_8, 4)
+    mask.flags.writeable = False
     return mask
 
 
