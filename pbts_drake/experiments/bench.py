@@ -107,7 +107,7 @@ def _sensor_fps(object_file: str, object_pose6, sensor_pose6, repeats: int, n: i
 
 def _inference(model_dir, repeats: int, mirror_average: bool) -> tuple[float, float]:
     """PoseNet inference: ms per estimate at batch 1, estimates/s at batch 64 (one thread, as in
-    the loop), on random binary images inside the tactile image's circular mask."""
+    the loop), on random binary images inside the circular mask of the model's training data."""
     import torch
 
     from pbts_drake.learning.predictor import PosePredictor
@@ -119,7 +119,8 @@ def _inference(model_dir, repeats: int, mirror_average: bool) -> tuple[float, fl
     rng = np.random.default_rng(0)
     size = predictor.image_size
     images = (rng.random((64, size, size)) > 0.7).astype(np.uint8) * 255
-    images &= circular_mask(size, ImageProcessingConfig().mask_radius_fraction)
+    processing = predictor.sensor.get("image_processing", {})
+    images &= circular_mask(size, processing.get("mask_radius_fraction", ImageProcessingConfig().mask_radius_fraction))
     predictor.predict(images[:1])
 
     def one() -> float:
