@@ -55,6 +55,11 @@ class Irb120Kinematics:
         self._indices = [j.position_start() for j in self._joints]
         if plant.num_positions() != len(self._joints):
             raise ValueError("the kinematics plant must have only the arm's joints as positions")
+        # The plant's positions are the joints in order: q goes in as it is, without a scatter.
+        self._in_order = self._indices == list(range(len(self._joints)))
+        # The last forward kinematics (q, X_BS): in a servo step the sensor's pose and the driver's
+        # next move both ask for the pose at the same joints.
+        self._last_pose: Optional[tuple[np.ndarray, RigidTransform]] = None
 
     @property
     def plant(self) -> MultibodyPlant:
@@ -78,14 +83,22 @@ class Irb120Kinematics:
         return self._v_max.copy()
 
     def _set(self, q: np.ndarray) -> None:
+        if self._in_order:
+            self._plant.SetPositions(self._context, q)
+            return
         full = np.zeros(self._plant.num_positions())
         full[self._indices] = q
         self._plant.SetPositions(self._context, full)
 
     def CalcSensorPose(self, q: np.ndarray) -> RigidTransform:
         """X_BS at joint angles q (rad)."""
-        self._set(np.asarray(q, dtype=float))
-        return self._frame_S.CalcPoseInWorld(self._context)
+        q = np.array(q, dtype=float)
+        if self._last_pose is not None and np.array_equal(q, self._last_pose[0]):
+            return RigidTransform(self._last_pose[1])
+        self._set(q)
+        X_BS = self._frame_S.CalcPoseInWorld(self._context)
+        self._last_pose = (q, RigidTransform(X_BS))
+        return X_BS
 
     def CheckLimits(self, q: np.ndarray) -> Optional[str]:
         """None within the joint limits, else a message naming the violated joint."""

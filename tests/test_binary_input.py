@@ -19,7 +19,7 @@ def _binary_images(n: int, seed: int, masked: bool = True) -> np.ndarray:
 def test_window_codes_number_each_4x4_window_at_stride_2():
     images = _binary_images(3, seed=0, masked=False)
     codes = window_codes(images)
-    assert codes.shape == (3, SIZE // 2, SIZE // 2) and codes.dtype == np.int64
+    assert codes.shape == (3, SIZE // 2, SIZE // 2) and codes.dtype == np.uint16
     padded = np.pad(images // 255, ((0, 0), (1, 1), (1, 1)))
     for n, i, j in [(0, 0, 0), (1, 5, 17), (2, SIZE // 2 - 1, SIZE // 2 - 1), (0, 31, 0)]:
         window = padded[n, 2 * i:2 * i + 4, 2 * j:2 * j + 4]  # rows 2i-1 .. 2i+2 of the image
@@ -54,7 +54,7 @@ def test_the_table_computes_the_network(coord_channels, activation):
     with torch.inference_mode():
         expected = model(torch.from_numpy(images)[:, None])
         torch.testing.assert_close(conv(torch.from_numpy(images)[:, None]), expected, atol=1e-5, rtol=1e-5)
-        torch.testing.assert_close(table(torch.from_numpy(codes)), expected, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(table(torch.from_numpy(codes.astype(np.int64))), expected, atol=1e-5, rtol=1e-5)
     # With coordinate channels the table is exact only where the outer ring's windows are empty.
     unmasked = window_codes(_binary_images(1, seed=4, masked=False))
     assert table.accepts(unmasked) is (not coord_channels)
@@ -64,3 +64,17 @@ def test_the_table_needs_3x3_kernels():
     model = PoseNet(PoseNetConfig(conv_layers=2, filters=4, dense_units=8, kernel_size=5), 3, SIZE)
     with pytest.raises(ValueError, match="3x3"):
         model.inference_module("float32", binary_input=True)
+
+
+@pytest.mark.parametrize("axis", [1, 2])
+def test_mirroring_permutes_every_window_code(axis):
+    """Each of the 2**16 windows, mirrored by bit operations, has the code of the mirrored window."""
+    codes = np.arange(1 << 16, dtype=np.uint16).reshape(1, 1, -1)
+    windows = ((codes.reshape(-1, 1, 1).astype(np.int64) >> _WINDOW_BITS) & 1)  # (65536, 4, 4)
+    expected = (np.flip(windows, axis) << _WINDOW_BITS).sum(axis=(1, 2))
+    mirrored = mirror_codes(codes, (axis,)) if axis == 1 else mirror_codes(codes.reshape(1, -1, 1), (axis,))
+    # A single code per row (or column) keeps the grid's own flip out of the comparison.
+    np.testing.assert_array_equal(mirrored.reshape(-1), expected)
+    assert mirrored.dtype == np.uint16
+    with pytest.raises(ValueError, match="axis"):
+        mirror_codes(codes, (0,))

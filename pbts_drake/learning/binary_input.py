@@ -35,13 +35,15 @@ _AFFINE_TOLERANCE = 1e-4
 
 
 def window_codes(images: np.ndarray) -> np.ndarray:
-    """(N, H, W) binary uint8 images (0 or 255; H and W even) -> (N, H/2, W/2) int64 window codes."""
+    """(N, H, W) binary uint8 images (0 or 255; H and W even) -> (N, H/2, W/2) uint16 window codes.
+
+    (16 bits hold a code; the small type keeps the arrays, and the caches they pass through, small.)"""
     n, h, w = images.shape
     padded = np.zeros((n, h + 2, w + 2), np.uint8)
     np.right_shift(images, 7, out=padded[:, 1:-1, 1:-1])
     blocks = padded.reshape(n, h // 2 + 1, 2, w // 2 + 1, 2)
     block_code = (blocks[:, :, 0, :, 0] | (blocks[:, :, 0, :, 1] << 1) | (blocks[:, :, 1, :, 0] << 2)
-                  | (blocks[:, :, 1, :, 1] << 3)).astype(np.int64)
+                  | (blocks[:, :, 1, :, 1] << 3)).astype(np.uint16)
     return (block_code[:, :-1, :-1] | (block_code[:, :-1, 1:] << 4) | (block_code[:, 1:, :-1] << 8)
             | (block_code[:, 1:, 1:] << 12))
 
@@ -54,18 +56,27 @@ def _all_windows() -> np.ndarray:
     return windows
 
 
-@functools.lru_cache(maxsize=None)
-def _mirrored_codes(axis: int) -> np.ndarray:
-    """The code of each window mirrored top to bottom (axis 0) or left to right (axis 1)."""
-    mirrored = np.flip(_all_windows(), axis + 1).astype(np.int64)
-    return (mirrored << _WINDOW_BITS).sum(axis=(1, 2))
+def _swap_bits(codes: np.ndarray, mask: int, shift: int) -> np.ndarray:
+    """Exchanges the bits under ``mask`` with those ``shift`` places above them."""
+    return ((codes & mask) << shift) | ((codes >> shift) & mask)
 
 
 def mirror_codes(codes: np.ndarray, axes: tuple[int, ...]) -> np.ndarray:
     """The window codes of the images mirrored along ``axes`` (1: rows, 2: columns, of (N, H, W)),
-    from the codes of the images: the window grid maps onto itself under a mirror."""
+    from the codes of the images (uint16, as :func:`window_codes` gives them): the window grid
+    maps onto itself under a mirror, and each window's bits are permuted (see ``_WINDOW_BITS``).
+
+    Top to bottom, the 2x2 blocks swap rows (bytes) and so do the pixels inside each block (bit
+    pairs 0-1 and 2-3); left to right, the blocks swap columns (nibbles) and so do the pixels
+    (bits 0 and 1, 2 and 3)."""
     for axis in axes:
-        codes = _mirrored_codes(axis - 1)[np.flip(codes, axis)]
+        flipped = np.flip(codes, axis)
+        if axis == 1:
+            codes = _swap_bits(_swap_bits(flipped, 0x00FF, 8), 0x3333, 2)
+        elif axis == 2:
+            codes = _swap_bits(_swap_bits(flipped, 0x0F0F, 4), 0x5555, 1)
+        else:
+            raise ValueError(f"mirror_codes: axis must be 1 (rows) or 2 (columns), got {axis}")
     return codes
 
 

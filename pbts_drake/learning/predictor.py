@@ -195,7 +195,7 @@ class PosePredictor:
             if self._binary_input.accepts(codes):
                 # The group's dims are of (N, 1, H, W) tensors; the codes are (N, H/2, W/2).
                 mirrored = [mirror_codes(codes, tuple(d - 1 for d in dims)) for dims, _ in self._group]
-                return torch.from_numpy(np.concatenate(mirrored)), True
+                return torch.from_numpy(np.concatenate(mirrored).astype(np.int64)), True
         x = torch.from_numpy(np.ascontiguousarray(chunk)).unsqueeze(1)
         return torch.cat([x.flip(dims) if dims else x for dims, _ in self._group]), False
 

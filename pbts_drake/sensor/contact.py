@@ -138,22 +138,26 @@ def refine_along_rays(query_object: QueryObject, object_ids: frozenset, C_B: np.
     0.3 mm facet error to under a micron on a 20 mm-radius curve); a ray at a grazing angle
     (|grad phi . u| < 0.2) keeps its rendered value."""
     refined = indentation.copy()
-    for i in np.flatnonzero(indentation > 0):
-        u = directions_B[i]
-        t = radius - indentation[i]
-        for _ in range(iterations):
+    rays = np.flatnonzero(indentation > 0)
+    u = directions_B[rays]
+    t = radius - indentation[rays].astype(float)
+    refining = np.ones(len(rays), bool)  # rays still being refined (the others keep their render)
+    for _ in range(iterations):
+        points = C_B + t[:, None] * u
+        distance, gradient = np.zeros(len(rays)), np.zeros((len(rays), 3))
+        for k in np.flatnonzero(refining).tolist():
             nearest = None
-            for result in query_object.ComputeSignedDistanceToPoint(C_B + t * u, 0.01):
+            for result in query_object.ComputeSignedDistanceToPoint(points[k], 0.01):
                 if result.id_G in object_ids and (nearest is None or result.distance < nearest.distance):
                     nearest = result
             if nearest is None:
-                break
-            slope = float(np.dot(np.asarray(nearest.grad_W).reshape(3), u))
-            if abs(slope) < 0.2:
-                break
-            t -= nearest.distance / slope
-        else:
-            refined[i] = max(0.0, radius - t)
+                refining[k] = False
+            else:
+                distance[k], gradient[k] = nearest.distance, np.ravel(nearest.grad_W)
+        slope = np.einsum("ij,ij->i", gradient, u)
+        refining &= np.abs(slope) >= 0.2
+        t[refining] -= distance[refining] / slope[refining]
+    refined[rays[refining]] = np.maximum(0.0, radius - t[refining])
     return refined
 
 

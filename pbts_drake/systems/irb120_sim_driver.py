@@ -146,8 +146,9 @@ class Irb120SimDriver(LeafSystem):
         qv = context.get_discrete_state(self._state_index).get_value()
         q = qv[:6]
         motion: _Motion = context.get_abstract_state(self._motion_index).get_value()
-        X_command = RigidTransform(self._command_port.Eval(context))  # a copy, not the port's cache
+        X_command = self._command_port.Eval(context)
         if not _same_pose(X_command, motion.X_goal):
+            X_command = RigidTransform(X_command)  # a copy, not the port's cache
             X_now = self._kinematics.CalcSensorPose(q)
             q_goal = self._kinematics.Solve(X_command, q)  # raises before anything moves
             duration, limited_by = self._duration(X_now, X_command, q, q_goal)
