@@ -250,10 +250,10 @@ CPU_DEFAULT: dict[str, PoseNetConfig] = {
     "surface": PoseNetConfig(**_CPU_COMMON, filters=(16, 16, 32, 64, 64), dense_units=128, loss_weights={"z": 2.0}),
     # The edge's x and gamma need more capacity, the learning rate annealed to the budget's end, and
     # x (the tightest target) more of the loss than beta (the loosest), with the pixel coordinates;
-    # the skin's shear and twist as auxiliary outputs keep the disk loop's yaw reading unbiased
-    # (TUNING.md, sixth round).
+    # the skin's shear and twist as auxiliary outputs, and gamma weighed twice, keep the disk loop's
+    # yaw reading unbiased (TUNING.md, sixth and seventh rounds).
     "edge": PoseNetConfig(**_CPU_COMMON, filters=(16, 32, 64, 64, 64), dense_units=256, cosine_anneal=True,
-                          coord_channels=True, loss_weights={"x": 2.0, "beta": 0.5, "gamma": 1.5},
+                          coord_channels=True, loss_weights={"x": 2.0, "beta": 0.5, "gamma": 2.0},
                           skin_aux_weight=1.0),
 }
 
