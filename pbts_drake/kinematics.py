@@ -11,6 +11,7 @@ is solved from several starting points. A target that neither reaches raises
 from __future__ import annotations
 
 import logging
+import math
 from typing import Optional, Sequence
 
 import numpy as np
@@ -35,6 +36,11 @@ class UnreachablePoseError(RuntimeError):
     """A commanded sensor pose that the arm cannot reach within its joint limits."""
 
 
+def _norm(v: np.ndarray) -> float:
+    """The Euclidean norm of a short vector (np.linalg.norm's dispatch costs more than the sum)."""
+    return math.sqrt(float(v @ v))
+
+
 def _pose_residual(X_target: RigidTransform, X_now: RigidTransform) -> np.ndarray:
     """Spatial error [rotation vector; translation] taking X_now to X_target, in the base frame."""
     angle_axis = (X_target.rotation() @ X_now.rotation().inverse()).ToAngleAxis()
@@ -53,6 +59,7 @@ class Irb120Kinematics:
         self._q_upper = np.array([j.position_upper_limits()[0] for j in self._joints])
         self._v_max = np.array([j.velocity_upper_limits()[0] for j in self._joints])
         self._indices = [j.position_start() for j in self._joints]
+        self._joint_names = [j.name() for j in self._joints]
         if plant.num_positions() != len(self._joints):
             raise ValueError("the kinematics plant must have only the arm's joints as positions")
         # The plant's positions are the joints in order: q goes in as it is, without a scatter.
@@ -68,7 +75,7 @@ class Irb120Kinematics:
 
     @property
     def joint_names(self) -> list[str]:
-        return [j.name() for j in self._joints]
+        return list(self._joint_names)
 
     @property
     def position_lower_limits(self) -> np.ndarray:
@@ -102,11 +109,13 @@ class Irb120Kinematics:
 
     def CheckLimits(self, q: np.ndarray) -> Optional[str]:
         """None within the joint limits, else a message naming the violated joint."""
-        for name, value, lo, hi in zip(self.joint_names, q, self._q_lower, self._q_upper):
-            if not lo - 1e-9 <= value <= hi + 1e-9:
-                return (f"{name} would be at {np.degrees(value):.1f} deg, outside its limits "
-                        f"[{np.degrees(lo):.0f}, {np.degrees(hi):.0f}] deg")
-        return None
+        q = np.asarray(q, dtype=float)
+        outside = ~((q >= self._q_lower - 1e-9) & (q <= self._q_upper + 1e-9))  # NaN is outside
+        if not outside.any():
+            return None
+        i = int(np.argmax(outside))
+        return (f"{self._joint_names[i]} would be at {np.degrees(q[i]):.1f} deg, outside its limits "
+                f"[{np.degrees(self._q_lower[i]):.0f}, {np.degrees(self._q_upper[i]):.0f}] deg")
 
     def _newton(self, X_target: RigidTransform, q_guess: np.ndarray, clamp: bool, max_iterations: int = 30,
                 position_tolerance: float = POSITION_TOLERANCE_M,
@@ -118,10 +127,9 @@ class Irb120Kinematics:
         world = self._plant.world_frame()
         damping = 1e-6
         residual = self._residual(X_target, q)
-        error = np.linalg.norm(residual)
+        error = _norm(residual)
         for _ in range(max_iterations):
-            if (np.linalg.norm(residual[3:]) < position_tolerance
-                    and np.linalg.norm(residual[:3]) < orientation_tolerance):
+            if _norm(residual[3:]) < position_tolerance and _norm(residual[:3]) < orientation_tolerance:
                 return q, True
             # The context holds q (its residual was the last one evaluated).
             J = self._plant.CalcJacobianSpatialVelocity(
@@ -134,14 +142,14 @@ class Irb120Kinematics:
                     dq *= 0.3 / step
                 q_next = np.clip(q + dq, self._q_lower, self._q_upper) if clamp else q + dq
                 residual_next = self._residual(X_target, q_next)
-                error_next = np.linalg.norm(residual_next)
+                error_next = _norm(residual_next)
                 if error_next < error or damping > 1.0:
                     break
                 damping *= 10.0
             if not error_next < error:
                 # No step reduces the error: converged to rounding, or stalled.
-                return q, bool(np.linalg.norm(residual[3:]) < STALL_POSITION_TOLERANCE_M
-                               and np.linalg.norm(residual[:3]) < STALL_ORIENTATION_TOLERANCE_RAD)
+                return q, bool(_norm(residual[3:]) < STALL_POSITION_TOLERANCE_M
+                               and _norm(residual[:3]) < STALL_ORIENTATION_TOLERANCE_RAD)
             q, residual, error = q_next, residual_next, error_next
             damping = max(1e-12, damping / 10.0)
         return q, False
