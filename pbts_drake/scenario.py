@@ -110,7 +110,7 @@ class Scenario:
     steps: int = 80
     estimator: str = "oracle"  # or "posenet"
     model: Optional[str] = None  # PoseNet model folder (default: the shipped models/<feature>)
-    mirror_average: Optional[bool] = None  # PoseNet test-time mirroring (default: the model's choice, see PosePredictor)
+    mirror_average: Optional[bool] = None  # PoseNet test-time mirroring (default: if trained with mirrors)
     estimator_threads: int = 1  # PoseNet intra-op threads on a CPU (2 is faster on an idle 2-core machine)
     seed: int = 0
     edge_probe_depth_mm: Optional[float] = None

@@ -26,9 +26,19 @@ def _scenario(name, reference=None, steps=None):
 
 
 def test_shipped_models_exist_with_metrics():
+    """Each shipped model is tested on 2000 fresh samples, as it is used (its own choice of
+    test-time mirroring), and meets the paper's MAE in every component."""
+    import json
+
+    from pbts_drake.learning.predictor import PosePredictor
+
     for feature in ("surface", "edge"):
         folder = models_dir() / feature
         assert (folder / "model.pt").is_file() and (folder / "meta.json").is_file(), folder
+        metrics = json.loads((folder / "meta.json").read_text())["test_metrics"]
+        assert metrics["n"] >= 2000 and metrics["feature"] == feature
+        assert metrics["mirror_average"] == PosePredictor(folder).mirror_average
+        assert all(metrics["meets_paper"].values()) and len(metrics["meets_paper"]) == len(metrics["mae"]), metrics
 
 
 @pytest.mark.parametrize("phi_deg", range(0, 360, 45))
@@ -38,7 +48,7 @@ def test_learned_loop_traces_the_sphere(tmp_path, phi_deg):
     assert summary["completed"], summary["error"]
     data = ReadTrajectory(tmp_path / "trajectory.csv")
     assert summary["contact_path_length_mm"] > 85
-    # The target; measured 0.13-0.16 mm (the surface model is trained on flat and curved
+    # The target; measured 0.13-0.18 mm (the surface model is trained on flat and curved
     # surfaces: trained on the flat disk alone it reads the sphere 0.1-0.2 mm too shallow).
     assert np.max(np.abs(data["true_z_mm"][SETTLE:] + 3)) < 0.2
     tilt = np.degrees(np.arccos(np.cos(np.radians(data["true_alpha_deg"])) * np.cos(np.radians(data["true_beta_deg"]))))
@@ -50,8 +60,8 @@ def test_learned_loop_goes_round_the_disk(tmp_path):
     assert summary["completed"], summary["error"]
     data = ReadTrajectory(tmp_path / "trajectory.csv")
     assert summary["loop_closed_at_step"] is not None
-    assert np.max(np.abs(data["true_x_mm"][SETTLE:])) < 0.5  # the target; measured 0.22 (0.29 with float32 predictions)
-    assert np.max(np.abs(data["true_gamma_deg"][SETTLE:])) < 5  # the target; measured 3.5 (4.5 with float32 predictions)
+    assert np.max(np.abs(data["true_x_mm"][SETTLE:])) < 0.5  # the target; measured 0.33
+    assert np.max(np.abs(data["true_gamma_deg"][SETTLE:])) < 5  # the target; measured 2.4
 
 
 def test_the_loop_alone_runs_without_ground_truth_or_loggers():

@@ -429,20 +429,6 @@ def test_mirror_averaged_prediction_is_equivariant(trained):
     assert averaged.predict_one(images[0]) == pytest.approx(base[0], abs=1e-5)
 
 
-def test_a_model_folder_can_choose_one_image_per_estimate(trained, tmp_path):
-    """meta.json's "inference" (written by scripts/ship_model.py --one-image) sets the default
-    test-time mirroring; an explicit choice overrides it; a malformed entry is refused."""
-    folder = _model_copy(trained, tmp_path, "chosen")
-    meta = json.loads((folder / "meta.json").read_text())
-    for chosen in (True, False):
-        (folder / "meta.json").write_text(json.dumps(dict(meta, inference={"mirror_average": chosen})))
-        assert PosePredictor(folder).mirror_average is chosen
-        assert PosePredictor(folder, mirror_average=not chosen).mirror_average is (not chosen)
-    (folder / "meta.json").write_text(json.dumps(dict(meta, inference={"mirror_average": "no"})))
-    with pytest.raises(ValueError, match="inference"):
-        PosePredictor(folder)
-
-
 def test_check_compatible(trained):
     predictor = PosePredictor(trained[0])
     predictor.check_compatible("surface", SIZE, SENSOR)

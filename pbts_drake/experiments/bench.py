@@ -202,21 +202,17 @@ def RunBench(repeats: int = 3) -> dict:
         learned.estimator = "posenet"
         learned.record_contact_force = False
         learned.steps = 60
-        # The shipped model's own choice of test-time mirroring (see PosePredictor), then the other.
-        mirrored = bool((meta.get("inference") or {}).get("mirror_average", meta["config"].get("mirror_augmentation")))
-        names = {True: "mirror-averaged", False: "one image per estimate (no test-time mirroring)"}
-        add(f"learned servo step ({feature}; the loop alone: sensor, PoseNet, controller, kinematic arm; "
-            f"{names[mirrored]}, the shipped model's choice)", _servo_step_ms(learned, repeats, record=False),
-            "ms", "<= 3.5 ms")
+        add(f"learned servo step ({feature}; the loop alone: sensor, PoseNet, controller, kinematic arm)",
+            _servo_step_ms(learned, repeats, record=False), "ms", "<= 3.5 ms")
         add(f"learned servo step ({feature}), with the ground truth and the loggers of a servo run",
             _servo_step_ms(learned, repeats), "ms")
         learned.estimator_threads = 2
         add(f"learned servo step ({feature}), the loop alone, PoseNet on 2 threads (estimator_threads: 2)",
             _servo_step_ms(learned, repeats, record=False), "ms", "<= 3.5 ms")
         learned.estimator_threads = 1
-        learned.mirror_average = not mirrored
-        add(f"learned servo step ({feature}), the loop alone, {names[not mirrored]}",
-            _servo_step_ms(learned, repeats, record=False), "ms")
+        learned.mirror_average = False
+        add(f"learned servo step ({feature}), the loop alone, one image per estimate (no test-time mirroring)",
+            _servo_step_ms(learned, repeats, record=False), "ms", "<= 3.5 ms")
     return {
         "machine": {"platform": platform.platform(), "python": platform.python_version(),
                     "cpus": os.cpu_count()},

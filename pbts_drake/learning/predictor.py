@@ -94,11 +94,6 @@ class PosePredictor:
     pipeline makes them) skip the first convolution: it is looked up in a table of 4x4 windows
     (:mod:`~pbts_drake.learning.binary_input`, the same outputs); other images are convolved.
 
-    ``mirror_average`` (default ``None``): average each prediction over the image and its mirrors,
-    or not; ``None`` takes the model folder's own choice (``"inference": {"mirror_average": ...}``
-    in meta.json, written when a model is shipped for one image per estimate), else mirrors where
-    the network was trained with mirror augmentation.
-
     Attributes: ``feature``, ``components`` (the predicted ones), ``label_ranges``,
     ``image_size``, ``sensor`` (the sensor parameters of the training data), ``meta`` (the whole
     meta.json), ``config`` (:class:`PoseNetConfig`), ``model`` (the torch module, eval mode),
@@ -137,13 +132,7 @@ class PosePredictor:
                              f"{meta_path}: {str(e).splitlines()[0]}") from e
         self.model.to(self.device).eval()
         # Test-time mirroring: by default where the network was trained with mirror augmentation.
-        if mirror_average is None:
-            inference = meta.get("inference") or {}
-            if not isinstance(inference, dict) or not isinstance(inference.get("mirror_average", False), bool):
-                raise ValueError(f"model metadata {meta_path}: 'inference' must be an object whose "
-                                 f"'mirror_average' is true or false, got {inference!r}")
-            mirror_average = inference.get("mirror_average", self.config.mirror_augmentation)
-        self.mirror_average = bool(mirror_average)
+        self.mirror_average = self.config.mirror_augmentation if mirror_average is None else bool(mirror_average)
         self._group = mirror_group(self.feature) if self.mirror_average else [((), np.ones(6))]
         self._signs = np.array([signs for _, signs in self._group])
         if precision not in PRECISIONS:

@@ -38,9 +38,8 @@ class PoseEstimator(LeafSystem):
     The model folder (``pbts train``) is checked against the feature and the sensor it is used
     with; a mismatch is refused with an error naming it. A frame without contact raises
     :class:`NoContactError` (the servo cannot continue without touch). The estimate is computed
-    once per new image. ``mirror_average`` averages each estimate over the image's mirrors (default:
-    the model folder's choice, else as the network was trained; see
-    :class:`~pbts_drake.learning.predictor.PosePredictor`).
+    once per new image. ``mirror_average`` (default: as the network was trained) averages each
+    estimate over the image's mirrors (see :class:`~pbts_drake.learning.predictor.PosePredictor`).
 
     .. pydrake_system::
 
