@@ -82,7 +82,11 @@ def test_curved_collection_spreads_samples_over_the_disk_and_two_spheres(tmp_pat
     assert "objects" not in json.loads((flat / "meta.json").read_text())
     on = [SampleObject(4, i, 3) for i in range(n)]
     assert len(set(on)) >= 2
-    assert _rows(curved) == _rows(flat)  # the same labels and displacements, on other objects
+    # The same labels and displacements, on other objects (the skin's recorded state differs).
+    skin = ("shear_x_mm", "shear_y_mm", "twist_deg")
+    assert all(name in _rows(flat)[0] for name in skin)
+    assert ([{k: v for k, v in row.items() if k not in skin} for row in _rows(curved)]
+            == [{k: v for k, v in row.items() if k not in skin} for row in _rows(flat)])
     changes = []
     for i, row in enumerate(_rows(curved)):
         a = cv2.imread(str(curved / row["image"]), cv2.IMREAD_GRAYSCALE)
