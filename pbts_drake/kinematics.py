@@ -100,8 +100,9 @@ class Irb120Kinematics:
     def CalcSensorPose(self, q: np.ndarray) -> RigidTransform:
         """X_BS at joint angles q (rad)."""
         q = np.array(q, dtype=float)
-        if self._last_pose is not None and np.array_equal(q, self._last_pose[0]):
-            return RigidTransform(self._last_pose[1])
+        last = self._last_pose
+        if last is not None and np.array_equal(q, last[0]):
+            return RigidTransform(last[1])
         self._set(q)
         X_BS = self._frame_S.CalcPoseInWorld(self._context)
         self._last_pose = (q, RigidTransform(X_BS))
@@ -110,6 +111,8 @@ class Irb120Kinematics:
     def CheckLimits(self, q: np.ndarray) -> Optional[str]:
         """None within the joint limits, else a message naming the violated joint."""
         q = np.asarray(q, dtype=float)
+        if q.shape != self._q_lower.shape:
+            raise ValueError(f"CheckLimits: expected {len(self._q_lower)} joint angles, got shape {q.shape}")
         outside = ~((q >= self._q_lower - 1e-9) & (q <= self._q_upper + 1e-9))  # NaN is outside
         if not outside.any():
             return None

@@ -212,7 +212,8 @@ def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacemen
     if meta_path.exists():
         previous = json.loads(meta_path.read_text())
         if _comparable(previous) != _comparable(json.loads(json.dumps(meta))):
-            raise ValueError(f"{out_dir} holds a different collection (feature, seed, ranges or sensor differ); "
+            raise ValueError(f"{out_dir} holds a different collection (feature, seed, ranges, sensor or dataset "
+                             f"version {previous.get('dataset_version', '1')} against {DATASET_VERSION} differ); "
                              "use another --out")
     start = _completed(out_dir)
     meta_path.write_text(json.dumps(meta, indent=2))

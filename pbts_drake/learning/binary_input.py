@@ -83,7 +83,7 @@ def mirror_codes(codes: np.ndarray, axes: tuple[int, ...]) -> np.ndarray:
 class BinaryInputPoseNet(nn.Module):
     """An inference-order PoseNet (``PoseNet.inference_module``) reading window codes.
 
-    ``forward`` takes the (N, H/2, W/2) :func:`window_codes` of binarised images and returns what
+    ``forward`` takes the (N, H/2, W/2) :func:`window_codes` of binarised images, as int64, and returns what
     the network returns for the images. ``conv`` is the first convolution (image channel only),
     ``position_bias`` its fixed response to the coordinate channels (or None), ``rest`` the layers
     after the first pool, ``head`` the dense head.

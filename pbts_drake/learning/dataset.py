@@ -43,13 +43,13 @@ POSE_COLUMNS: tuple[str, ...] = tuple(COLUMN_NAMES[c] for c in COMPONENTS)
 DISPLACEMENT_COLUMNS: tuple[str, ...] = tuple("d" + COLUMN_NAMES[c] for c in COMPONENTS)
 #: The exact header of labels.csv.
 LABELS_HEADER: tuple[str, ...] = ("index", "image") + POSE_COLUMNS + DISPLACEMENT_COLUMNS
-#: The keys meta.json must have.
 #: The auxiliary outputs a PoseNet may learn beside the pose (``PoseNetConfig.skin_aux_weight``):
 #: the skin's shear along S's x and y and its twist about z, each with the pose component whose
 #: sign a mirror of the sensor gives it (see :mod:`~pbts_drake.learning.augment`).
 SKIN_OUTPUTS: dict[str, str] = {"shear_x": "x", "shear_y": "y", "twist": "gamma"}
 #: The optional columns after the displacement: the skin's state at capture (simulated sensor).
 SKIN_COLUMNS: tuple[str, ...] = ("shear_x_mm", "shear_y_mm", "twist_deg")
+#: The keys meta.json must have.
 REQUIRED_META_KEYS: tuple[str, ...] = ("feature", "components", "label_ranges", "image_size")
 
 
@@ -210,7 +210,7 @@ class TactileDataset(torch.utils.data.Dataset):
         return torch.from_numpy(self.scaler.scale(self.poses.numpy()))
 
     def skin_targets(self) -> torch.Tensor:
-        """(N, 3) float32 targets of the auxiliary outputs :data:`SKIN_OUTPUTS`, in [-1, 1].
+        """(N, 3) float32 targets of the auxiliary outputs :data:`SKIN_OUTPUTS`, about [-1, 1].
 
         The skin's shear (x, y) and twist at capture: as recorded (``skin``), or else as the slide
         from the touch-down to the labelled pose leaves them, the displacement's x, y and gamma

@@ -155,8 +155,8 @@ class PoseNetConfig:
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"PoseNetConfig.{name} must be true or false, got {getattr(self, name)!r}")
         if isinstance(self.skin_aux_weight, bool) or not isinstance(self.skin_aux_weight, (int, float)) \
-                or not self.skin_aux_weight >= 0.0:
-            raise ValueError(f"PoseNetConfig.skin_aux_weight must be a number >= 0, got {self.skin_aux_weight!r}")
+                or not 0.0 <= self.skin_aux_weight < float("inf"):
+            raise ValueError(f"PoseNetConfig.skin_aux_weight must be a finite number >= 0, got {self.skin_aux_weight!r}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"PoseNetConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.loss not in LOSSES:
