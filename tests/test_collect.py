@@ -83,7 +83,8 @@ def test_curved_collection_spreads_samples_over_the_disk_and_two_spheres(tmp_pat
     on = [SampleObject(4, i, 3) for i in range(n)]
     assert len(set(on)) >= 2
     # The same labels and displacements, on other objects (the skin's recorded state differs).
-    skin = ("shear_x_mm", "shear_y_mm", "twist_deg")
+    from pbts_drake.learning import SKIN_COLUMNS as skin
+
     assert all(name in _rows(flat)[0] for name in skin)
     assert ([{k: v for k, v in row.items() if k not in skin} for row in _rows(curved)]
             == [{k: v for k, v in row.items() if k not in skin} for row in _rows(flat)])

@@ -33,6 +33,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 
 import pbts_drake
+from pbts_drake.learning import SKIN_COLUMNS
 from pbts_drake.pose import COLUMN_SUFFIXES, COMPONENTS, PREDICTED_COMPONENTS, from_transform, to_transform
 from pbts_drake.scenario import LoadScenario, ObjectSpec, Scenario
 from pbts_drake.station import MakeStation, StationTactip
@@ -49,7 +50,7 @@ NO_DISPLACEMENT = {c: [0, 0] for c in COMPONENTS}
 LIFT_MM = 8.0  # clearance above the touch pose between samples
 #: The label, the displacement, then the skin's shear (mm, in S) and twist (deg) at capture.
 LABEL_COLUMNS = (["index", "image"] + list(COLUMN_SUFFIXES) + [f"d{s}" for s in COLUMN_SUFFIXES]
-                 + ["shear_x_mm", "shear_y_mm", "twist_deg"])
+                 + list(SKIN_COLUMNS))
 #: Bumped whenever the simulated sensor's images or the labels' columns change (2: the depth render
 #: aligned with the pins' rays, half a depth pixel; 3: the skin's state recorded). A collection
 #: resumes only into a folder of the same version.
@@ -244,8 +245,7 @@ def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacemen
             X_BS_touch = X_BS_label @ to_transform(shift)
             above = RigidTransform(X_BS_touch.rotation(), X_BS_touch.translation() + LIFT_MM * 1e-3 * up)
             rig.move(above)
-            rig.frame(draw=False)  # out of contact: the skin relaxes
-            rig.relax()
+            rig.relax()  # out of contact: the skin at rest
             rig.move(X_BS_touch)
             rig.frame(draw=False)  # touch down: contact, no shear yet
             rig.move(X_BS_label)  # slide in contact to the labelled pose

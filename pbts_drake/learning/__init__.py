@@ -33,4 +33,8 @@ PREDICTED_COMPONENTS: dict[str, tuple[str, ...]] = {
     "edge": ("x", "z", "alpha", "beta", "gamma"),
 }
 
-__all__ = ["COMPONENTS", "UNITS", "COLUMN_NAMES", "PREDICTED_COMPONENTS"]
+#: The optional labels.csv columns after the displacement: the skin's shear (mm, in S) and twist
+#: (deg) at capture, which the simulated collection records.
+SKIN_COLUMNS: tuple[str, ...] = ("shear_x_mm", "shear_y_mm", "twist_deg")
+
+__all__ = ["COMPONENTS", "UNITS", "COLUMN_NAMES", "PREDICTED_COMPONENTS", "SKIN_COLUMNS"]

@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 import torch
 
-from pbts_drake.learning import COLUMN_NAMES, COMPONENTS, PREDICTED_COMPONENTS
+from pbts_drake.learning import COLUMN_NAMES, COMPONENTS, PREDICTED_COMPONENTS, SKIN_COLUMNS
 
 #: The pose columns of labels.csv, in order.
 POSE_COLUMNS: tuple[str, ...] = tuple(COLUMN_NAMES[c] for c in COMPONENTS)
@@ -47,8 +47,6 @@ LABELS_HEADER: tuple[str, ...] = ("index", "image") + POSE_COLUMNS + DISPLACEMEN
 #: the skin's shear along S's x and y and its twist about z, each with the pose component whose
 #: sign a mirror of the sensor gives it (see :mod:`~pbts_drake.learning.augment`).
 SKIN_OUTPUTS: dict[str, str] = {"shear_x": "x", "shear_y": "y", "twist": "gamma"}
-#: The optional columns after the displacement: the skin's state at capture (simulated sensor).
-SKIN_COLUMNS: tuple[str, ...] = ("shear_x_mm", "shear_y_mm", "twist_deg")
 #: The keys meta.json must have.
 REQUIRED_META_KEYS: tuple[str, ...] = ("feature", "components", "label_ranges", "image_size")
 
