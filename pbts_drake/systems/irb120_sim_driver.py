@@ -97,8 +97,6 @@ class Irb120SimDriver(LeafSystem):
                  control_period_sec: Optional[float] = None):
         super().__init__()
         self._kinematics = kinematics
-        self._velocity_limits = kinematics.velocity_limits
-        self._joint_names = kinematics.joint_names
         self._tcp_speed = float(tcp_speed)
         self._angular_speed = float(angular_speed)
         self._h = float(interpolation_period_sec)
@@ -138,9 +136,9 @@ class Irb120SimDriver(LeafSystem):
         candidates = [(distance / self._tcp_speed, "the TCP speed"), (angle / self._angular_speed, "the angular speed")]
         # The IRC5 slows a move down where an axis would exceed its speed limit (e.g. near a
         # wrist singularity, where joints 4 and 6 swing fast for a small Cartesian step).
-        joint_times = np.abs(q_to - q_from) / self._velocity_limits
+        joint_times = np.abs(q_to - q_from) / self._kinematics.velocity_limits
         j = int(np.argmax(joint_times))
-        candidates.append((float(joint_times[j]), f"the speed limit of {self._joint_names[j]}"))
+        candidates.append((float(joint_times[j]), f"the speed limit of {self._kinematics.joint_names[j]}"))
         return max(candidates)
 
     def _tick(self, context: Context, state: State) -> None:
