@@ -110,7 +110,9 @@ class Scenario:
     steps: int = 80
     estimator: str = "oracle"  # or "posenet"
     model: Optional[str] = None  # PoseNet model folder (default: the shipped models/<feature>)
-    mirror_average: Optional[bool] = None  # PoseNet test-time mirroring (default: if trained with mirrors)
+    # PoseNet test-time mirroring: false (one image), "pair" (the image and its mirror through all the
+    # feature's mirrors), true (every mirror); default "pair" for a network trained with mirrors
+    mirror_average: Optional[Union[bool, str]] = None
     estimator_threads: int = 1  # PoseNet intra-op threads on a CPU (2 is faster on an idle 2-core machine)
     seed: int = 0
     edge_probe_depth_mm: Optional[float] = None
@@ -144,6 +146,8 @@ class Scenario:
             raise ValueError(f"scenario: steps must be >= 0, got {self.steps}")
         if not isinstance(self.estimator_threads, int) or self.estimator_threads < 1:
             raise ValueError(f"scenario: estimator_threads must be a positive integer, got {self.estimator_threads!r}")
+        if not (self.mirror_average is None or isinstance(self.mirror_average, bool) or self.mirror_average == "pair"):
+            raise ValueError(f"scenario: mirror_average must be false, true, \"pair\" or null, got {self.mirror_average!r}")
         if self.estimator not in ("oracle", "posenet"):
             raise ValueError(f"scenario: estimator {self.estimator!r} is unknown (expected 'oracle' or 'posenet')")
         d = self.driver

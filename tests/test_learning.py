@@ -429,6 +429,26 @@ def test_mirror_averaged_prediction_is_equivariant(trained):
     assert averaged.predict_one(images[0]) == pytest.approx(base[0], abs=1e-5)
 
 
+def test_mirror_pair_averages_the_image_and_its_half_turn(trained):
+    """``mirror_average="pair"``: the image and its mirror through both surface mirrors (its 180
+    degree rotation), so a rotated image gets exactly the rotated pose; anything else is refused."""
+    from pbts_drake.learning.augment import MIRROR_X, MIRROR_Y
+
+    out, _, _, val_set = trained
+    plain, pair = PosePredictor(out), PosePredictor(out, mirror_average="pair")
+    assert pair.mirror_average == "pair" and len(pair._group) == 2
+    images = val_set.images.numpy()[:8, 0]
+    half_turn = np.ascontiguousarray(images[:, ::-1, ::-1])
+    signs = np.array(MIRROR_X.signs) * np.array(MIRROR_Y.signs)
+    base = pair.predict(images)
+    manual = 0.5 * (plain.predict(images) + plain.predict(half_turn) * signs)
+    np.testing.assert_allclose(base, manual, atol=1e-5)
+    np.testing.assert_allclose(pair.predict(half_turn), base * signs, atol=1e-4)
+    for bad in ("all", 2, "true"):
+        with pytest.raises(ValueError, match="mirror_average"):
+            PosePredictor(out, mirror_average=bad)
+
+
 def test_check_compatible(trained):
     predictor = PosePredictor(trained[0])
     predictor.check_compatible("surface", SIZE, SENSOR)

@@ -188,6 +188,7 @@ def test_feature_bounds_override_from_yaml():
         ("steps: -1", ["steps", ">= 0"]),
         ("estimator: magic", ["estimator", "magic"]),
         ("estimator_threads: 0", ["estimator_threads", "positive"]),
+        ("mirror_average: all", ["mirror_average", "'all'"]),
         ("- 1\n- 2\n", ["dict"]),
     ],
 )

@@ -105,7 +105,7 @@ def _sensor_fps(object_file: str, object_pose6, sensor_pose6, repeats: int, n: i
     return max(run() for _ in range(max(1, repeats)))
 
 
-def _inference(model_dir, repeats: int, mirror_average: bool) -> tuple[float, float]:
+def _inference(model_dir, repeats: int, mirror_average: "bool | str | None") -> tuple[float, float]:
     """PoseNet inference: ms per estimate at batch 1, estimates/s at batch 64 (one thread, as in
     the loop), on random binary images inside the circular mask of the model's training data."""
     import torch
@@ -192,8 +192,12 @@ def RunBench(repeats: int = 3) -> dict:
         per_image, per_second = _inference(model, repeats, mirror_average=False)
         add(f"PoseNet inference ({feature}), batch 1", per_image, "ms/image", "<= 2 ms")
         add(f"PoseNet inference ({feature}), batch 64", per_second, "images/s")
-        per_estimate, _ = _inference(model, repeats, mirror_average=True)
-        add(f"PoseNet estimate ({feature}), mirror-averaged (one image and its mirrors)", per_estimate, "ms")
+        per_estimate, _ = _inference(model, repeats, mirror_average=None)
+        add(f"PoseNet estimate ({feature}), as the loop makes it (the model's test-time mirroring)", per_estimate, "ms")
+        if feature == "surface":
+            per_estimate, _ = _inference(model, repeats, mirror_average=True)
+            add(f"PoseNet estimate ({feature}), averaged over all four mirrors (mirror_average: true)",
+                per_estimate, "ms")
         meta = json.loads((model / "meta.json").read_text())
         wall = (meta.get("metrics") or {}).get("train_wall_time_s") or meta.get("train_wall_time_s")
         if wall:
@@ -213,6 +217,10 @@ def RunBench(repeats: int = 3) -> dict:
         learned.mirror_average = False
         add(f"learned servo step ({feature}), the loop alone, one image per estimate (no test-time mirroring)",
             _servo_step_ms(learned, repeats, record=False), "ms", "<= 3.5 ms")
+        if feature == "surface":
+            learned.mirror_average = True
+            add(f"learned servo step ({feature}), the loop alone, averaged over all four mirrors",
+                _servo_step_ms(learned, repeats, record=False), "ms")
     return {
         "machine": {"platform": platform.platform(), "python": platform.python_version(),
                     "cpus": os.cpu_count()},

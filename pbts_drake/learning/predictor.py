@@ -27,6 +27,29 @@ from pbts_drake.learning.train import META_FILE, MODEL_FILE
 
 #: How many frozen graphs (by input kind and batch size) a predictor keeps (see PosePredictor._graph).
 MAX_GRAPHS = 6
+#: The test-time mirroring choices (``PosePredictor(mirror_average=...)``): one image; the image and
+#: its mirror through all the feature's mirrors at once (for a surface its 180 degree rotation); the
+#: image and every composition of its mirrors.
+MIRROR_AVERAGES = (False, "pair", True)
+
+
+def mirror_subset(feature: str, mirror_average: "bool | str") -> list[tuple[tuple[int, ...], np.ndarray]]:
+    """The mirrors (image dims reversed, signs) an estimate averages over, identity first."""
+    group = mirror_group(feature)
+    if mirror_average is True:
+        return group
+    if mirror_average == "pair":
+        return group[:1] + group[-1:] if len(group) > 1 else group  # the last one composes every mirror
+    return group[:1]
+
+
+def as_mirror_average(value: Any) -> "bool | str | None":
+    """``value`` as one of :data:`MIRROR_AVERAGES` (or None: the model's default); ValueError else."""
+    if value is None or value == "pair":
+        return value
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    raise ValueError(f"mirror_average must be false, true, \"pair\" or null (the model's default), got {value!r}")
 
 
 def load_state_dict(path: str | Path, device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
@@ -85,6 +108,14 @@ def _onednn_fusion(enabled: bool):
 class PosePredictor:
     """Loads a trained PoseNet folder and predicts paper 6-vectors from tactile images.
 
+    ``mirror_average`` (test-time mirroring, the estimate averaged over the image and mirrors of
+    it, signs undone): ``False`` one image; ``"pair"`` the image and its mirror through all the
+    feature's mirrors (a surface: its 180 degree rotation; an edge: its one mirror); ``True`` every
+    composition of the mirrors (a surface: four images). The default, None, is ``"pair"`` for a
+    network trained with mirror augmentation, else ``False``: on the shipped surface model the
+    pair costs half of the four images and gives z 0.044 mm, alpha 0.315 deg, beta 0.302 deg
+    against 0.042, 0.288, 0.272 (one image: 0.051, 0.377, 0.361).
+
     On a CPU the predictions run a frozen TorchScript copy of the network. ``precision``:
     ``"auto"`` (default) predicts in the precision the network was trained in: a network trained
     with bfloat16 autocast runs its conv layers in bfloat16 where the CPU computes it natively
@@ -101,7 +132,7 @@ class PosePredictor:
     """
 
     def __init__(self, model_dir: str | Path, device: str = "cpu", batch_size: int = 256,
-                 mirror_average: bool | None = None, precision: str = "auto"):
+                 mirror_average: bool | str | None = None, precision: str = "auto"):
         self.model_dir = Path(model_dir)
         meta_path = self.model_dir / META_FILE
         meta = read_meta_json(meta_path, f"model {self.model_dir}", REQUIRED_META_KEYS + ("config",))
@@ -131,9 +162,12 @@ class PosePredictor:
             raise ValueError(f"model weights {self.model_dir / MODEL_FILE} do not fit the network of "
                              f"{meta_path}: {str(e).splitlines()[0]}") from e
         self.model.to(self.device).eval()
-        # Test-time mirroring: by default where the network was trained with mirror augmentation.
-        self.mirror_average = self.config.mirror_augmentation if mirror_average is None else bool(mirror_average)
-        self._group = mirror_group(self.feature) if self.mirror_average else [((), np.ones(6))]
+        # Test-time mirroring: by default a pair where the network was trained with mirror augmentation.
+        mirror_average = as_mirror_average(mirror_average)
+        if mirror_average is None:
+            mirror_average = "pair" if self.config.mirror_augmentation else False
+        self.mirror_average: bool | str = mirror_average
+        self._group = mirror_subset(self.feature, mirror_average)
         self._signs = np.array([signs for _, signs in self._group])
         if precision not in PRECISIONS:
             raise ValueError(f"PosePredictor: precision must be one of {list(PRECISIONS)}, got {precision!r}")

@@ -38,8 +38,9 @@ class PoseEstimator(LeafSystem):
     The model folder (``pbts train``) is checked against the feature and the sensor it is used
     with; a mismatch is refused with an error naming it. A frame without contact raises
     :class:`NoContactError` (the servo cannot continue without touch). The estimate is computed
-    once per new image. ``mirror_average`` (default: as the network was trained) averages each
-    estimate over the image's mirrors (see :class:`~pbts_drake.learning.predictor.PosePredictor`).
+    once per new image. ``mirror_average`` (default: a pair where the network was trained with
+    mirrors) averages each estimate over mirrors of the image (see
+    :class:`~pbts_drake.learning.predictor.PosePredictor`).
 
     .. pydrake_system::
 
@@ -53,7 +54,7 @@ class PoseEstimator(LeafSystem):
     """
 
     def __init__(self, model_dir: Path, feature: str, sensor_config: Optional[TactipSensorConfig] = None,
-                 device: str = "cpu", mirror_average: Optional[bool] = None, threads: int = 1):
+                 device: str = "cpu", mirror_average: "bool | str | None" = None, threads: int = 1):
         super().__init__()
         # torch's intra-op threads (process-wide). One is the safe default: the workers spin
         # between calls and can starve the renderer and the rest of the loop when the machine is
