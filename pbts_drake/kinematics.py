@@ -41,10 +41,10 @@ def _norm(v: np.ndarray) -> float:
     return math.sqrt(float(v @ v))
 
 
-def _pose_residual(X_target: RigidTransform, X_now: RigidTransform) -> np.ndarray:
-    """Spatial error [rotation vector; translation] taking X_now to X_target, in the base frame."""
-    angle_axis = (X_target.rotation() @ X_now.rotation().inverse()).ToAngleAxis()
-    return np.concatenate([angle_axis.axis() * angle_axis.angle(), X_target.translation() - X_now.translation()])
+def _pose_residual(R_target: RotationMatrix, p_target: np.ndarray, X_now: RigidTransform) -> np.ndarray:
+    """Spatial error [rotation vector; translation] taking X_now to the target (R, p), in the base frame."""
+    angle_axis = (R_target @ X_now.rotation().inverse()).ToAngleAxis()
+    return np.concatenate([angle_axis.axis() * angle_axis.angle(), p_target - X_now.translation()])
 
 
 class Irb120Kinematics:
@@ -62,8 +62,12 @@ class Irb120Kinematics:
         self._joint_names = [j.name() for j in self._joints]
         if plant.num_positions() != len(self._joints):
             raise ValueError("the kinematics plant must have only the arm's joints as positions")
-        # The plant's positions are the joints in order: q goes in as it is, without a scatter.
+        # The plant's positions are the joints in order: q goes in as it is, without a scatter, and
+        # the Jacobian's columns are the joints' (one velocity per joint).
         self._in_order = self._indices == list(range(len(self._joints)))
+        self._jacobian_in_order = self._in_order and plant.num_velocities() == len(self._joints)
+        self._origin = np.zeros(3)
+        self._identity = np.eye(len(self._joints))
         # The last forward kinematics (q, X_BS): in a servo step the sensor's pose and the driver's
         # next move both ask for the pose at the same joints.
         self._last_pose: Optional[tuple[np.ndarray, RigidTransform]] = None
@@ -128,23 +132,29 @@ class Irb120Kinematics:
         singularity, where the plain step overshoots along the near-singular direction."""
         q = np.array(q_guess, dtype=float)
         world = self._plant.world_frame()
+        R_target, p_target = X_target.rotation(), X_target.translation()
+        lower, upper = self._q_lower, self._q_upper
         damping = 1e-6
-        residual = self._residual(X_target, q)
+        residual = self._residual(R_target, p_target, q)
         error = _norm(residual)
         for _ in range(max_iterations):
             if _norm(residual[3:]) < position_tolerance and _norm(residual[:3]) < orientation_tolerance:
                 return q, True
             # The context holds q (its residual was the last one evaluated).
             J = self._plant.CalcJacobianSpatialVelocity(
-                self._context, JacobianWrtVariable.kQDot, self._frame_S, np.zeros(3), world, world)
-            J = J[:, self._indices]
+                self._context, JacobianWrtVariable.kQDot, self._frame_S, self._origin, world, world)
+            if not self._jacobian_in_order:
+                J = J[:, self._indices]
+            JJt = J @ J.T
             while True:
-                dq = J.T @ np.linalg.solve(J @ J.T + damping * np.eye(6), residual)
-                step = np.max(np.abs(dq))
+                dq = J.T @ np.linalg.solve(JJt + damping * self._identity, residual)
+                step = abs(dq).max()
                 if step > 0.3:  # keep each Newton step in the region where linearisation holds
                     dq *= 0.3 / step
-                q_next = np.clip(q + dq, self._q_lower, self._q_upper) if clamp else q + dq
-                residual_next = self._residual(X_target, q_next)
+                q_next = q + dq
+                if clamp:  # np.clip's result (NaN stays NaN), without its dispatch
+                    q_next = np.minimum(np.maximum(q_next, lower), upper)
+                residual_next = self._residual(R_target, p_target, q_next)
                 error_next = _norm(residual_next)
                 if error_next < error or damping > 1.0:
                     break
@@ -157,9 +167,9 @@ class Irb120Kinematics:
             damping = max(1e-12, damping / 10.0)
         return q, False
 
-    def _residual(self, X_target: RigidTransform, q: np.ndarray) -> np.ndarray:
+    def _residual(self, R_target: RotationMatrix, p_target: np.ndarray, q: np.ndarray) -> np.ndarray:
         self._set(q)
-        return _pose_residual(X_target, self._frame_S.CalcPoseInWorld(self._context))
+        return _pose_residual(R_target, p_target, self._frame_S.CalcPoseInWorld(self._context))
 
     def _drake_ik(self, X_target: RigidTransform, q_guess: np.ndarray) -> Optional[np.ndarray]:
         ik = InverseKinematics(self._plant, with_joint_limits=True)
