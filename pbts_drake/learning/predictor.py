@@ -149,6 +149,7 @@ class PosePredictor:
         except (TypeError, ValueError) as e:
             raise ValueError(f"model metadata {meta_path}: bad config: {e}") from e
         self.device = resolve_device(device)
+        self._on_cpu = self.device.type == "cpu"
         self.config = config.replace(device=str(self.device) if device != "auto" else "auto")
         self.batch_size = int(batch_size)
         try:
@@ -169,6 +170,8 @@ class PosePredictor:
         self.mirror_average: bool | str = mirror_average
         self._group = mirror_subset(self.feature, mirror_average)
         self._signs = np.array([signs for _, signs in self._group])
+        # The group's dims are of (N, 1, H, W) tensors; window codes are (N, H/2, W/2).
+        self._code_axes = [tuple(d - 1 for d in dims) for dims, _ in self._group]
         if precision not in PRECISIONS:
             raise ValueError(f"PosePredictor: precision must be one of {list(PRECISIONS)}, got {precision!r}")
         self.precision = "float32"
@@ -224,12 +227,15 @@ class PosePredictor:
         """The network's input for ``chunk`` (N, H, W) uint8 and its mirrors (stacked in the order
         of the mirror group): window codes where the images are binary and the table is exact for
         them, else the images."""
-        if self._binary_input is not None and np.all((chunk == 0) | (chunk == 255)):
+        # Binary: every pixel 0 or 255, i.e. (pixel + 1) mod 256 is 1 or 0.
+        if self._binary_input is not None and not ((chunk + 1) & 0xFE).any():
             codes = window_codes(chunk)
             if self._binary_input.accepts(codes):
-                # The group's dims are of (N, 1, H, W) tensors; the codes are (N, H/2, W/2).
-                mirrored = [mirror_codes(codes, tuple(d - 1 for d in dims)) for dims, _ in self._group]
-                return torch.from_numpy(np.concatenate(mirrored).astype(np.int64)), True
+                n = len(chunk)
+                stacked = np.empty((len(self._group) * n,) + codes.shape[1:], np.int64)
+                for k, axes in enumerate(self._code_axes):
+                    stacked[k * n:(k + 1) * n] = mirror_codes(codes, axes)
+                return torch.from_numpy(stacked), True
         x = torch.from_numpy(np.ascontiguousarray(chunk)).unsqueeze(1)
         return torch.cat([x.flip(dims) if dims else x for dims, _ in self._group]), False
 
@@ -279,17 +285,19 @@ class PosePredictor:
         if len(images) == 0:
             return np.zeros((0, 6))
         step = max(1, self.batch_size // len(self._group))
-        poses = []
-        for i in range(0, len(images), step):
-            inputs, binary = self._inputs(images[i:i + step])
-            if self.device.type == "cpu":
-                with _onednn_fusion(True) if self._fused else contextlib.nullcontext():
-                    scaled = self._graph(len(inputs), binary)(inputs).float().numpy()
-            else:  # the eager network (no tables off the CPU: the inputs are images)
-                scaled = self.model(inputs.to(self.device)).float().cpu().numpy()
-            each = self.scaler.unscale(scaled).reshape(len(self._group), -1, 6)
-            poses.append(np.mean(each * self._signs[:, None, :], axis=0))
-        return np.concatenate(poses)
+        if len(images) <= step:  # one chunk (as an estimate in the servo loop)
+            return self._predict_chunk(images)
+        return np.concatenate([self._predict_chunk(images[i:i + step]) for i in range(0, len(images), step)])
+
+    def _predict_chunk(self, chunk: np.ndarray) -> np.ndarray:
+        inputs, binary = self._inputs(chunk)
+        if self._on_cpu:
+            with _onednn_fusion(True) if self._fused else contextlib.nullcontext():
+                scaled = self._graph(len(inputs), binary)(inputs).float().numpy()
+        else:  # the eager network (no tables off the CPU: the inputs are images)
+            scaled = self.model(inputs.to(self.device)).float().cpu().numpy()
+        each = self.scaler.unscale(scaled).reshape(len(self._group), -1, 6) * self._signs[:, None, :]
+        return each.sum(axis=0) / len(self._group)  # np.mean's sum and division, without its dispatch
 
     def predict_one(self, image: np.ndarray) -> np.ndarray:
         """One uint8 (H, W) image -> its (6,) pose 6-vector (mm, deg)."""
