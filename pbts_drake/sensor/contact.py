@@ -150,18 +150,20 @@ def refine_along_rays(query_object: QueryObject, object_ids: frozenset, C_B: np.
     u = directions_B[rays]
     t = radius - indentation[rays].astype(float)
     refining = np.ones(len(rays), bool)  # rays still being refined (the others keep their render)
+    signed_distances = query_object.ComputeSignedDistanceToPoint
     for _ in range(iterations):
-        points = C_B + t[:, None] * u
+        points = (C_B + t[:, None] * u).tolist()  # lists convert to Drake's vectors faster than rows
         distance, gradient = np.zeros(len(rays)), np.zeros((len(rays), 3))
         for k in np.flatnonzero(refining).tolist():
             nearest = None
-            for result in query_object.ComputeSignedDistanceToPoint(points[k], 0.01):
+            for result in signed_distances(points[k], 0.01):
                 if result.id_G in object_ids and (nearest is None or result.distance < nearest.distance):
                     nearest = result
             if nearest is None:
                 refining[k] = False
             else:
-                distance[k], gradient[k] = nearest.distance, np.ravel(nearest.grad_W)
+                distance[k] = nearest.distance
+                gradient[k] = nearest.grad_W
         slope = np.einsum("ij,ij->i", gradient, u)
         refining &= np.abs(slope) >= 0.2
         t[refining] -= distance[refining] / slope[refining]
