@@ -48,7 +48,7 @@ def test_learned_loop_traces_the_sphere(tmp_path, phi_deg):
     assert summary["completed"], summary["error"]
     data = ReadTrajectory(tmp_path / "trajectory.csv")
     assert summary["contact_path_length_mm"] > 85
-    # The target; measured 0.13-0.18 mm (the surface model is trained on flat and curved
+    # The target; measured 0.11-0.17 mm (the surface model is trained on flat and curved
     # surfaces: trained on the flat disk alone it reads the sphere 0.1-0.2 mm too shallow).
     assert np.max(np.abs(data["true_z_mm"][SETTLE:] + 3)) < 0.2
     tilt = np.degrees(np.arccos(np.cos(np.radians(data["true_alpha_deg"])) * np.cos(np.radians(data["true_beta_deg"]))))
