@@ -71,6 +71,7 @@ from pydrake.systems.sensors import ImageGrey8U
 from pbts_drake.sensor.config import ImageProcessingConfig
 from pbts_drake.sensor.image_processing import process_frame
 from pbts_drake.shared_value import SharedWhenCopied
+from pbts_drake.systems.grey_image import write_grey_image
 
 logger = logging.getLogger(__name__)
 
@@ -120,12 +121,6 @@ class CameraFrame(SharedWhenCopied):
 class _Reference:
     markers: np.ndarray  # (N, 2) camera pixels, NaN-padded
     gate_px: float
-
-
-def _grey_image(array: np.ndarray) -> ImageGrey8U:
-    image = ImageGrey8U(array.shape[1], array.shape[0])
-    image.mutable_data[:, :, 0] = array
-    return image
 
 
 def _to_grey(frame: np.ndarray) -> np.ndarray:
@@ -259,10 +254,10 @@ class TactipCamera(LeafSystem):
         ticket = {self.abstract_state_ticket(self._frame_index)}
         self.DeclareAbstractOutputPort(
             "camera_image", lambda: AbstractValue.Make(ImageGrey8U(width, height)),
-            lambda c, o: o.set_value(_grey_image(self._frame(c).camera_image)), ticket)
+            lambda c, o: write_grey_image(o, self._frame(c).camera_image), ticket)
         self.DeclareAbstractOutputPort(
             "tactile_image", lambda: AbstractValue.Make(ImageGrey8U(ip.size, ip.size)),
-            lambda c, o: o.set_value(_grey_image(self._frame(c).tactile_image)), ticket)
+            lambda c, o: write_grey_image(o, self._frame(c).tactile_image), ticket)
         self.DeclareVectorOutputPort("marker_positions", 2 * n,
                                      lambda c, o: o.SetFromVector(self._frame(c).marker_px.reshape(-1)), ticket)
         self.DeclareVectorOutputPort("in_contact", 1,

@@ -9,7 +9,7 @@ from typing import Optional
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
-from pydrake.systems.framework import Context, LeafSystem, State
+from pydrake.systems.framework import Context, EventStatus, LeafSystem, State
 
 from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
 from pbts_drake.shared_value import SharedWhenCopied
@@ -141,13 +141,14 @@ class Irb120SimDriver(LeafSystem):
         candidates.append((float(joint_times[j]), f"the speed limit of {self._kinematics.joint_names[j]}"))
         return max(candidates)
 
-    def _tick(self, context: Context, state: State) -> None:
+    def _tick(self, context: Context, state: State) -> Optional[EventStatus]:
         t = context.get_time()
         qv = context.get_discrete_state(self._state_index).get_value()
         q = qv[:6]
         motion: _Motion = context.get_abstract_state(self._motion_index).get_value()
         X_command = self._command_port.Eval(context)
-        if not _same_pose(X_command, motion.X_goal):
+        new_move = not _same_pose(X_command, motion.X_goal)
+        if new_move:
             X_command = RigidTransform(X_command)  # a copy, not the port's cache
             X_now = self._kinematics.CalcSensorPose(q)
             q_goal = self._kinematics.Solve(X_command, q)  # raises before anything moves
@@ -163,7 +164,9 @@ class Irb120SimDriver(LeafSystem):
         if motion.reaches_goal_by(t):  # q is already on the goal: come to rest
             if np.any(qv[6:]):
                 state.get_mutable_discrete_state(self._state_index).set_value(np.concatenate([q, np.zeros(6)]))
-            return
+            elif not new_move:
+                return EventStatus.DidNothing()  # at rest on the goal: the simulator keeps the state as it is
+            return None
         # The last sample of a move is its goal, solved already; the others are refined from the
         # joints interpolated between the ends (within a micron of the line), or solved afresh.
         if motion.reaches_goal_by(t + self._h):

@@ -6,7 +6,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.geometry import GeometryId, QueryObject
 from pydrake.math import RigidTransform
-from pydrake.systems.framework import Context, LeafSystem, State
+from pydrake.systems.framework import Context, EventStatus, LeafSystem, State
 from pydrake.systems.sensors import ImageGrey8U
 
 from pbts_drake.sensor.config import TactipSensorConfig
@@ -15,12 +15,7 @@ from pbts_drake.sensor.image_processing import process_cropped
 from pbts_drake.sensor.rendering import TactipCamera
 from pbts_drake.sensor.skin import SkinModel, SkinState
 from pbts_drake.shared_value import SharedWhenCopied
-
-
-def _grey_image(array: np.ndarray) -> ImageGrey8U:
-    image = ImageGrey8U(array.shape[1], array.shape[0])
-    image.mutable_data[:, :, 0] = array
-    return image
+from pbts_drake.systems.grey_image import write_grey_image
 
 
 class TactipFrame(SharedWhenCopied):
@@ -90,11 +85,11 @@ class TactipSensor(LeafSystem):
         frame_ticket = {self.abstract_state_ticket(self._frame_index)}
         self.DeclareAbstractOutputPort(
             "camera_image", lambda: AbstractValue.Make(ImageGrey8U(config.image_width, config.image_height)),
-            lambda c, o: o.set_value(_grey_image(self._frame(c).camera_image)), frame_ticket)
+            lambda c, o: write_grey_image(o, self._frame(c).camera_image), frame_ticket)
         size = config.image_processing.size
         self.DeclareAbstractOutputPort(
             "tactile_image", lambda: AbstractValue.Make(ImageGrey8U(size, size)),
-            lambda c, o: o.set_value(_grey_image(self._frame(c).tactile_image)), frame_ticket)
+            lambda c, o: write_grey_image(o, self._frame(c).tactile_image), frame_ticket)
         self.DeclareVectorOutputPort("marker_positions", 2 * n,
                                      lambda c, o: o.SetFromVector(self._frame(c).marker_px.reshape(-1)), frame_ticket)
         self.DeclareVectorOutputPort("in_contact", 1,
@@ -176,9 +171,9 @@ class TactipSensor(LeafSystem):
         context.SetAbstractState(self._frame_index, frame)
         return frame
 
-    def _update(self, context: Context, state: State) -> None:
+    def _update(self, context: Context, state: State) -> "EventStatus | None":
         if not self._config.simulate_images:
-            return
+            return EventStatus.DidNothing()
         previous = self._frame(context)
         frame, skin_state = self.CalcFrame(self._query_port.Eval(context), self._pose_port.Eval(context),
                                            self.GetSkinState(context), previous.index + 1)
