@@ -67,6 +67,8 @@ class Irb120Kinematics:
         self._in_order = self._indices == list(range(len(self._joints)))
         self._jacobian_in_order = self._in_order and plant.num_velocities() == len(self._joints)
         self._origin = np.zeros(3)
+        # Joints whose range is more than a full turn (the IRB 120's joint 6, +-400 deg).
+        self._full_turn = (self._q_upper - self._q_lower) > 2 * np.pi
         self._identity = np.eye(len(self._joints))
         # The last forward kinematics (q, X_BS): in a servo step the sensor's pose and the driver's
         # next move both ask for the pose at the same joints.
@@ -194,12 +196,38 @@ class Irb120Kinematics:
                              orientation_tolerance=orientation_tolerance)
         return q if ok and self.CheckLimits(q) is None else None
 
+    def _full_turn_away(self, X_target: RigidTransform, q_guess: np.ndarray,
+                        q_stopped: np.ndarray) -> Optional[np.ndarray]:
+        """Where Newton stopped at the limit of a joint that turns more than a full turn (joint 6:
+        +-400 deg), the solution it was heading for lies past that limit and, a full turn back,
+        inside it (the same pose: the joint is revolute). Those joints, or None.
+
+        This is what happens when a servo keeps turning the sensor one way (going round the
+        disk twice): one unclamped Newton instead of the restarts and the global solver."""
+        at_limit = self._full_turn & ((q_stopped <= self._q_lower + 1e-9) | (q_stopped >= self._q_upper - 1e-9))
+        if not at_limit.any():
+            return None
+        q_free, ok = self._newton(X_target, q_guess, clamp=False)
+        if not ok:
+            return None
+        turn = 2 * np.pi
+        above = np.ceil(np.maximum(0.0, q_free - self._q_upper) / turn)  # full turns to take off
+        below = np.ceil(np.maximum(0.0, self._q_lower - q_free) / turn)  # ... or to add
+        q_free = q_free + turn * np.where(at_limit, below - above, 0.0)
+        if self.CheckLimits(q_free) is not None:
+            return None
+        q, ok = self._newton(X_target, q_free, clamp=True, max_iterations=5)  # the pose, to rounding
+        return q if ok and self.CheckLimits(q) is None else None
+
     def Solve(self, X_target: RigidTransform, q_guess: np.ndarray) -> np.ndarray:
         """Joint angles (rad, within limits) putting S at X_target, near q_guess."""
         q_guess = np.clip(np.asarray(q_guess, dtype=float), self._q_lower, self._q_upper)
         q, ok = self._newton(X_target, q_guess, clamp=True)
         if ok and self.CheckLimits(q) is None:
             return q
+        q_turned = self._full_turn_away(X_target, q_guess, q)
+        if q_turned is not None:
+            return q_turned
         # Near the wrist singularity (joint 5 ~ 0) a small roll needs joints 4 and 6 to swing far
         # in opposite directions: Newton from the guess stalls, so restart it there, nearest first.
         swings = [q_guess + np.array([0, 0, 0, a, 0, -a]) for a in np.radians([45, -45, 90, -90, 135, -135])]

@@ -186,3 +186,19 @@ def test_ik_through_the_wrist_singularity(kinematics):
     target = to_transform([302.1, -0.1, 187.6, -0.3, -28.8, 0.2])
     q = kinematics.Solve(target, q_singular)
     assert kinematics.CalcSensorPose(q).IsNearlyEqualTo(target, 1e-6)
+
+
+def test_ik_past_joint_6s_limit_turns_it_a_full_turn_back(kinematics, monkeypatch):
+    """Turning the sensor on past joint 6's +-400 deg limit (a servo going round twice): the
+    solution a full turn back inside the range, found without the global solver."""
+    q_guess = np.radians([0, 30, 15, 0, 45, -399.0])
+    target = kinematics.CalcSensorPose(np.radians([0, 30, 15, 0, 45, -401.0]))
+
+    def no_global_solver(*args):
+        raise AssertionError("the global solver ran")
+
+    monkeypatch.setattr(kinematics, "_drake_ik", no_global_solver)
+    q = kinematics.Solve(target, q_guess)
+    assert kinematics.CheckLimits(q) is None
+    assert np.degrees(q[5]) == pytest.approx(-41.0, abs=1e-3)
+    assert kinematics.CalcSensorPose(q).IsNearlyEqualTo(target, 1e-8)
