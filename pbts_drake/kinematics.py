@@ -2,9 +2,11 @@
 
 ``Irb120Kinematics.Solve`` puts S at a target pose within the joint limits. The fast path is a
 damped Newton iteration on Drake's spatial Jacobian of S, warm-started from the current joint
-angles (servo steps are small, so it converges in two or three iterations). Where it fails (a
-large jump, a branch change, a limit in the way) Drake's ``InverseKinematics`` with joint limits
-is solved from several starting points. A target that neither reaches raises
+angles (servo steps are small, so it converges in two or three iterations). Where it stops at
+the limit of joint 6 (+-400 deg, more than a full turn), the solution a full turn back is taken.
+Where it fails otherwise (a large jump, a branch change, a limit in the way) Newton restarts from
+the wrist's other branches, then Drake's ``InverseKinematics`` with joint limits is solved from
+several starting points. A target that neither reaches raises
 :class:`UnreachablePoseError`, naming the pose and the reason.
 """
 
