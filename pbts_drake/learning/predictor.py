@@ -27,25 +27,25 @@ from pbts_drake.learning.train import META_FILE, MODEL_FILE
 
 #: How many frozen graphs (by input kind and batch size) a predictor keeps (see PosePredictor._graph).
 MAX_GRAPHS = 6
-#: The test-time mirroring choices (``PosePredictor(mirror_average=...)``): one image; the image and
-#: its mirror through all the feature's mirrors at once (for a surface its 180 degree rotation); the
-#: image and every composition of its mirrors.
-MIRROR_AVERAGES = (False, "pair", True)
 
 
 def mirror_subset(feature: str, mirror_average: "bool | str") -> list[tuple[tuple[int, ...], np.ndarray]]:
-    """The mirrors (image dims reversed, signs) an estimate averages over, identity first."""
+    """The mirrors (image dims reversed, signs) an estimate averages over, identity first:
+    ``False`` the identity alone; ``"pair"`` it and the mirror through all the feature's mirrors at
+    once (for a surface its 180 degree rotation); ``True`` every composition of its mirrors."""
     group = mirror_group(feature)
     if mirror_average is True:
         return group
     if mirror_average == "pair":
-        return group[:1] + group[-1:] if len(group) > 1 else group  # the last one composes every mirror
+        every = max(group, key=lambda mirror: len(mirror[0]))  # the composition of all the mirrors
+        return group[:1] + [every] if len(group) > 1 else group
     return group[:1]
 
 
 def as_mirror_average(value: Any) -> "bool | str | None":
-    """``value`` as one of :data:`MIRROR_AVERAGES` (or None: the model's default); ValueError else."""
-    if value is None or value == "pair":
+    """``value`` as a test-time mirroring choice (False, "pair", True; None: the model's default),
+    ValueError for anything else."""
+    if value is None or (isinstance(value, str) and value == "pair"):
         return value
     if isinstance(value, (bool, np.bool_)):
         return bool(value)
