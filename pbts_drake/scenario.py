@@ -113,7 +113,7 @@ class Scenario:
     # PoseNet test-time mirroring: false (one image), "pair" (the image and its mirror through all the
     # feature's mirrors), true (every mirror); default "pair" for a network trained with mirrors
     mirror_average: Optional[Union[bool, str]] = None
-    estimator_threads: int = 1  # PoseNet intra-op threads on a CPU (2 is faster on an idle 2-core machine)
+    estimator_threads: int = 1  # PoseNet intra-op threads on a CPU (more help only on idle physical cores)
     seed: int = 0
     edge_probe_depth_mm: Optional[float] = None
     record_contact_force: bool = True  # fill trajectory.csv's force_n (about 1 ms per step)

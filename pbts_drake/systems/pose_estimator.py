@@ -58,8 +58,9 @@ class PoseEstimator(LeafSystem):
         super().__init__()
         # torch's intra-op threads (process-wide). One is the safe default: the workers spin
         # between calls and can starve the renderer and the rest of the loop when the machine is
-        # busy (measured once: 150 ms a step with two threads on two loaded cores). On an idle
-        # 2-core machine two are faster (a mirror-averaged edge step 5.7 -> 4.7 ms).
+        # busy (measured once: 150 ms a step with two threads on two loaded cores), or where the
+        # two cores share one physical core (this 2-vCPU development machine: 3.8 -> 4.2-4.4 ms a
+        # learned edge step, see the README). Two helped on an older build (5.7 -> 4.7 ms).
         if device == "cpu":
             import torch
 
