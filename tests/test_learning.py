@@ -556,6 +556,27 @@ def test_cli_train(surface_dir, tmp_path, capsys):
     assert main(["train", "--data", str(tmp_path / "nowhere"), "--out", str(out), "--quiet"]) == 2
 
 
+def test_cli_train_on_data_without_skin_state_drops_the_presets_skin_outputs(tmp_path, capsys):
+    """The default edge preset learns the skin's shear and twist as auxiliary outputs; data
+    without them (no friction limits recorded, as a real sensor's) trains without, with a note,
+    and asking for them there is refused."""
+    from pbts_drake.learning.cli import main
+    from pbts_drake.learning.model import preset
+
+    assert preset("cpu", "edge").skin_aux_weight > 0
+    root = tmp_path / "edge"
+    write_dataset(root, n=60, feature="edge", seed=4)
+    assert not load_dataset(root).has_skin_targets
+    small = ["--n-train", "40", "--n-val", "20", "--epochs", "1", "--quiet", "--set", "filters=4",
+             "--set", "dense_units=8", "--set", "conv_layers=3"]
+    assert main(["train", "--data", str(root), "--out", str(tmp_path / "m"), *small]) == 0
+    assert "no skin state" in capsys.readouterr().out
+    assert json.loads((tmp_path / "m" / "meta.json").read_text())["config"]["skin_aux_weight"] == 0.0
+    assert main(["train", "--data", str(root), "--out", str(tmp_path / "m2"), *small,
+                 "--set", "skin_aux_weight=1"]) == 2
+    assert "no skin state" in capsys.readouterr().err
+
+
 def test_learning_does_not_import_drake():
     code = ("import sys; import pbts_drake.learning.cli, pbts_drake.learning.train, pbts_drake.learning.predictor, "
             "pbts_drake.learning.evaluate, pbts_drake.learning.search, pbts_drake.learning.dataset; "

@@ -40,7 +40,9 @@ def _parse_set(items: Sequence[str] | None) -> dict[str, Any]:
     return out
 
 
-def _config_from_args(args: argparse.Namespace, feature: str):
+def _config_from_args(args: argparse.Namespace, feature: str, data=None):
+    """The preset with the arguments' changes. On ``data`` without the skin's state (a real
+    sensor's) a preset's auxiliary skin outputs are dropped, with a note; asked for, they are refused."""
     from pbts_drake.learning.model import preset
 
     config = preset(args.config, feature)
@@ -58,9 +60,17 @@ def _config_from_args(args: argparse.Namespace, feature: str):
     if getattr(args, "time_limit", None) is not None:
         changes["max_train_time_s"] = args.time_limit if args.time_limit > 0 else None
     try:
-        return config.replace(**changes)
+        config = config.replace(**changes)
     except TypeError as e:
         raise ValueError(f"bad config override: {e}") from e
+    if data is not None and config.skin_aux_weight > 0 and not data.has_skin_targets:
+        if "skin_aux_weight" in changes:
+            raise ValueError(f"skin_aux_weight {config.skin_aux_weight}: {data.root} has no skin state to learn "
+                             "(its sensor records no friction limits, e.g. a real sensor's data): use 0")
+        print(f"note: {data.root} has no skin state (e.g. a real sensor's data): training without the "
+              "preset's auxiliary skin outputs (skin_aux_weight 0)")
+        config = config.replace(skin_aux_weight=0.0)
+    return config
 
 
 def _add_data_arguments(p: argparse.ArgumentParser) -> None:
@@ -101,7 +111,7 @@ def run_train(args: argparse.Namespace) -> int:
 
     try:
         data, train_set, val_set = _load_split(args)
-        config = _config_from_args(args, data.feature)
+        config = _config_from_args(args, data.feature, data)
     except ValueError as e:
         print(f"pbts train: {e}", file=sys.stderr)
         return 2
@@ -168,7 +178,7 @@ def run_search(args: argparse.Namespace) -> int:
 
     try:
         data, train_set, val_set = _load_split(args)
-        config = _config_from_args(args, data.feature)
+        config = _config_from_args(args, data.feature, data)
     except ValueError as e:
         print(f"pbts search: {e}", file=sys.stderr)
         return 2

@@ -43,6 +43,8 @@ POSE_COLUMNS: tuple[str, ...] = tuple(COLUMN_NAMES[c] for c in COMPONENTS)
 DISPLACEMENT_COLUMNS: tuple[str, ...] = tuple("d" + COLUMN_NAMES[c] for c in COMPONENTS)
 #: The exact header of labels.csv.
 LABELS_HEADER: tuple[str, ...] = ("index", "image") + POSE_COLUMNS + DISPLACEMENT_COLUMNS
+#: The sensor parameters (meta.json "sensor") that bound the skin's shear and twist.
+_FRICTION_LIMITS = ("shear_limit_per_depth", "torsion_limit_deg_per_depth")
 #: The auxiliary outputs a PoseNet may learn beside the pose (``PoseNetConfig.skin_aux_weight``):
 #: the skin's shear along S's x and y and its twist about z, each with the pose component whose
 #: sign a mirror of the sensor gives it (see :mod:`~pbts_drake.learning.augment`).
@@ -207,6 +209,12 @@ class TactileDataset(torch.utils.data.Dataset):
         """(N, k) float32 scaled targets in [-1, 1] of the predicted components."""
         return torch.from_numpy(self.scaler.scale(self.poses.numpy()))
 
+    @property
+    def has_skin_targets(self) -> bool:
+        """Whether :meth:`skin_targets` can be made: the dataset's sensor records its friction
+        limits (a simulated TacTip's; a real sensor's data has none)."""
+        return all(k in self.sensor for k in _FRICTION_LIMITS)
+
     def skin_targets(self) -> torch.Tensor:
         """(N, 3) float32 targets of the auxiliary outputs :data:`SKIN_OUTPUTS`, about [-1, 1].
 
@@ -216,7 +224,7 @@ class TactileDataset(torch.utils.data.Dataset):
         ``torsion_limit_deg_per_depth`` of the dataset's sensor) for the label's depth |z|. Each
         is divided by its limit at the deepest labelled depth."""
         sensor = self.sensor
-        missing = [k for k in ("shear_limit_per_depth", "torsion_limit_deg_per_depth") if k not in sensor]
+        missing = [k for k in _FRICTION_LIMITS if k not in sensor]
         if missing:
             raise ValueError(f"skin targets: the dataset's meta.json sensor lacks {missing} (the friction limits); "
                              "on data without the skin's state (e.g. a real sensor's) train with --set skin_aux_weight=0")
