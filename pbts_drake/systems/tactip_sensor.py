@@ -6,7 +6,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.geometry import GeometryId, QueryObject
 from pydrake.math import RigidTransform
-from pydrake.systems.framework import Context, EventStatus, LeafSystem, State
+from pydrake.systems.framework import Context, LeafSystem, State
 from pydrake.systems.sensors import ImageGrey8U
 
 from pbts_drake.sensor.config import TactipSensorConfig
@@ -46,7 +46,8 @@ class TactipSensor(LeafSystem):
     it renders the object's depth from the dome centre, turns it into
     skin indentation, advances the skin's shear state, moves the 127 markers, draws the camera
     frame and processes it with the shared OpenCV pipeline. The image outputs hold the last frame.
-    ``contact_force`` is the hydroelastic force on the dome (N, in S), evaluated from the current
+    With ``simulate_images`` false it has no periodic frames: it holds the rest frame until
+    :meth:`CaptureFrame` takes one. ``contact_force`` is the hydroelastic force on the dome (N, in S), evaluated from the current
     geometry when asked for.
 
     .. pydrake_system::
@@ -95,8 +96,10 @@ class TactipSensor(LeafSystem):
         self.DeclareVectorOutputPort("in_contact", 1,
                                      lambda c, o: o.SetFromVector([float(self._frame(c).in_contact)]), frame_ticket)
         self.DeclareVectorOutputPort("contact_force", 3, self._calc_force, {self.all_input_ports_ticket()})
-        self.DeclarePeriodicUnrestrictedUpdateEvent(self._period, self._period - config.frame_lead_sec, self._update)
-        self.DeclareInitializationUnrestrictedUpdateEvent(self._update)
+        if config.simulate_images:  # else frames are taken only when asked for (CaptureFrame)
+            self.DeclarePeriodicUnrestrictedUpdateEvent(self._period, self._period - config.frame_lead_sec,
+                                                        self._update)
+            self.DeclareInitializationUnrestrictedUpdateEvent(self._update)
 
     @property
     def config(self) -> TactipSensorConfig:
@@ -171,9 +174,7 @@ class TactipSensor(LeafSystem):
         context.SetAbstractState(self._frame_index, frame)
         return frame
 
-    def _update(self, context: Context, state: State) -> "EventStatus | None":
-        if not self._config.simulate_images:
-            return EventStatus.DidNothing()
+    def _update(self, context: Context, state: State) -> None:
         previous = self._frame(context)
         frame, skin_state = self.CalcFrame(self._query_port.Eval(context), self._pose_port.Eval(context),
                                            self.GetSkinState(context), previous.index + 1)
