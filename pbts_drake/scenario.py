@@ -15,6 +15,7 @@ import yaml
 from pydrake.common.yaml import yaml_load_typed
 
 from pbts_drake.features import FeatureConfig, resolve_feature
+from pbts_drake.learning import as_mirror_average
 from pbts_drake.pose import as_pose6
 from pbts_drake.sensor.config import TactipSensorConfig
 
@@ -146,8 +147,10 @@ class Scenario:
             raise ValueError(f"scenario: steps must be >= 0, got {self.steps}")
         if not isinstance(self.estimator_threads, int) or self.estimator_threads < 1:
             raise ValueError(f"scenario: estimator_threads must be a positive integer, got {self.estimator_threads!r}")
-        if not (self.mirror_average is None or isinstance(self.mirror_average, bool) or self.mirror_average == "pair"):
-            raise ValueError(f"scenario: mirror_average must be false, true, \"pair\" or null, got {self.mirror_average!r}")
+        try:
+            as_mirror_average(self.mirror_average)
+        except ValueError as e:
+            raise ValueError(f"scenario: {e}") from None
         if self.estimator not in ("oracle", "posenet"):
             raise ValueError(f"scenario: estimator {self.estimator!r} is unknown (expected 'oracle' or 'posenet')")
         d = self.driver

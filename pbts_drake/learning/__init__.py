@@ -20,6 +20,8 @@ Modules (imported lazily so that ``import pbts_drake.learning`` stays cheap):
 - :mod:`~pbts_drake.learning.cli`: argparse pieces for ``pbts train`` and ``pbts search``.
 """
 
+import numpy as np
+
 #: Names of the six pose components, in order (as :data:`pbts_drake.pose.COMPONENTS`; re-declared
 #: here so that this package does not import Drake).
 COMPONENTS: tuple[str, ...] = ("x", "y", "z", "alpha", "beta", "gamma")
@@ -37,4 +39,17 @@ PREDICTED_COMPONENTS: dict[str, tuple[str, ...]] = {
 #: (deg) at capture, which the simulated collection records.
 SKIN_COLUMNS: tuple[str, ...] = ("shear_x_mm", "shear_y_mm", "twist_deg")
 
-__all__ = ["COMPONENTS", "UNITS", "COLUMN_NAMES", "PREDICTED_COMPONENTS", "SKIN_COLUMNS"]
+
+
+def as_mirror_average(value) -> "bool | str | None":
+    """``value`` as a PoseNet test-time mirroring choice: False (one image), "pair" (the image and
+    its mirror through all the feature's mirrors), True (every mirror), or None (the model's
+    default); ValueError for anything else. (Here, torch-free, so that scenarios check it too.)"""
+    if value is None or (isinstance(value, str) and value == "pair"):
+        return value
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    raise ValueError(f"mirror_average must be false, true, \"pair\" or null (the model's default), got {value!r}")
+
+
+__all__ = ["COMPONENTS", "UNITS", "COLUMN_NAMES", "PREDICTED_COMPONENTS", "SKIN_COLUMNS", "as_mirror_average"]

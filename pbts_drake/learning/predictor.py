@@ -18,7 +18,7 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
-from pbts_drake.learning import COMPONENTS
+from pbts_drake.learning import COMPONENTS, as_mirror_average
 from pbts_drake.learning.augment import mirror_group
 from pbts_drake.learning.binary_input import mirror_codes, window_codes
 from pbts_drake.learning.dataset import REQUIRED_META_KEYS, LabelScaler, read_meta_json
@@ -40,16 +40,6 @@ def mirror_subset(feature: str, mirror_average: "bool | str") -> list[tuple[tupl
         every = max(group, key=lambda mirror: len(mirror[0]))  # the composition of all the mirrors
         return group[:1] + [every] if len(group) > 1 else group
     return group[:1]
-
-
-def as_mirror_average(value: Any) -> "bool | str | None":
-    """``value`` as a test-time mirroring choice (False, "pair", True; None: the model's default),
-    ValueError for anything else."""
-    if value is None or (isinstance(value, str) and value == "pair"):
-        return value
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    raise ValueError(f"mirror_average must be false, true, \"pair\" or null (the model's default), got {value!r}")
 
 
 def load_state_dict(path: str | Path, device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
