@@ -69,6 +69,7 @@ class Irb120Kinematics:
         self._in_order = self._indices == list(range(len(self._joints)))
         self._jacobian_in_order = self._in_order and plant.num_velocities() == len(self._joints)
         self._origin = np.zeros(3)
+        self._world = plant.world_frame()
         # Joints whose range is more than a full turn (the IRB 120's joint 6, +-400 deg).
         self._full_turn = (self._q_upper - self._q_lower) > 2 * np.pi
         self._identity = np.eye(len(self._joints))
@@ -107,10 +108,11 @@ class Irb120Kinematics:
 
     def CalcSensorPose(self, q: np.ndarray) -> RigidTransform:
         """X_BS at joint angles q (rad)."""
-        q = np.array(q, dtype=float)
+        q = np.asarray(q, dtype=float)
         last = self._last_pose
         if last is not None and np.array_equal(q, last[0]):
             return RigidTransform(last[1])
+        q = q.copy()  # the cache's own copy: the caller's array may change
         self._set(q)
         X_BS = self._frame_S.CalcPoseInWorld(self._context)
         self._last_pose = (q, RigidTransform(X_BS))
@@ -135,7 +137,7 @@ class Irb120Kinematics:
         retried with ten times the damping, which keeps it converging next to the wrist
         singularity, where the plain step overshoots along the near-singular direction."""
         q = np.array(q_guess, dtype=float)
-        world = self._plant.world_frame()
+        world = self._world
         R_target, p_target = X_target.rotation(), X_target.translation()
         lower, upper = self._q_lower, self._q_upper
         damping = 1e-6
@@ -177,7 +179,7 @@ class Irb120Kinematics:
 
     def _drake_ik(self, X_target: RigidTransform, q_guess: np.ndarray) -> Optional[np.ndarray]:
         ik = InverseKinematics(self._plant, with_joint_limits=True)
-        world = self._plant.world_frame()
+        world = self._world
         p = X_target.translation()
         ik.AddPositionConstraint(self._frame_S, np.zeros(3), world, p - 1e-6, p + 1e-6)
         ik.AddOrientationConstraint(self._frame_S, RotationMatrix(), world, X_target.rotation(), 1e-5)
