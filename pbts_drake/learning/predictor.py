@@ -175,9 +175,8 @@ class PosePredictor:
             self._binary_input = self.model.inference_module(self.precision, binary_input=True)
         # The frozen graphs by input kind and batch size, most recently used last (see _graph).
         self._graphs: "collections.OrderedDict[tuple[bool, int], torch.jit.ScriptModule]" = collections.OrderedDict()
-        if self.device.type == "cpu":
-            for n in sorted({1, len(self._group)}):
-                self._graph(n, binary=self._binary_input is not None)
+        if self._on_cpu:  # the graph one image needs (with its mirrors); other batch sizes when first used
+            self._graph(len(self._group), binary=self._binary_input is not None)
 
     def _graph(self, batch_size: int, binary: bool) -> torch.jit.ScriptModule:
         """The network frozen for inference (TorchScript) for one batch size, reading images or
