@@ -73,9 +73,12 @@ class Irb120Kinematics:
         # Joints whose range is more than a full turn (the IRB 120's joint 6, +-400 deg).
         self._full_turn = (self._q_upper - self._q_lower) > 2 * np.pi
         self._identity = np.eye(len(self._joints))
-        # The last forward kinematics (q, X_BS): in a servo step the sensor's pose and the driver's
-        # next move both ask for the pose at the same joints.
-        self._last_pose: Optional[tuple[np.ndarray, RigidTransform]] = None
+        # The last forward kinematics (q's bytes, X_BS): in a servo step the sensor's pose and the
+        # driver's next move both ask for the pose at the same joints.
+        self._last_pose: Optional[tuple[bytes, RigidTransform]] = None
+        # The joints the context holds (their bytes): setting the same ones again would only throw
+        # away the plant's kinematics cache (a move starts at the joints the last one ended on).
+        self._q_in_context: Optional[bytes] = None
 
     @property
     def plant(self) -> MultibodyPlant:
@@ -99,23 +102,27 @@ class Irb120Kinematics:
         return self._v_max.copy()
 
     def _set(self, q: np.ndarray) -> None:
+        key = q.tobytes()
+        if key == self._q_in_context:
+            return
         if self._in_order:
             self._plant.SetPositions(self._context, q)
-            return
-        full = np.zeros(self._plant.num_positions())
-        full[self._indices] = q
-        self._plant.SetPositions(self._context, full)
+        else:
+            full = np.zeros(self._plant.num_positions())
+            full[self._indices] = q
+            self._plant.SetPositions(self._context, full)
+        self._q_in_context = key
 
     def CalcSensorPose(self, q: np.ndarray) -> RigidTransform:
         """X_BS at joint angles q (rad)."""
         q = np.asarray(q, dtype=float)
+        key = q.tobytes()  # a copy: the caller's array may change
         last = self._last_pose
-        if last is not None and np.array_equal(q, last[0]):
+        if last is not None and key == last[0]:
             return RigidTransform(last[1])
-        q = q.copy()  # the cache's own copy: the caller's array may change
         self._set(q)
         X_BS = self._frame_S.CalcPoseInWorld(self._context)
-        self._last_pose = (q, RigidTransform(X_BS))
+        self._last_pose = (key, RigidTransform(X_BS))
         return X_BS
 
     def CheckLimits(self, q: np.ndarray) -> Optional[str]:

@@ -87,8 +87,8 @@ class TactipCamera:
             brighter, darker = self._noise[int(rng.integers(len(self._noise)))]
             cv2.add(image, brighter, dst=image)
             cv2.subtract(image, darker, dst=image)
-        if gain != 1.0:
-            image = cv2.convertScaleAbs(image, alpha=gain)
+        if gain != 1.0:  # in place: one crop-sized buffer per frame, not two, passes through the caches
+            cv2.convertScaleAbs(image, dst=image, alpha=gain)
         return image, pixels
 
     def full_frame(self, crop_image: np.ndarray) -> np.ndarray:

@@ -162,7 +162,7 @@ class Irb120SimDriver(LeafSystem):
             motion = _Motion(X_now, X_command, t, duration, q, q_goal)
             state.get_mutable_abstract_state(self._motion_index).set_value(motion)
         if motion.reaches_goal_by(t):  # q is already on the goal: come to rest
-            if np.any(qv[6:]):
+            if qv[6:].any():
                 state.get_mutable_discrete_state(self._state_index).set_value(np.concatenate([q, np.zeros(6)]))
             elif not new_move:
                 return EventStatus.DidNothing()  # at rest on the goal: the simulator keeps the state as it is
