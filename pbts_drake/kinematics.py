@@ -101,8 +101,10 @@ class Irb120Kinematics:
     def velocity_limits(self) -> np.ndarray:
         return self._v_max.copy()
 
-    def _set(self, q: np.ndarray) -> None:
-        key = q.tobytes()
+    def _set(self, q: np.ndarray, key: Optional[bytes] = None) -> None:
+        """Puts q in the context; ``key``: q's bytes, where the caller has them already."""
+        if key is None:
+            key = q.tobytes()
         if key == self._q_in_context:
             return
         if self._in_order:
@@ -120,7 +122,7 @@ class Irb120Kinematics:
         last = self._last_pose
         if last is not None and key == last[0]:
             return RigidTransform(last[1])
-        self._set(q)
+        self._set(q, key)
         X_BS = self._frame_S.CalcPoseInWorld(self._context)
         self._last_pose = (key, RigidTransform(X_BS))
         return X_BS

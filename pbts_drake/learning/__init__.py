@@ -40,7 +40,6 @@ PREDICTED_COMPONENTS: dict[str, tuple[str, ...]] = {
 SKIN_COLUMNS: tuple[str, ...] = ("shear_x_mm", "shear_y_mm", "twist_deg")
 
 
-
 def as_mirror_average(value) -> "bool | str | None":
     """``value`` as a PoseNet test-time mirroring choice: False (one image), "pair" (the image and
     its mirror through all the feature's mirrors), True (every mirror), or None (the model's

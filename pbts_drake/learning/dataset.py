@@ -227,7 +227,8 @@ class TactileDataset(torch.utils.data.Dataset):
         missing = [k for k in _FRICTION_LIMITS if k not in sensor]
         if missing:
             raise ValueError(f"skin targets: the dataset's meta.json sensor lacks {missing} (the friction limits); "
-                             "on data without the skin's state (e.g. a real sensor's) train with --set skin_aux_weight=0")
+                             "on data without the skin's state (e.g. a real sensor's) train with skin_aux_weight 0 "
+                             "(pbts train --set skin_aux_weight=0)")
         depth = np.abs(self.poses.numpy()[:, 2].astype(np.float64))
         deepest = max(abs(float(v)) for v in self.label_ranges["z"])
         if not deepest > 0:

@@ -47,8 +47,8 @@ class TactipSensor(LeafSystem):
     skin indentation, advances the skin's shear state, moves the 127 markers, draws the camera
     frame and processes it with the shared OpenCV pipeline. The image outputs hold the last frame.
     With ``simulate_images`` false it has no periodic frames: it holds the rest frame until
-    :meth:`CaptureFrame` takes one. ``contact_force`` is the hydroelastic force on the dome (N, in S), evaluated from the current
-    geometry when asked for.
+    :meth:`CaptureFrame` takes one. ``contact_force`` is the hydroelastic force on the dome (N, in
+    S), evaluated from the current geometry when asked for.
 
     .. pydrake_system::
 
