@@ -114,7 +114,11 @@ class BinaryInputPoseNet(nn.Module):
                 # Outer blocks: exact for the all-zero window, whose response is the bias alone.
                 zero_window = (bias[:, None, None, None, None] + blocks).amax(dim=(2, 4))  # (C, i, j)
                 offset = torch.where(interior[None], offset, zero_window - table[0][:, None, None])
-        self.register_buffer("table", table.to(dtype).contiguous())
+        table = table.to(dtype)
+        if offset is None:  # the activation is applied to the table once, not to every look-up
+            with torch.no_grad():
+                table = activation(table)
+        self.register_buffer("table", table.contiguous())
         self.register_buffer("offset", None if offset is None else
                              offset.permute(1, 2, 0).to(dtype).contiguous())  # (i, j, C)
         self.outer_blocks = None if offset is None else np.nonzero(~interior.numpy())  # (rows, columns)
@@ -130,6 +134,6 @@ class BinaryInputPoseNet(nn.Module):
     def forward(self, codes: torch.Tensor) -> torch.Tensor:
         first = nn.functional.embedding(codes, self.table)  # (N, H/2, W/2, C)
         if self.offset is not None:
-            first = first + self.offset
-        first = self.activation(first).permute(0, 3, 1, 2)  # channels-last (N, C, H/2, W/2)
+            first = self.activation(first + self.offset)
+        first = first.permute(0, 3, 1, 2)  # channels-last (N, C, H/2, W/2)
         return self.head(self.rest(first).float())
