@@ -72,7 +72,7 @@ class Irb120Kinematics:
         self._world = plant.world_frame()
         # Joints whose range is more than a full turn (the IRB 120's joint 6, +-400 deg).
         self._full_turn = (self._q_upper - self._q_lower) > 2 * np.pi
-        self._identity = np.eye(len(self._joints))
+        self._identity = np.eye(6)  # the damping of J J^T, whose size is the spatial velocity's
         # The last forward kinematics (q's bytes, X_BS): in a servo step the sensor's pose and the
         # driver's next move both ask for the pose at the same joints.
         self._last_pose: Optional[tuple[bytes, RigidTransform]] = None

@@ -109,15 +109,14 @@ class BinaryInputPoseNet(nn.Module):
                 interior = deviation <= _AFFINE_TOLERANCE * max(1.0, float(p.abs().max()))
                 responses = responses + typical[None]
                 offset = blocks[:, :, 0, :, 0].clone()  # (C, i, j): P at each block's top-left pixel
-            table = responses.amax(dim=(2, 3)) + bias  # before the activation, applied after the offset
+            table = responses.amax(dim=(2, 3)) + bias  # before the activation
             if offset is not None:
                 # Outer blocks: exact for the all-zero window, whose response is the bias alone.
                 zero_window = (bias[:, None, None, None, None] + blocks).amax(dim=(2, 4))  # (C, i, j)
                 offset = torch.where(interior[None], offset, zero_window - table[0][:, None, None])
-        table = table.to(dtype)
-        if offset is None:  # the activation is applied to the table once, not to every look-up
-            with torch.no_grad():
-                table = activation(table)
+                table = table.to(dtype)  # the activation comes after the offset, in forward
+            else:  # no offset: the activation is applied to the table once, not after every look-up
+                table = activation(table.to(dtype))
         self.register_buffer("table", table.contiguous())
         self.register_buffer("offset", None if offset is None else
                              offset.permute(1, 2, 0).to(dtype).contiguous())  # (i, j, C)

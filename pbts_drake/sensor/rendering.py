@@ -91,9 +91,13 @@ class TactipCamera:
             cv2.convertScaleAbs(image, dst=image, alpha=gain)
         return image, pixels
 
-    def full_frame(self, crop_image: np.ndarray) -> np.ndarray:
-        """The whole raw camera frame around a drawn crop region."""
-        frame = self._base.copy()
+    def full_frame(self, crop_image: np.ndarray, out: "np.ndarray | None" = None) -> np.ndarray:
+        """The whole raw camera frame around a drawn crop region; written into ``out`` ((H, W)
+        uint8, e.g. an output port's image) where given, else into a new array."""
+        if out is None:
+            out = self._base.copy()
+        else:
+            out[...] = self._base
         x, y, w, h = self.crop
-        frame[y:y + h, x:x + w] = crop_image
-        return frame
+        out[y:y + h, x:x + w] = crop_image
+        return out

@@ -86,7 +86,7 @@ class TactipSensor(LeafSystem):
         frame_ticket = {self.abstract_state_ticket(self._frame_index)}
         self.DeclareAbstractOutputPort(
             "camera_image", lambda: AbstractValue.Make(ImageGrey8U(config.image_width, config.image_height)),
-            lambda c, o: write_grey_image(o, self._frame(c).camera_image), frame_ticket)
+            self._calc_camera_image, frame_ticket)
         size = config.image_processing.size
         self.DeclareAbstractOutputPort(
             "tactile_image", lambda: AbstractValue.Make(ImageGrey8U(size, size)),
@@ -180,6 +180,11 @@ class TactipSensor(LeafSystem):
                                            self.GetSkinState(context), previous.index + 1)
         state.get_mutable_abstract_state(self._skin_index).set_value(skin_state)
         state.get_mutable_abstract_state(self._frame_index).set_value(frame)
+
+    def _calc_camera_image(self, context: Context, output: AbstractValue) -> None:
+        # The whole frame straight into the port's image (allocated at the camera's size), not
+        # made as a new frame and then copied.
+        self._camera.full_frame(self._frame(context).camera_crop, out=output.get_mutable_value().mutable_data[:, :, 0])
 
     def _calc_force(self, context: Context, output) -> None:
         force_B = contact_force(self._query_port.Eval(context), self._dome_ids)
