@@ -54,7 +54,11 @@ def test_the_table_computes_the_network(coord_channels, activation):
     with torch.inference_mode():
         expected = model(torch.from_numpy(images)[:, None])
         torch.testing.assert_close(conv(torch.from_numpy(images)[:, None]), expected, atol=1e-5, rtol=1e-5)
-        torch.testing.assert_close(table(torch.from_numpy(codes.astype(np.int64))), expected, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(table(table.first_layer(codes)), expected, atol=1e-5, rtol=1e-5)
+        # Mirrors looked up in the permuted tables are the mirrored images' own first layers.
+        mirrored = window_codes(np.ascontiguousarray(np.flip(images, 1)))
+        torch.testing.assert_close(table(table.first_layer(codes, [(1,)])), table(table.first_layer(mirrored)),
+                                   atol=0, rtol=0)
     # With coordinate channels the table is exact only where the outer ring's windows are empty.
     unmasked = window_codes(_binary_images(1, seed=4, masked=False))
     assert table.accepts(unmasked) is (not coord_channels)

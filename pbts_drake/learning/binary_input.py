@@ -32,20 +32,30 @@ _WINDOW_BITS = np.array([[(r % 2) * 2 + (c % 2) + 4 * ((c // 2) + 2 * (r // 2)) 
 #: Deviation of the coordinate map from affine (per unit of its values) below which a block counts as
 #: interior.
 _AFFINE_TOLERANCE = 1e-4
+#: An integer type of each element size, to view a table's bytes in numpy (which has no bfloat16).
+_SAME_SIZE_INT = {2: torch.int16, 4: torch.int32, 8: torch.int64}
 
 
 def window_codes(images: np.ndarray) -> np.ndarray:
     """(N, H, W) binary uint8 images (0 or 255; H and W even) -> (N, H/2, W/2) uint16 window codes.
 
-    (16 bits hold a code; the small type keeps the arrays, and the caches they pass through, small.)"""
+    (16 bits hold a code; the small type keeps the arrays, and the caches they pass through, small.)
+    The zero-padded image's pixel pairs are read as 16-bit words (pixel 2b in the low byte, 2b + 1 in
+    the high one), so that each 2x2 block's code comes from two words in three shifts and masks,
+    and each window's from four blocks: a dozen array operations in all."""
     n, h, w = images.shape
     padded = np.zeros((n, h + 2, w + 2), np.uint8)
-    np.right_shift(images, 7, out=padded[:, 1:-1, 1:-1])
-    blocks = padded.reshape(n, h // 2 + 1, 2, w // 2 + 1, 2)
-    block_code = (blocks[:, :, 0, :, 0] | (blocks[:, :, 0, :, 1] << 1) | (blocks[:, :, 1, :, 0] << 2)
-                  | (blocks[:, :, 1, :, 1] << 3)).astype(np.uint16)
-    return (block_code[:, :-1, :-1] | (block_code[:, :-1, 1:] << 4) | (block_code[:, 1:, :-1] << 8)
-            | (block_code[:, 1:, 1:] << 12))
+    np.right_shift(images, 7, out=padded[:, 1:-1, 1:-1])  # 0 or 1
+    pairs = padded.view("<u2")  # (N, H + 2, W/2 + 1): pixel (r, 2b) at bit 0, (r, 2b + 1) at bit 8
+    block = np.left_shift(pairs[:, 1::2], 2)  # the block's lower row at bits 2 and 10
+    block |= pairs[:, 0::2]  # its upper row at bits 0 and 8
+    block |= block >> 7  # bits 8 and 10 down to 1 and 3: the block's code in bits 0-3
+    block &= 0xF
+    rows = np.left_shift(block[:, :, 1:], 4)  # each block with its right-hand neighbour
+    rows |= block[:, :, :-1]
+    codes = np.left_shift(rows[:, 1:], 8)  # ... and with the pair below
+    codes |= rows[:, :-1]
+    return codes
 
 
 @functools.lru_cache(maxsize=None)
@@ -61,32 +71,45 @@ def _swap_bits(codes: np.ndarray, mask: int, shift: int) -> np.ndarray:
     return ((codes & mask) << shift) | ((codes >> shift) & mask)
 
 
-def mirror_codes(codes: np.ndarray, axes: tuple[int, ...]) -> np.ndarray:
-    """The window codes of the images mirrored along ``axes`` (1: rows, 2: columns, of (N, H, W)),
-    from the codes of the images (uint16, as :func:`window_codes` gives them): the window grid
-    maps onto itself under a mirror, and each window's bits are permuted (see ``_WINDOW_BITS``).
-
-    Top to bottom, the 2x2 blocks swap rows (bytes) and so do the pixels inside each block (bit
-    pairs 0-1 and 2-3); left to right, the blocks swap columns (nibbles) and so do the pixels
-    (bits 0 and 1, 2 and 3)."""
+@functools.lru_cache(maxsize=None)
+def _mirror_table(axes: tuple[int, ...]) -> np.ndarray:
+    """(65536,) int64: the code of each window mirrored along ``axes`` (made once, read-only)."""
+    table = np.arange(1 << 16, dtype=np.uint16)
     for axis in axes:
-        flipped = np.flip(codes, axis)
-        if axis == 1:
-            codes = _swap_bits(_swap_bits(flipped, 0x00FF, 8), 0x3333, 2)
-        elif axis == 2:
-            codes = _swap_bits(_swap_bits(flipped, 0x0F0F, 4), 0x5555, 1)
+        if axis == 1:  # top to bottom: the blocks swap rows (bytes), the pixels in them bit pairs 0-1, 2-3
+            table = _swap_bits(_swap_bits(table, 0x00FF, 8), 0x3333, 2)
+        elif axis == 2:  # left to right: the blocks swap columns (nibbles), the pixels bits 0, 1 and 2, 3
+            table = _swap_bits(_swap_bits(table, 0x0F0F, 4), 0x5555, 1)
         else:
             raise ValueError(f"mirror_codes: axis must be 1 (rows) or 2 (columns), got {axis}")
-    return codes
+    table = table.astype(np.int64)
+    table.flags.writeable = False
+    return table
+
+
+def mirror_codes(codes: np.ndarray, axes: tuple[int, ...], out: "np.ndarray | None" = None) -> np.ndarray:
+    """The window codes of the images mirrored along ``axes`` (1: rows, 2: columns, of (N, H, W)),
+    from the codes of the images (uint16, as :func:`window_codes` gives them): the window grid
+    maps onto itself under a mirror, and each window's bits are permuted (a table of the 2**16
+    permuted codes, see ``_WINDOW_BITS``). Written into ``out`` (int64, e.g. PoseNet's input) where
+    given, else returned as uint16."""
+    table = _mirror_table(tuple(axes))
+    flipped = np.flip(codes, tuple(axes)) if axes else codes
+    if out is not None:  # (the codes are always in the table's range: "clip" skips take's checked copy)
+        return np.take(table, flipped, out=out, mode="clip")
+    return np.take(table, flipped).astype(np.uint16)
 
 
 class BinaryInputPoseNet(nn.Module):
-    """An inference-order PoseNet (``PoseNet.inference_module``) reading window codes.
+    """An inference-order PoseNet (``PoseNet.inference_module``) reading looked-up first layers.
 
-    ``forward`` takes the (N, H/2, W/2) :func:`window_codes` of binarised images, as int64, and returns what
-    the network returns for the images. ``conv`` is the first convolution (image channel only),
-    ``position_bias`` its fixed response to the coordinate channels (or None), ``rest`` the layers
-    after the first pool, ``head`` the dense head.
+    :meth:`first_layer` looks the (N, H/2, W/2) :func:`window_codes` of binarised images (and of
+    their mirrors) up in the table; ``forward`` takes what it gives and returns what the network
+    returns for the images. The look-up copies whole 2C-byte table rows with numpy's ``take``
+    (about a third of the time of ``torch.nn.functional.embedding`` on this CPU), outside the
+    traced graph. ``conv`` is the first convolution (image channel only), ``position_bias`` its
+    fixed response to the coordinate channels (or None), ``rest`` the layers after the first pool,
+    ``head`` the dense head.
     """
 
     def __init__(self, conv: nn.Conv2d, activation: nn.Module, position_bias: "torch.Tensor | None",
@@ -124,14 +147,46 @@ class BinaryInputPoseNet(nn.Module):
         self.activation = activation
         self.rest = rest
         self.head = head
+        self._rows: dict[tuple[int, ...], np.ndarray] = {}
 
     def accepts(self, codes: np.ndarray) -> bool:
         """Whether the table is exact for images of these (N, H/2, W/2) window codes: always
         without coordinate channels; with them, where every window of the outer blocks is zero."""
         return self.outer_blocks is None or not codes[:, self.outer_blocks[0], self.outer_blocks[1]].any()
 
-    def forward(self, codes: torch.Tensor) -> torch.Tensor:
-        first = nn.functional.embedding(codes, self.table)  # (N, H/2, W/2, C)
+    def _table_rows(self, axes: tuple[int, ...]) -> np.ndarray:
+        """The table as (65536,) whole rows (a numpy void type of the row's bytes), indexed by the
+        codes of windows mirrored along ``axes`` (so that the flipped codes of an image look its
+        mirror up directly); made on first use."""
+        rows = self._rows.get(axes)
+        if rows is None:
+            table = self.table.detach().contiguous()
+            rows = table.view(_SAME_SIZE_INT[table.element_size()]).numpy()
+            rows = rows.view(np.dtype((np.void, table.element_size() * table.shape[1])))
+            rows = rows.reshape(-1)
+            if axes:
+                rows = rows[_mirror_table(axes)]  # a copy: row m(c) is row c's mirror
+            rows.flags.writeable = False
+            self._rows[axes] = rows
+        return rows
+
+    def first_layer(self, codes: np.ndarray, mirrors: "list[tuple[int, ...]] | None" = None) -> torch.Tensor:
+        """The table rows of (N, H/2, W/2) uint16 window codes, stacked over ``mirrors`` (image axes
+        as in :func:`mirror_codes`, default the identity alone): (len(mirrors) N, H/2, W/2, C), in
+        the table's dtype, the input of ``forward``."""
+        mirrors = [()] if mirrors is None else mirrors
+        n = len(codes)
+        channels = self.table.shape[1]
+        first = np.empty((len(mirrors) * n,) + codes.shape[1:], self._table_rows(()).dtype)
+        for k, axes in enumerate(mirrors):
+            axes = tuple(axes)
+            flipped = np.flip(codes, axes) if axes else codes
+            np.take(self._table_rows(axes), flipped, out=first[k * n:(k + 1) * n], mode="clip")
+        element = np.dtype(f"i{self.table.element_size()}")  # native order, as torch's own view
+        looked_up = torch.from_numpy(first.view(element).reshape(first.shape + (channels,)))
+        return looked_up.view(self.table.dtype)
+
+    def forward(self, first: torch.Tensor) -> torch.Tensor:
         if self.offset is not None:
             first = self.activation(first + self.offset)
         first = first.permute(0, 3, 1, 2)  # channels-last (N, C, H/2, W/2)

@@ -15,12 +15,13 @@ import warnings
 from pathlib import Path
 from typing import Any, Mapping
 
+import cv2
 import numpy as np
 import torch
 
 from pbts_drake.learning import COMPONENTS, as_mirror_average
 from pbts_drake.learning.augment import mirror_group
-from pbts_drake.learning.binary_input import mirror_codes, window_codes
+from pbts_drake.learning.binary_input import window_codes
 from pbts_drake.learning.dataset import REQUIRED_META_KEYS, LabelScaler, read_meta_json
 from pbts_drake.learning.model import PRECISIONS, PoseNet, PoseNetConfig, resolve_device, resolve_precision
 from pbts_drake.learning.train import META_FILE, MODEL_FILE
@@ -82,6 +83,13 @@ def _sensor_mismatches(expected: Mapping, actual: Mapping, prefix: str = "") -> 
         elif not _same(expected[key], value):
             out.append(f"sensor.{name} = {value!r}, the model was trained with {expected[key]!r}")
     return out
+
+
+def _is_binary(images: np.ndarray) -> bool:
+    """Whether every pixel of the uint8 images is 0 or 255: their sum is 255 times the number of
+    non-zero pixels exactly when no pixel lies in between (two OpenCV reductions, no temporaries)."""
+    rows = images.reshape(-1, images.shape[-1])
+    return cv2.sumElems(rows)[0] == 255.0 * cv2.countNonZero(rows)
 
 
 @contextlib.contextmanager
@@ -180,7 +188,7 @@ class PosePredictor:
 
     def _graph(self, batch_size: int, binary: bool) -> torch.jit.ScriptModule:
         """The network frozen for inference (TorchScript) for one batch size, reading images or
-        (``binary``) window codes (:mod:`~pbts_drake.learning.binary_input`).
+        (``binary``) their first layer looked up from a table (:mod:`~pbts_drake.learning.binary_input`).
 
         In float32 with oneDNN weight layouts (the same outputs, to float rounding, in about half
         the time of the eager module); a bfloat16 network fused by oneDNN Graph. The graph executor
@@ -196,7 +204,9 @@ class PosePredictor:
             return graph
         side = self.image_size
         if binary:
-            module, example = self._binary_input, torch.zeros((batch_size, side // 2, side // 2), dtype=torch.int64)
+            table = self._binary_input.table  # the input: its looked-up rows (BinaryInputPoseNet.first_layer)
+            module, example = self._binary_input, torch.zeros((batch_size, side // 2, side // 2, table.shape[1]),
+                                                              dtype=table.dtype)
         else:
             module, example = (self.model.inference_module(self.precision),
                                torch.zeros((batch_size, 1, side, side), dtype=torch.uint8))
@@ -214,17 +224,12 @@ class PosePredictor:
 
     def _inputs(self, chunk: np.ndarray) -> tuple[torch.Tensor, bool]:
         """The network's input for ``chunk`` (N, H, W) uint8 and its mirrors (stacked in the order
-        of the mirror group): window codes where the images are binary and the table is exact for
-        them, else the images."""
-        # Binary: every pixel 0 or 255, i.e. (pixel + 1) mod 256 is 1 or 0.
-        if self._binary_input is not None and not ((chunk + 1) & 0xFE).any():
+        of the mirror group): the first layer looked up from the window codes where the images are
+        binary and the table is exact for them, else the images."""
+        if self._binary_input is not None and _is_binary(chunk):
             codes = window_codes(chunk)
             if self._binary_input.accepts(codes):
-                n = len(chunk)
-                stacked = np.empty((len(self._group) * n,) + codes.shape[1:], np.int64)
-                for k, axes in enumerate(self._code_axes):
-                    stacked[k * n:(k + 1) * n] = mirror_codes(codes, axes)
-                return torch.from_numpy(stacked), True
+                return self._binary_input.first_layer(codes, self._code_axes), True
         x = torch.from_numpy(np.ascontiguousarray(chunk)).unsqueeze(1)
         return torch.cat([x.flip(dims) if dims else x for dims, _ in self._group]), False
 
