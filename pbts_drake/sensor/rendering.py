@@ -34,6 +34,8 @@ class TactipCamera:
         self.cx, self.cy = (self.width - 1) / 2, (self.height - 1) / 2
         self.radius = config.dome_radius_mm * 1e-3
         self.camera_z = self.radius + config.camera_behind_centre_mm * 1e-3  # camera position in S
+        self._camera_S = np.array([0.0, 0.0, self.camera_z])
+        self._camera_S.flags.writeable = False
         self.marker_radius = config.marker_radius_mm * 1e-3
         self.rim_px = self.f * self.radius / (config.camera_behind_centre_mm * 1e-3)
         self._base = self._draw_base()
@@ -61,12 +63,12 @@ class TactipCamera:
         v = self.cy - self.f * points_S[:, 1] / depth
         return np.column_stack([u, v])
 
-    def draw(self, markers_S: np.ndarray, normals_S: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    def draw(self, markers_S: np.ndarray, normals_S: np.ndarray,
+             rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """The crop region of the raw frame (uint8) and the marker pixel positions (N, 2) in the
         whole frame."""
         pixels = self.project(markers_S)
-        camera = np.array([0.0, 0.0, self.camera_z])
-        view = markers_S - camera
+        view = markers_S - self._camera_S
         depth = -view[:, 2]
         view /= np.linalg.norm(view, axis=1, keepdims=True)
         foreshortening = np.abs(np.sum(view * normals_S, axis=1))

@@ -107,6 +107,8 @@ class SkinModel:
         self._map_u = map_u.reshape(1, -1)
         self._map_v = map_v.reshape(1, -1)
         self._n = len(self.directions)
+        self._pin_map_u = np.ascontiguousarray(self._map_u[:, :self._n])  # the pins alone
+        self._pin_map_v = np.ascontiguousarray(self._map_v[:, :self._n])
         # Gaussian fall-off in pixels (the angular pixel size at the centre).
         self._sigma_px = config.falloff_mm * 1e-3 / self.radius * probe.info.focal_x()
         self._threshold = config.contact_threshold_mm * 1e-3
@@ -116,6 +118,16 @@ class SkinModel:
         uu, vv = np.meshgrid(u, v)
         rays = np.stack([uu, -vv, -np.ones_like(uu)], axis=-1)
         self._pixel_rays_S = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+        # The same rays, each normalised on its own as a 3-vector (the contact point's, below; they
+        # can differ from the array-wise ones in the last bit).
+        self._contact_rays_S = np.empty_like(self._pixel_rays_S)
+        for v in range(probe.size):
+            for u in range(probe.size):
+                ray_S = rays[v, u].copy()
+                ray_S /= np.linalg.norm(ray_S)
+                self._contact_rays_S[v, u] = ray_S
+        self._centre_S = np.array([0.0, 0.0, self.radius])
+        self._centre_S.flags.writeable = False
         self._sag = config.gravity_sag_mm * 1e-3
 
     @property
@@ -136,14 +148,17 @@ class SkinModel:
                            borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
         return values.reshape(5, self._n)
 
+    def sample_pins(self, field: np.ndarray) -> np.ndarray:
+        """Bilinear samples of a depth-image-sized field at the pins alone ((N,), the first row of
+        :meth:`sample`)."""
+        return cv2.remap(field, self._pin_map_u, self._pin_map_v, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)[0]
+
     def contact_point_S(self, indentation: np.ndarray) -> np.ndarray:
         """The deepest skin point (in S, m) of an indentation map."""
-        v, u = np.unravel_index(int(np.argmax(indentation)), indentation.shape)
-        ray_D = np.array([(u - self.probe.info.center_x()) / self.probe.info.focal_x(),
-                          (v - self.probe.info.center_y()) / self.probe.info.focal_y(), 1.0])
-        ray_S = ray_D * np.array([1.0, -1.0, -1.0])
-        ray_S /= np.linalg.norm(ray_S)
-        return np.array([0.0, 0.0, self.radius]) + (self.radius - float(indentation[v, u])) * ray_S
+        deepest = int(np.argmax(indentation))
+        v, u = divmod(deepest, indentation.shape[1])
+        return self._centre_S + (self.radius - float(indentation.flat[deepest])) * self._contact_rays_S[v, u]
 
     def _stretch(self, indentation: np.ndarray, w: np.ndarray) -> np.ndarray:
         """(N, 3) lateral skin flow away from the contact centre (see module docstring)."""
@@ -185,7 +200,7 @@ class SkinModel:
 
     def pin_indentation(self, indentation: np.ndarray) -> np.ndarray:
         """The indentation map sampled along each pin's ray (m)."""
-        return self.sample(indentation)[0]
+        return self.sample_pins(indentation)
 
     def markers(self, indentation: np.ndarray, state: SkinState, X_BS: RigidTransform,
                 pin_indentation: "np.ndarray | None" = None) -> SkinFrame:
@@ -195,17 +210,16 @@ class SkinModel:
         samples = self.sample(w_map)
         w = samples[0]
         if pin_indentation is not None:
-            w = np.maximum(pin_indentation, self.sample(blurred)[0])
+            w = np.maximum(pin_indentation, self.sample_pins(blurred))
         grad = ((samples[1] - samples[2]) / (2 * _GRADIENT_STEP))[:, None] * self.tangents[0] \
             + ((samples[3] - samples[4]) / (2 * _GRADIENT_STEP))[:, None] * self.tangents[1]
-        centre = np.array([0.0, 0.0, self.radius])
         # The pin stands along the deformed skin's inward normal -n, n = (u + grad w) / |u + grad w|.
         normal = self.directions + grad
         normal /= np.linalg.norm(normal, axis=1, keepdims=True)
-        markers = centre + (self.radius - w)[:, None] * self.directions - self.pin_length * normal
+        markers = self._centre_S + (self.radius - w)[:, None] * self.directions - self.pin_length * normal
         markers += self._stretch(indentation, w)
         # Global shifts: shear and gravity sag, weighted towards the centre; torsion about z.
-        gravity_S = X_BS.rotation().inverse() @ np.array([0.0, 0.0, -1.0])
+        gravity_S = -X_BS.rotation().matrix()[2]  # R_BS^T (0, 0, -1): the third row of R_BS, negated
         shift = state.shear + self._sag * gravity_S[:2]
         if state.torsion:
             c, s = np.cos(state.torsion * self.shift_weight), np.sin(state.torsion * self.shift_weight)
