@@ -127,6 +127,10 @@ class Irb120Kinematics:
         self._last_pose = (key, RigidTransform(X_BS))
         return X_BS
 
+    def _clamp(self, q: np.ndarray) -> np.ndarray:
+        """q within the joint limits: np.clip's result (NaN stays NaN), without its dispatch."""
+        return np.minimum(np.maximum(q, self._q_lower), self._q_upper)
+
     def CheckLimits(self, q: np.ndarray) -> Optional[str]:
         """None within the joint limits, else a message naming the violated joint."""
         q = np.asarray(q, dtype=float)
@@ -204,7 +208,7 @@ class Irb120Kinematics:
                orientation_tolerance: float) -> Optional[np.ndarray]:
         """Newton from a guess already close to X_target, to the given tolerances (m, rad): the
         joints within limits, or None where that does not converge (then use :meth:`Solve`)."""
-        q, ok = self._newton(X_target, np.clip(np.asarray(q_guess, dtype=float), self._q_lower, self._q_upper),
+        q, ok = self._newton(X_target, self._clamp(np.asarray(q_guess, dtype=float)),
                              clamp=True, max_iterations=10, position_tolerance=position_tolerance,
                              orientation_tolerance=orientation_tolerance)
         return q if ok and self.CheckLimits(q) is None else None
@@ -234,7 +238,7 @@ class Irb120Kinematics:
 
     def Solve(self, X_target: RigidTransform, q_guess: np.ndarray) -> np.ndarray:
         """Joint angles (rad, within limits) putting S at X_target, near q_guess."""
-        q_guess = np.clip(np.asarray(q_guess, dtype=float), self._q_lower, self._q_upper)
+        q_guess = self._clamp(np.asarray(q_guess, dtype=float))
         q, ok = self._newton(X_target, q_guess, clamp=True)
         if ok and self.CheckLimits(q) is None:
             return q

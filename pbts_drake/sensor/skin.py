@@ -129,6 +129,7 @@ class SkinModel:
         self._centre_S = np.array([0.0, 0.0, self.radius])
         self._centre_S.flags.writeable = False
         self._sag = config.gravity_sag_mm * 1e-3
+        self._torsion_limit_rad_per_depth = np.radians(config.torsion_limit_deg_per_depth)  # per mm of depth
 
     @property
     def num_pins(self) -> int:
@@ -189,8 +190,8 @@ class SkinModel:
             norm = np.linalg.norm(shear)
             if norm > limit:  # slip at the friction limit
                 shear *= limit / norm
-            torsion_limit = np.radians(self.config.torsion_limit_deg_per_depth) * depth * 1e3
-            torsion = float(np.clip(torsion, -torsion_limit, torsion_limit))
+            torsion_limit = self._torsion_limit_rad_per_depth * depth * 1e3
+            torsion = float(min(max(torsion, -torsion_limit), torsion_limit))
         elif not in_contact:
             tau = self.config.shear_relax_time_sec
             decay = 0.0 if tau <= 0 else float(np.exp(-dt / tau))
