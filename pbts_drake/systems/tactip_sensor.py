@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.geometry import GeometryId, QueryObject
@@ -66,10 +67,17 @@ class TactipSensor(LeafSystem):
 
     def __init__(self, config: TactipSensorConfig, dome_geometry_ids: list[GeometryId],
                  X_BS_initial: RigidTransform = RigidTransform(),
-                 refine_on: "list[GeometryId] | None" = None):
+                 refine_on: "list[GeometryId] | None" = None, opencv_threads: "int | None" = 1):
         """``refine_on``: the objects' proximity geometries, when all are primitives (their
-        rendered depth is then refined to the exact surface along the pins' rays)."""
+        rendered depth is then refined to the exact surface along the pins' rays).
+        ``opencv_threads``: OpenCV's worker threads, set here for the whole process (as
+        PoseEstimator sets torch's); None leaves them as they are. One by default: a frame's
+        OpenCV calls are too small to split (a 384x384 crop at most), and handing a share to a
+        sleeping worker costs more than it saves (the noise's cv2.add on a crop out of the cache:
+        62-71 us on two threads, 25 us on one, on the 2-vCPU development machine)."""
         super().__init__()
+        if opencv_threads is not None:
+            cv2.setNumThreads(int(opencv_threads))
         self._config = config.validate()
         self._probe = DepthProbe(config.dome_radius_mm * 1e-3, config.depth_image_size, config.depth_fov_deg)
         self._skin = SkinModel(config, self._probe)
