@@ -594,6 +594,10 @@ def test_predictor_reads_binary_images_through_the_table(trained):
     _, through_table = predictor._inputs(binary)
     _, through_table_grey = predictor._inputs(grey)
     assert through_table and not through_table_grey
+    for value in (1, 254):  # one pixel off the two levels is enough to take the convolution
+        nearly = binary.copy()
+        nearly[3, SIZE // 2, SIZE // 2] = value
+        assert not predictor._inputs(nearly)[1]
     for images in (binary, grey):
         with torch.inference_mode():
             eager = predictor.model(torch.from_numpy(images[:, None])).numpy()

@@ -297,3 +297,19 @@ def test_frames_are_seeded():
     fa, fb, fc = (_press(r, *ON_TOP, -2) for r in (a, b, c))
     assert np.array_equal(fa.camera_image, fb.camera_image)
     assert not np.array_equal(fa.camera_image, fc.camera_image)
+
+
+def test_the_sensor_sets_opencv_to_one_thread_unless_told_not_to():
+    """The simulated TacTip's OpenCV calls are too small to split: it sets one worker thread
+    (process-wide), and leaves the setting alone with opencv_threads=None."""
+    from pbts_drake.systems.tactip_sensor import TactipSensor
+
+    before = cv2.getNumThreads()
+    try:
+        cv2.setNumThreads(2)
+        TactipSensor(TactipSensorConfig(), [], opencv_threads=None)
+        assert cv2.getNumThreads() == 2
+        TactipSensor(TactipSensorConfig(), [])
+        assert cv2.getNumThreads() == 1
+    finally:
+        cv2.setNumThreads(before)
