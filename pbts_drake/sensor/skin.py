@@ -52,6 +52,12 @@ from pbts_drake.shared_value import SharedWhenCopied
 _GRADIENT_STEP = 1.0e-3  # arc length (m) of the finite differences for the skin slope
 
 
+def _row_norms(vectors: np.ndarray, keepdims: bool = False) -> np.ndarray:
+    """np.linalg.norm(vectors, axis=1) of a real (N, k) array, with its arithmetic but not its
+    dispatch (the skin model runs a few of these per frame)."""
+    return np.sqrt(np.add.reduce(vectors * vectors, axis=1, keepdims=keepdims))
+
+
 @dataclasses.dataclass(frozen=True)
 class SkinState(SharedWhenCopied):
     """The sensor's mechanical state between frames.
@@ -118,6 +124,7 @@ class SkinModel:
         uu, vv = np.meshgrid(u, v)
         rays = np.stack([uu, -vv, -np.ones_like(uu)], axis=-1)
         self._pixel_rays_S = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+        self._pixel_rays_flat_S = self._pixel_rays_S.reshape(-1, 3)  # (H W, 3), for the stretch's centre
         # The same rays, each normalised on its own as a 3-vector (the contact point's, below; they
         # can differ from the array-wise ones in the last bit).
         self._contact_rays_S = np.empty_like(self._pixel_rays_S)
@@ -166,11 +173,12 @@ class SkinModel:
         total = float(indentation.sum())
         if total <= 0 or self.config.stretch_gain == 0:
             return np.zeros_like(self.directions)
-        centre = np.tensordot(indentation, self._pixel_rays_S, axes=([0, 1], [0, 1]))
-        centre /= np.linalg.norm(centre)
+        # np.tensordot's own product: a (1, H W) row times the (H W, 3) rays.
+        centre = np.dot(indentation.reshape(1, -1), self._pixel_rays_flat_S).reshape(3)
+        centre /= np.sqrt(centre.dot(centre))  # np.linalg.norm of a vector
         cosine = self.directions @ centre
         away = self.directions * cosine[:, None] - centre  # tangent at u, pointing away from u*
-        sine = np.linalg.norm(away, axis=1)
+        sine = _row_norms(away)
         away /= np.maximum(sine, 1e-12)[:, None]
         return (self.config.stretch_gain * w * sine)[:, None] * away
 
@@ -187,7 +195,7 @@ class SkinModel:
             R_rel = state.X_BS_previous.rotation().inverse() @ X_BS.rotation()
             torsion -= RollPitchYaw(R_rel).yaw_angle()
             limit = self.config.shear_limit_per_depth * depth
-            norm = np.linalg.norm(shear)
+            norm = np.sqrt(shear.dot(shear))  # np.linalg.norm of a vector
             if norm > limit:  # slip at the friction limit
                 shear *= limit / norm
             torsion_limit = self._torsion_limit_rad_per_depth * depth * 1e3
@@ -216,7 +224,7 @@ class SkinModel:
             + ((samples[3] - samples[4]) / (2 * _GRADIENT_STEP))[:, None] * self.tangents[1]
         # The pin stands along the deformed skin's inward normal -n, n = (u + grad w) / |u + grad w|.
         normal = self.directions + grad
-        normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+        normal /= _row_norms(normal, keepdims=True)
         markers = self._centre_S + (self.radius - w)[:, None] * self.directions - self.pin_length * normal
         markers += self._stretch(indentation, w)
         # Global shifts: shear and gravity sag, weighted towards the centre; torsion about z.
