@@ -13,7 +13,6 @@ several starting points. A target that neither reaches raises
 from __future__ import annotations
 
 import logging
-import math
 from typing import Optional, Sequence
 
 import numpy as np
@@ -23,6 +22,7 @@ from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import Frame, JacobianWrtVariable
 from pydrake.solvers import Solve
 
+from pbts_drake.norms import vector_norm
 from pbts_drake.pose import format_pose6, from_transform
 
 logger = logging.getLogger(__name__)
@@ -36,11 +36,6 @@ STALL_ORIENTATION_TOLERANCE_RAD = 1e-6
 
 class UnreachablePoseError(RuntimeError):
     """A commanded sensor pose that the arm cannot reach within its joint limits."""
-
-
-def _norm(v: np.ndarray) -> float:
-    """The Euclidean norm of a short vector (np.linalg.norm's dispatch costs more than the sum)."""
-    return math.sqrt(float(v @ v))
 
 
 def _pose_residual(R_target: RotationMatrix, p_target: np.ndarray, X_now: RigidTransform) -> np.ndarray:
@@ -155,9 +150,9 @@ class Irb120Kinematics:
         lower, upper = self._q_lower, self._q_upper
         damping = 1e-6
         residual = self._residual(R_target, p_target, q)
-        error = _norm(residual)
+        error = vector_norm(residual)
         for _ in range(max_iterations):
-            if _norm(residual[3:]) < position_tolerance and _norm(residual[:3]) < orientation_tolerance:
+            if vector_norm(residual[3:]) < position_tolerance and vector_norm(residual[:3]) < orientation_tolerance:
                 return q, True
             # The context holds q (its residual was the last one evaluated).
             J = self._plant.CalcJacobianSpatialVelocity(
@@ -174,14 +169,14 @@ class Irb120Kinematics:
                 if clamp:  # np.clip's result (NaN stays NaN), without its dispatch
                     q_next = np.minimum(np.maximum(q_next, lower), upper)
                 residual_next = self._residual(R_target, p_target, q_next)
-                error_next = _norm(residual_next)
+                error_next = vector_norm(residual_next)
                 if error_next < error or damping > 1.0:
                     break
                 damping *= 10.0
             if not error_next < error:
                 # No step reduces the error: converged to rounding, or stalled.
-                return q, bool(_norm(residual[3:]) < STALL_POSITION_TOLERANCE_M
-                               and _norm(residual[:3]) < STALL_ORIENTATION_TOLERANCE_RAD)
+                return q, bool(vector_norm(residual[3:]) < STALL_POSITION_TOLERANCE_M
+                               and vector_norm(residual[:3]) < STALL_ORIENTATION_TOLERANCE_RAD)
             q, residual, error = q_next, residual_next, error_next
             damping = max(1e-12, damping / 10.0)
         return q, False

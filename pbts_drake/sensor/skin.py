@@ -44,18 +44,13 @@ import cv2
 import numpy as np
 from pydrake.math import RigidTransform, RollPitchYaw
 
+from pbts_drake.norms import row_norms, vector_norm
 from pbts_drake.sensor.config import TactipSensorConfig
 from pbts_drake.sensor.contact import DepthProbe
 from pbts_drake.sensor.pins import pin_directions, tangent_frames
 from pbts_drake.shared_value import SharedWhenCopied
 
 _GRADIENT_STEP = 1.0e-3  # arc length (m) of the finite differences for the skin slope
-
-
-def _row_norms(vectors: np.ndarray, keepdims: bool = False) -> np.ndarray:
-    """np.linalg.norm(vectors, axis=1) of a real (N, k) array, with its arithmetic but not its
-    dispatch (the skin model runs a few of these per frame)."""
-    return np.sqrt(np.add.reduce(vectors * vectors, axis=1, keepdims=keepdims))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -175,10 +170,10 @@ class SkinModel:
             return np.zeros_like(self.directions)
         # np.tensordot's own product: a (1, H W) row times the (H W, 3) rays.
         centre = np.dot(indentation.reshape(1, -1), self._pixel_rays_flat_S).reshape(3)
-        centre /= np.sqrt(centre.dot(centre))  # np.linalg.norm of a vector
+        centre /= vector_norm(centre)
         cosine = self.directions @ centre
         away = self.directions * cosine[:, None] - centre  # tangent at u, pointing away from u*
-        sine = _row_norms(away)
+        sine = row_norms(away)
         away /= np.maximum(sine, 1e-12)[:, None]
         return (self.config.stretch_gain * w * sine)[:, None] * away
 
@@ -195,7 +190,7 @@ class SkinModel:
             R_rel = state.X_BS_previous.rotation().inverse() @ X_BS.rotation()
             torsion -= RollPitchYaw(R_rel).yaw_angle()
             limit = self.config.shear_limit_per_depth * depth
-            norm = np.sqrt(shear.dot(shear))  # np.linalg.norm of a vector
+            norm = vector_norm(shear)
             if norm > limit:  # slip at the friction limit
                 shear *= limit / norm
             torsion_limit = self._torsion_limit_rad_per_depth * depth * 1e3
@@ -224,7 +219,7 @@ class SkinModel:
             + ((samples[3] - samples[4]) / (2 * _GRADIENT_STEP))[:, None] * self.tangents[1]
         # The pin stands along the deformed skin's inward normal -n, n = (u + grad w) / |u + grad w|.
         normal = self.directions + grad
-        normal /= _row_norms(normal, keepdims=True)
+        normal /= row_norms(normal, keepdims=True)
         markers = self._centre_S + (self.radius - w)[:, None] * self.directions - self.pin_length * normal
         markers += self._stretch(indentation, w)
         # Global shifts: shear and gravity sag, weighted towards the centre; torsion about z.

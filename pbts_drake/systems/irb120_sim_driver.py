@@ -12,6 +12,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import Context, EventStatus, LeafSystem, State
 
 from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
+from pbts_drake.norms import vector_norm
 from pbts_drake.shared_value import SharedWhenCopied
 
 logger = logging.getLogger(__name__)
@@ -131,7 +132,7 @@ class Irb120SimDriver(LeafSystem):
     def _duration(self, X_from: RigidTransform, X_to: RigidTransform, q_from: np.ndarray,
                   q_to: np.ndarray) -> tuple[float, str]:
         """The move's duration and what limits it."""
-        distance = np.linalg.norm(X_to.translation() - X_from.translation())
+        distance = vector_norm(X_to.translation() - X_from.translation())
         angle = (X_from.rotation().inverse() @ X_to.rotation()).ToAngleAxis().angle()
         candidates = [(distance / self._tcp_speed, "the TCP speed"), (angle / self._angular_speed, "the angular speed")]
         # The IRC5 slows a move down where an axis would exceed its speed limit (e.g. near a
