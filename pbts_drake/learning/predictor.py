@@ -185,6 +185,9 @@ class PosePredictor:
         self._graphs: "collections.OrderedDict[tuple[bool, int], torch.jit.ScriptModule]" = collections.OrderedDict()
         if self._on_cpu:  # the graph one image needs (with its mirrors); other batch sizes when first used
             self._graph(len(self._group), binary=self._binary_input is not None)
+            # One estimate of a blank image through the whole path, so that the first one in a loop
+            # does not also make the first layer's mirrored tables (about 2 ms).
+            self.predict(np.zeros((1, image_size, image_size), np.uint8))
 
     def _graph(self, batch_size: int, binary: bool) -> torch.jit.ScriptModule:
         """The network frozen for inference (TorchScript) for one batch size, reading images or
