@@ -307,8 +307,9 @@ def test_the_sensor_sets_opencv_to_one_thread_unless_told_not_to():
     before = cv2.getNumThreads()
     try:
         cv2.setNumThreads(2)
+        other = cv2.getNumThreads()  # 2, or 1 where OpenCV was built without a parallel backend
         TactipSensor(TactipSensorConfig(), [], opencv_threads=None)
-        assert cv2.getNumThreads() == 2
+        assert cv2.getNumThreads() == other
         TactipSensor(TactipSensorConfig(), [])
         assert cv2.getNumThreads() == 1
     finally:

@@ -87,16 +87,13 @@ def _mirror_table(axes: tuple[int, ...]) -> np.ndarray:
     return table
 
 
-def mirror_codes(codes: np.ndarray, axes: tuple[int, ...], out: "np.ndarray | None" = None) -> np.ndarray:
-    """The window codes of the images mirrored along ``axes`` (1: rows, 2: columns, of (N, H, W)),
-    from the codes of the images (uint16, as :func:`window_codes` gives them): the window grid
+def mirror_codes(codes: np.ndarray, axes: tuple[int, ...]) -> np.ndarray:
+    """The window codes (uint16) of the images mirrored along ``axes`` (1: rows, 2: columns, of
+    (N, H, W)), from the codes of the images (as :func:`window_codes` gives them): the window grid
     maps onto itself under a mirror, and each window's bits are permuted (a table of the 2**16
-    permuted codes, see ``_WINDOW_BITS``). Written into ``out`` (int64, e.g. PoseNet's input) where
-    given, else returned as uint16."""
+    permuted codes, see ``_WINDOW_BITS``; :class:`BinaryInputPoseNet` permutes its table rows by it)."""
     table = _mirror_table(tuple(axes))
     flipped = np.flip(codes, tuple(axes)) if axes else codes
-    if out is not None:  # (the codes are always in the table's range: "clip" skips take's checked copy)
-        return np.take(table, flipped, out=out, mode="clip")
     return np.take(table, flipped).astype(np.uint16)
 
 
@@ -105,9 +102,9 @@ class BinaryInputPoseNet(nn.Module):
 
     :meth:`first_layer` looks the (N, H/2, W/2) :func:`window_codes` of binarised images (and of
     their mirrors) up in the table; ``forward`` takes what it gives and returns what the network
-    returns for the images. The look-up copies whole 2C-byte table rows with numpy's ``take``
-    (about a third of the time of ``torch.nn.functional.embedding`` on this CPU), outside the
-    traced graph. ``conv`` is the first convolution (image channel only), ``position_bias`` its
+    returns for the images. The look-up copies whole table rows (C values each) with numpy's
+    ``take`` (about a third of the time of ``torch.nn.functional.embedding`` on this CPU), outside
+    the traced graph. ``conv`` is the first convolution (image channel only), ``position_bias`` its
     fixed response to the coordinate channels (or None), ``rest`` the layers after the first pool,
     ``head`` the dense head.
     """
@@ -147,7 +144,7 @@ class BinaryInputPoseNet(nn.Module):
         self.activation = activation
         self.rest = rest
         self.head = head
-        self._rows: dict[tuple[int, ...], np.ndarray] = {}
+        self._rows: dict[tuple, np.ndarray] = {}  # see _table_rows
 
     def accepts(self, codes: np.ndarray) -> bool:
         """Whether the table is exact for images of these (N, H/2, W/2) window codes: always
@@ -157,8 +154,14 @@ class BinaryInputPoseNet(nn.Module):
     def _table_rows(self, axes: tuple[int, ...]) -> np.ndarray:
         """The table as (65536,) whole rows (a numpy void type of the row's bytes), indexed by the
         codes of windows mirrored along ``axes`` (so that the flipped codes of an image look its
-        mirror up directly); made on first use."""
-        rows = self._rows.get(axes)
+        mirror up directly); made on first use, and again once the table has changed (moved,
+        converted or loaded into: the key holds its storage, dtype and version)."""
+        try:
+            version = self.table._version
+        except RuntimeError:  # an inference tensor has no version counter (and is not changed in place)
+            version = None
+        key = (axes, self.table.data_ptr(), self.table.dtype, version)
+        rows = self._rows.get(key)
         if rows is None:
             table = self.table.detach().contiguous()
             rows = table.view(_SAME_SIZE_INT[table.element_size()]).numpy()
@@ -167,13 +170,15 @@ class BinaryInputPoseNet(nn.Module):
             if axes:
                 rows = rows[_mirror_table(axes)]  # a copy: row m(c) is row c's mirror
             rows.flags.writeable = False
-            self._rows[axes] = rows
+            self._rows = {k: v for k, v in self._rows.items() if k[1:] == key[1:]}  # drop a stale table's
+            self._rows[key] = rows
         return rows
 
     def first_layer(self, codes: np.ndarray, mirrors: "list[tuple[int, ...]] | None" = None) -> torch.Tensor:
         """The table rows of (N, H/2, W/2) uint16 window codes, stacked over ``mirrors`` (image axes
         as in :func:`mirror_codes`, default the identity alone): (len(mirrors) N, H/2, W/2, C), in
-        the table's dtype, the input of ``forward``."""
+        the table's dtype, the input of ``forward``. (Codes are not range-checked: uint16 codes are
+        always in the table.)"""
         mirrors = [()] if mirrors is None else mirrors
         n = len(codes)
         channels = self.table.shape[1]

@@ -355,8 +355,8 @@ class PoseNet(nn.Module):
         layers on a bfloat16 copy of their weights (the precision autocast trains them in), the
         dense head in float32. With coordinate channels the first layer becomes a one-channel
         convolution of the image plus the fixed map of its response to the coordinates.
-        ``binary_input``: the module reads the window codes of binarised images instead, its first
-        layer a table (:class:`~pbts_drake.learning.binary_input.BinaryInputPoseNet`; 3x3 kernels only)."""
+        ``binary_input``: the module reads the first layer of binarised images looked up in a table
+        instead (:class:`~pbts_drake.learning.binary_input.BinaryInputPoseNet`; 3x3 kernels only)."""
         if precision not in ("float32", "bfloat16"):
             raise ValueError(f"PoseNet.inference_module: precision must be float32 or bfloat16, got {precision!r}")
         module = _InferenceOrder(self, torch.float32 if precision == "float32" else torch.bfloat16)

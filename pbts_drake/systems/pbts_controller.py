@@ -116,7 +116,7 @@ class PbtsController(LeafSystem):
         X_FS = mask_transform(self._estimate_port.Eval(context), self._mask)
         error = transform_to_vector(pose_error_transform(X_FS, self._X_FR))
         integral = context.get_discrete_state(self._integral_index).get_value() + error
-        integral = np.minimum(np.maximum(integral, -self._bounds), self._bounds)  # np.clip without its dispatch
+        integral = np.clip(integral, -self._bounds, self._bounds)
         correction = self._kp * error + self._ki * integral
         value.set_value(np.array([error, integral, correction]))
 
