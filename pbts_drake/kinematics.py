@@ -147,7 +147,6 @@ class Irb120Kinematics:
         q = np.array(q_guess, dtype=float)
         world = self._world
         R_target, p_target = X_target.rotation(), X_target.translation()
-        lower, upper = self._q_lower, self._q_upper
         damping = 1e-6
         residual = self._residual(R_target, p_target, q)
         error = vector_norm(residual)
@@ -166,8 +165,8 @@ class Irb120Kinematics:
                 if step > 0.3:  # keep each Newton step in the region where linearisation holds
                     dq *= 0.3 / step
                 q_next = q + dq
-                if clamp:  # np.clip's result (NaN stays NaN), without its dispatch
-                    q_next = np.minimum(np.maximum(q_next, lower), upper)
+                if clamp:
+                    q_next = self._clamp(q_next)
                 residual_next = self._residual(R_target, p_target, q_next)
                 error_next = vector_norm(residual_next)
                 if error_next < error or damping > 1.0:

@@ -32,8 +32,6 @@ _WINDOW_BITS = np.array([[(r % 2) * 2 + (c % 2) + 4 * ((c // 2) + 2 * (r // 2)) 
 #: Deviation of the coordinate map from affine (per unit of its values) below which a block counts as
 #: interior.
 _AFFINE_TOLERANCE = 1e-4
-#: An integer type of each element size, to view a table's bytes in numpy (which has no bfloat16).
-_SAME_SIZE_INT = {2: torch.int16, 4: torch.int32, 8: torch.int64}
 
 
 def window_codes(images: np.ndarray) -> np.ndarray:
@@ -163,9 +161,8 @@ class BinaryInputPoseNet(nn.Module):
         key = (axes, self.table.data_ptr(), self.table.dtype, version)
         rows = self._rows.get(key)
         if rows is None:
-            table = self.table.detach().contiguous()
-            rows = table.view(_SAME_SIZE_INT[table.element_size()]).numpy()
-            rows = rows.view(np.dtype((np.void, table.element_size() * table.shape[1])))
+            table = self.table.detach().contiguous()  # its bytes (numpy has no bfloat16), a row each
+            rows = table.view(torch.uint8).numpy().view(np.dtype((np.void, table.element_size() * table.shape[1])))
             rows = rows.reshape(-1)
             if axes:
                 rows = rows[_mirror_table(axes)]  # a copy: row m(c) is row c's mirror
@@ -181,15 +178,12 @@ class BinaryInputPoseNet(nn.Module):
         always in the table.)"""
         mirrors = [()] if mirrors is None else mirrors
         n = len(codes)
-        channels = self.table.shape[1]
         first = np.empty((len(mirrors) * n,) + codes.shape[1:], self._table_rows(()).dtype)
         for k, axes in enumerate(mirrors):
             axes = tuple(axes)
             flipped = np.flip(codes, axes) if axes else codes
             np.take(self._table_rows(axes), flipped, out=first[k * n:(k + 1) * n], mode="clip")
-        element = np.dtype(f"i{self.table.element_size()}")  # native order, as torch's own view
-        looked_up = torch.from_numpy(first.view(element).reshape(first.shape + (channels,)))
-        return looked_up.view(self.table.dtype)
+        return torch.from_numpy(first.view(np.uint8).reshape(first.shape + (-1,))).view(self.table.dtype)
 
     def forward(self, first: torch.Tensor) -> torch.Tensor:
         if self.offset is not None:

@@ -117,17 +117,9 @@ class SkinModel:
         u = (np.arange(probe.size) - probe.info.center_x()) / probe.info.focal_x()
         v = (np.arange(probe.size) - probe.info.center_y()) / probe.info.focal_y()
         uu, vv = np.meshgrid(u, v)
-        rays = np.stack([uu, -vv, -np.ones_like(uu)], axis=-1)
-        self._pixel_rays_S = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
-        self._pixel_rays_flat_S = self._pixel_rays_S.reshape(-1, 3)  # (H W, 3), for the stretch's centre
-        # The same rays, each normalised on its own as a 3-vector (the contact point's, below; they
-        # can differ from the array-wise ones in the last bit).
-        self._contact_rays_S = np.empty_like(self._pixel_rays_S)
-        for v in range(probe.size):
-            for u in range(probe.size):
-                ray_S = rays[v, u].copy()
-                ray_S /= np.linalg.norm(ray_S)
-                self._contact_rays_S[v, u] = ray_S
+        self._rays_S = np.stack([uu, -vv, -np.ones_like(uu)], axis=-1)  # (H, W, 3), not normalised
+        # Normalised, as (H W, 3) rows for the stretch's centre.
+        self._pixel_rays_flat_S = (self._rays_S / np.linalg.norm(self._rays_S, axis=-1, keepdims=True)).reshape(-1, 3)
         self._centre_S = np.array([0.0, 0.0, self.radius])
         self._centre_S.flags.writeable = False
         self._sag = config.gravity_sag_mm * 1e-3
@@ -161,7 +153,9 @@ class SkinModel:
         """The deepest skin point (in S, m) of an indentation map."""
         deepest = int(np.argmax(indentation))
         v, u = divmod(deepest, indentation.shape[1])
-        return self._centre_S + (self.radius - float(indentation.flat[deepest])) * self._contact_rays_S[v, u]
+        ray_S = self._rays_S[v, u]
+        ray_S = ray_S / vector_norm(ray_S)  # normalised on its own (the array-wise norms differ in the last bit)
+        return self._centre_S + (self.radius - float(indentation.flat[deepest])) * ray_S
 
     def _stretch(self, indentation: np.ndarray, w: np.ndarray) -> np.ndarray:
         """(N, 3) lateral skin flow away from the contact centre (see module docstring)."""
