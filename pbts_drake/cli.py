@@ -6,15 +6,10 @@ import argparse
 import json
 import logging
 import sys
-from importlib.resources import files
 from pathlib import Path
 from typing import Optional, Sequence
 
 logger = logging.getLogger("pbts")
-
-
-def _scenarios_file() -> Path:
-    return Path(str(files("pbts_drake.scenarios") / "paper.yaml"))
 
 
 def _add_servo_arguments(p: argparse.ArgumentParser) -> None:
@@ -30,8 +25,7 @@ def _add_servo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", type=Path, help="PoseNet model folder (default: the shipped one for the feature)")
     p.add_argument("--mode", choices=["kinematic", "dynamic"], help="simulated arm: kinematic or dynamic")
     p.add_argument("--lcm", help="publish the tactile image, estimate and command on this LCM URL (e.g. udpm://...)")
-    p.add_argument("--robot", help="a real (or emulated) arm: rapid://HOST:PORT (its RAPID socket server), "
-                                   "with the simulated TacTip sensing the simulated object")
+    _add_rig_arguments(p)
     p.add_argument("--seed", type=int, help="random seed")
     p.add_argument("--out", type=Path, default=Path("runs/servo"), help="output folder (default runs/servo)")
     p.add_argument("--meshcat", action="store_true", help="show the run live in Meshcat (prints the URL)")
@@ -40,9 +34,31 @@ def _add_servo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plot", action="store_true", help="also write deviations.png")
 
 
+def _add_rig_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robot", help="a real (or emulated) arm: rapid://HOST:PORT (its RAPID socket server)")
+    p.add_argument("--camera", metavar="SOURCE",
+                   help="a real TacTip: a camera device index (0), a device path or a video file; without "
+                        "it the simulated TacTip senses the simulated object")
+
+
+def _apply_rig_arguments(args: argparse.Namespace, station, *, capture_on_demand: bool = False) -> None:
+    """``--robot`` and ``--camera`` into the station config."""
+    from pbts_drake.sensor.config import TactipCamera
+
+    if args.robot:
+        station.driver = _robot_driver(args.robot, station.driver)
+    if args.camera is not None:
+        source = int(args.camera) if args.camera.strip().isdigit() else args.camera
+        camera = station.sensor if isinstance(station.sensor, TactipCamera) else TactipCamera()
+        camera.source = source
+        camera.capture_on_demand = capture_on_demand
+        station.sensor = camera
+
+
 def scenario_from_args(args: argparse.Namespace):
     """The Scenario named by --scenario-file/--scenario-name, with the command-line overrides."""
     from pbts_drake.features import FeatureConfig
+    from pbts_drake.paths import scenarios_file
     from pbts_drake.pose import parse_pose6
     from pbts_drake.scenario import LoadScenario, ObjectSpec
 
@@ -50,34 +66,37 @@ def scenario_from_args(args: argparse.Namespace):
         scenario = LoadScenario(filename=args.scenario_file, scenario_name=args.scenario_name)
     else:
         name = args.scenario_name or ("disk" if args.feature == "edge" else "sphere")
-        scenario = LoadScenario(filename=_scenarios_file(), scenario_name=name)
+        scenario = LoadScenario(filename=scenarios_file(), scenario_name=name)
     if args.object:
-        pose = list(parse_pose6(args.object_pose)) if args.object_pose else scenario.objects[0].pose
-        scenario.objects = [ObjectSpec(file=str(Path(args.object).resolve()) if "://" not in args.object
-                                       else args.object, pose=pose)]
+        pose = list(parse_pose6(args.object_pose)) if args.object_pose else scenario.station.objects[0].pose
+        scenario.station.objects = [ObjectSpec(file=str(Path(args.object).resolve()) if "://" not in args.object
+                                               else args.object, pose=pose)]
+    elif args.camera is not None:  # a real sensor: the stimulus is modelled only if --object names it
+        scenario.station.objects = []
+        if args.estimator is None:
+            scenario.experiment.estimator = "posenet"
     elif args.object_pose:
-        scenario.objects[0].pose = list(parse_pose6(args.object_pose))
-    if args.feature and args.feature != scenario.feature.name:
-        scenario.feature = FeatureConfig(name=args.feature)
+        scenario.station.objects[0].pose = list(parse_pose6(args.object_pose))
+    if args.feature and args.feature != scenario.experiment.feature.name:
+        scenario.experiment.feature = FeatureConfig(name=args.feature)
     if args.reference:
-        scenario.feature.reference = list(parse_pose6(args.reference))
+        scenario.experiment.feature.reference = list(parse_pose6(args.reference))
     if args.start:
-        scenario.start_pose = list(parse_pose6(args.start))
+        scenario.station.start_pose = list(parse_pose6(args.start))
     for attr in ("steps", "estimator", "seed"):
         if getattr(args, attr) is not None:
-            setattr(scenario, attr, getattr(args, attr))
-    if args.robot:
-        scenario.driver = _robot_driver(args.robot, scenario.driver)
+            setattr(scenario.experiment, attr, getattr(args, attr))
+    _apply_rig_arguments(args, scenario.station)
     if args.lcm:
-        scenario.lcm_url = args.lcm
+        scenario.experiment.lcm_url = args.lcm
     if args.mode:
-        if not hasattr(scenario.driver, "mode"):
+        if not scenario.station.simulated_arm:
             raise ValueError("--mode applies to the simulated arm, not to --robot")
-        scenario.driver.mode = args.mode
+        scenario.station.driver.mode = args.mode
     if args.model:
-        scenario.model = str(args.model)
+        scenario.experiment.model = str(args.model)
         if args.estimator is None:
-            scenario.estimator = "posenet"
+            scenario.experiment.estimator = "posenet"
     return scenario.validate()
 
 
@@ -128,6 +147,8 @@ def cmd_servo(args: argparse.Namespace) -> int:
     _print_summary(summary, args.out)
     if args.html:
         print(f"wrote {args.html}")
+    if summary["ended_by"]:
+        print(f"the run ended: {summary['ended_by']}")
     if summary["error"]:
         print(f"error: the run stopped early: {summary['error']}", file=sys.stderr)
         return 1
@@ -141,21 +162,21 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from pbts_drake.experiments.servo import RunServo
     from pbts_drake.scenario import LoadScenario
 
-    from pbts_drake.paths import models_dir
+    from pbts_drake.paths import models_dir, scenarios_file
 
     status = 0
     meshcat = Meshcat()
     for name in ("sphere", "disk"):
         out = args.out / name
-        scenario = LoadScenario(filename=_scenarios_file(), scenario_name=name)
+        scenario = LoadScenario(filename=scenarios_file(), scenario_name=name)
         # The learned loop where the shipped PoseNet exists, else the oracle.
-        if not args.oracle and (models_dir() / scenario.feature.name / "model.pt").is_file():
-            scenario.estimator = "posenet"
+        if not args.oracle and (models_dir() / scenario.experiment.feature.name / "model.pt").is_file():
+            scenario.experiment.estimator = "posenet"
         meshcat.Delete()
         summary = RunServo(scenario, out, meshcat=meshcat, html_path=out / "replay.html",
                            diagram_path=out / "diagram.svg" if name == "sphere" else None)
         PlotDeviations(out / "trajectory.csv", out / "deviations.png", summary)
-        print(f"== {name} ({scenario.estimator}) ==")
+        print(f"== {name} ({scenario.experiment.estimator}) ==")
         _print_summary(summary, out)
         print(f"wrote {out / 'deviations.png'} and {out / 'replay.html'}")
         status |= bool(summary["error"])
@@ -187,10 +208,26 @@ def cmd_sensor_panel(args: argparse.Namespace) -> int:
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
-    from pbts_drake.experiments.collect import Collect
+    from pbts_drake.experiments.collect import Collect, CollectionScenario
+    from pbts_drake.pose import parse_pose6
+    from pbts_drake.scenario import ObjectSpec
 
+    scenario = None
+    if args.robot or args.camera is not None or args.object:
+        if args.curved:
+            raise ValueError("--curved is the simulated collection's; with --robot, --camera or --object "
+                             "the stimulus is --object")
+        scenario = CollectionScenario(args.feature)
+        if args.object:
+            file = args.object if "://" in args.object else str(Path(args.object).resolve())
+            pose = list(parse_pose6(args.object_pose)) if args.object_pose else scenario.station.objects[0].pose
+            scenario.station.objects = [ObjectSpec(file=file, pose=pose)]
+        elif args.robot or args.camera is not None:
+            raise ValueError("collecting on a real rig needs the stimulus: --object STIMULUS.sdf --object-pose POSE")
+        _apply_rig_arguments(args, scenario.station, capture_on_demand=True)
+        scenario.validate()
     meta = Collect(args.feature, args.samples, args.seed, args.out, displacement=not args.no_displacement,
-                   progress=sys.stderr.isatty(), curved=args.curved)
+                   progress=sys.stderr.isatty(), curved=args.curved, scenario=scenario)
     print(f"{args.out}: {meta['samples']} {args.feature} samples (seed {args.seed})")
     return 0
 
@@ -239,7 +276,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from pbts_drake.features import resolve_feature
 
     scenario = scenario_from_args(args)
-    model = args.model or ModelDir(scenario, resolve_feature(scenario.feature))
+    model = args.model or ModelDir(scenario, resolve_feature(scenario.experiment.feature))
     result = ReplayLog(args.log, scenario, model, args.out)
     print(f"replayed {result['steps']} steps: max |estimate difference| {result['max_estimate_difference']:.2e}, "
           f"max |command difference| {result['max_command_difference']:.2e} (mm, deg); wrote {args.out / 'replay.csv'}")
@@ -265,7 +302,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pbts", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True)
-    servo = sub.add_parser("servo", help="run the pose-based tactile servo loop in simulation")
+    servo = sub.add_parser("servo", help="run the pose-based tactile servo loop (simulated or real rig)")
     _add_servo_arguments(servo)
     servo.set_defaults(func=cmd_servo)
     demo = sub.add_parser("demo", help="trace the sphere and the disk (learned loop, or --oracle)")
@@ -294,6 +331,9 @@ def build_parser() -> argparse.ArgumentParser:
                          help="no unlabelled displacement (no sliding: for the shear-insensitivity comparison)")
     collect.add_argument("--curved", action="store_true",
                          help="surface: spread the samples over the flat disk and two spheres (radius 80, 250 mm)")
+    collect.add_argument("--object", help="the stimulus: SDF file (or package:// URI) of one model (default: the disk)")
+    collect.add_argument("--object-pose", help="the stimulus's pose in B: 'x,y,z,alpha,beta,gamma' (mm, deg)")
+    _add_rig_arguments(collect)
     collect.set_defaults(func=cmd_collect)
     from pbts_drake.learning import cli as learning_cli
 

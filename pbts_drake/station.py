@@ -1,30 +1,30 @@
 """The station: the one swap point between simulation and hardware.
 
-``MakeStation(scenario, meshcat=None)`` returns a Diagram with the same exported ports whatever
-drives the arm:
+``MakeStation(config, meshcat=None)`` builds a Diagram from a :class:`~pbts_drake.scenario.StationConfig`
+whose exported ports are the same whatever drives the arm and whatever senses:
 
 - input ``irb120.X_BS_command``: the commanded sensor pose in the base frame B;
-- outputs ``irb120.X_BS_measured`` (RigidTransform), ``irb120.q_measured`` (6, rad),
-  ``irb120.q_command`` (6, rad), ``irb120.X_BS_goal`` (the pose the arm is moving to),
-  ``tactip.camera_image``, ``tactip.tactile_image``, ``tactip.marker_positions``,
-  ``tactip.in_contact``, ``tactip.contact_force`` (the TacTip) and ``query_object`` (SceneGraph
-  queries on the arm, sensor and objects, for ground truth).
+- outputs ``irb120.X_BS_measured`` (RigidTransform), ``irb120.q_measured`` (6, rad) and
+  ``irb120.status`` (:class:`~pbts_drake.systems.arm_driver.ArmStatus`): the arm-driver contract;
+- outputs ``tactip.camera_image``, ``tactip.tactile_image``, ``tactip.marker_positions``,
+  ``tactip.in_contact``, ``tactip.contact_force``: the sensor contract (simulated or real);
+- output ``query_object``: SceneGraph queries on the arm, sensor and objects (ground truth).
 
-The simulated IRC5 (``Irb120SimDriver``) runs in one of two modes chosen by the scenario:
+The driver is chosen by the config's type (its YAML tag), one ``_Apply...`` function each:
 
-- ``kinematic``: the joints are exactly the IK solution on the straight-line path; SceneGraph is
-  fed by ``MultibodyPositionToGeometryPose`` and no dynamics is integrated (fast);
-- ``dynamic``: a discrete MultibodyPlant (SAP) simulates the arm, sensor and contact; each joint
-  tracks the driver's commands through an implicit PD controller on its actuator (stiff, like the
-  IRC5's joint servos).
+- ``!Irb120SimDriver``: the simulated IRC5, ``kinematic`` (the joints are the IK solution on the
+  straight-line path; no dynamics) or ``dynamic`` (a discrete MultibodyPlant, ``plant_config``,
+  tracks the driver's commands through implicit PD controllers on its actuators);
+- ``!Irb120RapidDriver``: a real (or emulated) IRB 120 behind its RAPID socket server;
+- ``!Irb120LcmDriver``: an IRB 120 behind an LCM bridge, on one of ``lcm_buses``.
 
-With ``driver: !Irb120RapidDriver {host, port}`` the arm is a real (or emulated) IRB 120 behind its
-RAPID socket server (``pbts_drake.hardware.rapid_driver``): the plant then only shows the arm at
-its measured joints and carries the simulated TacTip and objects (hardware-in-the-loop), and the
-exported ports are the same.
+The sensor likewise: ``!SimTactip`` (the simulated TacTip on the plant's geometry) or
+``!TactipCamera`` (a real TacTip's camera, or a video of one). With hardware the plant only shows
+the arm at its measured joints (and carries the objects for ground truth and the simulated sensor).
 
-Objects are welded to the world at their scenario poses under model instances prefixed
-``object_<i>``.
+Inner systems are found by name (``station.GetSubsystemByName``): ``irb120_driver``, ``tactip``,
+``scene_graph``, ``meshcat_visualizer`` (with a Meshcat) and, in dynamic mode, ``plant``. Objects
+are welded to the world at their poses under model instances named ``object_<i>::<model>``.
 """
 
 from __future__ import annotations
@@ -33,255 +33,256 @@ import logging
 from typing import Optional
 
 import numpy as np
-from pydrake.geometry import (
-    GeometryId, Meshcat, MeshcatVisualizer, MeshcatVisualizerParams, Role,
-    SceneGraph,
-)
+from pydrake.geometry import GeometryId, Meshcat, MeshcatVisualizer, MeshcatVisualizerParams, Role, SceneGraph
+from pydrake.lcm import DrakeLcm
 from pydrake.math import RigidTransform
 from pydrake.multibody.parsing import Parser
-from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, MultibodyPlant
-from pydrake.multibody.tree import PdControllerGains
-from pydrake.multibody.tree import ModelInstanceIndex
-from pydrake.systems.framework import Diagram, DiagramBuilder
-from pydrake.systems.primitives import Demultiplexer, Multiplexer
+from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant
+from pydrake.multibody.tree import ModelInstanceIndex, PdControllerGains
+from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem, OutputPort
+from pydrake.systems.primitives import Multiplexer
 from pydrake.systems.rendering import MultibodyPositionToGeometryPose
 
 from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
-from pbts_drake.paths import add_package
+from pbts_drake.paths import AddModelsFrom
 from pbts_drake.pose import format_pose6, to_transform
-from pbts_drake.hardware.lcm_driver import Irb120LcmDriver
-from pbts_drake.hardware.rapid_driver import Irb120RapidDriver
-from pbts_drake.scenario import Irb120LcmDriver as Irb120LcmDriverConfig
-from pbts_drake.scenario import Irb120RapidDriver as Irb120RapidDriverConfig
-from pbts_drake.scenario import Scenario
-from pbts_drake.systems.irb120_sim_driver import Irb120SimDriver
+from pbts_drake.scenario import (
+    Irb120LcmDriver, Irb120RapidDriver, Irb120SimDriver, SensorMount, StationConfig)
+from pbts_drake.sensor.config import SimTactip, TactipCamera
 from pbts_drake.sensor.contact import TACTIP_RENDERER, EnsureHydroelastic, MakeTactipRenderEngine, primitive_ids
-from pbts_drake.systems.sensor_pose import SensorPoseFromJoints
-from pbts_drake.systems.tactip_sensor import TactipSensor
+from pbts_drake.systems.arm_driver import ArmDriverSystem
 
 logger = logging.getLogger(__name__)
 
 ARM_JOINTS = [f"joint_{i}" for i in range(1, 7)]
 SENSOR_FRAME = "tactip_tip"
 OBJECT_PREFIX = "object_"
+DRIVER_NAME = "irb120_driver"
+SENSOR_NAME = "tactip"
+SENSOR_OUTPUT_PORTS = ("camera_image", "tactile_image", "marker_positions", "in_contact", "contact_force")
 
 
-def _add_arm_and_sensor(plant: MultibodyPlant, scenario: Scenario) -> tuple[ModelInstanceIndex, ModelInstanceIndex]:
+def _add_arm_and_mount(plant: MultibodyPlant, mount: SensorMount) -> tuple[ModelInstanceIndex, ModelInstanceIndex]:
     parser = Parser(plant)
-    add_package(parser.package_map())
-    (arm,) = parser.AddModels(url="package://pbts_drake/irb120/irb120.sdf")
+    (arm,) = AddModelsFrom(parser, "package://pbts_drake/irb120/irb120.sdf", "arm")
     plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("base_link", arm))
-    sensor_models = _add_models(parser, scenario.sensor.file, "sensor")
+    sensor_models = AddModelsFrom(parser, mount.file, "sensor")
     if len(sensor_models) != 1:
-        raise ValueError(f"sensor file {scenario.sensor.file} must hold one model, got {len(sensor_models)}")
+        raise ValueError(f"sensor file {mount.file} must hold one model, got {len(sensor_models)}")
     tactip = sensor_models[0]
-    mount = plant.GetBodyByName("tactip_body", tactip).body_frame()
-    plant.WeldFrames(plant.GetFrameByName("tool0", arm), mount, to_transform(scenario.sensor.mounting_offset))
+    body = plant.GetBodyByName("tactip_body", tactip).body_frame()
+    plant.WeldFrames(plant.GetFrameByName("tool0", arm), body, to_transform(mount.mounting_offset))
     return arm, tactip
 
 
-def _add_models(parser: Parser, file: str, what: str) -> list[ModelInstanceIndex]:
-    try:
-        if "://" in file:
-            return parser.AddModels(url=file)
-        return parser.AddModels(file_name=file)
-    except RuntimeError as e:
-        raise ValueError(f"cannot load the {what} model {file!r}: {e}") from None
-
-
-def _add_objects(plant: MultibodyPlant, scenario: Scenario) -> list[ModelInstanceIndex]:
+def _add_objects(plant: MultibodyPlant, config: StationConfig) -> list[ModelInstanceIndex]:
     instances = []
-    for i, spec in enumerate(scenario.objects):
-        parser = Parser(plant, f"{OBJECT_PREFIX}{i}")
-        add_package(parser.package_map())
-        models = _add_models(parser, spec.file, f"object {i}")
+    for i, spec in enumerate(config.objects):
+        models = AddModelsFrom(Parser(plant, f"{OBJECT_PREFIX}{i}"), spec.file, f"object {i}")
         if len(models) != 1:
             raise ValueError(f"object file {spec.file!r} must hold exactly one model, it holds {len(models)}")
         (instance,) = models
-        model_frame = plant.GetFrameByName("__model__", instance)
-        plant.WeldFrames(plant.world_frame(), model_frame, to_transform(spec.pose))
+        plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("__model__", instance), to_transform(spec.pose))
         instances.append(instance)
     return instances
 
 
-def MakeControlPlant(scenario: Scenario) -> MultibodyPlant:
+def _collision_ids(plant: MultibodyPlant, instances: list[ModelInstanceIndex]) -> list[GeometryId]:
+    return [g for instance in instances for b in plant.GetBodyIndices(instance)
+            for g in plant.GetCollisionGeometriesForBody(plant.get_body(b))]
+
+
+def MakeControlPlant(config: StationConfig) -> MultibodyPlant:
     """The arm and sensor alone (no objects): the model for IK and the tracking controller."""
     plant = MultibodyPlant(0.0)
-    _add_arm_and_sensor(plant, scenario)
+    _add_arm_and_mount(plant, config.mount)
     plant.Finalize()
     return plant
 
 
-def MakeKinematics(scenario: Scenario) -> Irb120Kinematics:
-    plant = MakeControlPlant(scenario)
+def MakeKinematics(config: StationConfig) -> Irb120Kinematics:
+    plant = MakeControlPlant(config)
     return Irb120Kinematics(plant, plant.GetFrameByName(SENSOR_FRAME), ARM_JOINTS)
 
 
-def SolveStartConfiguration(kinematics: Irb120Kinematics, scenario: Scenario) -> np.ndarray:
-    """Joint angles putting the sensor at the scenario's start pose."""
-    q_guess = np.radians(getattr(scenario.driver, "initial_joint_guess_deg", [0.0, 10.0, 20.0, 0.0, 60.0, 0.0]))
+def SensorInFlange(kinematics: Irb120Kinematics) -> RigidTransform:
+    """X_tool0_S: the sensor frame S in ABB's flange frame tool0 (mounting offset included)."""
+    plant = kinematics.plant
+    return plant.CalcRelativeTransform(plant.CreateDefaultContext(), plant.GetFrameByName("tool0"),
+                                       plant.GetFrameByName(SENSOR_FRAME))
+
+
+def SolveStartConfiguration(kinematics: Irb120Kinematics, config: StationConfig) -> np.ndarray:
+    """Joint angles putting the sensor at the station's start pose."""
+    q_guess = np.radians(config.driver.initial_joint_guess_deg)
     try:
-        return kinematics.Solve(to_transform(scenario.start_pose), q_guess)
+        return kinematics.Solve(to_transform(config.start_pose), q_guess)
     except UnreachablePoseError as e:
-        raise UnreachablePoseError(f"start pose {format_pose6(scenario.start_pose, 1)}: {e}") from None
+        raise UnreachablePoseError(f"start pose {format_pose6(config.start_pose, 1)}: {e}") from None
 
 
-def ObjectInstances(plant: MultibodyPlant) -> list[ModelInstanceIndex]:
-    """The model instances of the scenario's objects, in scenario order."""
-    found = []
-    for index in range(plant.num_model_instances()):
-        instance = ModelInstanceIndex(index)
-        name = plant.GetModelInstanceName(instance)
-        if name.startswith(OBJECT_PREFIX) and "::" in name:
-            found.append((int(name[len(OBJECT_PREFIX):name.index("::")]), instance))
-    return [instance for _, instance in sorted(found)]
+def ObjectGeometryIds(station: Diagram, object_index: int = 0) -> list[GeometryId]:
+    """Proximity geometries of one of the station's objects (in config order)."""
+    inspector = station.GetSubsystemByName("scene_graph").model_inspector()
+    found: dict[int, list[GeometryId]] = {}
+    for geometry_id in inspector.GetAllGeometryIds(Role.kProximity):
+        frame = inspector.GetName(inspector.GetFrameId(geometry_id))
+        if frame.startswith(OBJECT_PREFIX) and "::" in frame:
+            found.setdefault(int(frame[len(OBJECT_PREFIX):frame.index("::")]), []).append(geometry_id)
+    if object_index not in found:
+        raise IndexError(f"the station has {len(found)} object(s), no object {object_index}")
+    return found[object_index]
 
 
-def ObjectGeometryIds(plant: MultibodyPlant, object_index: int = 0) -> list[GeometryId]:
-    """Proximity geometries of one scenario object."""
-    instances = ObjectInstances(plant)
-    if not 0 <= object_index < len(instances):
-        raise IndexError(f"the station has {len(instances)} object(s), no object {object_index}")
-    ids = []
-    for body_index in plant.GetBodyIndices(instances[object_index]):
-        ids.extend(plant.GetCollisionGeometriesForBody(plant.get_body(body_index)))
-    return ids
+def StationDriver(station: Diagram) -> ArmDriverSystem:
+    """The station's arm driver (simulated, RAPID or LCM): ``irb120_driver``."""
+    return station.GetSubsystemByName(DRIVER_NAME)
 
 
-def StationPlant(station: Diagram) -> MultibodyPlant:
-    """The station's MultibodyPlant (simulated, or for visuals and geometry on hardware)."""
-    return station._pbts_plant
+def StationSensor(station: Diagram) -> LeafSystem:
+    """The station's TacTip system (simulated ``TactipSensor`` or real ``TactipCameraSensor``)."""
+    return station.GetSubsystemByName(SENSOR_NAME)
 
 
 def StationVisualizer(station: Diagram) -> Optional[MeshcatVisualizer]:
     """The station's MeshcatVisualizer, if it was built with a Meshcat."""
-    return station._pbts_visualizer
+    return station.GetSubsystemByName("meshcat_visualizer") if station.HasSubsystemNamed("meshcat_visualizer") \
+        else None
 
 
-def StationTactip(station: Diagram) -> TactipSensor:
-    """The station's simulated TacTip system."""
-    return station._pbts_tactip
+# -- the drivers ---------------------------------------------------------------------------------
 
+def _ApplySimDriver(config: Irb120SimDriver, station: StationConfig, builder: DiagramBuilder,
+                    plant: MultibodyPlant, arm: ModelInstanceIndex, kinematics: Irb120Kinematics,
+                    q_start: np.ndarray, control_period_sec: Optional[float]) -> ArmDriverSystem:
+    from pbts_drake.systems.irb120_sim_driver import Irb120SimArm
 
-def StationDriver(station: Diagram):
-    """The station's arm driver system (simulated, RAPID or LCM)."""
-    return station._pbts_driver
-
-
-def StationKinematics(station: Diagram) -> Irb120Kinematics:
-    """The IK/FK model the station's driver uses."""
-    return station._pbts_kinematics
-
-
-def MakeStation(scenario: Scenario, meshcat: Optional[Meshcat] = None) -> Diagram:
-    """Builds the simulated station Diagram for ``scenario`` (see module docstring)."""
-    scenario.validate()
-    driver_config = scenario.driver
-    builder = DiagramBuilder()
-    hardware = isinstance(driver_config, (Irb120RapidDriverConfig, Irb120LcmDriverConfig))
-    dynamic = not hardware and driver_config.mode == "dynamic"
-
+    dynamic = config.mode == "dynamic"
+    driver = builder.AddNamedSystem(DRIVER_NAME, Irb120SimArm(
+        kinematics, q_start, tcp_speed=config.tcp_speed_mm_s * 1e-3,
+        angular_speed=np.radians(config.angular_speed_deg_s),
+        interpolation_period_sec=config.interpolation_period_sec,
+        control_period_sec=control_period_sec, measured_from_plant=dynamic))
     if dynamic:
-        plant, scene_graph = AddMultibodyPlantSceneGraph(builder, time_step=driver_config.plant_time_step_sec)
-    else:
+        # The IRC5's joint servos are stiff: implicit PD on every actuator tracks the driver.
+        desired = builder.AddNamedSystem("desired_state", Multiplexer([6, 6]))
+        builder.Connect(driver.GetOutputPort("q_command"), desired.get_input_port(0))
+        builder.Connect(driver.GetOutputPort("v_command"), desired.get_input_port(1))
+        builder.Connect(desired.get_output_port(), plant.get_desired_state_input_port(arm))
+        builder.Connect(plant.get_state_output_port(arm), driver.GetInputPort("joint_state_measured"))
+        plant.SetDefaultPositions(arm, q_start)
+    return driver
+
+
+def _ApplyRapidDriver(config: Irb120RapidDriver, station: StationConfig, builder: DiagramBuilder,
+                      plant: MultibodyPlant, arm: ModelInstanceIndex, kinematics: Irb120Kinematics,
+                      q_start: np.ndarray, control_period_sec: Optional[float]) -> ArmDriverSystem:
+    from pbts_drake.hardware.rapid_driver import Irb120RapidArm
+
+    return builder.AddNamedSystem(DRIVER_NAME, Irb120RapidArm(
+        kinematics, SensorInFlange(kinematics), to_transform(station.start_pose), q_start, config))
+
+
+def _ApplyLcmDriver(config: Irb120LcmDriver, station: StationConfig, builder: DiagramBuilder,
+                    plant: MultibodyPlant, arm: ModelInstanceIndex, kinematics: Irb120Kinematics,
+                    q_start: np.ndarray, control_period_sec: Optional[float]) -> ArmDriverSystem:
+    from pbts_drake.hardware.lcm_driver import Irb120LcmArm
+
+    lcm = DrakeLcm(station.lcm_buses[config.lcm_bus])
+    return builder.AddNamedSystem(DRIVER_NAME, Irb120LcmArm(
+        kinematics, lcm, q_start, period_sec=config.period_sec,
+        max_joint_step_rad=np.radians(config.max_joint_step_deg),
+        max_step_m=config.max_step_mm * 1e-3, max_step_rad=np.radians(config.max_step_deg),
+        command_channel=config.command_channel, status_channel=config.status_channel))
+
+
+_DRIVERS = {Irb120SimDriver: _ApplySimDriver, Irb120RapidDriver: _ApplyRapidDriver, Irb120LcmDriver: _ApplyLcmDriver}
+
+
+# -- the sensors ---------------------------------------------------------------------------------
+
+def _ApplySimTactip(config: SimTactip, station: StationConfig, builder: DiagramBuilder, plant: MultibodyPlant,
+                    scene_graph: SceneGraph, tactip: ModelInstanceIndex, objects: list[ModelInstanceIndex],
+                    X_BS_measured: OutputPort) -> LeafSystem:
+    from pbts_drake.systems.tactip_sensor import TactipSensor
+
+    dome_ids = _collision_ids(plant, [tactip])
+    object_ids = _collision_ids(plant, objects)
+    EnsureHydroelastic(scene_graph, plant.get_source_id(), object_ids)
+    sensor = builder.AddNamedSystem(SENSOR_NAME, TactipSensor(
+        config, dome_ids, to_transform(station.start_pose),
+        refine_on=primitive_ids(scene_graph.model_inspector(), object_ids)))
+    builder.Connect(scene_graph.get_query_output_port(), sensor.GetInputPort("query_object"))
+    builder.Connect(X_BS_measured, sensor.GetInputPort("X_BS_measured"))
+    return sensor
+
+
+def _ApplyTactipCamera(config: TactipCamera, station: StationConfig, builder: DiagramBuilder,
+                       plant: MultibodyPlant, scene_graph: SceneGraph, tactip: ModelInstanceIndex,
+                       objects: list[ModelInstanceIndex], X_BS_measured: OutputPort) -> LeafSystem:
+    from pbts_drake.hardware.tactip_camera import TactipCameraSensor
+
+    return builder.AddNamedSystem(SENSOR_NAME, TactipCameraSensor(config))
+
+
+_SENSORS = {SimTactip: _ApplySimTactip, TactipCamera: _ApplyTactipCamera}
+
+
+def MakeStation(config: StationConfig, meshcat: Optional[Meshcat] = None, *,
+                control_period_sec: Optional[float] = None) -> Diagram:
+    """Builds the station Diagram for ``config`` (see module docstring).
+
+    ``control_period_sec``: the period of whatever commands the arm, if known (the simulated IRC5
+    warns once when a move outlasts it)."""
+    config.validate()
+    builder = DiagramBuilder()
+    dynamic = isinstance(config.driver, Irb120SimDriver) and config.driver.mode == "dynamic"
+    if dynamic:
+        plant, scene_graph = AddMultibodyPlant(config.plant_config, builder)
+    else:  # the plant only poses the geometry: it is not simulated
         scene_graph = builder.AddSystem(SceneGraph())
         plant = MultibodyPlant(0.0)
         plant.RegisterAsSourceForSceneGraph(scene_graph)
     plant.set_name("plant")
     scene_graph.set_name("scene_graph")
     scene_graph.AddRenderer(TACTIP_RENDERER, MakeTactipRenderEngine())
-    arm, tactip = _add_arm_and_sensor(plant, scenario)
+    arm, tactip = _add_arm_and_mount(plant, config.mount)
     # The TacTip's contact renderer must see the objects alone: the arm and sensor keep their
     # illustration role (Meshcat) but lose the perception role.
     for instance in (arm, tactip):
         for body_index in plant.GetBodyIndices(instance):
-            for frame_id in [plant.GetBodyFrameIdOrThrow(body_index)]:
-                for geometry_id in scene_graph.model_inspector().GetGeometries(frame_id, Role.kPerception):
-                    scene_graph.RemoveRole(plant.get_source_id(), geometry_id, Role.kPerception)
-    _add_objects(plant, scenario)
+            frame_id = plant.GetBodyFrameIdOrThrow(body_index)
+            for geometry_id in scene_graph.model_inspector().GetGeometries(frame_id, Role.kPerception):
+                scene_graph.RemoveRole(plant.get_source_id(), geometry_id, Role.kPerception)
+    objects = _add_objects(plant, config)
     if dynamic:
         for joint_name in ARM_JOINTS:  # (GetJointActuatorIndices is empty before Finalize)
             actuator = plant.GetJointActuatorByName(joint_name, arm)
             plant.get_mutable_joint_actuator(actuator.index()).set_controller_gains(
-                PdControllerGains(p=driver_config.joint_stiffness, d=driver_config.joint_damping))
+                PdControllerGains(p=config.driver.joint_stiffness, d=config.driver.joint_damping))
     plant.Finalize()
 
-    kinematics = MakeKinematics(scenario)
-    q_start = SolveStartConfiguration(kinematics, scenario)
-    if isinstance(driver_config, Irb120LcmDriverConfig):
-        from pydrake.lcm import DrakeLcm
-
-        lcm = DrakeLcm(driver_config.lcm_url)
-        driver = builder.AddNamedSystem("irb120_driver", Irb120LcmDriver(
-            kinematics, lcm, q_start, period_sec=driver_config.period_sec,
-            max_joint_step_rad=np.radians(driver_config.max_joint_step_deg),
-            max_step_m=driver_config.max_step_mm * 1e-3, max_step_rad=np.radians(driver_config.max_step_deg),
-            command_channel=driver_config.command_channel, status_channel=driver_config.status_channel))
-        driver._pbts_lcm = lcm  # kept alive with the driver
-    elif hardware:
-        # The real (or emulated) arm; the plant is for visuals and the simulated TacTip only.
-        control_plant = kinematics.plant
-        X_tool0_S = control_plant.CalcRelativeTransform(
-            control_plant.CreateDefaultContext(), control_plant.GetFrameByName("tool0"),
-            control_plant.GetFrameByName(SENSOR_FRAME))
-        driver = builder.AddNamedSystem("irb120_driver", Irb120RapidDriver(
-            kinematics, X_tool0_S, to_transform(scenario.start_pose), q_start, driver_config))
-    else:
-        driver = builder.AddNamedSystem("irb120_driver", Irb120SimDriver(
-            kinematics, q_start,
-            tcp_speed=driver_config.tcp_speed_mm_s * 1e-3,
-            angular_speed=np.radians(driver_config.angular_speed_deg_s),
-            interpolation_period_sec=driver_config.interpolation_period_sec,
-            control_period_sec=scenario.control_period_sec))
-    sensor_pose = builder.AddNamedSystem("sensor_pose", SensorPoseFromJoints(kinematics))
-
-    if dynamic:
-        # The IRC5's joint servos are stiff: implicit PD (SAP) on every actuator, no gravity sag
-        # worth the name at these gains.
-        desired = builder.AddNamedSystem("desired_state", Multiplexer([6, 6]))
-        builder.Connect(driver.GetOutputPort("q_command"), desired.get_input_port(0))
-        builder.Connect(driver.GetOutputPort("v_command"), desired.get_input_port(1))
-        builder.Connect(desired.get_output_port(), plant.get_desired_state_input_port(arm))
-        split = builder.AddNamedSystem("measured_state", Demultiplexer([6, 6]))
-        builder.Connect(plant.get_state_output_port(arm), split.get_input_port())
-        q_measured = split.get_output_port(0)
-        plant.SetDefaultPositions(arm, q_start)
-    else:
+    kinematics = MakeKinematics(config)
+    q_start = SolveStartConfiguration(kinematics, config)
+    driver = _DRIVERS[type(config.driver)](config.driver, config, builder, plant, arm, kinematics, q_start,
+                                           control_period_sec)
+    if not dynamic:
         to_geometry = builder.AddNamedSystem("plant_geometry", MultibodyPositionToGeometryPose(plant))
-        # The LCM driver reports the robot's measured joints; the others' commanded joints are where
-        # the arm is (kinematic sim, or the RAPID driver, which reads them back after each move).
-        q_measured = driver.GetOutputPort("q_measured" if driver.HasOutputPort("q_measured") else "q_command")
-        builder.Connect(q_measured, to_geometry.get_input_port())
+        builder.Connect(driver.GetOutputPort("q_measured"), to_geometry.get_input_port())
         builder.Connect(to_geometry.get_output_port(), scene_graph.get_source_pose_port(plant.get_source_id()))
-
-    builder.Connect(q_measured, sensor_pose.get_input_port())
-    dome_ids = [g for b in plant.GetBodyIndices(tactip) for g in plant.GetCollisionGeometriesForBody(plant.get_body(b))]
-    object_ids = [g for i in range(len(scenario.objects)) for g in ObjectGeometryIds(plant, i)]
-    EnsureHydroelastic(scene_graph, plant.get_source_id(), object_ids)
-    sensor = builder.AddNamedSystem("tactip", TactipSensor(
-        scenario.sensor.tactip, dome_ids, to_transform(scenario.start_pose),
-        refine_on=primitive_ids(scene_graph.model_inspector(), object_ids)))
-    builder.Connect(scene_graph.get_query_output_port(), sensor.GetInputPort("query_object"))
-    builder.Connect(sensor_pose.get_output_port(), sensor.GetInputPort("X_BS_measured"))
-    visualizer = None
+    sensor = _SENSORS[type(config.sensor)](config.sensor, config, builder, plant, scene_graph, tactip, objects,
+                                           driver.GetOutputPort("X_BS_measured"))
     if meshcat is not None:
         visualizer = MeshcatVisualizer.AddToBuilder(
             builder, scene_graph, meshcat, MeshcatVisualizerParams(role=Role.kIllustration, prefix="station"))
+        visualizer.set_name("meshcat_visualizer")
 
     builder.ExportInput(driver.GetInputPort("X_BS_command"), "irb120.X_BS_command")
-    builder.ExportOutput(sensor_pose.get_output_port(), "irb120.X_BS_measured")
-    builder.ExportOutput(q_measured, "irb120.q_measured")
-    builder.ExportOutput(driver.GetOutputPort("q_command"), "irb120.q_command")
-    builder.ExportOutput(driver.GetOutputPort("X_BS_goal"), "irb120.X_BS_goal")
-    for name in ("camera_image", "tactile_image", "marker_positions", "in_contact", "contact_force"):
+    for name in ("X_BS_measured", "q_measured", "status"):
+        builder.ExportOutput(driver.GetOutputPort(name), f"irb120.{name}")
+    for name in SENSOR_OUTPUT_PORTS:
         builder.ExportOutput(sensor.GetOutputPort(name), f"tactip.{name}")
     builder.ExportOutput(scene_graph.get_query_output_port(), "query_object")
     station = builder.Build()
     station.set_name("station")
-    # Kept on the Python object: MultibodyPositionToGeometryPose does not own the plant.
-    station._pbts_plant = plant
-    station._pbts_kinematics = kinematics
-    station._pbts_visualizer = visualizer
-    station._pbts_tactip = sensor
-    station._pbts_driver = driver
     return station

@@ -47,8 +47,8 @@ def test_the_simulated_sensor_is_mirror_symmetric(feature):
     """A mirrored touch (pose and displacement) gives the mirrored image, up to a few pixels
     (the noise-free sensor; 0.2 % of the pixels)."""
     scenario = CollectionScenario(feature)
-    scenario.sensor.tactip.noise_std = 0.0
-    scenario.sensor.tactip.brightness_variation = 0.0
+    scenario.station.sensor.noise_std = 0.0
+    scenario.station.sensor.brightness_variation = 0.0
     station = _Station(scenario)
     X_BF = FeatureFrame(scenario, feature)
     up = X_BF.rotation().col(2)

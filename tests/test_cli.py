@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pbts_drake.cli import _scenarios_file, main
+from pbts_drake.cli import main
+from pbts_drake.paths import scenarios_file
 from pbts_drake.experiments.servo import TRAJECTORY_COLUMNS
 from pbts_drake.paths import sdf_dir
 from pbts_drake.scenario import LoadScenario
@@ -56,7 +57,7 @@ def pose_arg(values):
 
 
 def paper(name):
-    return LoadScenario(filename=_scenarios_file(), scenario_name=name)
+    return LoadScenario(filename=scenarios_file(), scenario_name=name)
 
 
 def servo_ok(capsys, out: Path, *args):
@@ -115,13 +116,13 @@ def test_trajectory_has_one_row_per_step_at_the_control_period(default_run):
 def test_trajectory_starts_at_the_paper_start_pose(default_run):
     _, _, rows, summary = default_run
     sphere = paper("sphere")
-    np.testing.assert_allclose(pose_of(rows[0], "bs"), sphere.start_pose, atol=1e-5)
+    np.testing.assert_allclose(pose_of(rows[0], "bs"), sphere.station.start_pose, atol=1e-5)
     # The start pose is 3 mm deep on the apex: F_P_S = (0, 0, -3; 0, 0, 0).
     np.testing.assert_allclose(pose_of(rows[0], "true"), [0, 0, -3, 0, 0, 0], atol=1e-3)
     # The oracle estimate is the ground truth.
     for row in rows:
         np.testing.assert_allclose(pose_of(row, "est"), pose_of(row, "true"), atol=1e-5)
-    assert summary["reference"] == pytest.approx(sphere.feature.reference)
+    assert summary["reference"] == pytest.approx(sphere.experiment.feature.reference)
     assert summary["feature"] == "surface"
     # The controller moves the sensor: its measured pose changes over the run.
     assert np.ptp(column(rows, "bs_x_mm")) > 1.0
@@ -148,9 +149,9 @@ def test_feature_edge_uses_the_disk_scenario(tmp_path, capsys):
     assert summary["feature"] == "edge"
     assert summary["object"].endswith("disk.sdf")
     assert set(summary["predicted_components"]) == {"x", "z", "alpha", "beta", "gamma"}
-    assert summary["reference"] == pytest.approx(disk.feature.reference)
+    assert summary["reference"] == pytest.approx(disk.experiment.feature.reference)
     assert len(rows) == 10
-    np.testing.assert_allclose(pose_of(rows[0], "bs"), disk.start_pose, atol=1e-5)
+    np.testing.assert_allclose(pose_of(rows[0], "bs"), disk.station.start_pose, atol=1e-5)
     # On the rim 3 mm below the top: the edge ground truth is defined (finite) at every step.
     assert np.all(np.isfinite(column(rows, "true_x_mm")))
     assert column(rows, "true_z_mm")[0] == pytest.approx(-3.0, abs=0.05)
@@ -164,7 +165,7 @@ def test_reference_overrides_the_scenario(tmp_path, capsys):
 
 
 def test_start_overrides_the_scenario(tmp_path, capsys):
-    start = np.array(paper("sphere").start_pose) + [0, 0, -1, 0, 0, 0]  # 4 mm deep
+    start = np.array(paper("sphere").station.start_pose) + [0, 0, -1, 0, 0, 0]  # 4 mm deep
     _, rows, _, _ = servo_ok(capsys, tmp_path, "--start", pose_arg(start), "--steps", "5")
     np.testing.assert_allclose(pose_of(rows[0], "bs"), start, atol=1e-5)
     assert column(rows, "true_z_mm")[0] == pytest.approx(-4.0, abs=1e-3)
@@ -175,8 +176,8 @@ def test_object_file_and_pose(tmp_path, capsys):
     assert sphere_sdf.is_file()
     shift = np.array([-10, 10, -10, 0, 0, 0], dtype=float)
     scenario = paper("sphere")
-    object_pose = np.array(scenario.objects[0].pose) + shift
-    start = np.array(scenario.start_pose) + shift
+    object_pose = np.array(scenario.station.objects[0].pose) + shift
+    start = np.array(scenario.station.start_pose) + shift
     _, rows, summary, _ = servo_ok(capsys, tmp_path, "--object", sphere_sdf, "--object-pose", pose_arg(object_pose),
                                    "--start", pose_arg(start), "--steps", "6")
     assert Path(summary["object"]) == sphere_sdf.resolve()
@@ -187,7 +188,7 @@ def test_object_file_and_pose(tmp_path, capsys):
 
 def test_object_pose_alone_moves_the_scenario_object(tmp_path, capsys):
     scenario = paper("sphere")
-    lowered = np.array(scenario.objects[0].pose) + [0, 0, -1, 0, 0, 0]
+    lowered = np.array(scenario.station.objects[0].pose) + [0, 0, -1, 0, 0, 0]
     _, rows, _, _ = servo_ok(capsys, tmp_path, "--object-pose", pose_arg(lowered), "--steps", "3")
     # The object 1 mm lower makes the start pose 2 mm deep instead of 3.
     assert column(rows, "true_z_mm")[0] == pytest.approx(-2.0, abs=1e-3)
@@ -195,22 +196,24 @@ def test_object_pose_alone_moves_the_scenario_object(tmp_path, capsys):
 
 SCENARIO_YAML = """\
 mine:
-  objects:
-  - file: package://pbts_drake/objects/sphere.sdf
-    pose: {object_pose}
-  feature: {{name: surface, reference: [0.5, 0, -2, 0, 0, 0]}}
-  start_pose: {start}
-  steps: 7
+  station:
+    objects:
+    - file: package://pbts_drake/objects/sphere.sdf
+      pose: {object_pose}
+    start_pose: {start}
+  experiment:
+    feature: {{name: surface, reference: [0.5, 0, -2, 0, 0, 0]}}
+    steps: 7
 other:
-  steps: 3
+  experiment: {{steps: 3}}
 """
 
 
 def test_scenario_file_and_name(tmp_path, capsys):
     scenario = paper("sphere")
     shift = np.array([5, -5, 0, 0, 0, 0], dtype=float)
-    object_pose = (np.array(scenario.objects[0].pose) + shift).tolist()
-    start = (np.array(scenario.start_pose) + shift + [0, 0, 1, 0, 0, 0]).tolist()  # 2 mm deep
+    object_pose = (np.array(scenario.station.objects[0].pose) + shift).tolist()
+    start = (np.array(scenario.station.start_pose) + shift + [0, 0, 1, 0, 0, 0]).tolist()  # 2 mm deep
     path = tmp_path / "mine.yaml"
     path.write_text(SCENARIO_YAML.format(object_pose=object_pose, start=start))
     _, rows, summary, stdout = servo_ok(capsys, tmp_path / "out", "--scenario-file", path, "--scenario-name", "mine")
@@ -223,11 +226,11 @@ def test_scenario_file_and_name(tmp_path, capsys):
 
 
 def test_scenario_file_holding_one_unnamed_scenario(tmp_path, capsys):
-    start = (np.array(paper("sphere").start_pose) + [0, 0, -1, 0, 0, 0]).tolist()
+    start = (np.array(paper("sphere").station.start_pose) + [0, 0, -1, 0, 0, 0]).tolist()
     path = tmp_path / "single.yaml"
-    path.write_text(f"steps: 4\nstart_pose: {start}\n")
+    path.write_text(f"experiment: {{steps: 4}}\nstation: {{start_pose: {start}}}\n")
     from pbts_drake.scenario import LoadScenario as load
-    assert load(filename=path).steps == 4  # the library reads it
+    assert load(filename=path).experiment.steps == 4  # the library reads it
     _, rows, _, _ = servo_ok(capsys, tmp_path / "out", "--scenario-file", path)
     assert len(rows) == 4
 
@@ -313,9 +316,9 @@ def test_missing_object_file(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("text", [
-    "mine:\n  steps: [1, 2\n",          # YAML syntax error
-    "mine:\n  steps: many\n",           # wrong type
-    "mine:\n  no_such_field: 3\n",      # unknown field
+    "mine:\n  experiment: {steps: [1, 2}\n",  # YAML syntax error
+    "mine:\n  experiment: {steps: many}\n",   # wrong type
+    "mine:\n  no_such_field: 3\n",            # unknown field
 ], ids=["syntax", "type", "unknown-field"])
 def test_malformed_scenario_yaml(tmp_path, capsys, text):
     path = tmp_path / "bad.yaml"

@@ -5,7 +5,7 @@ import pytest
 
 from pbts_drake.pose import to_transform
 from pbts_drake.scenario import ObjectSpec
-from pbts_drake.sensor.config import TactipSensorConfig
+from pbts_drake.sensor.config import SimTactip
 from pbts_drake.sensor.rig import TactipRig
 
 
@@ -16,7 +16,7 @@ def test_rendered_depth_is_the_plane_along_each_pixel_ray(size):
     pins and the contact point use) with the plane, to depth-buffer precision. A renderer whose
     rays sat half a pixel off this model would be off by about 0.1 mm here."""
     rig = TactipRig([ObjectSpec("package://pbts_drake/objects/disk.sdf", [0, 0, 0, 0, 0, 0])],
-                    TactipSensorConfig(depth_image_size=size))
+                    SimTactip(depth_image_size=size))
     probe = rig.sensor.probe
     info = probe.info
     u, v = np.meshgrid(np.arange(size), np.arange(size))

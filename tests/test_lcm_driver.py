@@ -22,43 +22,39 @@ from pydrake.systems.sensors import ImageGrey8U
 from pbts_drake.hardware.lcm_driver import (
     COMMAND_CHANNEL, IMAGE_CHANNEL, POSE_COORDS, STATUS_CHANNEL, X_BS_COMMAND_CHANNEL, X_FS_ESTIMATED_CHANNEL,
     AddTactipLcmPublishers, CommandRefusedError, DecodeCommand, DecodeImageMessage, DecodePoseSignal,
-    DecodeStatus, Irb120LcmDriver, Irb120LcmEmulator, MakeCommandMessage,
+    DecodeStatus, Irb120LcmArm, Irb120LcmEmulator, MakeCommandMessage,
 )
 from pbts_drake.kinematics import UnreachablePoseError
 from pbts_drake.pose import to_transform
 from pbts_drake.scenario import Scenario
 from pbts_drake.station import MakeKinematics, SolveStartConfiguration
-from pbts_drake.systems.sensor_pose import SensorPoseFromJoints
 
 PERIOD = 0.01
-START = list(Scenario().start_pose)  # the default scenario's start pose (mm, deg)
+START = list(Scenario().station.start_pose)  # the default scenario's start pose (mm, deg)
 NEARBY = list(np.add(START, [4.0, 2.0, -3.0, 3.0, -2.0, 4.0]))  # a few mm and degrees away: an allowed step
 UDPM_URL = "udpm://239.255.76.67:7667?ttl=0"
 
 
 @pytest.fixture(scope="module")
 def kinematics():
-    return MakeKinematics(Scenario())
+    return MakeKinematics(Scenario().station)
 
 
 @pytest.fixture(scope="module")
 def q_start(kinematics):
-    return SolveStartConfiguration(kinematics, Scenario())
+    return SolveStartConfiguration(kinematics, Scenario().station)
 
 
 class Rig:
-    """The driver and the sensor-pose FK in a diagram, as the station wires them."""
+    """The driver in a diagram, its ports exported."""
 
     def __init__(self, kinematics, lcm, q_initial, X_command, **driver_options):
         builder = DiagramBuilder()
-        self.driver = builder.AddNamedSystem("irb120_driver", Irb120LcmDriver(
+        self.driver = builder.AddNamedSystem("irb120_driver", Irb120LcmArm(
             kinematics, lcm, q_initial, period_sec=PERIOD, **driver_options))
-        pose = builder.AddNamedSystem("sensor_pose", SensorPoseFromJoints(kinematics))
-        builder.Connect(self.driver.GetOutputPort("q_measured"), pose.get_input_port())
         builder.ExportInput(self.driver.GetInputPort("X_BS_command"), "X_BS_command")
-        for name in ("q_measured", "q_command", "X_BS_goal"):
+        for name in ("q_measured", "q_command", "X_BS_goal", "X_BS_measured", "status"):
             builder.ExportOutput(self.driver.GetOutputPort(name), name)
-        builder.ExportOutput(pose.get_output_port(), "X_BS_measured")
         self.diagram = builder.Build()
         self.simulator = Simulator(self.diagram)
         self.context = self.simulator.get_mutable_context()
@@ -299,14 +295,17 @@ def test_udpm_bus_with_lcm_logger(kinematics, q_start, tmp_path):
 
 
 def test_lcm_station_exports_the_sim_ports():
+    from pydrake.lcm import DrakeLcmParams
+
     from pbts_drake.scenario import Irb120LcmDriver, Scenario
     from pbts_drake.station import MakeStation
 
     from test_station import EXPORTED_INPUTS, EXPORTED_OUTPUTS, _ports
 
     scenario = Scenario()
-    scenario.driver = Irb120LcmDriver(lcm_url="memq://")
-    inputs, outputs = _ports(MakeStation(scenario.validate()))
+    scenario.station.driver = Irb120LcmDriver()
+    scenario.station.lcm_buses = {"default": DrakeLcmParams(lcm_url="memq://")}
+    inputs, outputs = _ports(MakeStation(scenario.validate().station))
     assert inputs == EXPORTED_INPUTS and outputs == EXPORTED_OUTPUTS
 
 
@@ -314,12 +313,12 @@ def test_servo_publishes_image_estimate_and_command_on_lcm(tmp_path):
     from pydrake.lcm import DrakeLcm
     from pydrake.systems.analysis import Simulator
 
-    from pbts_drake.cli import _scenarios_file
+    from pbts_drake.paths import scenarios_file
     from pbts_drake.experiments.servo import BuildServoDiagram
     from pbts_drake.scenario import LoadScenario
 
-    scenario = LoadScenario(filename=_scenarios_file(), scenario_name="sphere")
-    scenario.lcm_url = "memq://"
+    scenario = LoadScenario(filename=scenarios_file(), scenario_name="sphere")
+    scenario.experiment.lcm_url = "memq://"
     servo = BuildServoDiagram(scenario)
     lcm = servo.lcm
     received = {"TACTIP_IMAGE": 0, "PBTS_X_FS_ESTIMATED": 0, "PBTS_X_BS_COMMAND": 0}

@@ -6,7 +6,7 @@ comments; see the README's PoseNet results)."""
 import numpy as np
 import pytest
 
-from pbts_drake.cli import _scenarios_file
+from pbts_drake.paths import scenarios_file
 from pbts_drake.experiments.plots import ReadTrajectory
 from pbts_drake.experiments.servo import RunServo
 from pbts_drake.paths import models_dir
@@ -16,12 +16,12 @@ SETTLE = 10
 
 
 def _scenario(name, reference=None, steps=None):
-    scenario = LoadScenario(filename=_scenarios_file(), scenario_name=name)
-    scenario.estimator = "posenet"
+    scenario = LoadScenario(filename=scenarios_file(), scenario_name=name)
+    scenario.experiment.estimator = "posenet"
     if reference is not None:
-        scenario.feature.reference = list(reference)
+        scenario.experiment.feature.reference = list(reference)
     if steps is not None:
-        scenario.steps = steps
+        scenario.experiment.steps = steps
     return scenario.validate()
 
 
@@ -79,7 +79,7 @@ def test_the_loop_alone_runs_without_ground_truth_or_loggers():
     measured = servo.station.GetOutputPort("irb120.X_BS_measured")
     station_context = servo.station.GetMyContextFromRoot(simulator.get_context())
     start = transform_to_vector(measured.Eval(station_context))
-    simulator.AdvanceTo(4 * scenario.control_period_sec)
+    simulator.AdvanceTo(4 * scenario.experiment.control_period_sec)
     moved = transform_to_vector(measured.Eval(station_context))
     assert np.linalg.norm(moved[:3] - start[:3]) > 1e-3  # the loop slid the sensor (>1 mm)
 
@@ -88,6 +88,6 @@ def test_the_oracle_loop_needs_the_ground_truth():
     from pbts_drake.experiments.servo import BuildServoDiagram
 
     scenario = _scenario("sphere", steps=5)
-    scenario.estimator = "oracle"
+    scenario.experiment.estimator = "oracle"
     with pytest.raises(ValueError, match="ground truth"):
         BuildServoDiagram(scenario, record=False)

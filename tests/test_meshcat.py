@@ -11,10 +11,10 @@ import pytest
 from pydrake.geometry import Cylinder, Meshcat, Sphere
 from pydrake.systems.analysis import Simulator
 
-from pbts_drake.cli import _scenarios_file
+from pbts_drake.paths import scenarios_file
 from pbts_drake.experiments.servo import BuildServoDiagram
 from pbts_drake.scenario import LoadScenario
-from pbts_drake.station import ObjectGeometryIds, StationPlant
+from pbts_drake.station import ObjectGeometryIds
 from pbts_drake.systems.servo_visualizer import ServoVisualizer
 
 STEPS = 10
@@ -29,14 +29,14 @@ def meshcat():
 
 def run(meshcat, name: str, steps: int = STEPS):
     """Clears Meshcat and simulates ``steps`` control steps of a paper scenario drawn into it."""
-    scenario = LoadScenario(filename=_scenarios_file(), scenario_name=name)
-    scenario.steps = steps
+    scenario = LoadScenario(filename=scenarios_file(), scenario_name=name)
+    scenario.experiment.steps = steps
     meshcat.Delete()
     servo = BuildServoDiagram(scenario, meshcat)
     assert servo.visualizer is not None
     simulator = Simulator(servo.diagram)
     simulator.Initialize()
-    simulator.AdvanceTo((steps - 1) * scenario.control_period_sec)
+    simulator.AdvanceTo((steps - 1) * scenario.experiment.control_period_sec)
     return scenario, servo
 
 
@@ -61,11 +61,9 @@ def packed_transform(meshcat, path: str) -> np.ndarray:
 def object_geometry(servo):
     """(shape, X_BG) of the scenario object's one collision geometry, as the station's SceneGraph holds it."""
     station = servo.station
-    plant = StationPlant(station)
     inspector = station.GetSubsystemByName("scene_graph").model_inspector()
-    (geometry,) = ObjectGeometryIds(plant, 0)
-    body = plant.GetBodyFromFrameId(inspector.GetFrameId(geometry))
-    X_BG = plant.EvalBodyPoseInWorld(plant.CreateDefaultContext(), body) @ inspector.GetPoseInFrame(geometry)
+    (geometry,) = ObjectGeometryIds(station, 0)
+    X_BG = station.GetOutputPort("query_object").Eval(station.CreateDefaultContext()).GetPoseInWorld(geometry)
     return inspector.GetShape(geometry), X_BG
 
 
@@ -102,7 +100,7 @@ def test_servo_path_and_surface_triads(meshcat):
     assert isinstance(shape, Sphere)
     radius = shape.radius()
     centre = X_BG.translation()
-    np.testing.assert_allclose(centre, np.array(scenario.objects[0].pose[:3]) * 1e-3, atol=1e-12)
+    np.testing.assert_allclose(centre, np.array(scenario.station.objects[0].pose[:3]) * 1e-3, atol=1e-12)
     origins = []
     for step in range(STEPS):
         X = packed_transform(meshcat, frame_path(step, "surface_normal"))

@@ -175,10 +175,10 @@ def _scenario_names():
 @pytest.mark.parametrize("name", _scenario_names())
 def test_oracle_servo_on_each_object(tmp_path, name):
     scenario = LoadScenario(filename=OBJECTS_YAML, scenario_name=name)
-    assert scenario.objects[0].file == f"package://pbts_drake/objects/{name}.sdf"
-    assert scenario.feature.name == ("surface" if name in SURFACES else "edge")
-    assert 360 <= scenario.start_pose[0] <= 380 and 190 <= scenario.start_pose[2] <= 210
-    scenario.steps = SERVO_STEPS
+    assert scenario.station.objects[0].file == f"package://pbts_drake/objects/{name}.sdf"
+    assert scenario.experiment.feature.name == ("surface" if name in SURFACES else "edge")
+    assert 360 <= scenario.station.start_pose[0] <= 380 and 190 <= scenario.station.start_pose[2] <= 210
+    scenario.experiment.steps = SERVO_STEPS
     summary = RunServo(scenario, tmp_path)
     assert summary["completed"], summary["error"]
     data = ReadTrajectory(tmp_path / "trajectory.csv")

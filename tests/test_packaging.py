@@ -81,10 +81,10 @@ CHECK_INSTALLED = textwrap.dedent("""\
     plant.Finalize()
     assert plant.num_positions(arm) == 6, plant.num_positions(arm)  # the six revolute joints
     assert plant.HasBodyNamed("tactip_body", tactip)
-    from pbts_drake.cli import _scenarios_file
-    assert _scenarios_file().resolve().is_relative_to(site)
+    from pbts_drake.paths import scenarios_file
+    assert scenarios_file().resolve().is_relative_to(site)
     from pbts_drake.scenario import LoadScenario
-    LoadScenario(filename=_scenarios_file(), scenario_name="disk")
+    LoadScenario(filename=scenarios_file(), scenario_name="disk")
     print("OK", sdf)
 """)
 

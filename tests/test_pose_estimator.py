@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from pydrake.systems.sensors import ImageGrey8U
 
-from pbts_drake.sensor.config import TactipSensorConfig
+from pbts_drake.sensor.config import SimTactip
 from pbts_drake.systems.pose_estimator import NoContactError, PoseEstimator
 
 
@@ -16,7 +16,7 @@ def _image(array):
 
 def test_estimate_from_an_image(tiny_model):
     model_dir, data = tiny_model
-    estimator = PoseEstimator(model_dir, "edge", TactipSensorConfig())
+    estimator = PoseEstimator(model_dir, "edge", SimTactip())
     context = estimator.CreateDefaultContext()
     image = data.images[0, 0].numpy()
     estimator.GetInputPort("tactile_image").FixValue(context, _image(image))
@@ -36,10 +36,10 @@ def test_threads_set_torch_intra_op_threads(tiny_model):
     before = torch.get_num_threads()
     try:
         image = data.images[0, 0].numpy()
-        two = PoseEstimator(model_dir, "edge", TactipSensorConfig(), threads=2)
+        two = PoseEstimator(model_dir, "edge", SimTactip(), threads=2)
         assert torch.get_num_threads() == 2
         on_two = two.predictor.predict_one(image)
-        one = PoseEstimator(model_dir, "edge", TactipSensorConfig())
+        one = PoseEstimator(model_dir, "edge", SimTactip())
         assert torch.get_num_threads() == 1
         np.testing.assert_allclose(one.predictor.predict_one(image), on_two, atol=1e-5)
     finally:
@@ -48,7 +48,7 @@ def test_threads_set_torch_intra_op_threads(tiny_model):
 
 def test_no_contact_is_a_clear_error(tiny_model):
     model_dir, data = tiny_model
-    estimator = PoseEstimator(model_dir, "edge", TactipSensorConfig())
+    estimator = PoseEstimator(model_dir, "edge", SimTactip())
     context = estimator.CreateDefaultContext()
     estimator.GetInputPort("tactile_image").FixValue(context, _image(data.images[0, 0].numpy()))
     estimator.GetInputPort("in_contact").FixValue(context, [0.0])
@@ -59,10 +59,10 @@ def test_no_contact_is_a_clear_error(tiny_model):
 def test_mismatched_feature_or_sensor_is_refused(tiny_model):
     model_dir, _ = tiny_model
     with pytest.raises(ValueError, match="feature 'surface'"):
-        PoseEstimator(model_dir, "surface", TactipSensorConfig())
+        PoseEstimator(model_dir, "surface", SimTactip())
     with pytest.raises(ValueError, match="pin_length_mm"):
-        PoseEstimator(model_dir, "edge", TactipSensorConfig(pin_length_mm=2.0))
-    config = TactipSensorConfig()
+        PoseEstimator(model_dir, "edge", SimTactip(pin_length_mm=2.0))
+    config = SimTactip()
     config.image_processing.size = 96
     with pytest.raises(ValueError, match="image size 96"):
         PoseEstimator(model_dir, "edge", config)
@@ -75,4 +75,4 @@ def test_corrupt_model_file_is_refused(tiny_model, tmp_path):
     (broken / "meta.json").write_text((model_dir / "meta.json").read_text())
     (broken / "model.pt").write_bytes(b"not a torch file")
     with pytest.raises(ValueError, match="model.pt"):
-        PoseEstimator(broken, "edge", TactipSensorConfig())
+        PoseEstimator(broken, "edge", SimTactip())

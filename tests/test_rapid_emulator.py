@@ -22,12 +22,12 @@ from pbts_drake.hardware.rapid_protocol import (
 
 TCP = (0.0, 0.0, 89.1, 1.0, 0.0, 0.0, 0.0)  # the TacTip apex, z out of the flange (tool0)
 DOWN = (0.0, 0.0, 1.0, 0.0)  # tool z pointing down: 180 deg about y
-START_APEX = tuple(Scenario().start_pose[:3])  # the default scenario's start pose of the apex
+START_APEX = tuple(Scenario().station.start_pose[:3])  # the default scenario's start pose of the apex
 
 
 @pytest.fixture(scope="module")
 def model():
-    return Irb120Model.FromScenario()
+    return Irb120Model.FromStation()
 
 
 @pytest.fixture

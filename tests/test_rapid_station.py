@@ -5,7 +5,8 @@ import struct
 import numpy as np
 import pytest
 
-from pbts_drake.cli import _scenarios_file, main
+from pbts_drake.cli import main
+from pbts_drake.paths import scenarios_file
 from pbts_drake.experiments.plots import ReadTrajectory
 from pbts_drake.experiments.servo import RunServo
 from pbts_drake.hardware.rapid_emulator import RapidEmulator
@@ -25,10 +26,10 @@ def emulator():
 
 
 def _scenario(emulator, steps=30):
-    scenario = LoadScenario(filename=_scenarios_file(), scenario_name="sphere")
+    scenario = LoadScenario(filename=scenarios_file(), scenario_name="sphere")
     host, port = emulator.address
-    scenario.driver = Irb120RapidDriver(host=host, port=port)
-    scenario.steps = steps
+    scenario.station.driver = Irb120RapidDriver(host=host, port=port)
+    scenario.experiment.steps = steps
     return scenario.validate()
 
 
@@ -37,7 +38,7 @@ def _moves(emulator):
 
 
 def test_hardware_station_exports_the_sim_ports(emulator):
-    inputs, outputs = _ports(MakeStation(_scenario(emulator)))
+    inputs, outputs = _ports(MakeStation(_scenario(emulator).station))
     assert inputs == EXPORTED_INPUTS and outputs == EXPORTED_OUTPUTS
 
 
@@ -45,8 +46,8 @@ def test_servo_over_rapid_traces_the_sphere_as_the_simulation_does(emulator, tmp
     summary = RunServo(_scenario(emulator, 40), tmp_path / "hil")
     assert summary["completed"], summary["error"]
     hil = ReadTrajectory(tmp_path / "hil" / "trajectory.csv")
-    sim_scenario = LoadScenario(filename=_scenarios_file(), scenario_name="sphere")
-    sim_scenario.steps = 40
+    sim_scenario = LoadScenario(filename=scenarios_file(), scenario_name="sphere")
+    sim_scenario.experiment.steps = 40
     RunServo(sim_scenario, tmp_path / "sim")
     sim = ReadTrajectory(tmp_path / "sim" / "trajectory.csv")
     assert np.max(np.abs(hil["true_z_mm"][10:] + 3)) < 0.05
@@ -67,7 +68,7 @@ def test_servo_over_rapid_traces_the_sphere_as_the_simulation_does(emulator, tmp
 @pytest.mark.parametrize("fault", ["close_mid_move", "ack0_next", "truncate_next_reply"])
 def test_each_fault_stops_the_run_and_keeps_the_trajectory(emulator, tmp_path, fault):
     scenario = _scenario(emulator, 30)
-    scenario.driver.move_timeout_sec = 1.0
+    scenario.station.driver.move_timeout_sec = 1.0
 
     def arm_fault_after_moves(n):
         import threading, time
@@ -96,7 +97,7 @@ def test_each_fault_stops_the_run_and_keeps_the_trajectory(emulator, tmp_path, f
 
 def test_stall_past_the_timeout_stops_the_run(emulator, tmp_path):
     scenario = _scenario(emulator, 20)
-    scenario.driver.move_timeout_sec = 0.3
+    scenario.station.driver.move_timeout_sec = 0.3
     emulator.inject("stall_next", stall_s=2.0)  # the very first move (to the start pose) stalls
     summary = RunServo(scenario, tmp_path)
     assert "timed out" in summary["error"] or "Timeout" in summary["error"]
@@ -104,8 +105,8 @@ def test_stall_past_the_timeout_stops_the_run(emulator, tmp_path):
 
 def test_workspace_violation_is_refused_before_a_byte_is_sent(emulator, tmp_path):
     scenario = _scenario(emulator, 60)
-    scenario.driver.workspace_max_mm = [560.0, 300.0, 450.0]
-    scenario.driver.workspace_min_mm = [150.0, -300.0, 200.0]  # the sphere run goes below 200 mm
+    scenario.station.driver.workspace_max_mm = [560.0, 300.0, 450.0]
+    scenario.station.driver.workspace_min_mm = [150.0, -300.0, 200.0]  # the sphere run goes below 200 mm
     summary = RunServo(scenario, tmp_path)
     assert "outside the workspace box" in summary["error"]
     for raw in _moves(emulator):

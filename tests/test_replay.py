@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from pbts_drake.cli import _scenarios_file
+from pbts_drake.paths import scenarios_file
 from pbts_drake.experiments.replay import ReplayLog
 from pbts_drake.experiments.servo import RunServo
 from pbts_drake.scenario import LoadScenario
@@ -24,13 +24,13 @@ def test_recorded_run_replays_to_the_same_estimates(tiny_model, tmp_path):
     if logger_exe is None:
         pytest.skip("lcm-logger is not on the PATH")
     model_dir, _ = tiny_model
-    scenario = LoadScenario(filename=_scenarios_file(), scenario_name="disk")
-    scenario.estimator, scenario.model, scenario.steps = "posenet", str(model_dir), 8
-    scenario.driver.tcp_speed_mm_s = scenario.driver.angular_speed_deg_s = 500.0  # moves end within a step
+    scenario = LoadScenario(filename=scenarios_file(), scenario_name="disk")
+    scenario.experiment.estimator, scenario.experiment.model, scenario.experiment.steps = "posenet", str(model_dir), 8
+    scenario.station.driver.tcp_speed_mm_s = scenario.station.driver.angular_speed_deg_s = 500.0  # moves end within a step
     port = 7667 + int(uuid.uuid4().int % 500)  # a private port: other runs may share the group
-    scenario.lcm_url = UDPM.replace("7667", str(port))
+    scenario.experiment.lcm_url = UDPM.replace("7667", str(port))
     log = tmp_path / "run.lcmlog"
-    recorder = subprocess.Popen([logger_exe, f"--lcm-url={scenario.lcm_url}", "-f", "-q", "--flush-interval=20",
+    recorder = subprocess.Popen([logger_exe, f"--lcm-url={scenario.experiment.lcm_url}", "-f", "-q", "--flush-interval=20",
                                  str(log)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         time.sleep(0.5)

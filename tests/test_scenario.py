@@ -9,26 +9,39 @@ import numpy as np
 import pytest
 
 from pbts_drake.features import FeatureConfig, resolve_feature
-from pbts_drake.scenario import Irb120SimDriver, LoadScenario, ObjectSpec, Scenario, SensorMount, replace
+from pbts_drake.scenario import Irb120SimDriver, LoadScenario, ObjectSpec, Scenario, SensorMount, StationConfig, replace
 
 SDF_DIR = Path(str(files("pbts_drake.sdf")))
 PAPER_YAML = Path(str(files("pbts_drake.scenarios"))) / "paper.yaml"
 
 NAMED = """
 slow:
-  control_period_sec: 0.5
-  steps: 3
+  experiment:
+    control_period_sec: 0.5
+    steps: 3
 edge_run:
-  objects:
-  - file: package://pbts_drake/objects/disk.sdf
-    pose: [350, 0, 200, 0, 0, 0]
-  feature:
-    name: edge
-    reference: [1, 1, -3, 0, 0, 0]
-    kp: [1, 1, 1, 1, 1, 1]
-  start_pose: [405, 0, 197, 0, 0, 0]
-  driver: {mode: dynamic, tcp_speed_mm_s: 50}
+  station:
+    objects:
+    - file: package://pbts_drake/objects/disk.sdf
+      pose: [350, 0, 200, 0, 0, 0]
+    start_pose: [405, 0, 197, 0, 0, 0]
+    driver: {mode: dynamic, tcp_speed_mm_s: 50}
+  experiment:
+    feature:
+      name: edge
+      reference: [1, 1, -3, 0, 0, 0]
+      kp: [1, 1, 1, 1, 1, 1]
 """
+STATION_KEYS = ("objects", "mount", "sensor", "driver", "start_pose", "plant_config", "lcm_buses")
+
+
+def split(text: str) -> str:
+    """One-line flat YAML (``driver: {...}``) put under its part, ``station:`` or ``experiment:``."""
+    key = text.split(":", 1)[0].strip()
+    if text.startswith("-") or ":" not in text:
+        return text
+    part = "station" if key in STATION_KEYS else "experiment"
+    return part + ":\n" + "\n".join("  " + line for line in text.splitlines())
 
 
 # --- defaults ------------------------------------------------------------------------------------
@@ -38,17 +51,17 @@ def test_empty_mapping_gives_the_dataclass_defaults():
     s = LoadScenario(data="{}")
     assert isinstance(s, Scenario)
     assert s == Scenario()
-    assert s.control_period_sec == 0.1
-    assert s.estimator == "oracle"
-    assert s.driver.mode == "kinematic"
-    assert s.feature.name == "surface"
-    assert len(s.objects) == 1 and s.objects[0].file.endswith("sphere.sdf")
-    assert len(s.start_pose) == 6 and s.sensor.mounting_offset == [0.0] * 6
-    assert s.edge_probe_depth_mm is None
+    assert s.experiment.control_period_sec == 0.1
+    assert s.experiment.estimator == "oracle"
+    assert s.station.driver.mode == "kinematic"
+    assert s.experiment.feature.name == "surface"
+    assert len(s.station.objects) == 1 and s.station.objects[0].file.endswith("sphere.sdf")
+    assert len(s.station.start_pose) == 6 and s.station.mount.mounting_offset == [0.0] * 6
+    assert s.experiment.edge_probe_depth_mm is None
 
 
 def test_default_feature_resolves_to_the_paper_surface():
-    f = resolve_feature(LoadScenario(data="{}").feature)
+    f = resolve_feature(LoadScenario(data="{}").experiment.feature)
     np.testing.assert_array_equal(f.kp, [1, 1, 0.5, 0.5, 0.5, 1])
     np.testing.assert_array_equal(f.reference, [0, 1, -3, 0, 0, 0])
 
@@ -56,31 +69,31 @@ def test_default_feature_resolves_to_the_paper_surface():
 def test_default_start_pose_is_on_the_sphere_apex_3mm_deep():
     """The defaults are one consistent experiment: start = sphere centre + radius - 3 mm, upright."""
     s = Scenario()
-    assert s.objects[0].file == "package://pbts_drake/objects/sphere.sdf"
+    assert s.station.objects[0].file == "package://pbts_drake/objects/sphere.sdf"
     sdf = (SDF_DIR / "objects" / "sphere.sdf").read_text()
     collision = re.search(r"<collision.*?</collision>", sdf, re.S).group(0)
     radius_m = float(re.search(r"<radius>\s*([0-9.eE+-]+)\s*</radius>", collision).group(1))
-    centre = np.array(s.objects[0].pose)
-    start = np.array(s.start_pose)
+    centre = np.array(s.station.objects[0].pose)
+    start = np.array(s.station.start_pose)
     np.testing.assert_allclose(start[:2], centre[:2])
     assert start[2] == pytest.approx(centre[2] + radius_m * 1000 - 3.0)
     np.testing.assert_array_equal(start[3:], 0.0)
 
 
 def test_partial_nested_mapping_keeps_other_defaults():
-    s = LoadScenario(data="driver: {mode: dynamic}\nfeature: {name: edge}\n")
-    assert s.driver.mode == "dynamic"
-    assert s.driver.tcp_speed_mm_s == Irb120SimDriver().tcp_speed_mm_s
-    assert s.driver.initial_joint_guess_deg == Irb120SimDriver().initial_joint_guess_deg
-    assert s.feature == FeatureConfig(name="edge")
-    assert s.start_pose == Scenario().start_pose
-    assert s.objects == Scenario().objects
+    s = LoadScenario(data="station: {driver: {mode: dynamic}}\nexperiment: {feature: {name: edge}}\n")
+    assert s.station.driver.mode == "dynamic"
+    assert s.station.driver.tcp_speed_mm_s == Irb120SimDriver().tcp_speed_mm_s
+    assert s.station.driver.initial_joint_guess_deg == Irb120SimDriver().initial_joint_guess_deg
+    assert s.experiment.feature == FeatureConfig(name="edge")
+    assert s.station.start_pose == Scenario().station.start_pose
+    assert s.station.objects == Scenario().station.objects
 
 
 def test_object_list_entries_take_object_defaults():
-    s = LoadScenario(data="objects:\n- file: package://pbts_drake/objects/disk.sdf\n- {pose: [1, 2, 3, 4, 5, 6]}\n")
-    assert s.objects[0] == ObjectSpec(file="package://pbts_drake/objects/disk.sdf")
-    assert s.objects[1] == ObjectSpec(pose=[1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+    s = LoadScenario(data=split("objects:\n- file: package://pbts_drake/objects/disk.sdf\n- {pose: [1, 2, 3, 4, 5, 6]}\n"))
+    assert s.station.objects[0] == ObjectSpec(file="package://pbts_drake/objects/disk.sdf")
+    assert s.station.objects[1] == ObjectSpec(pose=[1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
 
 
 # --- named scenarios and files -------------------------------------------------------------------
@@ -88,14 +101,14 @@ def test_object_list_entries_take_object_defaults():
 
 def test_named_child_scenario_from_text():
     s = LoadScenario(data=NAMED, scenario_name="slow")
-    assert s.control_period_sec == 0.5 and s.steps == 3
-    assert s.feature.name == "surface" and s.start_pose == Scenario().start_pose
+    assert s.experiment.control_period_sec == 0.5 and s.experiment.steps == 3
+    assert s.experiment.feature.name == "surface" and s.station.start_pose == Scenario().station.start_pose
 
     e = LoadScenario(data=NAMED, scenario_name="edge_run")
-    assert e.objects == [ObjectSpec(file="package://pbts_drake/objects/disk.sdf", pose=[350.0, 0.0, 200.0, 0, 0, 0])]
-    assert e.start_pose == [405.0, 0.0, 197.0, 0.0, 0.0, 0.0]
-    assert e.driver.mode == "dynamic" and e.driver.tcp_speed_mm_s == 50.0
-    assert e.control_period_sec == Scenario().control_period_sec
+    assert e.station.objects == [ObjectSpec(file="package://pbts_drake/objects/disk.sdf", pose=[350.0, 0.0, 200.0, 0, 0, 0])]
+    assert e.station.start_pose == [405.0, 0.0, 197.0, 0.0, 0.0, 0.0]
+    assert e.station.driver.mode == "dynamic" and e.station.driver.tcp_speed_mm_s == 50.0
+    assert e.experiment.control_period_sec == Scenario().experiment.control_period_sec
 
 
 def test_missing_child_name_is_reported():
@@ -113,16 +126,16 @@ def test_load_from_file(tmp_path):
     path.write_text(NAMED)
     for filename in (path, str(path)):
         s = LoadScenario(filename=filename, scenario_name="edge_run")
-        assert s.feature.name == "edge" and s.driver.mode == "dynamic"
+        assert s.experiment.feature.name == "edge" and s.station.driver.mode == "dynamic"
     single = tmp_path / "single.yaml"
-    single.write_text("steps: 7\nseed: 3\n")
+    single.write_text("experiment: {steps: 7, seed: 3}\n")
     s = LoadScenario(filename=single)
-    assert s.steps == 7 and s.seed == 3
+    assert s.experiment.steps == 7 and s.experiment.seed == 3
 
 
 def test_malformed_file_error_names_the_file(tmp_path):
     path = tmp_path / "bad.yaml"
-    path.write_text("stepz: 7\n")
+    path.write_text("experiment: {stepz: 7}\n")
     with pytest.raises(ValueError) as info:
         LoadScenario(filename=path)
     assert str(path) in str(info.value) and "stepz" in str(info.value)
@@ -131,8 +144,8 @@ def test_malformed_file_error_names_the_file(tmp_path):
 @pytest.mark.parametrize("name, feature", [("sphere", "surface"), ("sphere_dynamic", "surface"), ("disk", "edge")])
 def test_shipped_paper_scenarios_load(name, feature):
     s = LoadScenario(filename=PAPER_YAML, scenario_name=name)
-    assert s.feature.name == feature
-    resolve_feature(s.feature)
+    assert s.experiment.feature.name == feature
+    resolve_feature(s.experiment.feature)
 
 
 def test_exactly_one_source():
@@ -147,8 +160,8 @@ def test_exactly_one_source():
 
 def test_feature_overrides_from_yaml():
     s = LoadScenario(data=NAMED, scenario_name="edge_run")
-    assert s.feature.reference == [1.0, 1.0, -3.0, 0.0, 0.0, 0.0]
-    f = resolve_feature(s.feature)
+    assert s.experiment.feature.reference == [1.0, 1.0, -3.0, 0.0, 0.0, 0.0]
+    f = resolve_feature(s.experiment.feature)
     np.testing.assert_array_equal(f.reference, [1, 1, -3, 0, 0, 0])
     np.testing.assert_array_equal(f.kp, [1, 1, 1, 1, 1, 1])
     np.testing.assert_array_equal(f.ki, [0.3, 0, 0.3, 0.1, 0.1, 0.1])  # paper edge value kept
@@ -156,8 +169,8 @@ def test_feature_overrides_from_yaml():
 
 
 def test_feature_bounds_override_from_yaml():
-    s = LoadScenario(data="feature: {integral_bounds: [0, 0, 2, 10, 10, 0], ki: [0, 0, 0.2, 0, 0, 0]}")
-    f = resolve_feature(s.feature)
+    s = LoadScenario(data=split("feature: {integral_bounds: [0, 0, 2, 10, 10, 0], ki: [0, 0, 0.2, 0, 0, 0]}"))
+    f = resolve_feature(s.experiment.feature)
     np.testing.assert_array_equal(f.integral_bounds, [0, 0, 2, 10, 10, 0])
     np.testing.assert_array_equal(f.ki, [0, 0, 0.2, 0, 0, 0])
 
@@ -172,7 +185,7 @@ def test_feature_bounds_override_from_yaml():
         ("driver: {foo: 1}", ["foo", "unknown"]),
         ("feature: {name: edge, gain: 3}", ["gain", "unknown"]),
         ("objects: [{pose: [1, 2]}]", ["objects[0].pose", "6 values"]),
-        ("objects: []", ["objects", "at least one"]),
+        ("objects: []", ["objects", "needs"]),
         ("feature: {name: corner}", ["unknown feature", "corner"]),
         ("feature: {name: edge, kp: [1, 2]}", ["kp", "6 values"]),
         ("feature: {integral_bounds: [0, 0, -5, 15, 15, 0]}", ["integral_bounds", "non-negative"]),
@@ -194,7 +207,7 @@ def test_feature_bounds_override_from_yaml():
 )
 def test_malformed_scenarios_raise_value_error_naming_the_problem(text, fragments):
     with pytest.raises(ValueError) as info:
-        LoadScenario(data=text)
+        LoadScenario(data=split(text))
     message = str(info.value)
     for fragment in fragments:
         assert fragment in message, f"{fragment!r} not in {message!r}"
@@ -202,7 +215,7 @@ def test_malformed_scenarios_raise_value_error_naming_the_problem(text, fragment
 
 def test_wrong_start_pose_length_raises():
     with pytest.raises(ValueError, match="6 values"):
-        LoadScenario(data="start_pose: [1, 2, 3]")
+        LoadScenario(data=split("start_pose: [1, 2, 3]"))
 
 
 def test_empty_text_raises_value_error():
@@ -212,22 +225,22 @@ def test_empty_text_raises_value_error():
 
 def test_wrong_start_pose_length_names_the_field():
     with pytest.raises(ValueError, match="start_pose"):
-        LoadScenario(data="start_pose: [1, 2, 3]")
+        LoadScenario(data=split("start_pose: [1, 2, 3]"))
 
 
 def test_wrong_mounting_offset_length_names_the_field():
     with pytest.raises(ValueError, match="mounting_offset"):
-        LoadScenario(data="sensor: {mounting_offset: [1]}")
+        LoadScenario(data=split("mount: {mounting_offset: [1]}"))
 
 
 def test_nan_control_period_is_rejected():
     with pytest.raises(ValueError, match="control_period_sec"):
-        LoadScenario(data="control_period_sec: .nan")
+        LoadScenario(data=split("control_period_sec: .nan"))
 
 
 def test_nan_driver_speed_is_rejected():
     with pytest.raises(ValueError, match="tcp_speed_mm_s"):
-        LoadScenario(data="driver: {tcp_speed_mm_s: .nan}")
+        LoadScenario(data=split("driver: {tcp_speed_mm_s: .nan}"))
 
 
 # --- replace -------------------------------------------------------------------------------------
@@ -235,17 +248,18 @@ def test_nan_driver_speed_is_rejected():
 
 def test_replace_validates():
     s = LoadScenario(data="{}")
-    t = replace(s, steps=5, feature=FeatureConfig(name="edge"))
-    assert t.steps == 5 and t.feature.name == "edge" and s.steps == Scenario().steps
+    t = replace(s, experiment=dataclasses.replace(s.experiment, steps=5, feature=FeatureConfig(name="edge")))
+    assert t.experiment.steps == 5 and t.experiment.feature.name == "edge"
+    assert s.experiment.steps == Scenario().experiment.steps
     with pytest.raises(ValueError, match="control_period_sec"):
-        replace(s, control_period_sec=-1.0)
+        replace(s, experiment=dataclasses.replace(s.experiment, control_period_sec=-1.0))
     with pytest.raises(ValueError, match="unknown feature"):
-        replace(s, feature=FeatureConfig(name="corner"))
+        replace(s, experiment=dataclasses.replace(s.experiment, feature=FeatureConfig(name="corner")))
     with pytest.raises(ValueError, match="objects\\[0\\].pose"):
-        replace(s, objects=[ObjectSpec(pose=[0, 0, 0])])
+        replace(s, station=dataclasses.replace(s.station, objects=[ObjectSpec(pose=[0, 0, 0])]))
 
 
 def test_validate_returns_self():
-    s = Scenario(sensor=SensorMount(mounting_offset=[0, 0, 5, 0, 0, 0]))
+    s = Scenario(station=StationConfig(mount=SensorMount(mounting_offset=[0, 0, 5, 0, 0, 0])))
     assert s.validate() is s
-    assert dataclasses.asdict(s)["sensor"]["mounting_offset"] == [0, 0, 5, 0, 0, 0]
+    assert s.station.mount.mounting_offset == [0, 0, 5, 0, 0, 0]

@@ -10,7 +10,7 @@ from pbts_drake.experiments.plots import ReadTrajectory
 from pbts_drake.experiments.servo import RunServo
 from pbts_drake.features import FeatureConfig
 from pbts_drake.scenario import LoadScenario, ObjectSpec
-from pbts_drake.cli import _scenarios_file
+from pbts_drake.paths import scenarios_file
 
 from unshipped_objects import write_ellipsoid, write_trefoil
 
@@ -18,9 +18,9 @@ SETTLE = 10
 
 
 def _sphere(reference, steps=80):
-    scenario = LoadScenario(filename=_scenarios_file(), scenario_name="sphere")
-    scenario.feature.reference = list(reference)
-    scenario.steps = steps
+    scenario = LoadScenario(filename=scenarios_file(), scenario_name="sphere")
+    scenario.experiment.feature.reference = list(reference)
+    scenario.experiment.steps = steps
     return scenario
 
 
@@ -64,14 +64,14 @@ def test_sphere_reference_run_of_the_issue(tmp_path):
 def test_sphere_depth_reference_is_tracked(tmp_path):
     """A different depth reference gives a proportionally different true depth."""
     scenario = _sphere([1, 0, -2, 0, 0, 0], steps=40)
-    scenario.start_pose[2] += 1  # start at the reference depth
+    scenario.station.start_pose[2] += 1  # start at the reference depth
     summary = RunServo(scenario, tmp_path)
     data = ReadTrajectory(tmp_path / "trajectory.csv")
     _check_surface_run(data, summary, depth=-2.0, min_path_mm=35.0)
 
 
 def test_disk_edge_goes_all_the_way_round(tmp_path):
-    scenario = LoadScenario(filename=_scenarios_file(), scenario_name="disk")
+    scenario = LoadScenario(filename=scenarios_file(), scenario_name="disk")
     summary = RunServo(scenario, tmp_path)
     data = ReadTrajectory(tmp_path / "trajectory.csv")
     assert summary["completed"], summary["error"]
@@ -90,9 +90,9 @@ def test_disk_edge_goes_all_the_way_round(tmp_path):
 
 def test_edge_reference_offset_is_tracked(tmp_path):
     """r_x = -2 mm puts the sensor 2 mm inside the rim (linear in its own component)."""
-    scenario = LoadScenario(filename=_scenarios_file(), scenario_name="disk")
-    scenario.feature.reference = [-2, 1, -3, 0, 0, 0]
-    scenario.steps = 60
+    scenario = LoadScenario(filename=scenarios_file(), scenario_name="disk")
+    scenario.experiment.feature.reference = [-2, 1, -3, 0, 0, 0]
+    scenario.experiment.steps = 60
     summary = RunServo(scenario, tmp_path)
     data = ReadTrajectory(tmp_path / "trajectory.csv")
     assert summary["completed"], summary["error"]
@@ -103,8 +103,8 @@ def test_unshipped_surface_object(tmp_path):
     """An ellipsoid, rotated, that exists nowhere in the repo: same accuracy as the sphere."""
     sdf = write_ellipsoid(tmp_path / "objects")
     scenario = _sphere([0.7, 0.7, -3, 0, 0, 0])
-    scenario.objects = [ObjectSpec(file=str(sdf), pose=[330, -10, 110, 0, 0, 20])]
-    scenario.start_pose = [330, -10, 167, 0, 0, 0]  # 3 mm into the top (z radius 60 mm)
+    scenario.station.objects = [ObjectSpec(file=str(sdf), pose=[330, -10, 110, 0, 0, 20])]
+    scenario.station.start_pose = [330, -10, 167, 0, 0, 0]  # 3 mm into the top (z radius 60 mm)
     summary = RunServo(scenario.validate(), tmp_path / "run")
     data = ReadTrajectory(tmp_path / "run" / "trajectory.csv")
     _check_surface_run(data, summary)
@@ -116,10 +116,10 @@ def test_unshipped_flat_topped_mesh_edge(tmp_path):
     yaw = 25.0
     centre = np.array([340.0, 10.0])
     start_xy = centre + 58 * np.array([np.cos(np.radians(yaw)), np.sin(np.radians(yaw))])
-    scenario = LoadScenario(filename=_scenarios_file(), scenario_name="disk")
-    scenario.objects = [ObjectSpec(file=str(sdf), pose=[*centre, 180, 0, 0, yaw])]
-    scenario.start_pose = [*start_xy, 177, 0, 0, yaw]
-    scenario.steps = 360
+    scenario = LoadScenario(filename=scenarios_file(), scenario_name="disk")
+    scenario.station.objects = [ObjectSpec(file=str(sdf), pose=[*centre, 180, 0, 0, yaw])]
+    scenario.station.start_pose = [*start_xy, 177, 0, 0, yaw]
+    scenario.experiment.steps = 360
     summary = RunServo(scenario.validate(), tmp_path / "run")
     data = ReadTrajectory(tmp_path / "run" / "trajectory.csv")
     assert summary["completed"], summary["error"]
@@ -130,8 +130,8 @@ def test_unshipped_flat_topped_mesh_edge(tmp_path):
 
 def test_dynamic_mode_traces_the_sphere(tmp_path):
     """The arm simulated with dynamics and contact follows as the kinematic mode does."""
-    scenario = LoadScenario(filename=_scenarios_file(), scenario_name="sphere_dynamic")
-    scenario.steps = 25
+    scenario = LoadScenario(filename=scenarios_file(), scenario_name="sphere_dynamic")
+    scenario.experiment.steps = 25
     summary = RunServo(scenario, tmp_path)
     data = ReadTrajectory(tmp_path / "trajectory.csv")
     assert summary["completed"], summary["error"]

@@ -8,11 +8,11 @@ from pydrake.systems.analysis import Simulator
 from pbts_drake.kinematics import UnreachablePoseError
 from pbts_drake.pose import from_transform, to_transform
 from pbts_drake.scenario import Scenario
-from pbts_drake.station import MakeKinematics, MakeStation, ObjectGeometryIds, StationKinematics, StationPlant
+from pbts_drake.station import MakeKinematics, MakeStation, ObjectGeometryIds, StationDriver
 from pbts_drake.systems.irb120_sim_driver import PATH_ORIENTATION_TOLERANCE_RAD, PATH_POSITION_TOLERANCE_M
 
 EXPORTED_INPUTS = {"irb120.X_BS_command"}
-EXPORTED_OUTPUTS = {"irb120.X_BS_measured", "irb120.q_measured", "irb120.q_command", "irb120.X_BS_goal",
+EXPORTED_OUTPUTS = {"irb120.X_BS_measured", "irb120.q_measured", "irb120.status",
                     "tactip.camera_image", "tactip.tactile_image", "tactip.marker_positions",
                     "tactip.in_contact", "tactip.contact_force", "query_object"}
 
@@ -25,15 +25,15 @@ def _ports(system):
 
 @pytest.fixture(scope="module")
 def kinematics():
-    return MakeKinematics(Scenario())
+    return MakeKinematics(Scenario().station)
 
 
 def _station_sim(scenario):
-    station = MakeStation(scenario)
+    station = MakeStation(scenario.station)
     simulator = Simulator(station)
     context = simulator.get_mutable_context()
     command = station.GetInputPort("irb120.X_BS_command")
-    command.FixValue(context, to_transform(scenario.start_pose))
+    command.FixValue(context, to_transform(scenario.station.start_pose))
     simulator.Initialize()
     return station, simulator, context, command
 
@@ -45,8 +45,8 @@ def _measured(station, context):
 @pytest.mark.parametrize("mode", ["kinematic", "dynamic"])
 def test_station_ports_are_the_same_in_both_modes(mode):
     scenario = Scenario()
-    scenario.driver.mode = mode
-    inputs, outputs = _ports(MakeStation(scenario))
+    scenario.station.driver.mode = mode
+    inputs, outputs = _ports(MakeStation(scenario.station))
     assert inputs == EXPORTED_INPUTS
     assert outputs == EXPORTED_OUTPUTS
 
@@ -54,20 +54,20 @@ def test_station_ports_are_the_same_in_both_modes(mode):
 @pytest.mark.parametrize("mode", ["kinematic", "dynamic"])
 def test_station_starts_at_the_start_pose(mode):
     scenario = Scenario()
-    scenario.driver.mode = mode
-    station = MakeStation(scenario)
+    scenario.station.driver.mode = mode
+    station = MakeStation(scenario.station)
     context = station.CreateDefaultContext()
-    np.testing.assert_allclose(_measured(station, context), scenario.start_pose, atol=1e-5)
+    np.testing.assert_allclose(_measured(station, context), scenario.station.start_pose, atol=1e-5)
     q = station.GetOutputPort("irb120.q_measured").Eval(context)
-    kin = StationKinematics(station)
+    kin = StationDriver(station).kinematics
     assert kin.CheckLimits(q) is None
 
 
 def test_objects_have_proximity_geometry():
-    station = MakeStation(Scenario())
-    assert len(ObjectGeometryIds(StationPlant(station), 0)) == 1
+    station = MakeStation(Scenario().station)
+    assert len(ObjectGeometryIds(station, 0)) == 1
     with pytest.raises(IndexError, match="no object 1"):
-        ObjectGeometryIds(StationPlant(station), 1)
+        ObjectGeometryIds(station, 1)
 
 
 def test_ik_solution_is_exact_and_within_limits(kinematics):
@@ -99,16 +99,16 @@ def test_joint_limit_violation_is_named(kinematics):
 
 def test_unreachable_start_pose_is_refused():
     scenario = Scenario()
-    scenario.start_pose = [900, 0, 200, 0, 0, 0]
+    scenario.station.start_pose = [900, 0, 200, 0, 0, 0]
     with pytest.raises(UnreachablePoseError, match="start pose"):
-        MakeStation(scenario)
+        MakeStation(scenario.station)
 
 
 def test_straight_line_motion_at_tcp_speed():
     """A 20 mm MoveL at 100 mm/s: on the line, monotonic, done after 0.2 s, orientation slerped."""
     scenario = Scenario()
     station, simulator, context, command = _station_sim(scenario)
-    start = np.array(scenario.start_pose)
+    start = np.array(scenario.station.start_pose)
     goal = start + [20, 0, 0, 0, 0, 10]
     command.FixValue(context, to_transform(goal))
     samples = []
@@ -136,12 +136,12 @@ def test_straight_line_motion_at_tcp_speed():
 def test_joint_speed_limits_are_respected():
     """A large yaw turn is slowed to joint 6's 420 deg/s, as the IRC5 would."""
     scenario = Scenario()
-    scenario.driver.angular_speed_deg_s = 5000
+    scenario.station.driver.angular_speed_deg_s = 5000
     station, simulator, context, command = _station_sim(scenario)
-    h = scenario.driver.interpolation_period_sec
-    command.FixValue(context, to_transform(np.array(scenario.start_pose) + [0, 0, 0, 0, 0, 150]))
+    h = scenario.station.driver.interpolation_period_sec
+    command.FixValue(context, to_transform(np.array(scenario.station.start_pose) + [0, 0, 0, 0, 0, 150]))
     q_prev = station.GetOutputPort("irb120.q_measured").Eval(context).copy()
-    limits = StationKinematics(station).velocity_limits
+    limits = StationDriver(station).kinematics.velocity_limits
     for k in range(1, 40):
         simulator.AdvanceTo(k * h)
         q = station.GetOutputPort("irb120.q_measured").Eval(context).copy()
@@ -153,7 +153,7 @@ def test_joint_speed_limits_are_respected():
 @pytest.mark.parametrize("mode", ["kinematic", "dynamic"])
 def test_unreachable_command_raises_and_the_arm_holds_still(mode):
     scenario = Scenario()
-    scenario.driver.mode = mode
+    scenario.station.driver.mode = mode
     station, simulator, context, command = _station_sim(scenario)
     simulator.AdvanceTo(0.1)
     before = _measured(station, context)
@@ -161,20 +161,23 @@ def test_unreachable_command_raises_and_the_arm_holds_still(mode):
     with pytest.raises(UnreachablePoseError, match="unreachable"):
         simulator.AdvanceTo(0.3)
     np.testing.assert_allclose(_measured(station, context), before, atol=1e-3)
-    np.testing.assert_allclose(station.GetOutputPort("irb120.X_BS_goal").Eval(context).translation(),
-                               np.array(before[:3]) * 1e-3, atol=2e-5)  # dynamic: gravity sag of microns
+    driver = StationDriver(station)
+    np.testing.assert_allclose(driver.GetOutputPort("X_BS_goal").Eval(driver.GetMyContextFromRoot(context))
+                               .translation(), np.array(before[:3]) * 1e-3, atol=2e-5)  # dynamic: gravity sag of microns
+    status = station.GetOutputPort("irb120.status").Eval(context)
+    assert status.faulted and "unreachable" in status.message
 
 
 def test_mounting_offset_moves_the_sensor_frame():
     """With a 5 mm / 2 deg mounting offset, the same joint angles put S elsewhere."""
-    plain = MakeKinematics(Scenario())
+    plain = MakeKinematics(Scenario().station)
     offset = Scenario()
-    offset.sensor.mounting_offset = [0, 5, 0, 2, 0, 0]
-    shifted = MakeKinematics(offset)
+    offset.station.mount.mounting_offset = [0, 5, 0, 2, 0, 0]
+    shifted = MakeKinematics(offset.station)
     q = np.radians([0, 10, 20, 0, 60, 0])
     delta = plain.CalcSensorPose(q).inverse() @ shifted.CalcSensorPose(q)
     X_MS = RigidTransform(RotationMatrix.MakeYRotation(np.pi), [0, 0, 0.0891])  # S in the mount frame
-    expected = X_MS.inverse() @ to_transform(offset.sensor.mounting_offset) @ X_MS
+    expected = X_MS.inverse() @ to_transform(offset.station.mount.mounting_offset) @ X_MS
     assert delta.IsNearlyEqualTo(expected, 1e-9)
     assert np.linalg.norm(delta.translation()) > 1e-3
 

@@ -7,7 +7,7 @@ from pydrake.math import RigidTransform, RotationMatrix
 
 from pbts_drake.pose import to_transform
 from pbts_drake.scenario import ObjectSpec
-from pbts_drake.sensor.config import TactipSensorConfig
+from pbts_drake.sensor.config import SimTactip
 from pbts_drake.sensor.pins import pin_directions
 from pbts_drake.sensor.rig import TactipRig
 
@@ -27,7 +27,7 @@ def disk_rig():
 @pytest.fixture(scope="module")
 def quiet_disk_rig():
     """No gravity sag and no noise: marker positions from contact alone."""
-    config = TactipSensorConfig(gravity_sag_mm=0.0, noise_std=0.0, brightness_variation=0.0)
+    config = SimTactip(gravity_sag_mm=0.0, noise_std=0.0, brightness_variation=0.0)
     return TactipRig([DISK], config)
 
 
@@ -174,11 +174,11 @@ def test_twisting_in_contact_turns_the_markers(quiet_disk_rig):
 
 
 def test_gravity_sag_grows_with_tilt():
-    rig = TactipRig([DISK], TactipSensorConfig(noise_std=0.0, brightness_variation=0.0))
+    rig = TactipRig([DISK], SimTactip(noise_std=0.0, brightness_variation=0.0))
     down = _press(rig, *ON_TOP, 30).marker_px
     sideways = rig.press(RigidTransform(RotationMatrix.MakeYRotation(np.radians(45)), [-0.02, 0, 0.05])).marker_px
     horizontal = rig.press(RigidTransform(RotationMatrix.MakeYRotation(np.radians(90)), [-0.02, 0, 0.05])).marker_px
-    quiet = TactipRig([DISK], TactipSensorConfig(noise_std=0.0, brightness_variation=0.0, gravity_sag_mm=0.0))
+    quiet = TactipRig([DISK], SimTactip(noise_std=0.0, brightness_variation=0.0, gravity_sag_mm=0.0))
     reference = _press(quiet, *ON_TOP, 30).marker_px
     sag = [np.abs(m - reference).mean() for m in (down, sideways, horizontal)]
     assert sag[0] < 1e-6 < sag[1] < sag[2]
@@ -189,7 +189,7 @@ def _ray_plane(C, u, z0=0.0):
     return np.where(t > 0, t, np.inf)
 
 
-def _pin_rays(X_BS, config=TactipSensorConfig()):
+def _pin_rays(X_BS, config=SimTactip()):
     d_S = pin_directions(config.pin_rings, np.radians(config.max_pin_polar_angle_deg))
     C = X_BS @ np.array([0, 0, R])
     return C, (X_BS.rotation().matrix() @ d_S.T).T
@@ -291,9 +291,9 @@ def test_contact_force_grows_with_depth(disk_rig):
 
 
 def test_frames_are_seeded():
-    a = TactipRig([DISK], TactipSensorConfig(seed=3))
-    b = TactipRig([DISK], TactipSensorConfig(seed=3))
-    c = TactipRig([DISK], TactipSensorConfig(seed=4))
+    a = TactipRig([DISK], SimTactip(seed=3))
+    b = TactipRig([DISK], SimTactip(seed=3))
+    c = TactipRig([DISK], SimTactip(seed=4))
     fa, fb, fc = (_press(r, *ON_TOP, -2) for r in (a, b, c))
     assert np.array_equal(fa.camera_image, fb.camera_image)
     assert not np.array_equal(fa.camera_image, fc.camera_image)
@@ -308,9 +308,9 @@ def test_the_sensor_sets_opencv_to_one_thread_unless_told_not_to():
     try:
         cv2.setNumThreads(2)
         other = cv2.getNumThreads()  # 2, or 1 where OpenCV was built without a parallel backend
-        TactipSensor(TactipSensorConfig(), [], opencv_threads=None)
+        TactipSensor(SimTactip(), [], opencv_threads=None)
         assert cv2.getNumThreads() == other
-        TactipSensor(TactipSensorConfig(), [])
+        TactipSensor(SimTactip(), [])
         assert cv2.getNumThreads() == 1
     finally:
         cv2.setNumThreads(before)

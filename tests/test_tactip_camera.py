@@ -8,7 +8,8 @@ import pytest
 from pydrake.systems.analysis import Simulator
 
 from pbts_drake.hardware import tactip_camera
-from pbts_drake.hardware.tactip_camera import TactipCamera, TactipCameraConfig
+from pbts_drake.hardware.tactip_camera import TactipCameraSensor
+from pbts_drake.sensor.config import TactipCamera
 from pbts_drake.pose import to_transform
 from pbts_drake.scenario import ObjectSpec
 from pbts_drake.sensor.config import ImageProcessingConfig
@@ -50,7 +51,7 @@ def _decoded_grey_frames(path):
 
 def test_ports_match_the_simulated_sensor(recording):
     path, _, rig = recording
-    with TactipCamera(str(path)) as camera:
+    with TactipCameraSensor(TactipCamera(source=str(path))) as camera:
         assert camera.num_input_ports() == 0
         names = [camera.get_output_port(i).get_name() for i in range(camera.num_output_ports())]
         sim = rig.sensor
@@ -69,19 +70,19 @@ def test_video_frames_through_the_pipeline(recording):
     path, frames, _ = recording
     grey = _decoded_grey_frames(path)
     assert len(grey) == len(frames)
-    config = TactipCameraConfig(frame_period_sec=PERIOD)
-    with TactipCamera(str(path), config) as camera:
+    config = TactipCamera(source=str(path), frame_period_sec=PERIOD)
+    with TactipCameraSensor(config) as camera:
         assert not camera.is_live
         simulator = Simulator(camera)
         context = simulator.get_mutable_context()
-        simulator.Initialize()  # frame 0: the reference
-        for k, depth in enumerate(DEPTHS_MM):
+        simulator.Initialize()  # frame 0 was read when the camera was made: the reference; now frame 1
+        for k, depth in enumerate(DEPTHS_MM[1:]):
             if k:
                 simulator.AdvanceTo(k * PERIOD + PERIOD / 2)  # the update at k * PERIOD has run
             camera_image = camera.GetOutputPort("camera_image").Eval(context).data[:, :, 0]
-            np.testing.assert_array_equal(camera_image, grey[k])
+            np.testing.assert_array_equal(camera_image, grey[k + 1])
             tactile = camera.GetOutputPort("tactile_image").Eval(context).data[:, :, 0]
-            np.testing.assert_array_equal(tactile, process_frame(grey[k], ImageProcessingConfig()))
+            np.testing.assert_array_equal(tactile, process_frame(grey[k + 1], ImageProcessingConfig()))
             markers = camera.GetOutputPort("marker_positions").Eval(context).reshape(-1, 2)
             found = np.isfinite(markers[:, 0])
             in_contact = camera.GetOutputPort("in_contact").Eval(context)[0]
@@ -90,7 +91,7 @@ def test_video_frames_through_the_pipeline(recording):
             if depth is None:
                 assert found.sum() >= 125  # ~ all 127 markers at rest
                 # Mapped back to camera pixels, every blob sits on a true marker of the simulated frame.
-                truth = frames[k].marker_px
+                truth = frames[k + 1].marker_px
                 error = np.linalg.norm(markers[found][:, None] - truth[None], axis=2).min(axis=1)
                 assert np.max(error) < 1.5
             else:
@@ -99,19 +100,19 @@ def test_video_frames_through_the_pipeline(recording):
         reference = camera.GetReferenceMarkers(context)
         assert np.linalg.norm(reference[0] - [319.5, 239.5]) < 2.0
 
-        # Past the end of the video: the camera is "lost", and the error names the source.
-        with pytest.raises(RuntimeError, match=r"tactip\.avi"):
-            simulator.AdvanceTo(len(DEPTHS_MM) * PERIOD + PERIOD / 2)
+        # Past the end of the video: the stream has ended, and the error names the source.
+        with pytest.raises(tactip_camera.CameraStreamEnded, match=r"tactip\.avi.*ended"):
+            simulator.AdvanceTo((len(DEPTHS_MM) - 1) * PERIOD + PERIOD / 2)
 
 
 def test_a_bogus_source_raises_naming_it(tmp_path):
     missing = tmp_path / "no_such_video.avi"
     with pytest.raises(RuntimeError, match="no_such_video.avi"):
-        TactipCamera(str(missing))
+        TactipCameraSensor(TactipCamera(source=str(missing)))
     not_video = tmp_path / "not_a_video.avi"
     not_video.write_bytes(b"this is not a video")
     with pytest.raises(RuntimeError, match="not_a_video.avi"):
-        TactipCamera(str(not_video))
+        TactipCameraSensor(TactipCamera(source=str(not_video)))
 
 
 class _FakeDevice:
@@ -160,7 +161,7 @@ class _FakeDevice:
 def test_live_device_drains_stale_frames_and_reports_a_lost_camera(monkeypatch, caplog):
     monkeypatch.setattr(tactip_camera.cv2, "VideoCapture", _FakeDevice)
     with caplog.at_level(logging.WARNING, logger=tactip_camera.__name__):
-        camera = TactipCamera(0, TactipCameraConfig(exposure=-6.0, max_drain_grabs=10))
+        camera = TactipCameraSensor(TactipCamera(source=0, exposure=-6.0, max_drain_grabs=10))
     assert camera.is_live
     assert "exposure" in caplog.text and "device 0" in caplog.text
     device = _FakeDevice.instances[-1]

@@ -41,7 +41,7 @@ def _controller_update_us(repeats: int, n: int = 2000) -> float:
 
 
 def _ik_us(repeats: int, n: int = 500) -> float:
-    kinematics = MakeKinematics(Scenario())
+    kinematics = MakeKinematics(Scenario().station)
     q = kinematics.Solve(to_transform([350, 0, 197, 0, 0, 0]), np.radians([0, 10, 20, 0, 60, 0]))
     targets = [to_transform([350 + 0.1 * i, 0, 197, 0, 0.05 * i, 0]) for i in range(n)]
 
@@ -57,14 +57,14 @@ def _ik_us(repeats: int, n: int = 500) -> float:
 def _driver_step_ms(scenario: Scenario, repeats: int, steps: int = 50) -> float:
     """Wall time of the station alone for one control period after a new 1 mm command."""
     def run() -> float:
-        station = MakeStation(scenario)
+        station = MakeStation(scenario.station)
         simulator = Simulator(station)
         context = simulator.get_mutable_context()
         command = station.GetInputPort("irb120.X_BS_command")
-        start_pose = np.array(scenario.start_pose)
+        start_pose = np.array(scenario.station.start_pose)
         command.FixValue(context, to_transform(start_pose))
         simulator.Initialize()
-        period = scenario.control_period_sec
+        period = scenario.experiment.control_period_sec
         start = time.perf_counter()
         for k in range(1, steps + 1):
             command.FixValue(context, to_transform(start_pose + [k, 0, 0, 0, 0, 0]))
@@ -82,8 +82,8 @@ def _servo_step_ms(scenario: Scenario, repeats: int, record: bool = True) -> flo
         simulator = Simulator(servo.diagram)
         simulator.Initialize()
         start = time.perf_counter()
-        simulator.AdvanceTo((scenario.steps - 1) * scenario.control_period_sec)
-        return (time.perf_counter() - start) / scenario.steps * 1e3
+        simulator.AdvanceTo((scenario.experiment.steps - 1) * scenario.experiment.control_period_sec)
+        return (time.perf_counter() - start) / scenario.experiment.steps * 1e3
     return _best_of(repeats, run)
 
 
@@ -150,16 +150,16 @@ def _collect_rate(feature: str, samples: int = 100) -> float:
 
 def RunBench(repeats: int = 3) -> dict:
     """Times the pieces of the loop and returns {"machine": ..., "figures": [...]}."""
-    from pbts_drake.cli import _scenarios_file
+    from pbts_drake.paths import scenarios_file
 
-    sphere = LoadScenario(filename=_scenarios_file(), scenario_name="sphere")
-    disk = LoadScenario(filename=_scenarios_file(), scenario_name="disk")
+    sphere = LoadScenario(filename=scenarios_file(), scenario_name="sphere")
+    disk = LoadScenario(filename=scenarios_file(), scenario_name="disk")
     # The bare loop (the issue-2 figure): no images, no force logging; then the whole station.
-    bare_sphere = LoadScenario(filename=_scenarios_file(), scenario_name="sphere")
-    bare_sphere.sensor.tactip.simulate_images = False
-    bare_sphere.record_contact_force = False
-    dynamic = LoadScenario(filename=_scenarios_file(), scenario_name="sphere_dynamic")
-    dynamic.steps = 20
+    bare_sphere = LoadScenario(filename=scenarios_file(), scenario_name="sphere")
+    bare_sphere.station.sensor.simulate_images = False
+    bare_sphere.experiment.record_contact_force = False
+    dynamic = LoadScenario(filename=scenarios_file(), scenario_name="sphere_dynamic")
+    dynamic.experiment.steps = 20
     figures = []
 
     def add(name: str, value: float, unit: str, target: str = "") -> None:
@@ -202,10 +202,10 @@ def RunBench(repeats: int = 3) -> dict:
         wall = (meta.get("metrics") or {}).get("train_wall_time_s") or meta.get("train_wall_time_s")
         if wall:
             add(f"PoseNet training wall time ({feature}, shipped model)", float(wall) / 60, "min", "<= 15 min")
-        learned = LoadScenario(filename=_scenarios_file(), scenario_name="sphere" if feature == "surface" else "disk")
-        learned.estimator = "posenet"
-        learned.record_contact_force = False
-        learned.steps = 60
+        learned = LoadScenario(filename=scenarios_file(), scenario_name="sphere" if feature == "surface" else "disk")
+        learned.experiment.estimator = "posenet"
+        learned.experiment.record_contact_force = False
+        learned.experiment.steps = 60
         add(f"learned servo step ({feature}; the loop alone: sensor, PoseNet, controller, kinematic arm)",
             _servo_step_ms(learned, repeats, record=False), "ms", "<= 3.5 ms")
         add(f"learned servo step ({feature}), with the ground truth and the loggers of a servo run",
@@ -224,7 +224,7 @@ def RunBench(repeats: int = 3) -> dict:
     return {
         "machine": {"platform": platform.platform(), "python": platform.python_version(),
                     "cpus": os.cpu_count()},
-        "control_period_sec": sphere.control_period_sec,
-        "interpolation_period_sec": sphere.driver.interpolation_period_sec,
+        "control_period_sec": sphere.experiment.control_period_sec,
+        "interpolation_period_sec": sphere.station.driver.interpolation_period_sec,
         "figures": figures,
     }

@@ -14,7 +14,14 @@ The data are those of the paper: a flat disk's top face (surface) or its rim (ed
 of one of two spheres (radius 80 and 250 mm), so that the network sees curvature as a nuisance
 too. Each sample's random draws come from (seed, index), so the same seed gives the same data
 and an interrupted run resumes where it stopped. The folder holds ``images/{index:06d}.png``,
-``labels.csv`` (the label, the displacement, the skin's shear and twist at capture) and ``meta.json``.
+``labels.csv`` (the label, the displacement, the simulated skin's shear and twist at capture, and
+the arm's measured pose in B at capture) and ``meta.json``.
+
+The same procedure runs on the real rig: the station's driver and sensor are whatever the scenario
+names (e.g. ``!Irb120RapidDriver`` and ``!TactipCamera``), moved and read through the station's
+ports alone. The label is the measured sensor pose at capture in the feature frame of the
+stimulus (its model and pose, :func:`FeatureFrame`), so a real arm's positioning error does not
+enter the labels. A camera takes one frame per sample, at capture (a video file: the next frame).
 """
 
 from __future__ import annotations
@@ -33,10 +40,12 @@ from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 
 import pbts_drake
-from pbts_drake.learning import SKIN_COLUMNS
+from pbts_drake.learning import MEASURED_COLUMNS, SKIN_COLUMNS
+from pbts_drake.paths import scenarios_file
 from pbts_drake.pose import COLUMN_SUFFIXES, COMPONENTS, PREDICTED_COMPONENTS, from_transform, to_transform
-from pbts_drake.scenario import LoadScenario, ObjectSpec, Scenario
-from pbts_drake.station import MakeStation, StationTactip
+from pbts_drake.scenario import Irb120SimDriver, LoadScenario, ObjectSpec, Scenario
+from pbts_drake.sensor.config import SimTactip
+from pbts_drake.station import MakeStation, StationDriver, StationSensor
 
 logger = logging.getLogger(__name__)
 
@@ -48,13 +57,21 @@ LABEL_RANGES = {
 DISPLACEMENT_RANGES = {"x": [-5, 5], "y": [-5, 5], "z": [0, 0], "alpha": [-5, 5], "beta": [-5, 5], "gamma": [-5, 5]}
 NO_DISPLACEMENT = {c: [0, 0] for c in COMPONENTS}
 LIFT_MM = 8.0  # clearance above the touch pose between samples
-#: The label, the displacement, then the skin's shear (mm, in S) and twist (deg) at capture.
-LABEL_COLUMNS = (["index", "image"] + list(COLUMN_SUFFIXES) + [f"d{s}" for s in COLUMN_SUFFIXES]
-                 + list(SKIN_COLUMNS))
+#: The label and the displacement, then (a simulated sensor) the skin's shear (mm, in S) and twist
+#: (deg) at capture, then the arm's measured sensor pose in B at capture.
+POSE_COLUMNS = ["index", "image"] + list(COLUMN_SUFFIXES) + [f"d{s}" for s in COLUMN_SUFFIXES]
 #: Bumped whenever the simulated sensor's images or the labels' columns change (2: the depth render
-#: aligned with the pins' rays, half a depth pixel; 3: the skin's state recorded). A collection
-#: resumes only into a folder of the same version.
-DATASET_VERSION = "3"
+#: aligned with the pins' rays, half a depth pixel; 3: the skin's state recorded; 4: labels from
+#: the measured pose, which is recorded). A collection resumes only into a folder of the same version.
+DATASET_VERSION = "4"
+#: The feature frame of a known stimulus's edge, in its model frame (mm, deg); another stimulus's
+#: edge feature frame is its model frame (origin on the edge, x the outward edge normal).
+EDGE_FEATURE_IN_MODEL = {"package://pbts_drake/objects/disk.sdf": [55.0, 0.0, 0.0, 0.0, 0.0, 0.0]}
+
+
+def LabelColumns(simulated_sensor: bool) -> list[str]:
+    """labels.csv's header: the skin's state is known of a simulated sensor only."""
+    return POSE_COLUMNS + (list(SKIN_COLUMNS) if simulated_sensor else []) + list(MEASURED_COLUMNS)
 
 
 def _draw(ranges: dict, rng: np.random.Generator) -> np.ndarray:
@@ -87,46 +104,68 @@ def SampleObject(seed: int, index: int, n_objects: int) -> int:
 def CollectionScenario(feature: str, curved: bool = False) -> Scenario:
     """The paper's collection set-up: the flat disk (and, ``curved``, two spheres), a stiff fast
     arm, frames taken on demand."""
-    from pbts_drake.cli import _scenarios_file
-
     if curved and feature != "surface":
         raise ValueError("curved collection is for the surface feature (the edge data are the disk's rim)")
-    scenario = LoadScenario(filename=_scenarios_file(), scenario_name="disk")
+    scenario = LoadScenario(filename=scenarios_file(), scenario_name="disk")
     if curved:
-        scenario.objects += [ObjectSpec(o.file, list(o.pose)) for o in CURVED_OBJECTS]
-    scenario.feature.name = feature
-    scenario.driver.interpolation_period_sec = 0.05
-    scenario.driver.tcp_speed_mm_s = 200.0
-    scenario.driver.angular_speed_deg_s = 200.0
-    scenario.sensor.tactip.simulate_images = False  # no periodic frames: the procedure takes them
-    scenario.control_period_sec = 5.0  # moves are waited for (blocking, as over RAPID), not timed
+        scenario.station.objects += [ObjectSpec(o.file, list(o.pose)) for o in CURVED_OBJECTS]
+    scenario.experiment.feature.name = feature
+    scenario.station.driver.interpolation_period_sec = 0.05
+    scenario.station.driver.tcp_speed_mm_s = 200.0
+    scenario.station.driver.angular_speed_deg_s = 200.0
+    scenario.station.sensor.simulate_images = False  # no periodic frames: the procedure takes them
+    scenario.experiment.control_period_sec = 5.0  # moves are waited for (blocking, as over RAPID), not timed
+    scenario.experiment.estimator = "posenet"  # (no estimator runs: the procedure moves the arm)
     return scenario.validate()
 
 
 def FeatureFrame(scenario: Scenario, feature: str, object_index: int = 0) -> RigidTransform:
     """X_BF of the feature the data are taken on: an object's model frame (the disk's top-face
     centre, a sphere's apex) for the surface, or the disk's rim at +x for the edge."""
-    X_BO = to_transform(scenario.objects[object_index].pose)
+    spec = scenario.station.objects[object_index]
+    X_BO = to_transform(spec.pose)
     if feature == "surface":
         return X_BO
-    radius = 0.055
-    return X_BO @ RigidTransform([radius, 0.0, 0.0])
+    return X_BO @ to_transform(EDGE_FEATURE_IN_MODEL.get(spec.file, [0.0] * 6))
+
+
+#: How near the measured pose must come to a command for a move to be done: the simulated arm
+#: reaches it exactly (to its IK tolerance), a real one to its repeatability.
+SIM_ARRIVAL_TOLERANCE_M = 1e-7
+ARM_ARRIVAL_TOLERANCE_M = 1e-4
+ARM_ARRIVAL_TOLERANCE_RAD = np.radians(0.05)
 
 
 class _Station:
-    """The station, simulated; moved and read through its exported ports only."""
+    """The station (simulated or real); moved and read through its exported ports only."""
 
     def __init__(self, scenario: Scenario):
-        self.station = MakeStation(scenario)
+        self.station = MakeStation(scenario.station)
         self.simulator = Simulator(self.station)
         self.context = self.simulator.get_mutable_context()
         self.command = self.station.GetInputPort("irb120.X_BS_command")
         self.measured = self.station.GetOutputPort("irb120.X_BS_measured")
-        self.tactip = StationTactip(self.station)
+        self.tactip = StationSensor(self.station)
         self.tactip_context = self.tactip.GetMyContextFromRoot(self.context)
-        self.h = scenario.driver.interpolation_period_sec
-        self.command.FixValue(self.context, to_transform(scenario.start_pose))
+        self.simulated_sensor = scenario.station.simulated_sensor
+        driver = scenario.station.driver
+        self.simulated_arm = isinstance(driver, Irb120SimDriver)
+        self.h = driver.interpolation_period_sec if self.simulated_arm else driver.period_sec
+        self.command.FixValue(self.context, to_transform(scenario.station.start_pose))
         self.simulator.Initialize()
+
+    def close(self) -> None:
+        StationDriver(self.station).Close()
+        if hasattr(self.tactip, "Close"):
+            self.tactip.Close()
+
+    def _arrived(self, X_BS: RigidTransform) -> bool:
+        X = self.measured.Eval(self.context)
+        if self.simulated_arm:
+            return X.IsNearlyEqualTo(X_BS, SIM_ARRIVAL_TOLERANCE_M)
+        angle = (X.rotation().inverse() @ X_BS.rotation()).ToAngleAxis().angle()
+        return (np.linalg.norm(X.translation() - X_BS.translation()) <= ARM_ARRIVAL_TOLERANCE_M
+                and angle <= ARM_ARRIVAL_TOLERANCE_RAD)
 
     def move(self, X_BS: RigidTransform, max_seconds: float = 10.0) -> None:
         """Commands a MoveL and waits until the arm is there."""
@@ -134,22 +173,33 @@ class _Station:
         t_end = self.context.get_time() + max_seconds
         while True:
             self.simulator.AdvanceTo(self.context.get_time() + self.h)
-            if self.measured.Eval(self.context).IsNearlyEqualTo(X_BS, 1e-7):
+            if self._arrived(X_BS):
                 return
             if self.context.get_time() > t_end:
                 raise RuntimeError(f"the arm did not reach {from_transform(X_BS).round(2)} within {max_seconds} s")
 
+    def measured_pose(self) -> RigidTransform:
+        return RigidTransform(self.measured.Eval(self.context))
+
     def frame(self, draw: bool, noise_key: Optional[int] = None):
-        return self.tactip.CaptureFrame(self.tactip_context, draw=draw, noise_key=noise_key)
+        """Takes a frame now (a simulated sensor: ``draw=False`` only advances the skin)."""
+        if self.simulated_sensor:
+            return self.tactip.CaptureFrame(self.tactip_context, draw=draw, noise_key=noise_key)
+        return self.tactip.CaptureFrame(self.tactip_context) if draw else None
 
     def relax(self) -> None:
-        """Lets the skin come fully to rest (out of contact). A frame out of contact leaves
-        e^-10 of the shear, which would carry one sample's history into the next (and a resumed
-        run's first sample would differ from the uninterrupted run's by that much)."""
-        self.tactip.ResetSkin(self.tactip_context)
+        """Lets the simulated skin come fully to rest (out of contact). A frame out of contact
+        leaves e^-10 of the shear, which would carry one sample's history into the next (and a
+        resumed run's first sample would differ from the uninterrupted run's by that much)."""
+        if self.simulated_sensor:
+            self.tactip.ResetSkin(self.tactip_context)
 
-    def skin_state(self):
-        return self.tactip.GetSkinState(self.tactip_context)
+    def skin_values(self) -> list[float]:
+        """The simulated skin's shear (mm) and twist (deg), or nothing for a real sensor."""
+        if not self.simulated_sensor:
+            return []
+        skin = self.tactip.GetSkinState(self.tactip_context)
+        return [skin.shear[0] * 1e3, skin.shear[1] * 1e3, np.degrees(skin.torsion)]
 
 
 def _meta(feature: str, samples: int, seed: int, displacement: bool, scenario: Scenario) -> dict:
@@ -160,20 +210,30 @@ def _meta(feature: str, samples: int, seed: int, displacement: bool, scenario: S
         "seed": seed,
         "label_ranges": LABEL_RANGES[feature],
         "displacement_ranges": DISPLACEMENT_RANGES if displacement else NO_DISPLACEMENT,
-        "image_size": scenario.sensor.tactip.image_processing.size,
-        "sensor": dataclasses.asdict(scenario.sensor.tactip),
-        "object": scenario.objects[0].file,
+        "image_size": scenario.station.sensor.image_processing.size,
+        "sensor": _sensor_meta(scenario),
+        "arm": type(scenario.station.driver).__name__,
+        "object": scenario.station.objects[0].file,
+        "object_pose": list(scenario.station.objects[0].pose),
         "version": f"pbts-drake {pbts_drake.__version__}, dataset {DATASET_VERSION}",
         "dataset_version": DATASET_VERSION,
-    } | ({"objects": [o.file for o in scenario.objects]} if feature == "surface" and len(scenario.objects) > 1
+    } | ({"objects": [o.file for o in scenario.station.objects]} if feature == "surface" and len(scenario.station.objects) > 1
          else {})
+
+
+def _sensor_meta(scenario: Scenario) -> dict:
+    """The sensor's parameters (a camera's source is where it was, not what it is: left out)."""
+    sensor = dataclasses.asdict(scenario.station.sensor)
+    if not scenario.station.simulated_sensor:
+        sensor = {"type": "TactipCamera"} | {k: v for k, v in sensor.items() if k != "source"}
+    return sensor
 
 
 def _comparable(meta: dict) -> dict:
     return {k: v for k, v in meta.items() if k not in ("samples", "version")}
 
 
-def _completed(out_dir: Path) -> int:
+def _completed(out_dir: Path, columns: list[str]) -> int:
     """How many samples a previous run wrote completely (rows whose image exists)."""
     labels = out_dir / "labels.csv"
     if not labels.exists():
@@ -182,15 +242,57 @@ def _completed(out_dir: Path) -> int:
         rows = list(csv.reader(f))[1:]
     done = 0
     for row in rows:
-        if len(row) != len(LABEL_COLUMNS) or not (out_dir / row[1]).exists():
+        if len(row) != len(columns) or not (out_dir / row[1]).exists():
             break
         done += 1
     if done < len(rows):  # drop a half-written tail
         with open(labels, "w", newline="") as f:
             writer = csv.writer(f)
-            writer.writerow(LABEL_COLUMNS)
+            writer.writerow(columns)
             writer.writerows(rows[:done])
     return done
+
+
+def _collect(rig: _Station, scenario: Scenario, feature: str, indices: range, seed: int, displacement: bool,
+             out_dir: Path, columns: list[str], progress: bool, samples: int) -> None:
+    """The touch-slide-capture procedure of every sample in ``indices``, appended to labels.csv."""
+    # The edge data are the disk's rim; surface data may be spread over several objects.
+    n_objects = len(scenario.station.objects) if feature == "surface" else 1
+    frames = [FeatureFrame(scenario, feature, i) for i in range(n_objects)]
+    labels_path = out_dir / "labels.csv"
+    new_file = not labels_path.exists() or indices.start == 0
+    with open(labels_path, "w" if new_file else "a", newline="") as f:
+        writer = csv.writer(f)
+        if new_file:
+            writer.writerow(columns)
+        if progress:
+            from tqdm import tqdm
+            indices = tqdm(indices, desc=f"collect {feature}", unit="sample", initial=indices.start, total=samples)
+        for index in indices:
+            label, shift = SamplePoses(feature, seed, index, displacement)
+            X_BF = frames[SampleObject(seed, index, n_objects)]
+            up = X_BF.rotation().col(2)
+            X_BS_label = X_BF @ to_transform(label)
+            X_BS_touch = X_BS_label @ to_transform(shift)
+            above = RigidTransform(X_BS_touch.rotation(), X_BS_touch.translation() + LIFT_MM * 1e-3 * up)
+            rig.move(above)
+            rig.relax()  # out of contact: the skin at rest
+            rig.move(X_BS_touch)
+            rig.frame(draw=False)  # touch down: contact, no shear yet
+            rig.move(X_BS_label)  # slide in contact to the labelled pose
+            frame = rig.frame(draw=True, noise_key=10_000_000 + index)
+            X_BS_measured = rig.measured_pose()
+            if not frame.in_contact:  # possible far off the edge: kept, as the robot would
+                logger.debug("sample %d: no contact at the labelled pose %s", index, label.round(2))
+            name = f"images/{index:06d}.png"
+            cv2.imwrite(str(out_dir / name), frame.tactile_image)
+            measured_label = from_transform(X_BF.inverse() @ X_BS_measured)
+            writer.writerow([index, name] + [f"{v:.6f}" for v in measured_label] + [f"{v:.6f}" for v in shift]
+                            + [f"{v:.6f}" for v in rig.skin_values()]
+                            + [f"{v:.6f}" for v in from_transform(X_BS_measured)])
+            f.flush()
+            lift = RigidTransform(X_BS_label.rotation(), X_BS_label.translation() + LIFT_MM * 1e-3 * up)
+            rig.move(lift)
 
 
 def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacement: bool = True,
@@ -216,7 +318,8 @@ def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacemen
             raise ValueError(f"{out_dir} holds a different collection (feature, seed, ranges, sensor or dataset "
                              f"version {previous.get('dataset_version', '1')} against {DATASET_VERSION} differ); "
                              "use another --out")
-    start = _completed(out_dir)
+    columns = LabelColumns(scenario.station.simulated_sensor)
+    start = _completed(out_dir, columns)
     meta_path.write_text(json.dumps(meta, indent=2))
     if start >= samples:
         logger.info("%s already holds %d samples", out_dir, start)
@@ -224,41 +327,9 @@ def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacemen
     if start:
         logger.info("resuming %s at sample %d of %d", out_dir, start, samples)
     rig = _Station(scenario)
-    # The edge data are the disk's rim; surface data may be spread over several objects.
-    n_objects = len(scenario.objects) if feature == "surface" else 1
-    frames = [FeatureFrame(scenario, feature, i) for i in range(n_objects)]
-    labels_path = out_dir / "labels.csv"
-    new_file = not labels_path.exists() or start == 0
-    with open(labels_path, "w" if new_file else "a", newline="") as f:
-        writer = csv.writer(f)
-        if new_file:
-            writer.writerow(LABEL_COLUMNS)
-        indices = range(start, samples)
-        if progress:
-            from tqdm import tqdm
-            indices = tqdm(indices, desc=f"collect {feature}", unit="sample", initial=start, total=samples)
-        for index in indices:
-            label, shift = SamplePoses(feature, seed, index, displacement)
-            X_BF = frames[SampleObject(seed, index, n_objects)]
-            up = X_BF.rotation().col(2)
-            X_BS_label = X_BF @ to_transform(label)
-            X_BS_touch = X_BS_label @ to_transform(shift)
-            above = RigidTransform(X_BS_touch.rotation(), X_BS_touch.translation() + LIFT_MM * 1e-3 * up)
-            rig.move(above)
-            rig.relax()  # out of contact: the skin at rest
-            rig.move(X_BS_touch)
-            rig.frame(draw=False)  # touch down: contact, no shear yet
-            rig.move(X_BS_label)  # slide in contact to the labelled pose
-            frame = rig.frame(draw=True, noise_key=10_000_000 + index)
-            if not frame.in_contact:  # possible far off the edge: kept, as the robot would
-                logger.debug("sample %d: no contact at the labelled pose %s", index, label.round(2))
-            name = f"images/{index:06d}.png"
-            cv2.imwrite(str(out_dir / name), frame.tactile_image)
-            skin = rig.skin_state()
-            skin_values = [skin.shear[0] * 1e3, skin.shear[1] * 1e3, np.degrees(skin.torsion)]
-            writer.writerow([index, name] + [f"{v:.6f}" for v in label] + [f"{v:.6f}" for v in shift]
-                            + [f"{v:.6f}" for v in skin_values])
-            f.flush()
-            lift = RigidTransform(X_BS_label.rotation(), X_BS_label.translation() + LIFT_MM * 1e-3 * up)
-            rig.move(lift)
+    try:
+        _collect(rig, scenario, feature, range(start, samples), seed, displacement, out_dir, columns,
+                 progress, samples)
+    finally:
+        rig.close()
     return meta

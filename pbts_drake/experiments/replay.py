@@ -53,13 +53,13 @@ def ReplayLog(log_file: Path, scenario: Scenario, model_dir: Path, out_dir: Path
     complete = [t for t, m in steps.items() if len(m) == len(_TYPES)]
     if not complete:
         raise ValueError(f"{log_file} holds no complete control step (channels {sorted(_TYPES)})")
-    feature = resolve_feature(scenario.feature)
-    estimator = PoseEstimator(model_dir, feature.name, scenario.sensor.tactip,
-                              mirror_average=scenario.mirror_average, threads=scenario.estimator_threads)
+    feature = resolve_feature(scenario.experiment.feature)
+    estimator = PoseEstimator(model_dir, feature.name, scenario.station.sensor,
+                              mirror_average=scenario.experiment.mirror_average, threads=scenario.experiment.estimator_threads)
     e_context = estimator.CreateDefaultContext()
     estimator.GetInputPort("in_contact").FixValue(e_context, [1.0])
     first = steps[complete[0]]
-    controller = PbtsController(feature, scenario.control_period_sec,
+    controller = PbtsController(feature, scenario.experiment.control_period_sec,
                                 DecodePoseSignal(first[X_BS_COMMAND_CHANNEL]))
     c_context = controller.CreateDefaultContext()
     rows, est_diff, cmd_diff = [], [], []

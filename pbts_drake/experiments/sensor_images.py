@@ -11,17 +11,17 @@ import numpy as np
 
 from pbts_drake.pose import to_transform
 from pbts_drake.scenario import ObjectSpec
-from pbts_drake.sensor.config import TactipSensorConfig
+from pbts_drake.sensor.config import SimTactip
 from pbts_drake.sensor.rig import TactipRig
 from pbts_drake.systems.tactip_sensor import TactipFrame
 
 
 def RenderSensor(object_spec: ObjectSpec, pose6: Sequence[float], out_dir: Path, *,
                  slide_from6: Optional[Sequence[float]] = None, seed: int = 0,
-                 config: Optional[TactipSensorConfig] = None) -> TactipFrame:
+                 config: Optional[SimTactip] = None) -> TactipFrame:
     """Writes raw.png, tactile.png and markers.csv for the sensor at ``pose6`` (mm, deg, in B);
     with ``slide_from6`` it touches down there first and slides in contact to ``pose6``."""
-    config = config or TactipSensorConfig()
+    config = config or SimTactip()
     config.seed = seed
     rig = TactipRig([object_spec], config)
     if slide_from6 is not None:
@@ -51,7 +51,7 @@ PANEL = [  # title, sensor pose on the disk (mm, deg; top face at z = 0, rim at 
 def SensorPanel(out_png: Path, seed: int = 0) -> Path:
     """The README figure: raw frames (top) and processed images (bottom) for PANEL's cases."""
     disk = ObjectSpec("package://pbts_drake/objects/disk.sdf", [0, 0, 0, 0, 0, 0])
-    config = TactipSensorConfig(seed=seed)
+    config = SimTactip(seed=seed)
     rig = TactipRig([disk], config)
     tiles = []
     for title, pose, slide_from in PANEL:

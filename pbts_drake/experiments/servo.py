@@ -9,8 +9,11 @@ recorded by Drake's vector loggers at the control period. ``RunServo`` writes
 - ``summary.json``: mean and standard deviation of each ground-truth component over the run (and
   after the settling steps), the contact path length and, if any, the error that ended the run.
 
-A run that fails (an unreachable pose, a lost ground truth) still writes every step recorded
-before the failure, and the error names what went wrong.
+A run that fails (an unreachable pose, a lost ground truth, a faulted arm) still writes every step
+recorded before the failure, and the error names what went wrong. A run on a recorded video ends
+when the video does (``ended_by`` in the summary), keeping every step. Without an object in the
+station (a real rig whose stimulus is not modelled) there is no ground truth: the ``true_``
+columns are empty.
 """
 
 from __future__ import annotations
@@ -36,7 +39,9 @@ from pbts_drake.features import Feature, resolve_feature
 from pbts_drake.ground_truth import EdgeGroundTruth, SurfaceGroundTruth
 from pbts_drake.pose import COLUMN_SUFFIXES, COMPONENTS, UNITS, from_transform, si_to_pose6, to_transform, vector_to_transform
 from pbts_drake.scenario import Scenario
-from pbts_drake.station import MakeStation, ObjectGeometryIds, StationDriver, StationPlant, StationVisualizer
+from pbts_drake.hardware.tactip_camera import CameraStreamEnded
+from pbts_drake.sensor.config import SimTactip
+from pbts_drake.station import MakeStation, ObjectGeometryIds, StationDriver, StationSensor, StationVisualizer
 from pbts_drake.systems.contact_frame_ground_truth import ContactFrameGroundTruth
 from pbts_drake.paths import models_dir
 from pbts_drake.systems.oracle_estimator import OracleEstimator
@@ -67,19 +72,18 @@ class ServoDiagram:
 
 def MakeGroundTruth(scenario: Scenario, station: Diagram, feature: Feature):
     """The surface or edge ground truth of the scenario's first object."""
-    plant = StationPlant(station)
-    ids = ObjectGeometryIds(plant, 0)
+    ids = ObjectGeometryIds(station, 0)
     if feature.name == "surface":
         return SurfaceGroundTruth(ids)
-    top_normal = to_transform(scenario.objects[0].pose).rotation().col(2)
-    depth = None if scenario.edge_probe_depth_mm is None else scenario.edge_probe_depth_mm * 1e-3
+    top_normal = to_transform(scenario.station.objects[0].pose).rotation().col(2)
+    depth = None if scenario.experiment.edge_probe_depth_mm is None else scenario.experiment.edge_probe_depth_mm * 1e-3
     return EdgeGroundTruth(ids, top_normal, depth)
 
 
 def ModelDir(scenario: Scenario, feature: Feature) -> Path:
     """The PoseNet folder of a scenario: its ``model``, else the shipped one for the feature."""
-    if scenario.model:
-        return Path(scenario.model)
+    if scenario.experiment.model:
+        return Path(scenario.experiment.model)
     shipped = models_dir() / feature.name
     if not (shipped / "model.pt").is_file():
         raise ValueError(f"no shipped PoseNet for the {feature.name} feature in {shipped}; give --model DIR")
@@ -90,24 +94,28 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None, rec
     """Wires station, ground truth, estimator and controller for ``scenario``.
 
     ``record=False`` builds the loop alone, as it runs on a robot: no ground truth and no loggers
-    (``loggers`` is empty), e.g. to time it; it needs the learned estimator."""
-    feature = resolve_feature(scenario.feature)
-    if not record and scenario.estimator != "posenet":
-        raise ValueError(f"the {scenario.estimator!r} estimator reads the ground truth: it needs record=True")
+    (``loggers`` is empty), e.g. to time it; it needs the learned estimator. The ground truth is
+    recorded where the station has an object."""
+    feature = resolve_feature(scenario.experiment.feature)
+    if not record and scenario.experiment.estimator != "posenet":
+        raise ValueError(f"the {scenario.experiment.estimator!r} estimator reads the ground truth: it needs record=True")
     builder = DiagramBuilder()
-    station = builder.AddNamedSystem("station", MakeStation(scenario, meshcat))
+    station = builder.AddNamedSystem("station", MakeStation(
+        scenario.station, meshcat, control_period_sec=scenario.experiment.control_period_sec))
     measured = station.GetOutputPort("irb120.X_BS_measured")
 
-    if record:
+    with_truth = record and bool(scenario.station.objects)
+    if with_truth:
         truth = builder.AddNamedSystem("ground_truth", ContactFrameGroundTruth(MakeGroundTruth(scenario, station, feature)))
         builder.Connect(station.GetOutputPort("query_object"), truth.GetInputPort("query_object"))
         builder.Connect(measured, truth.GetInputPort("X_BS_measured"))
 
-    if scenario.estimator == "posenet":
+    if scenario.experiment.estimator == "posenet":
+        sensor = scenario.station.sensor
         estimator = builder.AddNamedSystem("pose_estimator", PoseEstimator(
-            ModelDir(scenario, feature), feature.name, scenario.sensor.tactip,
-            mirror_average=scenario.mirror_average,
-            threads=scenario.estimator_threads))
+            ModelDir(scenario, feature), feature.name, sensor if isinstance(sensor, SimTactip) else None,
+            mirror_average=scenario.experiment.mirror_average,
+            threads=scenario.experiment.estimator_threads))
         builder.Connect(station.GetOutputPort("tactip.tactile_image"), estimator.GetInputPort("tactile_image"))
         builder.Connect(station.GetOutputPort("tactip.in_contact"), estimator.GetInputPort("in_contact"))
     else:
@@ -115,28 +123,29 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None, rec
         builder.Connect(truth.GetOutputPort("X_FS_true"), estimator.GetInputPort("X_FS_true"))
 
     controller = builder.AddNamedSystem("pbts_controller", PbtsController(
-        feature, scenario.control_period_sec, to_transform(scenario.start_pose)))
+        feature, scenario.experiment.control_period_sec, to_transform(scenario.station.start_pose)))
     builder.Connect(estimator.GetOutputPort("X_FS_estimated"), controller.GetInputPort("X_FS_estimated"))
     builder.Connect(measured, controller.GetInputPort("X_BS_measured"))
     builder.Connect(controller.GetOutputPort("X_BS_command"), station.GetInputPort("irb120.X_BS_command"))
 
-    period = scenario.control_period_sec
+    period = scenario.experiment.control_period_sec
     loggers = {}
     if record:
         for name, port in (("bs", measured), ("est", estimator.GetOutputPort("X_FS_estimated"))):
             to_vector = builder.AddNamedSystem(f"{name}_vector", PoseToVector())
             builder.Connect(port, to_vector.get_input_port())
             loggers[name] = LogVectorOutput(to_vector.get_output_port(), builder, period)
-        loggers["true"] = LogVectorOutput(truth.GetOutputPort("X_FS_true_vector"), builder, period)
+        if with_truth:
+            loggers["true"] = LogVectorOutput(truth.GetOutputPort("X_FS_true_vector"), builder, period)
         loggers["err"] = LogVectorOutput(controller.GetOutputPort("pose_error"), builder, period)
         loggers["u"] = LogVectorOutput(controller.GetOutputPort("control_correction"), builder, period)
-        if scenario.record_contact_force:
+        if scenario.experiment.record_contact_force and isinstance(scenario.station.sensor, SimTactip):
             loggers["force"] = LogVectorOutput(station.GetOutputPort("tactip.contact_force"), builder, period)
     for name, sink in loggers.items():
         sink.set_name(f"log_{name}")
 
     lcm = None
-    if scenario.lcm_url:
+    if scenario.experiment.lcm_url:
         # Each control step's image, estimate and command on LCM (lcm-logger records, lcm-spy shows).
         from pydrake.lcm import DrakeLcm
 
@@ -144,7 +153,7 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None, rec
 
         from pbts_drake.hardware.lcm_driver import X_BS_MEASURED_CHANNEL, PoseLcmPublisher
 
-        lcm = DrakeLcm(scenario.lcm_url)
+        lcm = DrakeLcm(scenario.experiment.lcm_url)
         AddTactipLcmPublishers(
             builder, lcm, publish_period_sec=period, tactile_image=station.GetOutputPort("tactip.tactile_image"),
             X_FS_estimated=estimator.GetOutputPort("X_FS_estimated"),
@@ -175,7 +184,9 @@ def _recorded(servo: ServoDiagram, context) -> dict[str, np.ndarray]:
             data[name] = si_to_pose6(log.data().T)  # (steps, 6)
         data.setdefault("t", log.sample_times())
     n = min(len(v) for v in data.values())
-    return {k: v[:n] for k, v in data.items()}
+    recorded = {k: v[:n] for k, v in data.items()}
+    recorded.setdefault("true", np.full((n, 6), np.nan))  # no ground truth without an object
+    return recorded
 
 
 def WriteTrajectory(path: Path, recorded: dict[str, np.ndarray]) -> None:
@@ -216,7 +227,7 @@ def _contact_points(recorded: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def Summarize(scenario: Scenario, feature: Feature, recorded: dict[str, np.ndarray],
-              error: Optional[str]) -> dict:
+              error: Optional[str], ended_by: Optional[str] = None) -> dict:
     """The summary.json content: deviation statistics and path figures."""
     true = recorded["true"]
     points = _contact_points(recorded)
@@ -226,13 +237,14 @@ def Summarize(scenario: Scenario, feature: Feature, recorded: dict[str, np.ndarr
     deviation = true - reference  # per-component deviation from the reference
     summary = {
         "feature": feature.name,
-        "estimator": scenario.estimator,
-        "object": scenario.objects[0].file,
+        "estimator": scenario.experiment.estimator,
+        "object": scenario.station.objects[0].file if scenario.station.objects else None,
         "reference": reference.tolist(),
-        "steps_requested": scenario.steps,
+        "steps_requested": scenario.experiment.steps,
         "steps_recorded": int(len(recorded["t"])),
-        "completed": error is None and len(recorded["t"]) == scenario.steps,
+        "completed": error is None and len(recorded["t"]) == scenario.experiment.steps,
         "error": error,
+        "ended_by": ended_by,
         "predicted_components": list(feature.predicted_components),
         "ground_truth": _stats(true),
         "ground_truth_after_settling": _stats(settled),
@@ -286,14 +298,14 @@ def WriteDiagram(diagram: Diagram, path: Path) -> Path:
 def RunServo(scenario: Scenario, out_dir: Path, *, meshcat: Optional[Meshcat] = None,
              html_path: Optional[Path] = None, diagram_path: Optional[Path] = None,
              progress: bool = False) -> dict:
-    """Simulates ``scenario.steps`` control steps and writes trajectory.csv and summary.json."""
+    """Simulates ``scenario.experiment.steps`` control steps and writes trajectory.csv and summary.json."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     if html_path is not None and meshcat is None:
         meshcat = Meshcat()
     servo = BuildServoDiagram(scenario, meshcat)
     if meshcat is not None:
-        target = to_transform(scenario.start_pose).translation()
+        target = to_transform(scenario.station.start_pose).translation()
         meshcat.SetCameraPose(target + np.array([0.45, -0.55, 0.3]), target)
     if diagram_path is not None:
         WriteDiagram(servo.diagram, diagram_path)
@@ -303,29 +315,33 @@ def RunServo(scenario: Scenario, out_dir: Path, *, meshcat: Optional[Meshcat] = 
     if meshcat is not None and html_path is not None:
         visualizer = StationVisualizer(servo.station)
         visualizer.StartRecording(True)
-    error = None
-    period = scenario.control_period_sec
+    error = ended_by = None
+    period = scenario.experiment.control_period_sec
     try:
         simulator.Initialize()
-        if scenario.steps > 0:
-            iterator = range(1, scenario.steps)
+        if scenario.experiment.steps > 0:
+            iterator = range(1, scenario.experiment.steps)
             if progress:
                 from tqdm import tqdm
                 iterator = tqdm(iterator, desc="servo", unit="step")
             for k in iterator:
                 simulator.AdvanceTo(k * period)
+    except CameraStreamEnded as e:  # a recorded video has no more frames: the run is over
+        ended_by = str(e)
+        logger.info("servo run ended at t = %.3f s: %s", context.get_time(), ended_by)
     except Exception as e:  # noqa: BLE001 -- the run ends, but what was recorded is kept
         error = f"{type(e).__name__}: {e}"
         logger.error("servo run stopped at t = %.3f s: %s", context.get_time(), error)
     finally:
-        driver = StationDriver(servo.station)
-        if hasattr(driver, "Close"):
-            driver.Close()  # a hardware link: the server goes back to listening
+        StationDriver(servo.station).Close()  # a hardware link: the server goes back to listening
+        sensor = StationSensor(servo.station)
+        if hasattr(sensor, "Close"):
+            sensor.Close()  # a camera
     recorded = _recorded(servo, context)
-    if scenario.steps >= 0:
-        recorded = {k: v[: max(scenario.steps, 0)] for k, v in recorded.items()}
+    if scenario.experiment.steps >= 0:
+        recorded = {k: v[: max(scenario.experiment.steps, 0)] for k, v in recorded.items()}
     WriteTrajectory(out_dir / "trajectory.csv", recorded)
-    summary = Summarize(scenario, servo.feature, recorded, error)
+    summary = Summarize(scenario, servo.feature, recorded, error, ended_by)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     if visualizer is not None:
         visualizer.StopRecording()

@@ -1,8 +1,8 @@
 """The IRB 120 over LCM, Drake's way (like the iiwa driver's ``lcmt_iiwa_command`` / ``lcmt_iiwa_status``).
 
 A robot-side bridge (or :class:`Irb120LcmEmulator` for tests and dry runs) streams the arm's joint
-angles and takes joint targets. :class:`Irb120LcmDriver` is the station-side LeafSystem with the
-sim driver's ports: it turns ``X_BS_command`` into a joint target by inverse kinematics, checks it
+angles and takes joint targets. :class:`Irb120LcmArm` is the station-side LeafSystem with the
+arm-driver contract's ports (``pbts_drake.systems.arm_driver``): it turns ``X_BS_command`` into a joint target by inverse kinematics, checks it
 and publishes it; it reads the status and outputs what the arm measures.
 
 Channels and message types
@@ -57,9 +57,9 @@ Design of the driver
   measured joints (``max_joint_step_rad``) and the Cartesian step from the measured sensor pose
   (``max_step_m`` / ``max_step_rad``, as the RAPID driver's ``max_step_mm`` / ``max_step_deg``).
   A refused command is never published. ``on_refusal="raise"`` (the default, as the sim driver)
-  raises :class:`~pbts_drake.kinematics.UnreachablePoseError` (unreachable) or
-  :class:`CommandRefusedError` (too large a step) out of the simulator; ``"hold"`` logs a warning
-  and keeps streaming the last accepted command (the arm holds).
+  faults the driver and raises :class:`~pbts_drake.kinematics.UnreachablePoseError`
+  (unreachable) or :class:`CommandRefusedError` (too large a step) out of the simulator; ``"hold"``
+  logs a warning and keeps streaming the last accepted command (the arm holds).
 - The driver sends joint targets only: interpolation to them is the robot's (the emulator moves
   each joint at its speed limit; the sim driver's straight-line MoveL is not reproduced here).
 - The subscriber lives in the system, not in the context: one driver serves one running context.
@@ -86,6 +86,7 @@ from pydrake.systems.sensors import ImageGrey8U
 
 from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
 from pbts_drake.pose import COLUMN_SUFFIXES, format_pose6, from_transform, to_transform
+from pbts_drake.systems.arm_driver import ArmDriverError, ArmDriverSystem
 
 logger = logging.getLogger(__name__)
 
@@ -100,7 +101,7 @@ NUM_JOINTS = 6
 POSE_COORDS: tuple[str, ...] = COLUMN_SUFFIXES
 
 
-class CommandRefusedError(RuntimeError):
+class CommandRefusedError(ArmDriverError):
     """A reachable command the driver will not send: it steps too far from where the arm is."""
 
 
@@ -186,17 +187,19 @@ class _Bookkeeping:
     X_last_seen: Optional[RigidTransform] = None  # the last command looked at (accepted or refused)
 
 
-class Irb120LcmDriver(LeafSystem):
+class Irb120LcmArm(ArmDriverSystem):
     """The IRB 120 behind an LCM bridge: IK commands out on ``IRB120_COMMAND``, joints in from
     ``IRB120_STATUS`` (see the module docstring for the messages, timing and checks).
 
     .. pydrake_system::
 
-        name: Irb120LcmDriver
+        name: Irb120LcmArm
         input_ports:
         - X_BS_command
         output_ports:
         - q_measured
+        - X_BS_measured
+        - status
         - q_command
         - X_BS_goal
 
@@ -211,7 +214,8 @@ class Irb120LcmDriver(LeafSystem):
                  max_joint_step_rad: float = np.radians(15.0), max_step_m: float = 0.010,
                  max_step_rad: float = np.radians(10.0), on_refusal: str = "raise",
                  command_channel: str = COMMAND_CHANNEL, status_channel: str = STATUS_CHANNEL):
-        super().__init__()
+        q_initial = np.zeros(NUM_JOINTS) if q_initial is None else _joints(q_initial, "q_initial")
+        super().__init__(kinematics, kinematics.CalcSensorPose(q_initial))
         if not period_sec > 0:
             raise ValueError(f"period_sec must be positive, got {period_sec}")
         if on_refusal not in ("raise", "hold"):
@@ -220,7 +224,6 @@ class Irb120LcmDriver(LeafSystem):
                             ("max_step_rad", max_step_rad)):
             if not value > 0:
                 raise ValueError(f"{name} must be positive, got {value}")
-        self._kinematics = kinematics
         self._lcm = lcm
         self._period = float(period_sec)
         self._max_joint_step = float(max_joint_step_rad)
@@ -230,21 +233,16 @@ class Irb120LcmDriver(LeafSystem):
         self._command_channel = command_channel
         self._status_channel = status_channel
         self._status = Subscriber(lcm, status_channel, lcmt_iiwa_status)
-        q_initial = np.zeros(NUM_JOINTS) if q_initial is None else _joints(q_initial, "q_initial")
         problem = kinematics.CheckLimits(q_initial)
         if problem:
             raise ValueError(f"q_initial: {problem}")
         self._waiting_logged = False
 
-        self._command_port = self.DeclareAbstractInputPort(
-            "X_BS_command", AbstractValue.Make(kinematics.CalcSensorPose(q_initial)))
         self._q_measured_index = self.DeclareDiscreteState(q_initial)
         self._q_command_index = self.DeclareDiscreteState(q_initial)
         self._book_index = self.DeclareAbstractState(AbstractValue.Make(_Bookkeeping()))
-        self.DeclareVectorOutputPort(
-            "q_measured", NUM_JOINTS,
-            lambda c, o: o.SetFromVector(c.get_discrete_state(self._q_measured_index).get_value()),
-            {self.discrete_state_ticket(self._q_measured_index)})
+        self._DeclareMeasuredOutputs(lambda c: c.get_discrete_state(self._q_measured_index).get_value(),
+                                     {self.discrete_state_ticket(self._q_measured_index)})
         self.DeclareVectorOutputPort(
             "q_command", NUM_JOINTS,
             lambda c, o: o.SetFromVector(c.get_discrete_state(self._q_command_index).get_value()),
@@ -257,8 +255,9 @@ class Irb120LcmDriver(LeafSystem):
         self.DeclareForcedPublishEvent(self._publish)
 
     @property
-    def kinematics(self) -> Irb120Kinematics:
-        return self._kinematics
+    def lcm(self) -> DrakeLcmInterface:
+        """The LCM bus the driver talks on (a robot-side emulator on ``memq://`` shares it)."""
+        return self._lcm
 
     @property
     def period_sec(self) -> float:
@@ -274,7 +273,7 @@ class Irb120LcmDriver(LeafSystem):
 
     def _refuse(self, error: RuntimeError) -> None:
         if self._on_refusal == "raise":
-            raise error
+            self._fail(error)
         logger.warning("%s; holding the last accepted command", error)
 
     def _check(self, X_command: RigidTransform, q_goal: np.ndarray, q_measured: np.ndarray) -> Optional[str]:
@@ -297,6 +296,7 @@ class Irb120LcmDriver(LeafSystem):
         return None
 
     def _tick(self, context: Context, state: State) -> None:
+        self._check_not_faulted()
         self._lcm.HandleSubscriptions(0)
         book: _Bookkeeping = dataclasses.replace(context.get_abstract_state(self._book_index).get_value())
         q_measured = context.get_discrete_state(self._q_measured_index).get_value().copy()

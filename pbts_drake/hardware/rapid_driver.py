@@ -1,4 +1,4 @@
-"""The IRB 120 over the RAPID socket protocol, with exactly the simulated driver's ports.
+"""The IRB 120 over the RAPID socket protocol, with the arm-driver contract's ports.
 
 The driver keeps the user's RAPID server: at initialisation it connects, logs get_info, sets the
 TCP to the TacTip apex (frame S in tool0, from the model, mounting offset included), the work
@@ -11,8 +11,8 @@ scenario's start pose. Then, at each tick, a new ``X_BS_command`` is
 3. followed by ``get_joint_angles``: the measured joints the station reports.
 
 Any error (a refused check, ack 0, a timeout, a dropped socket, a truncated reply) faults the
-driver: it sends nothing more and raises :class:`RapidDriverError` naming the fault, so the run
-stops and its recorded trajectory is written. All network I/O happens in events, never in output
+driver (its ``status`` output says why): it sends nothing more and raises
+:class:`RapidDriverError` naming the fault, so the run stops and its recorded trajectory is written. All network I/O happens in events, never in output
 calculations.
 """
 
@@ -25,16 +25,18 @@ from typing import Optional
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform, RotationMatrix
-from pydrake.systems.framework import Context, LeafSystem, State
+from pydrake.systems.framework import Context, State
 
 from pbts_drake.hardware.rapid_protocol import RapidClient, RapidError
 from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
 from pbts_drake.pose import format_pose6, from_transform
+from pbts_drake.scenario import Irb120RapidDriver
+from pbts_drake.systems.arm_driver import ArmDriverError, ArmDriverSystem
 
 logger = logging.getLogger(__name__)
 
 
-class RapidDriverError(RuntimeError):
+class RapidDriverError(ArmDriverError):
     """The RAPID driver stopped: a safety check refused a command or the robot link failed."""
 
 
@@ -51,38 +53,35 @@ class _Link:
     X_goal: RigidTransform
 
 
-class Irb120RapidDriver(LeafSystem):
+class Irb120RapidArm(ArmDriverSystem):
     """Drives a real (or emulated) IRB 120 through its RAPID server (see module docstring).
 
     .. pydrake_system::
 
-        name: Irb120RapidDriver
+        name: Irb120RapidArm
         input_ports:
         - X_BS_command
         output_ports:
-        - q_command
-        - v_command
+        - q_measured
+        - X_BS_measured
+        - status
         - X_BS_goal
     """
 
     def __init__(self, kinematics: Irb120Kinematics, X_tool0_S: RigidTransform, X_BS_start: RigidTransform,
-                 q_guess: np.ndarray, config, client: Optional[RapidClient] = None):
-        super().__init__()
-        self._kinematics = kinematics
+                 q_guess: np.ndarray, config: Irb120RapidDriver, client: Optional[RapidClient] = None):
+        super().__init__(kinematics, X_BS_start)
         self._X_tool0_S = X_tool0_S
         self._X_BS_start = X_BS_start
         self._config = config
         self._client = client or RapidClient(reply_timeout_s=config.reply_timeout_sec,
                                              move_timeout_s=config.move_timeout_sec)
-        self._fault: Optional[str] = None  # the robot link, not the diagram, is faulted
         self._box_lo = np.array(config.workspace_min_mm) * 1e-3
         self._box_hi = np.array(config.workspace_max_mm) * 1e-3
         q_guess = np.asarray(q_guess, dtype=float)
-        self._command_port = self.DeclareAbstractInputPort("X_BS_command", AbstractValue.Make(X_BS_start))
         self._link_index = self.DeclareAbstractState(AbstractValue.Make(_Link(q_guess, X_BS_start)))
         link_ticket = {self.abstract_state_ticket(self._link_index)}
-        self.DeclareVectorOutputPort("q_command", 6, lambda c, o: o.SetFromVector(self._link(c).q_measured), link_ticket)
-        self.DeclareVectorOutputPort("v_command", 6, lambda c, o: o.SetFromVector(np.zeros(6)), link_ticket)
+        self._DeclareMeasuredOutputs(lambda c: self._link(c).q_measured, link_ticket)
         self.DeclareAbstractOutputPort("X_BS_goal", lambda: AbstractValue.Make(RigidTransform()),
                                        lambda c, o: o.set_value(self._link(c).X_goal), link_ticket)
         self.DeclareInitializationUnrestrictedUpdateEvent(self._initialize)
@@ -95,23 +94,9 @@ class Irb120RapidDriver(LeafSystem):
     def _link(self, context: Context) -> _Link:
         return context.get_abstract_state(self._link_index).get_value()
 
-    @property
-    def fault(self) -> Optional[str]:
-        """What stopped the driver, or None."""
-        return self._fault
-
     def Close(self) -> None:
         """Closes the connection (the server goes back to listening)."""
         self._client.close()
-
-    def Reset(self) -> None:
-        """Clears a fault (after the cause is dealt with); the next run reconnects."""
-        self._fault = None
-
-    def _fail(self, message: str) -> None:
-        self._fault = message
-        logger.error("RAPID driver: %s", message)
-        raise RapidDriverError(message)
 
     def _check(self, X_BS: RigidTransform, X_from: Optional[RigidTransform], q_guess: np.ndarray) -> np.ndarray:
         """The safety checks; returns the IK joint angles, or raises RapidDriverError."""
@@ -139,8 +124,7 @@ class Irb120RapidDriver(LeafSystem):
     def _initialize(self, context: Context, state: State) -> None:
         link = self._link(context)
         cfg = self._config
-        if self._fault:
-            raise RapidDriverError(f"the RAPID driver is faulted ({self._fault}); call Reset() first")
+        self._check_not_faulted()
         try:
             q_start = self._check(self._X_BS_start, None, link.q_measured)
             self._client.connect(cfg.host, cfg.port, cfg.connect_timeout_sec)
@@ -151,14 +135,13 @@ class Irb120RapidDriver(LeafSystem):
             self._client.set_zone(True, 0.0, 0.0, 0.0)
             q = self._move(self._X_BS_start)
         except (RapidError, RapidDriverError) as e:
-            self._fail(f"at start-up: {type(e).__name__}: {e}")
+            self._fail(RapidDriverError(f"at start-up: {type(e).__name__}: {e}"))
         del q_start
         state.get_mutable_abstract_state(self._link_index).set_value(_Link(q, RigidTransform(self._X_BS_start)))
 
     def _tick(self, context: Context, state: State) -> None:
         link = self._link(context)
-        if self._fault:
-            raise RapidDriverError(f"the RAPID driver is faulted ({self._fault}); nothing more is sent")
+        self._check_not_faulted()
         X_command = RigidTransform(self._command_port.Eval(context))
         if X_command.IsNearlyEqualTo(link.X_goal, 1e-12):
             return
@@ -167,5 +150,5 @@ class Irb120RapidDriver(LeafSystem):
             self._check(X_command, X_now, link.q_measured)
             q = self._move(X_command)
         except (RapidError, RapidDriverError) as e:
-            self._fail(f"{type(e).__name__}: {e}")
+            self._fail(e if isinstance(e, RapidDriverError) else RapidDriverError(f"{type(e).__name__}: {e}"))
         state.get_mutable_abstract_state(self._link_index).set_value(_Link(q, X_command))

@@ -115,19 +115,15 @@ class Irb120Model:
     q_start: np.ndarray  # rad
 
     @staticmethod
-    def FromScenario(scenario=None) -> "Irb120Model":
-        """The IRB 120 and TacTip of ``scenario`` (default: ``Scenario()``), at its start configuration."""
-        from pbts_drake.scenario import Scenario
-        from pbts_drake.station import (
-            SENSOR_FRAME, MakeControlPlant, MakeKinematics, SolveStartConfiguration)
+    def FromStation(config=None) -> "Irb120Model":
+        """The IRB 120 and TacTip mount of a :class:`~pbts_drake.scenario.StationConfig` (default: the
+        default station), at its start configuration."""
+        from pbts_drake.scenario import StationConfig
+        from pbts_drake.station import MakeKinematics, SensorInFlange, SolveStartConfiguration
 
-        scenario = Scenario() if scenario is None else scenario
-        kinematics = MakeKinematics(scenario)
-        plant = MakeControlPlant(scenario)
-        context = plant.CreateDefaultContext()
-        X_tool0_S = plant.CalcRelativeTransform(
-            context, plant.GetFrameByName("tool0"), plant.GetFrameByName(SENSOR_FRAME))
-        return Irb120Model(kinematics, X_tool0_S, SolveStartConfiguration(kinematics, scenario))
+        config = StationConfig() if config is None else config
+        kinematics = MakeKinematics(config)
+        return Irb120Model(kinematics, SensorInFlange(kinematics), SolveStartConfiguration(kinematics, config))
 
 
 class _CommandRejected(Exception):
@@ -162,13 +158,13 @@ class RapidEmulator:
     Args:
         host, port: where to listen (port 0 picks a free port; see ``address`` after start()).
         time_scale: multiplies every move's duration (1 = real time, 0 = instantaneous).
-        model: the arm model (default: ``Irb120Model.FromScenario(scenario)``).
-        scenario: the scenario whose arm and sensor the default model is built from.
-        q_start_deg: initial joint angles (default: the scenario's start configuration).
+        model: the arm model (default: ``Irb120Model.FromStation(station)``).
+        station: the StationConfig whose arm and sensor mount the default model is built from.
+        q_start_deg: initial joint angles (default: the station's start configuration).
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, *, time_scale: float = 1.0,
-                 model: Optional[Irb120Model] = None, scenario=None,
+                 model: Optional[Irb120Model] = None, station=None,
                  q_start_deg: Optional[Sequence[float]] = None,
                  serial: str = "120-EMULATOR", software_version: str = "6.99.00 pbts-drake emulator"):
         if not time_scale >= 0 or not math.isfinite(time_scale):
@@ -176,7 +172,7 @@ class RapidEmulator:
         self._host = host
         self._requested_port = int(port)
         self.time_scale = float(time_scale)
-        self._model = model if model is not None else Irb120Model.FromScenario(scenario)
+        self._model = model if model is not None else Irb120Model.FromStation(station)
         self._kin = self._model.kinematics
         q0 = self._model.q_start if q_start_deg is None else np.radians(np.asarray(q_start_deg, dtype=float))
         if q0.shape != (6,) or self._kin.CheckLimits(q0) is not None:

@@ -1,6 +1,6 @@
 """The real TacTip: an OpenCV camera (or a recorded video) with the simulated sensor's output ports.
 
-:class:`TactipCamera` is a LeafSystem that grabs a frame every ``frame_period_sec`` (and once at
+:class:`TactipCameraSensor` is a LeafSystem that grabs a frame every ``frame_period_sec`` (and once at
 initialization) from a ``cv2.VideoCapture``, converts it to grey and processes it with
 :func:`pbts_drake.sensor.image_processing.process_frame`, the pipeline the simulated frames go
 through. Its output ports are exactly :class:`~pbts_drake.systems.tactip_sensor.TactipSensor`'s
@@ -21,11 +21,12 @@ GStreamer pipeline; those count as live).
   units; V4L2 may also need auto exposure off via ``auto_exposure``) are set at opening; what the
   backend does not take is logged as a warning, not an error.
 - Video files: every capture reads the next frame (a recording is replayed frame by frame, one
-  per period, whatever its own frame rate).
-- A source that does not open, or a read that fails (a camera unplugged, the end of a video),
-  raises ``RuntimeError`` naming the source.
+  per period, whatever its own frame rate), so runs on a file are reproducible.
+- A source that does not open, or a read that fails (a camera unplugged), raises ``RuntimeError``
+  naming the source; the end of a video raises :class:`CameraStreamEnded`.
 
-The capture is a side effect in the periodic unrestricted update; outputs are computed from the
+The capture is a side effect in the periodic unrestricted update (or, with
+``capture_on_demand``, in :meth:`CaptureFrame` alone); outputs are computed from the
 frame held in abstract state. The ``VideoCapture`` lives in the system, not the context: one
 camera serves one running context (a cloned context shares the device). Call :meth:`Close`
 (or use the system as a context manager) to release it.
@@ -36,10 +37,8 @@ Outputs
   when the camera gives that).
 - ``tactile_image``: ``process_frame`` of it (ImageGrey8U, ``size`` x ``size``, 0/255).
 - ``marker_positions``: 2 N values (N = ``num_markers``, 127), (u, v) camera-frame pixels per
-  marker as the simulator's. Markers are the connected components (8-connected) of the tactile
-  image with an area in [``min_blob_area_px``, ``max_blob_area_px``] (tactile-image pixels);
-  their centroids are mapped back to the camera frame through the resize and crop
-  (``u = x0 + (c + 0.5) w / size - 0.5``). The first frame (at initialization) is the
+  marker as the simulator's. Markers are the bright blobs of the raw frame
+  (:func:`pbts_drake.sensor.markers.detect_markers`, ``markers``). The rest frame (below) is the
   *reference*: its blobs, the N nearest the image centre, ordered by distance from the centre and
   then by angle (centre first, ring by ring, as the simulator's pins roughly are), fix the
   markers' order. In each later frame every reference marker takes the nearest blob within half
@@ -47,6 +46,9 @@ Outputs
   marker). Entries without a blob (lost or merged markers, or fewer than N reference blobs) are
   NaN. The simulator's pin order is not reproduced: markers are matched frame to frame, not
   identified.
+- The rest frame: the first frame, read when the system is made (the sensor must be out of
+  contact then, before the arm moves; a video's first frame), is the markers' reference; the
+  first frame the outputs show after it is read at initialization, then one every period.
 - ``in_contact``: 1 when at least ``contact_min_markers`` reference markers have moved more than
   ``contact_displacement_px`` (camera pixels) from the reference, or were lost; else 0. So the
   sensor must be out of contact at start (or :meth:`SetReference` be called when it is).
@@ -59,7 +61,7 @@ import logging
 import os
 import stat
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Optional, Union
 
 import cv2
@@ -68,41 +70,17 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import Context, LeafSystem, State
 from pydrake.systems.sensors import ImageGrey8U
 
-from pbts_drake.sensor.config import ImageProcessingConfig
+from pbts_drake.sensor.config import TactipCamera
 from pbts_drake.sensor.image_processing import process_frame
+from pbts_drake.sensor.markers import detect_markers
 from pbts_drake.shared_value import SharedWhenCopied
 from pbts_drake.systems.grey_image import write_grey_image
 
 logger = logging.getLogger(__name__)
 
 
-@dataclass
-class TactipCameraConfig:
-    """Parameters of a real TacTip's camera and of its marker and contact detection."""
-
-    frame_period_sec: float = 0.1
-    frame_width: Optional[int] = 640  # requested of a live device (None: the device's default)
-    frame_height: Optional[int] = 480
-    exposure: Optional[float] = None  # CAP_PROP_EXPOSURE of a live device (backend units; None: leave it)
-    auto_exposure: Optional[float] = None  # CAP_PROP_AUTO_EXPOSURE (e.g. V4L2: 1 manual, 3 auto; None: leave it)
-    max_drain_grabs: int = 5  # stale frames dropped at most per capture (live devices)
-    num_markers: int = 127
-    min_blob_area_px: int = 3  # marker blob area bounds, in tactile-image pixels
-    max_blob_area_px: int = 200
-    contact_displacement_px: float = 2.0  # camera pixels
-    contact_min_markers: int = 3
-    image_processing: ImageProcessingConfig = field(default_factory=ImageProcessingConfig)
-
-    def validate(self) -> "TactipCameraConfig":
-        if not self.frame_period_sec > 0:
-            raise ValueError(f"frame_period_sec must be positive, got {self.frame_period_sec}")
-        if self.num_markers < 1 or self.contact_min_markers < 1 or self.max_drain_grabs < 1:
-            raise ValueError("num_markers, contact_min_markers and max_drain_grabs must be at least 1")
-        if not 0 < self.min_blob_area_px <= self.max_blob_area_px:
-            raise ValueError("need 0 < min_blob_area_px <= max_blob_area_px")
-        if not self.contact_displacement_px > 0:
-            raise ValueError(f"contact_displacement_px must be positive, got {self.contact_displacement_px}")
-        return self
+class CameraStreamEnded(RuntimeError):
+    """A video file has no more frames: a run on it ends here (what was recorded is kept)."""
 
 
 class CameraFrame(SharedWhenCopied):
@@ -135,18 +113,7 @@ def _to_grey(frame: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(frame)
 
 
-def DetectMarkers(tactile_image: np.ndarray, config: TactipCameraConfig) -> np.ndarray:
-    """(M, 2) camera-frame pixel centroids of the marker blobs in a tactile image (unordered)."""
-    ip = config.image_processing
-    _, _, stats, centroids = cv2.connectedComponentsWithStats(tactile_image, connectivity=8)
-    area = stats[1:, cv2.CC_STAT_AREA]
-    keep = (area >= config.min_blob_area_px) & (area <= config.max_blob_area_px)
-    c = centroids[1:][keep]
-    x, y, w, h = ip.crop
-    return np.column_stack([x + (c[:, 0] + 0.5) * w / ip.size - 0.5, y + (c[:, 1] + 0.5) * h / ip.size - 0.5])
-
-
-def _reference(blobs: np.ndarray, config: TactipCameraConfig) -> _Reference:
+def _reference(blobs: np.ndarray, config: TactipCamera) -> _Reference:
     x, y, w, h = config.image_processing.crop
     centre = np.array([x + (w - 1) / 2, y + (h - 1) / 2])
     offset = blobs - centre
@@ -183,7 +150,7 @@ def _match(reference: _Reference, blobs: np.ndarray) -> np.ndarray:
     return out
 
 
-def _in_contact(reference: _Reference, markers: np.ndarray, config: TactipCameraConfig) -> bool:
+def _in_contact(reference: _Reference, markers: np.ndarray, config: TactipCamera) -> bool:
     valid = np.isfinite(reference.markers[:, 0])
     displacement = np.linalg.norm(markers[valid] - reference.markers[valid], axis=1)
     moved = np.count_nonzero(~np.isfinite(displacement) | (displacement > config.contact_displacement_px))
@@ -204,13 +171,13 @@ def _parse_source(source: Union[int, str]) -> tuple[Union[int, str], bool]:
     raise RuntimeError(f"TacTip camera source {text!r}: no such file or device")
 
 
-class TactipCamera(LeafSystem):
+class TactipCameraSensor(LeafSystem):
     """A real TacTip through OpenCV, with the simulated TactipSensor's output ports (see the module
     docstring for sources, staleness, markers and contact).
 
     .. pydrake_system::
 
-        name: TactipCamera
+        name: TactipCameraSensor
         output_ports:
         - camera_image
         - tactile_image
@@ -219,12 +186,14 @@ class TactipCamera(LeafSystem):
         - contact_force
     """
 
-    def __init__(self, source: Union[int, str], config: Optional[TactipCameraConfig] = None):
+    def __init__(self, config: TactipCamera):
         super().__init__()
-        self._config = (config or TactipCameraConfig()).validate()
+        self._config = config.validate()
+        source = config.source
         self._source_text = repr(source) if isinstance(source, str) else f"device {source}"
         target, self._live = _parse_source(source)
         self._capture = cv2.VideoCapture(target)
+        self._frames_read = 0
         if not self._capture.isOpened():
             self._capture.release()
             raise RuntimeError(f"TacTip camera source {self._source_text}: cannot open it")
@@ -246,11 +215,15 @@ class TactipCamera(LeafSystem):
         self._width, self._height = width, height
         n = self._config.num_markers
 
-        blank = CameraFrame(np.zeros((height, width), np.uint8), np.zeros((ip.size, ip.size), np.uint8),
-                            np.full((n, 2), np.nan), False, -1)
-        self._frame_index = self.DeclareAbstractState(AbstractValue.Make(blank))
-        self._reference_index = self.DeclareAbstractState(AbstractValue.Make(
-            _Reference(np.full((n, 2), np.nan), 0.0)))
+        # The rest frame, taken now (the sensor must be out of contact when the station is built,
+        # before the arm moves): the first frame of a video.
+        rest, reference = self.ProcessFrame(self.Read(), None, 0)
+        found = np.count_nonzero(np.isfinite(reference.markers[:, 0]))
+        if found < n:
+            logger.warning("TacTip camera source %s: %d of %d markers found in the rest frame",
+                           self._source_text, found, n)
+        self._frame_index = self.DeclareAbstractState(AbstractValue.Make(rest))
+        self._reference_index = self.DeclareAbstractState(AbstractValue.Make(reference))
         ticket = {self.abstract_state_ticket(self._frame_index)}
         self.DeclareAbstractOutputPort(
             "camera_image", lambda: AbstractValue.Make(ImageGrey8U(width, height)),
@@ -264,9 +237,10 @@ class TactipCamera(LeafSystem):
                                      lambda c, o: o.SetFromVector([float(self._frame(c).in_contact)]), ticket)
         self.DeclareVectorOutputPort("contact_force", 3, lambda c, o: o.SetFromVector(np.full(3, np.nan)),
                                      {self.nothing_ticket()})
-        self.DeclareInitializationUnrestrictedUpdateEvent(self._initialize)
-        period = self._config.frame_period_sec
-        self.DeclarePeriodicUnrestrictedUpdateEvent(period, period, self._update)
+        if not self._config.capture_on_demand:  # the first frame at the start, then one a period
+            self.DeclareInitializationUnrestrictedUpdateEvent(self._update)
+            period = self._config.frame_period_sec
+            self.DeclarePeriodicUnrestrictedUpdateEvent(period, period, self._update)
 
     # -- the device ---------------------------------------------------------------------------
 
@@ -296,7 +270,7 @@ class TactipCamera(LeafSystem):
         return self._source_text
 
     @property
-    def config(self) -> TactipCameraConfig:
+    def config(self) -> TactipCamera:
         return self._config
 
     @property
@@ -308,14 +282,17 @@ class TactipCamera(LeafSystem):
         if self._capture is not None:
             self._capture.release()
 
-    def __enter__(self) -> "TactipCamera":
+    def __enter__(self) -> "TactipCameraSensor":
         return self
 
     def __exit__(self, *exc) -> None:
         self.Close()
 
     def _lost(self, what: str) -> RuntimeError:
-        return RuntimeError(f"TacTip camera source {self._source_text}: {what} (camera lost, or the end of the video)")
+        if not self._live:
+            return CameraStreamEnded(f"TacTip camera source {self._source_text}: the video has ended "
+                                     f"({what}) after {self._frames_read} frames")
+        return RuntimeError(f"TacTip camera source {self._source_text}: {what} (camera lost)")
 
     def Read(self) -> np.ndarray:
         """Takes the next frame (live: the freshest) as a grey uint8 array; raises RuntimeError on failure."""
@@ -337,6 +314,7 @@ class TactipCamera(LeafSystem):
         if grey.shape != (self._height, self._width):
             raise RuntimeError(f"TacTip camera source {self._source_text}: a {grey.shape[1]}x{grey.shape[0]} frame, "
                                f"expected {self._width}x{self._height}")
+        self._frames_read += 1
         return grey
 
     # -- the system ---------------------------------------------------------------------------
@@ -355,7 +333,7 @@ class TactipCamera(LeafSystem):
     def ProcessFrame(self, grey: np.ndarray, reference: Optional[_Reference], index: int) -> tuple[CameraFrame, _Reference]:
         """The outputs for one grey frame (``reference`` None: the frame becomes the reference)."""
         tactile = process_frame(grey, self._config.image_processing)
-        blobs = DetectMarkers(tactile, self._config)
+        blobs = detect_markers(grey, self._config.markers)
         if reference is None:
             reference = _reference(blobs, self._config)
             markers = reference.markers.copy()
@@ -370,14 +348,14 @@ class TactipCamera(LeafSystem):
         context.SetAbstractState(self._reference_index, reference)
         context.SetAbstractState(self._frame_index, new)
 
-    def _initialize(self, context: Context, state: State) -> None:
-        frame, reference = self.ProcessFrame(self.Read(), None, 0)
-        n = np.count_nonzero(np.isfinite(reference.markers[:, 0]))
-        if n < self._config.num_markers:
-            logger.warning("TacTip camera source %s: %d of %d markers found in the reference frame",
-                           self._source_text, n, self._config.num_markers)
-        state.get_mutable_abstract_state(self._reference_index).set_value(reference)
-        state.get_mutable_abstract_state(self._frame_index).set_value(frame)
+
+    def CaptureFrame(self, context: Context) -> CameraFrame:
+        """Takes the next frame now into ``context`` (for procedures that grab frames at chosen
+        instants, like data collection) and returns it."""
+        reference = context.get_abstract_state(self._reference_index).get_value()
+        frame, _ = self.ProcessFrame(self.Read(), reference, self._frame(context).index + 1)
+        context.SetAbstractState(self._frame_index, frame)
+        return frame
 
     def _update(self, context: Context, state: State) -> None:
         reference = context.get_abstract_state(self._reference_index).get_value()

@@ -38,6 +38,9 @@ PREDICTED_COMPONENTS: dict[str, tuple[str, ...]] = {
 #: The optional labels.csv columns after the displacement: the skin's shear (mm, in S) and twist
 #: (deg) at capture, which the simulated collection records.
 SKIN_COLUMNS: tuple[str, ...] = ("shear_x_mm", "shear_y_mm", "twist_deg")
+#: The last labels.csv columns: the arm's measured sensor pose in B at capture (mm, deg), a record
+#: of where each image was taken (not a training target).
+MEASURED_COLUMNS: tuple[str, ...] = tuple(f"bs_{c}_{u}" for c, u in zip(COMPONENTS, UNITS))
 
 
 def as_mirror_average(value) -> "bool | str | None":
@@ -51,4 +54,5 @@ def as_mirror_average(value) -> "bool | str | None":
     raise ValueError(f"mirror_average must be false, true, \"pair\" or null (the model's default), got {value!r}")
 
 
-__all__ = ["COMPONENTS", "UNITS", "COLUMN_NAMES", "PREDICTED_COMPONENTS", "SKIN_COLUMNS", "as_mirror_average"]
+__all__ = ["COMPONENTS", "UNITS", "COLUMN_NAMES", "PREDICTED_COMPONENTS", "SKIN_COLUMNS", "MEASURED_COLUMNS",
+           "as_mirror_average"]

@@ -40,12 +40,18 @@ def _parse_set(items: Sequence[str] | None) -> dict[str, Any]:
     return out
 
 
-def _config_from_args(args: argparse.Namespace, feature: str, data=None):
-    """The preset with the arguments' changes. On ``data`` without the skin's state (a real
-    sensor's) a preset's auxiliary skin outputs are dropped, with a note; asked for, they are refused."""
+def _config_from_args(args: argparse.Namespace, feature: str, data=None, initial=None, n_train: int = 0):
+    """The preset (or, fine-tuning, the ``initial`` model's config, see
+    :func:`~pbts_drake.learning.train.fine_tuning_config`) with the arguments' changes. On ``data``
+    without the skin's state (a real sensor's) the auxiliary skin outputs are dropped, with a note;
+    asked for, they are refused."""
     from pbts_drake.learning.model import preset
+    from pbts_drake.learning.train import fine_tuning_config
 
-    config = preset(args.config, feature)
+    if initial is None:
+        config = preset(getattr(args, "config", None) or "cpu", feature)
+    elif getattr(args, "config", None):
+        raise ValueError("--config: a fine-tuned network is the --init model's (give one or the other)")
     changes: dict[str, Any] = {}
     if getattr(args, "params", None):
         data = json.loads(Path(args.params).read_text())
@@ -59,16 +65,24 @@ def _config_from_args(args: argparse.Namespace, feature: str, data=None):
         changes["device"] = args.device
     if getattr(args, "time_limit", None) is not None:
         changes["max_train_time_s"] = args.time_limit if args.time_limit > 0 else None
-    try:
-        config = config.replace(**changes)
-    except TypeError as e:
-        raise ValueError(f"bad config override: {e}") from e
+    if getattr(args, "learning_rate", None) is not None:
+        changes["learning_rate"] = args.learning_rate
+    if getattr(args, "batch_size", None) is not None:
+        changes["batch_size"] = args.batch_size
+    if initial is not None:
+        config = fine_tuning_config(initial, n_train, changes)
+    else:
+        try:
+            config = config.replace(**changes)
+        except TypeError as e:
+            raise ValueError(f"bad config override: {e}") from e
     if data is not None and config.skin_aux_weight > 0 and not data.has_skin_targets:
         if "skin_aux_weight" in changes:
             raise ValueError(f"skin_aux_weight {config.skin_aux_weight}: {data.root} has no skin state to learn "
                              "(its sensor records no friction limits, e.g. a real sensor's data): use 0")
-        print(f"note: {data.root} has no skin state (e.g. a real sensor's data): training without the "
-              "preset's auxiliary skin outputs (skin_aux_weight 0)")
+        print(f"note: {data.root} has no skin state (e.g. a real sensor's data): "
+              + ("training without the preset's" if initial is None else "fine-tuning without the initial model's")
+              + " auxiliary skin outputs (skin_aux_weight 0)")
         config = config.replace(skin_aux_weight=0.0)
     return config
 
@@ -93,33 +107,84 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, required=True, help="model folder to write (model.pt, meta.json, loss.png)")
     p.add_argument("--epochs", type=int, help="maximum epochs (default: the preset's)")
     p.add_argument("--time-limit", type=float, help="stop after the epoch that passes this many seconds (0: none)")
+    p.add_argument("--learning-rate", type=float, help="Adam's initial learning rate (default: the preset's)")
+    p.add_argument("--batch-size", type=int, help="training batch size (default: the preset's)")
     p.add_argument("--test", type=Path, help="also evaluate the trained model on this test dataset folder")
+    p.add_argument("--init", type=Path, metavar="MODEL_DIR",
+                   help="fine-tune this trained model folder (e.g. models/surface) on --data: its network, "
+                        "weights, label ranges and training config, with the options given here changed "
+                        "(not the network's). Defaults differ from its own: the learning rate a tenth of "
+                        "its (full steps would undo much of what it learnt, and overfit a small data set), "
+                        "the moving average of the weights (ema_decay) spanning as many epochs as in its "
+                        "training, precision auto where it was bfloat16, device cpu, and --n-val 20%% of "
+                        "--data, --n-train the rest")
+    # Unset: "cpu" and 5000 each unless --init (a --config with --init is refused).
+    p.set_defaults(config=None, n_train=None, n_val=None)
 
 
-def _load_split(args):
+def _load_split(args, fine_tuning: bool = False):
     from pbts_drake.learning.dataset import load_dataset, split
 
     data = load_dataset(args.data)
     seed = args.seed if args.seed is not None else 0
-    train_set, val_set = split(data, args.n_train, args.n_val, seed=seed)
+    n_train, n_val = getattr(args, "n_train", None), getattr(args, "n_val", None)
+    if fine_tuning:  # small data: a split of all of it by default
+        n_val = n_val if n_val is not None else max(1, round(0.2 * len(data)))
+        n_train = n_train if n_train is not None else len(data) - n_val
+    train_set, val_set = split(data, 5000 if n_train is None else n_train, 5000 if n_val is None else n_val,
+                               seed=seed)
     return data, train_set, val_set
+
+
+def _outside_ranges(data, label_ranges: dict) -> list[str]:
+    """The predicted components whose labels in ``data`` leave ``label_ranges``, with the count."""
+    from pbts_drake.learning import COMPONENTS
+
+    poses = data.poses.numpy()
+    out = []
+    for c, (lo, hi) in label_ranges.items():
+        values = poses[:, COMPONENTS.index(c)]
+        n = int(((values < lo - 1e-6) | (values > hi + 1e-6)).sum())
+        if n:
+            out.append(f"{c} ({n} samples)")
+    return out
 
 
 def run_train(args: argparse.Namespace) -> int:
     """``pbts train``: trains a PoseNet, prints validation (and test) MAE; returns the exit status."""
-    from pbts_drake.learning.train import train
+    from pbts_drake.learning.train import load_initial_model, train
 
+    initial = None
     try:
-        data, train_set, val_set = _load_split(args)
-        config = _config_from_args(args, data.feature, data)
+        if getattr(args, "init", None) is not None:
+            initial = load_initial_model(args.init)
+        data, train_set, val_set = _load_split(args, fine_tuning=initial is not None)
+        if initial is not None:
+            initial.check_data(data)
+        config = _config_from_args(args, data.feature, data, initial, len(train_set))
     except ValueError as e:
         print(f"pbts train: {e}", file=sys.stderr)
         return 2
-    print(f"training a {data.feature} PoseNet on {len(train_set)} samples (validation {len(val_set)}) "
-          f"of {args.data}: {config}")
-    metrics = train(train_set, val_set, config, args.out, progress=not args.quiet)
+    if initial is None:
+        print(f"training a {data.feature} PoseNet on {len(train_set)} samples (validation {len(val_set)}) "
+              f"of {args.data}: {config}")
+    else:
+        ranges = {c: initial.meta["label_ranges"][c] for c in initial.meta["components"]}
+        outside = _outside_ranges(data, ranges)
+        if outside:
+            print(f"note: labels of {args.data} leave the initial model's label ranges {ranges} in "
+                  f"{', '.join(outside)}: scaled with its ranges all the same")
+        print(f"fine-tuning {args.init} on {len(train_set)} samples (validation {len(val_set)}) "
+              f"of {args.data}: {config}")
+    metrics = train(train_set, val_set, config, args.out, progress=not args.quiet, init=initial)
+    if initial is not None:
+        print(f"validation loss of {args.init} on this data before fine-tuning: "
+              f"{metrics['fine_tuned_from']['val_loss_before']:.4g}")
     print(f"{metrics['epochs_run']} epochs ({metrics['stop_reason']}) in {metrics['train_wall_time_s']:.0f} s; "
           f"best validation loss {metrics['best_val_loss']:.4g} at epoch {metrics['best_epoch']}")
+    if initial is not None and metrics["best_val_loss"] > metrics["fine_tuned_from"]["val_loss_before"]:
+        print(f"note: the fine-tuned model's best validation loss is above {args.init}'s on this data "
+              "(more data, more epochs or a lower --learning-rate may help)")
     print("validation MAE: " + ", ".join(f"{k} {v:.3f}" for k, v in metrics["val_mae"].items()))
     print(f"wrote {args.out}")
     if args.test:

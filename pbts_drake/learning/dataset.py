@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 import torch
 
-from pbts_drake.learning import COLUMN_NAMES, COMPONENTS, PREDICTED_COMPONENTS, SKIN_COLUMNS
+from pbts_drake.learning import COLUMN_NAMES, COMPONENTS, MEASURED_COLUMNS, PREDICTED_COMPONENTS, SKIN_COLUMNS
 
 #: The pose columns of labels.csv, in order.
 POSE_COLUMNS: tuple[str, ...] = tuple(COLUMN_NAMES[c] for c in COMPONENTS)
@@ -306,9 +306,13 @@ def _read_labels(root: Path) -> tuple[list[int], list[str], np.ndarray]:
     except (OSError, UnicodeDecodeError, csv.Error) as e:
         raise ValueError(f"dataset {root}: cannot read {path}: {e}") from e
     header = tuple(h.strip() for h in rows[0]) if rows else ()
+    measured = header[-len(MEASURED_COLUMNS):] == MEASURED_COLUMNS  # where each image was taken: not read
+    if measured:
+        header = header[:-len(MEASURED_COLUMNS)]
+        rows = [rows[0]] + [row[:-len(MEASURED_COLUMNS)] if row else row for row in rows[1:]]
     if header not in (LABELS_HEADER, LABELS_HEADER + SKIN_COLUMNS):
         raise ValueError(f"dataset {root}: {path} must start with the header {','.join(LABELS_HEADER)} "
-                         f"(optionally followed by {','.join(SKIN_COLUMNS)})")
+                         f"(optionally followed by {','.join(SKIN_COLUMNS)}, then {','.join(MEASURED_COLUMNS)})")
     indices, images, values = [], [], []
     for line, row in enumerate(rows[1:], start=2):
         if not row:

@@ -8,6 +8,11 @@
                     validation MAE per component (mm, deg), version
     OUT/loss.png    training and validation loss per epoch
 
+Fine-tuning (``init=``, :func:`load_initial_model`, :func:`fine_tuning_config`) starts from a
+trained model folder's weights, label ranges and architecture; its meta.json then also records
+``fine_tuned_from`` (the initial folder, its weights' SHA-256, its own data and metrics, and its
+validation loss on the new data before fine-tuning).
+
 The run is seeded (Python, NumPy, torch; deterministic algorithms on CPU), so the same data,
 config and seed give the same weights on the same machine and torch build.
 """
@@ -15,6 +20,8 @@ config and seed give the same weights on the same machine and torch build.
 from __future__ import annotations
 
 import copy
+import dataclasses
+import hashlib
 import json
 import logging
 import math
@@ -22,7 +29,7 @@ import random
 import time
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Any, Callable, Mapping, Optional
 
 import numpy as np
 import torch
@@ -30,7 +37,7 @@ from tqdm.auto import tqdm
 
 from pbts_drake.learning import COLUMN_NAMES
 from pbts_drake.learning.augment import MirrorAugmentation
-from pbts_drake.learning.dataset import SKIN_OUTPUTS, TactileDataset
+from pbts_drake.learning.dataset import REQUIRED_META_KEYS, SKIN_OUTPUTS, LabelScaler, TactileDataset, read_meta_json
 from pbts_drake.learning.model import PoseNet, PoseNetConfig, WeightedLoss, resolve_device, resolve_precision
 
 logger = logging.getLogger(__name__)
@@ -52,6 +59,119 @@ def package_version() -> str:
         return __version__
     except ImportError:  # pragma: no cover
         return "unknown"
+
+
+#: The config fields that make the network's function: fixed when fine-tuning.
+ARCHITECTURE_FIELDS = ("conv_layers", "filters", "kernel_size", "dense_units", "activation", "coord_channels")
+#: Fine-tuning's default learning rate, as a fraction of the initial model's: Adam's first steps
+#: are about the learning rate in every weight, and at the from-scratch rate they would undo much
+#: of the trained network before its moments settle (and overfit a small data set).
+FINE_TUNE_LR_FACTOR = 0.1
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class InitialModel:
+    """A trained model folder to fine-tune (:func:`load_initial_model`): its meta.json, config and weights."""
+
+    path: Path
+    meta: dict
+    config: PoseNetConfig
+    state: dict[str, torch.Tensor]
+    sha256: str
+
+    @property
+    def feature(self) -> str:
+        return self.meta["feature"]
+
+    @property
+    def image_size(self) -> int:
+        return self.meta["image_size"]
+
+    def check_data(self, dataset: TactileDataset) -> None:
+        """ValueError unless ``dataset`` is of this model's feature and image size."""
+        where = f"data {dataset.root}" if dataset.root else "the data"
+        if dataset.feature != self.feature:
+            raise ValueError(f"{where} are of feature {dataset.feature!r} but the initial model {self.path} "
+                             f"predicts a {self.feature!r}")
+        if dataset.image_size != self.image_size:
+            raise ValueError(f"{where} have {dataset.image_size}x{dataset.image_size} images but the initial "
+                             f"model {self.path} takes {self.image_size}x{self.image_size}")
+
+    def relabel(self, dataset: TactileDataset) -> TactileDataset:
+        """``dataset`` (checked) with this model's components and label ranges: its targets scaled as the model's."""
+        self.check_data(dataset)
+        meta = {**dataset.meta, "components": list(self.meta["components"]),
+                "label_ranges": {c: list(r) for c, r in self.meta["label_ranges"].items()}}
+        return TactileDataset(images=dataset.images, poses=dataset.poses, displacements=dataset.displacements,
+                              indices=dataset.indices, meta=meta, root=dataset.root, skin=dataset.skin)
+
+    def provenance(self) -> dict[str, Any]:
+        """What meta.json's ``fine_tuned_from`` records of this model."""
+        keys = ("dataset", "n_train", "n_val", "best_val_loss", "val_mae", "test_metrics", "fine_tuned_from",
+                "created", "version")
+        return {"path": str(self.path), "model_sha256": self.sha256,
+                **{k: self.meta[k] for k in keys if k in self.meta}}
+
+
+def load_initial_model(model_dir: str | Path) -> InitialModel:
+    """Reads a model folder to fine-tune (weights with ``weights_only=True``); ValueError naming
+    the file and what is wrong (missing, unreadable, or weights that do not fit its meta.json)."""
+    from pbts_drake.learning.predictor import load_state_dict  # (it imports this module)
+
+    model_dir = Path(model_dir)
+    if not model_dir.is_dir():
+        raise ValueError(f"initial model folder {model_dir} does not exist")
+    meta_path = model_dir / META_FILE
+    meta = read_meta_json(meta_path, f"initial model {model_dir}", REQUIRED_META_KEYS + ("config",))
+    try:
+        if not isinstance(meta["config"], dict):
+            raise ValueError("not an object")
+        config = PoseNetConfig.from_dict(meta["config"])
+        network = PoseNet(config, LabelScaler(meta["components"], meta["label_ranges"]).n_outputs, meta["image_size"])
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"initial model {model_dir}: bad config in {meta_path}: {e}") from e
+    weights = model_dir / MODEL_FILE
+    state = load_state_dict(weights)
+    try:
+        network.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        raise ValueError(f"initial model weights {weights} do not fit the network of {meta_path}: "
+                         f"{str(e).splitlines()[0]}") from e
+    bad = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise ValueError(f"initial model weights {weights} hold non-finite values (in {bad[0]})")
+    return InitialModel(model_dir, meta, config, state, hashlib.sha256(weights.read_bytes()).hexdigest())
+
+
+def fine_tuning_config(initial: InitialModel, n_train: int, changes: Mapping[str, Any] = ()) -> PoseNetConfig:
+    """The initial model's config for fine-tuning on ``n_train`` samples, with ``changes``.
+
+    Defaults that differ from the initial model's: the learning rate times
+    :data:`FINE_TUNE_LR_FACTOR`; the moving average of the weights (``ema_decay``) over as many
+    epochs as in the initial training (on fewer samples, fewer steps: else it would hardly leave
+    the initial weights); precision "auto" where it was "bfloat16" (emulated bfloat16 is several
+    times slower); device "cpu". ``changes`` may not alter :data:`ARCHITECTURE_FIELDS`."""
+    base = initial.config
+    defaults: dict[str, Any] = {"learning_rate": base.learning_rate * FINE_TUNE_LR_FACTOR, "device": "cpu"}
+    if base.precision == "bfloat16":
+        defaults["precision"] = "auto"
+    changes = dict(changes)
+    batch_size = changes.get("batch_size", base.batch_size)
+    n0 = initial.meta.get("n_train")
+    if base.ema_decay > 0 and isinstance(n0, int) and n0 > 0 and isinstance(batch_size, int) and batch_size > 0:
+        steps0, steps = math.ceil(n0 / base.batch_size), math.ceil(n_train / batch_size)
+        if steps < steps0:  # the same span in epochs: (1 - decay) times steps per epoch kept
+            defaults["ema_decay"] = max(0.0, 1.0 - (1.0 - base.ema_decay) * steps0 / steps)
+    try:
+        config = base.replace(**{**defaults, **changes})
+    except TypeError as e:
+        raise ValueError(f"bad config override: {e}") from e
+    changed = [f"{f} {getattr(base, f)!r} -> {getattr(config, f)!r}" for f in ARCHITECTURE_FIELDS
+               if getattr(config, f) != getattr(base, f)]
+    if changed:
+        raise ValueError(f"fine-tuning keeps the initial model's network ({initial.path}): cannot change "
+                         + ", ".join(changed))
+    return config
 
 
 def seed_everything(seed: int) -> None:
@@ -113,12 +233,21 @@ def _plot_losses(history: list[dict], best_epoch: int, path: Path, title: str, l
 
 
 def train(train_set: TactileDataset, val_set: TactileDataset, config: PoseNetConfig, out_dir: str | Path,
-          progress: bool = True, epoch_callback: Optional[EpochCallback] = None) -> dict:
+          progress: bool = True, epoch_callback: Optional[EpochCallback] = None,
+          init: Optional[InitialModel] = None) -> dict:
     """Trains a PoseNet on ``train_set``, early-stopped on ``val_set``; writes ``out_dir``.
 
+    ``init``: fine-tune this model (its weights the start, its label ranges the scaling; ``config``
+    must keep its architecture, see :func:`fine_tuning_config`).
     Returns the metrics written to meta.json (``epochs_run``, ``best_epoch``, ``best_val_loss``,
-    ``train_wall_time_s``, ``val_mae`` per component in mm/deg, ``history``, ...).
+    ``train_wall_time_s``, ``val_mae`` per component in mm/deg, ``history``, ...; with ``init``
+    also ``fine_tuned_from``).
     """
+    if init is not None:
+        train_set, val_set = init.relabel(train_set), init.relabel(val_set)
+        changed = [f for f in ARCHITECTURE_FIELDS if getattr(config, f) != getattr(init.config, f)]
+        if changed:
+            raise ValueError(f"train: the config changes the initial model's network in {changed}")
     _check_compatible_sets(train_set, val_set)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -131,7 +260,7 @@ def train(train_set: TactileDataset, val_set: TactileDataset, config: PoseNetCon
     # Subnormal floats (tiny gradients and Adam moments late in training) are slow on x86 CPUs.
     flush_denormal_set = torch.set_flush_denormal(True)
     try:
-        return _train(train_set, val_set, config, out_dir, device, progress, epoch_callback)
+        return _train(train_set, val_set, config, out_dir, device, progress, epoch_callback, init)
     finally:
         torch.use_deterministic_algorithms(deterministic_before)
         if flush_denormal_set:
@@ -146,10 +275,28 @@ def _progress(config: PoseNetConfig, epochs_done: float, elapsed_s: float) -> fl
     return min(1.0, spent)
 
 
-def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback) -> dict:
+def _load_initial_weights(model: PoseNet, state: Mapping[str, torch.Tensor], n_outputs: int) -> None:
+    """Loads a saved network's weights (pose outputs only) into ``model``; auxiliary outputs after
+    the first ``n_outputs`` keep their fresh initialisation."""
+    merged = model.state_dict()
+    last = f"head.{len(model.head) - 1}."
+    for key, value in state.items():
+        target = merged[key]
+        if key.startswith(last) and value.shape[0] == n_outputs and target.shape[0] > n_outputs:
+            target = target.clone()
+            target[:n_outputs] = value
+            merged[key] = target
+        else:
+            merged[key] = value
+    model.load_state_dict(merged, strict=True)
+
+
+def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback, init=None) -> dict:
     scaler = train_set.scaler
     n_skin = len(SKIN_OUTPUTS) if config.skin_aux_weight > 0 else 0  # auxiliary outputs, trained only
     model = PoseNet(config, scaler.n_outputs + n_skin, train_set.image_size).to(device)
+    if init is not None:
+        _load_initial_weights(model, init.state, scaler.n_outputs)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
     plateau = torch.optim.lr_scheduler.ReduceLROnPlateau(
         optimizer, mode="min", factor=config.lr_factor, patience=config.lr_patience,
@@ -173,6 +320,8 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
         x_train, y_train = x_train.to(device), y_train.to(device)
     generator = torch.Generator().manual_seed(config.seed)
     n = len(train_set)
+    # The initial model's loss on this validation set (with untrained auxiliary outputs, if any).
+    init_val_loss = float(loss_fn(predict_scaled(evaluated, x_val, device), y_val)) if init is not None else None
 
     history: list[dict] = []
     best_val, best_epoch, best_state = math.inf, 0, copy.deepcopy(evaluated.state_dict())
@@ -257,6 +406,8 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
         "n_val": len(val_set),
         "history": history,
     }
+    if init is not None:
+        metrics["fine_tuned_from"] = {**init.provenance(), "val_loss_before": init_val_loss}
     dataset_meta = train_set.meta
     meta = {
         "format": MODEL_FORMAT,

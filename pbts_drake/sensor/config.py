@@ -5,6 +5,9 @@ converts. Defaults describe the paper's sensor: a 40 mm dome with 127 pins, a 64
 """
 
 from dataclasses import dataclass, field
+from typing import Optional, Union
+
+from pbts_drake.sensor.markers import MarkerDetectionConfig
 
 
 @dataclass
@@ -19,7 +22,7 @@ class ImageProcessingConfig:
 
 
 @dataclass
-class TactipSensorConfig:
+class SimTactip:
     """Physical and optical parameters of the simulated TacTip."""
 
     frame_period_sec: float = 0.1
@@ -55,34 +58,67 @@ class TactipSensorConfig:
     seed: int = 0
     image_processing: ImageProcessingConfig = field(default_factory=ImageProcessingConfig)
 
-    def validate(self) -> "TactipSensorConfig":
+    def validate(self) -> "SimTactip":
         positive = ["frame_period_sec", "dome_radius_mm", "pin_length_mm", "marker_radius_mm", "falloff_mm",
                     "focal_length_px", "camera_behind_centre_mm", "depth_fov_deg"]
         for name in positive:
             value = getattr(self, name)
             if not value > 0:
-                raise ValueError(f"sensor.tactip.{name} must be positive, got {value}")
+                raise ValueError(f"{name} must be positive, got {value}")
         for name in ("noise_std", "brightness_variation", "gravity_sag_mm", "shear_limit_per_depth", "stretch_gain",
                      "torsion_limit_deg_per_depth", "shear_relax_time_sec", "contact_threshold_mm"):
             if not getattr(self, name) >= 0:
-                raise ValueError(f"sensor.tactip.{name} must be non-negative, got {getattr(self, name)}")
+                raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
         if not 0 <= self.frame_lead_sec < self.frame_period_sec:
-            raise ValueError("sensor.tactip.frame_lead_sec must be in [0, frame_period_sec)")
+            raise ValueError("frame_lead_sec must be in [0, frame_period_sec)")
         if not 0 < self.max_pin_polar_angle_deg < 90:
-            raise ValueError("sensor.tactip.max_pin_polar_angle_deg must be in (0, 90)")
+            raise ValueError("max_pin_polar_angle_deg must be in (0, 90)")
         if not 0 < self.depth_fov_deg < 170:
-            raise ValueError("sensor.tactip.depth_fov_deg must be in (0, 170)")
+            raise ValueError("depth_fov_deg must be in (0, 170)")
         if self.pin_rings < 1:
-            raise ValueError("sensor.tactip.pin_rings must be at least 1")
+            raise ValueError("pin_rings must be at least 1")
         ip = self.image_processing
         if len(ip.crop) != 4 or min(ip.crop[2:]) <= 0:
-            raise ValueError(f"sensor.tactip.image_processing.crop must be [x, y, width, height], got {ip.crop}")
+            raise ValueError(f"image_processing.crop must be [x, y, width, height], got {ip.crop}")
         x, y, w, h = ip.crop
         if x < 0 or y < 0 or x + w > self.image_width or y + h > self.image_height:
-            raise ValueError(f"sensor.tactip.image_processing.crop {ip.crop} is outside the "
+            raise ValueError(f"image_processing.crop {ip.crop} is outside the "
                              f"{self.image_width}x{self.image_height} camera frame")
         if ip.threshold_block_size < 3 or ip.threshold_block_size % 2 == 0:
-            raise ValueError("sensor.tactip.image_processing.threshold_block_size must be odd and >= 3")
+            raise ValueError("image_processing.threshold_block_size must be odd and >= 3")
         if ip.size < 8:
-            raise ValueError("sensor.tactip.image_processing.size must be >= 8")
+            raise ValueError("image_processing.size must be >= 8")
+        return self
+
+
+@dataclass
+class TactipCamera:
+    """A real TacTip: its camera (YAML tag ``!TactipCamera``) and the marker and contact detection.
+
+    ``source`` is a device index (``0``), a device path (``/dev/video0``), a video file (played one
+    frame per ``frame_period_sec``, in order) or a stream URL; see hardware/tactip_camera.py.
+    """
+
+    source: Union[int, str] = 0
+    frame_period_sec: float = 0.1
+    frame_width: Optional[int] = 640  # requested of a live device (None: the device's default)
+    frame_height: Optional[int] = 480
+    exposure: Optional[float] = None  # CAP_PROP_EXPOSURE of a live device (backend units; None: leave it)
+    auto_exposure: Optional[float] = None  # CAP_PROP_AUTO_EXPOSURE (e.g. V4L2: 1 manual, 3 auto; None: leave it)
+    max_drain_grabs: int = 5  # stale frames dropped at most per capture (live devices)
+    capture_on_demand: bool = False  # no periodic frames: only CaptureFrame takes one (data collection)
+    num_markers: int = 127  # the sensor's pins (331 for the larger TacTip)
+    markers: MarkerDetectionConfig = field(default_factory=MarkerDetectionConfig)
+    contact_displacement_px: float = 2.0  # camera pixels
+    contact_min_markers: int = 3
+    image_processing: ImageProcessingConfig = field(default_factory=ImageProcessingConfig)
+
+    def validate(self) -> "TactipCamera":
+        if not self.frame_period_sec > 0:
+            raise ValueError(f"frame_period_sec must be positive, got {self.frame_period_sec}")
+        if self.num_markers < 1 or self.contact_min_markers < 1 or self.max_drain_grabs < 1:
+            raise ValueError("num_markers, contact_min_markers and max_drain_grabs must be at least 1")
+        self.markers.validate()
+        if not self.contact_displacement_px > 0:
+            raise ValueError(f"contact_displacement_px must be positive, got {self.contact_displacement_px}")
         return self

@@ -13,20 +13,20 @@ import cv2
 import numpy as np
 
 from pbts_drake.norms import row_norms
-from pbts_drake.sensor.config import TactipSensorConfig
+from pbts_drake.sensor.config import SimTactip
 
 _SHIFT = 4  # cv2 sub-pixel bits
 _SURROUND, _DOME, _RIM, _MARKER = 232, 38, 85, 240
 
 
-class TactipCamera:
+class CameraRenderer:
     """Projects markers (in S) to pixels and draws the raw grey frame.
 
     Markers and nuisances are drawn into the region ``crop`` (which must hold the dome); the rest
     of the frame is the constant surround, pasted in by ``full_frame`` when a whole frame is read.
     """
 
-    def __init__(self, config: TactipSensorConfig, noise_bank_size: int = 16):
+    def __init__(self, config: SimTactip, noise_bank_size: int = 16):
         x, y, w, h = config.image_processing.crop
         self.crop = (x, y, w, h)
         self.config = config

@@ -17,10 +17,10 @@ from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
 from pydrake.multibody.tree import BodyIndex
 from pydrake.systems.framework import DiagramBuilder
 
-from pbts_drake.paths import add_package
+from pbts_drake.paths import AddModelsFrom
 from pbts_drake.pose import to_transform
 from pbts_drake.scenario import ObjectSpec
-from pbts_drake.sensor.config import TactipSensorConfig
+from pbts_drake.sensor.config import SimTactip
 from pbts_drake.sensor.contact import TACTIP_RENDERER, EnsureHydroelastic, MakeTactipRenderEngine, primitive_ids
 from pbts_drake.sensor.skin import SkinState
 from pbts_drake.systems.tactip_sensor import TactipFrame, TactipSensor
@@ -29,21 +29,15 @@ from pbts_drake.systems.tactip_sensor import TactipFrame, TactipSensor
 class TactipRig:
     """Objects welded in B and a free-floating TacTip whose frame S can be put anywhere."""
 
-    def __init__(self, objects: Sequence[ObjectSpec], config: Optional[TactipSensorConfig] = None,
+    def __init__(self, objects: Sequence[ObjectSpec], config: Optional[SimTactip] = None,
                  sensor_file: str = "package://pbts_drake/tactip/tactip.sdf"):
-        from pbts_drake.station import _add_models  # one loader for SDF files and URIs
-
-        self.config = (config or TactipSensorConfig()).validate()
+        self.config = (config or SimTactip()).validate()
         builder = DiagramBuilder()
         plant, scene_graph = AddMultibodyPlantSceneGraph(builder, 0.0)
         scene_graph.AddRenderer(TACTIP_RENDERER, MakeTactipRenderEngine())
-        parser = Parser(plant)
-        add_package(parser.package_map())
-        (tactip,) = _add_models(parser, sensor_file, "sensor")
+        (tactip,) = AddModelsFrom(Parser(plant), sensor_file, "sensor")
         for i, spec in enumerate(objects):
-            object_parser = Parser(plant, f"object_{i}")
-            add_package(object_parser.package_map())
-            (instance,) = _add_models(object_parser, spec.file, f"object {i}")
+            (instance,) = AddModelsFrom(Parser(plant, f"object_{i}"), spec.file, f"object {i}")
             plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("__model__", instance), to_transform(spec.pose))
         body = plant.GetBodyByName("tactip_body", tactip)
         for geometry_id in scene_graph.model_inspector().GetGeometries(

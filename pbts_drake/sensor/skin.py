@@ -45,7 +45,7 @@ import numpy as np
 from pydrake.math import RigidTransform, RollPitchYaw
 
 from pbts_drake.norms import row_norms, vector_norm
-from pbts_drake.sensor.config import TactipSensorConfig
+from pbts_drake.sensor.config import SimTactip
 from pbts_drake.sensor.contact import DepthProbe
 from pbts_drake.sensor.pins import pin_directions, tangent_frames
 from pbts_drake.shared_value import SharedWhenCopied
@@ -88,7 +88,7 @@ class SkinFrame:
 class SkinModel:
     """Pins on the dome and the mechanics that move them (see module docstring)."""
 
-    def __init__(self, config: TactipSensorConfig, probe: DepthProbe):
+    def __init__(self, config: SimTactip, probe: DepthProbe):
         self.config = config
         self.probe = probe
         self.radius = config.dome_radius_mm * 1e-3

@@ -9,11 +9,12 @@ from typing import Optional
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
-from pydrake.systems.framework import Context, EventStatus, LeafSystem, State
+from pydrake.systems.framework import Context, EventStatus, State
 
 from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
 from pbts_drake.norms import vector_norm
 from pbts_drake.shared_value import SharedWhenCopied
+from pbts_drake.systems.arm_driver import ArmDriverSystem
 
 logger = logging.getLogger(__name__)
 
@@ -68,7 +69,7 @@ def _same_pose(a: RigidTransform, b: RigidTransform) -> bool:
     return a.IsNearlyEqualTo(b, 1e-12)
 
 
-class Irb120SimDriver(LeafSystem):
+class Irb120SimArm(ArmDriverSystem):
     """Moves the arm's joints as the IRC5 does for a MoveL to each new ``X_BS_command``.
 
     Every ``interpolation_period_sec`` the driver checks the command; a new one starts a
@@ -78,14 +79,23 @@ class Irb120SimDriver(LeafSystem):
     command until the next tick (the interpolator leads the servo by one sample), so the pose read
     at a control instant is where the arm is then.
     The target is solved first: an unreachable target (or a joint-limit violation on the way)
-    raises :class:`~pbts_drake.kinematics.UnreachablePoseError` and the arm holds still.
+    faults the driver and raises :class:`~pbts_drake.kinematics.UnreachablePoseError`; the arm
+    holds still.
+
+    Kinematic (``measured_from_plant`` false): the joints are the command. Dynamic: a
+    MultibodyPlant tracks ``q_command``/``v_command`` and its state comes back on
+    ``joint_state_measured`` (12: q, v), which ``q_measured`` reports.
 
     .. pydrake_system::
 
-        name: Irb120SimDriver
+        name: Irb120SimArm
         input_ports:
         - X_BS_command
+        - joint_state_measured (dynamic only)
         output_ports:
+        - q_measured
+        - X_BS_measured
+        - status
         - q_command
         - v_command
         - X_BS_goal
@@ -95,29 +105,28 @@ class Irb120SimDriver(LeafSystem):
 
     def __init__(self, kinematics: Irb120Kinematics, q_initial: np.ndarray, *, tcp_speed: float,
                  angular_speed: float, interpolation_period_sec: float,
-                 control_period_sec: Optional[float] = None):
-        super().__init__()
-        self._kinematics = kinematics
+                 control_period_sec: Optional[float] = None, measured_from_plant: bool = False):
+        q_initial = np.asarray(q_initial, dtype=float)
+        X_initial = kinematics.CalcSensorPose(q_initial)
+        super().__init__(kinematics, X_initial)
         self._tcp_speed = float(tcp_speed)
         self._angular_speed = float(angular_speed)
         self._h = float(interpolation_period_sec)
         self._control_period = control_period_sec
         self._warned_slow = False
-        q_initial = np.asarray(q_initial, dtype=float)
-        X_initial = kinematics.CalcSensorPose(q_initial)
-        self._command_port = self.DeclareAbstractInputPort("X_BS_command", AbstractValue.Make(X_initial))
         self._state_index = self.DeclareDiscreteState(np.concatenate([q_initial, np.zeros(6)]))
         self._motion_index = self.DeclareAbstractState(
             AbstractValue.Make(_Motion(X_initial, X_initial, 0.0, 0.0, q_initial, q_initial)))
+        if measured_from_plant:
+            plant_state = self.DeclareVectorInputPort("joint_state_measured", 12)
+            self._DeclareMeasuredOutputs(lambda c: plant_state.Eval(c)[:6], {plant_state.ticket()})
+        else:
+            self._DeclareMeasuredOutputs(self._q, {self.xd_ticket()})
         self.DeclareVectorOutputPort("q_command", 6, self._calc_q, {self.xd_ticket()})
         self.DeclareVectorOutputPort("v_command", 6, self._calc_v, {self.xd_ticket()})
         self.DeclareAbstractOutputPort("X_BS_goal", lambda: AbstractValue.Make(RigidTransform()),
                                        self._calc_goal, {self.all_state_ticket()})
         self.DeclarePeriodicUnrestrictedUpdateEvent(self._h, 0.0, self._tick)
-
-    @property
-    def kinematics(self) -> Irb120Kinematics:
-        return self._kinematics
 
     def SetJointPositions(self, context: Context, q: np.ndarray) -> None:
         """Places the arm at q (rad) at rest, with no motion pending."""
@@ -143,6 +152,7 @@ class Irb120SimDriver(LeafSystem):
         return max(candidates)
 
     def _tick(self, context: Context, state: State) -> Optional[EventStatus]:
+        self._check_not_faulted()
         t = context.get_time()
         qv = context.get_discrete_state(self._state_index).get_value()
         q = qv[:6]
@@ -152,7 +162,10 @@ class Irb120SimDriver(LeafSystem):
         if new_move:
             X_command = RigidTransform(X_command)  # a copy, not the port's cache
             X_now = self._kinematics.CalcSensorPose(q)
-            q_goal = self._kinematics.Solve(X_command, q)  # raises before anything moves
+            try:
+                q_goal = self._kinematics.Solve(X_command, q)  # before anything moves
+            except UnreachablePoseError as e:
+                self._fail(e)
             duration, limited_by = self._duration(X_now, X_command, q, q_goal)
             budget = None if self._control_period is None else self._control_period - self._h
             if budget is not None and duration > budget and not self._warned_slow:
@@ -177,11 +190,17 @@ class Irb120SimDriver(LeafSystem):
             q_next = self._kinematics.Refine(X_next, motion.joints_guess(t + self._h), PATH_POSITION_TOLERANCE_M,
                                              PATH_ORIENTATION_TOLERANCE_RAD)
             if q_next is None:
-                q_next = self._kinematics.Solve(X_next, q)
+                try:
+                    q_next = self._kinematics.Solve(X_next, q)
+                except UnreachablePoseError as e:
+                    self._fail(e)
         state.get_mutable_discrete_state(self._state_index).set_value(np.concatenate([q_next, (q_next - q) / self._h]))
 
+    def _q(self, context: Context) -> np.ndarray:
+        return context.get_discrete_state(self._state_index).get_value()[:6]
+
     def _calc_q(self, context: Context, output) -> None:
-        output.SetFromVector(context.get_discrete_state(self._state_index).get_value()[:6])
+        output.SetFromVector(self._q(context))
 
     def _calc_v(self, context: Context, output) -> None:
         output.SetFromVector(context.get_discrete_state(self._state_index).get_value()[6:])

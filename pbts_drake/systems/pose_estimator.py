@@ -14,7 +14,7 @@ from pydrake.systems.sensors import ImageGrey8U
 
 from pbts_drake.learning.predictor import PosePredictor
 from pbts_drake.pose import mask_pose6, to_transform
-from pbts_drake.sensor.config import TactipSensorConfig
+from pbts_drake.sensor.config import SimTactip
 
 #: The sensor parameters a model must share with the sensor it is used on (the rest, such as noise
 #: or the frame period, are conditions the model should be robust to).
@@ -27,7 +27,7 @@ class NoContactError(RuntimeError):
     """The tactile frame shows no contact: there is no pose to estimate."""
 
 
-def compatibility_params(config: TactipSensorConfig) -> dict:
+def compatibility_params(config: SimTactip) -> dict:
     params = dataclasses.asdict(config)
     return {key: params[key] for key in COMPATIBILITY_KEYS}
 
@@ -53,7 +53,7 @@ class PoseEstimator(LeafSystem):
         - pose_estimate
     """
 
-    def __init__(self, model_dir: Path, feature: str, sensor_config: Optional[TactipSensorConfig] = None,
+    def __init__(self, model_dir: Path, feature: str, sensor_config: Optional[SimTactip] = None,
                  device: str = "cpu", mirror_average: "bool | str | None" = None, threads: int = 1):
         super().__init__()
         # torch's intra-op threads (process-wide). One is the safe default: the workers spin

@@ -10,10 +10,10 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import Context, LeafSystem, State
 from pydrake.systems.sensors import ImageGrey8U
 
-from pbts_drake.sensor.config import TactipSensorConfig
+from pbts_drake.sensor.config import SimTactip
 from pbts_drake.sensor.contact import DepthProbe, contact_force, refine_along_rays
 from pbts_drake.sensor.image_processing import process_cropped
-from pbts_drake.sensor.rendering import TactipCamera
+from pbts_drake.sensor.rendering import CameraRenderer
 from pbts_drake.sensor.skin import SkinModel, SkinState
 from pbts_drake.shared_value import SharedWhenCopied
 from pbts_drake.systems.grey_image import write_grey_image
@@ -65,7 +65,7 @@ class TactipSensor(LeafSystem):
         - contact_force
     """
 
-    def __init__(self, config: TactipSensorConfig, dome_geometry_ids: list[GeometryId],
+    def __init__(self, config: SimTactip, dome_geometry_ids: list[GeometryId],
                  X_BS_initial: RigidTransform = RigidTransform(),
                  refine_on: "list[GeometryId] | None" = None, opencv_threads: "int | None" = 1):
         """``refine_on``: the objects' proximity geometries, when all are primitives (their
@@ -81,7 +81,7 @@ class TactipSensor(LeafSystem):
         self._config = config.validate()
         self._probe = DepthProbe(config.dome_radius_mm * 1e-3, config.depth_image_size, config.depth_fov_deg)
         self._skin = SkinModel(config, self._probe)
-        self._camera = TactipCamera(config)
+        self._camera = CameraRenderer(config)
         self._dome_ids = list(dome_geometry_ids)
         self._refine_ids = frozenset(refine_on) if refine_on else None
         self._period = config.frame_period_sec
@@ -110,7 +110,7 @@ class TactipSensor(LeafSystem):
             self.DeclareInitializationUnrestrictedUpdateEvent(self._update)
 
     @property
-    def config(self) -> TactipSensorConfig:
+    def config(self) -> SimTactip:
         return self._config
 
     @property

@@ -1,0 +1,95 @@
+"""The arm-driver contract: the ports every IRB 120 driver has, whatever moves the arm.
+
+Every driver (the simulated IRC5, RAPID, LCM) derives from :class:`ArmDriverSystem` and so has
+
+- input ``X_BS_command`` (RigidTransform): the commanded sensor pose S in the base frame B;
+- output ``q_measured`` (6, rad): the arm's joints as measured (or simulated);
+- output ``X_BS_measured`` (RigidTransform): the sensor pose of ``q_measured`` (the model's FK);
+- output ``status`` (:class:`ArmStatus`): whether the driver has faulted, and why.
+
+A driver that refuses a command or loses the arm records the fault (``status``, :attr:`fault`),
+sends nothing more and raises out of the simulator, so the run stops where it is and keeps what it
+recorded. The fault lives in the system, not the context: it is the link to a robot that is
+faulted, and a new context does not mend it (:meth:`Reset` does, once the cause is dealt with).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.systems.framework import Context, LeafSystem
+
+from pbts_drake.kinematics import Irb120Kinematics
+
+logger = logging.getLogger(__name__)
+
+ARM_DRIVER_INPUT_PORTS = ("X_BS_command",)
+ARM_DRIVER_OUTPUT_PORTS = ("X_BS_measured", "q_measured", "status")
+
+
+@dataclass(frozen=True)
+class ArmStatus:
+    """What a driver reports beside its measurements: ``faulted`` and the fault's ``message``."""
+
+    faulted: bool = False
+    message: str = ""
+
+
+class ArmDriverError(RuntimeError):
+    """A driver refused a command or lost the arm; it sends nothing more."""
+
+
+class ArmDriverSystem(LeafSystem):
+    """The contract's ports and fault bookkeeping, shared by every arm driver."""
+
+    def __init__(self, kinematics: Irb120Kinematics, X_BS_initial: RigidTransform):
+        super().__init__()
+        self._kinematics = kinematics
+        self._fault: Optional[str] = None
+        self._command_port = self.DeclareAbstractInputPort("X_BS_command", AbstractValue.Make(X_BS_initial))
+
+    def _DeclareMeasuredOutputs(self, q_measured: Callable[[Context], np.ndarray], prerequisites: set) -> None:
+        """Declares ``q_measured``, ``X_BS_measured`` (its FK) and ``status``."""
+        self.DeclareVectorOutputPort("q_measured", 6, lambda c, o: o.SetFromVector(q_measured(c)), prerequisites)
+        self.DeclareAbstractOutputPort(
+            "X_BS_measured", lambda: AbstractValue.Make(RigidTransform()),
+            lambda c, o: o.set_value(self._kinematics.CalcSensorPose(q_measured(c))), prerequisites)
+        # The fault is the system's, not the context's: the port is computed afresh each time.
+        status = self.DeclareAbstractOutputPort("status", lambda: AbstractValue.Make(ArmStatus()),
+                                                lambda c, o: o.set_value(self.status), {self.nothing_ticket()})
+        status.disable_caching_by_default()
+
+    @property
+    def kinematics(self) -> Irb120Kinematics:
+        return self._kinematics
+
+    @property
+    def fault(self) -> Optional[str]:
+        """What stopped the driver, or None."""
+        return self._fault
+
+    @property
+    def status(self) -> ArmStatus:
+        return ArmStatus(self._fault is not None, self._fault or "")
+
+    def Reset(self) -> None:
+        """Clears a fault (after its cause is dealt with)."""
+        self._fault = None
+
+    def Close(self) -> None:
+        """Releases the link to the arm, if any (the simulated arm has none)."""
+
+    def _fail(self, error: Exception) -> None:
+        """Records ``error`` as the fault and raises it."""
+        self._fault = f"{type(error).__name__}: {error}"
+        logger.error("%s: %s", self.get_name() or type(self).__name__, self._fault)
+        raise error
+
+    def _check_not_faulted(self) -> None:
+        if self._fault:
+            raise ArmDriverError(f"the arm driver is faulted ({self._fault}); nothing more is sent")
