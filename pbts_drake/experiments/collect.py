@@ -151,6 +151,8 @@ class _Station:
         driver = scenario.station.driver
         self.simulated_arm = isinstance(driver, Irb120SimDriver)
         self.h = driver.interpolation_period_sec if self.simulated_arm else driver.period_sec
+        # A real arm's driver refuses long steps (a safety limit): long moves go in shorter ones.
+        self.max_step = None if self.simulated_arm else (0.9e-3 * driver.max_step_mm, np.radians(0.9 * driver.max_step_deg))
         self.command.FixValue(self.context, to_transform(scenario.station.start_pose))
         self.simulator.Initialize()
 
@@ -168,7 +170,20 @@ class _Station:
                 and angle <= ARM_ARRIVAL_TOLERANCE_RAD)
 
     def move(self, X_BS: RigidTransform, max_seconds: float = 10.0) -> None:
-        """Commands a MoveL and waits until the arm is there."""
+        """Commands a MoveL and waits until the arm is there (in steps within a real driver's limits)."""
+        if self.max_step is not None:
+            X_from = self.measured_pose()
+            distance = np.linalg.norm(X_BS.translation() - X_from.translation())
+            angle = (X_from.rotation().inverse() @ X_BS.rotation()).ToAngleAxis().angle()
+            n = int(np.ceil(max(distance / self.max_step[0], angle / self.max_step[1])))
+            q0, q1 = X_from.rotation().ToQuaternion(), X_BS.rotation().ToQuaternion()
+            for k in range(1, n):
+                s = k / n
+                self._move(RigidTransform(q0.slerp(s, q1), (1 - s) * X_from.translation() + s * X_BS.translation()),
+                           max_seconds)
+        self._move(X_BS, max_seconds)
+
+    def _move(self, X_BS: RigidTransform, max_seconds: float) -> None:
         self.command.FixValue(self.context, X_BS)
         t_end = self.context.get_time() + max_seconds
         while True:

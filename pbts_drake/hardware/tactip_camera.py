@@ -48,7 +48,8 @@ Outputs
   identified.
 - The rest frame: the first frame, read when the system is made (the sensor must be out of
   contact then, before the arm moves; a video's first frame), is the markers' reference; the
-  first frame the outputs show after it is read at initialization, then one every period.
+  first frame the outputs show after it is read at initialization, then one every period
+  (``frame_lead_sec`` before each multiple of it, as the simulated sensor's).
 - ``in_contact``: 1 when at least ``contact_min_markers`` reference markers have moved more than
   ``contact_displacement_px`` (camera pixels) from the reference, or were lost; else 0. So the
   sensor must be out of contact at start (or :meth:`SetReference` be called when it is).
@@ -240,7 +241,7 @@ class TactipCameraSensor(LeafSystem):
         if not self._config.capture_on_demand:  # the first frame at the start, then one a period
             self.DeclareInitializationUnrestrictedUpdateEvent(self._update)
             period = self._config.frame_period_sec
-            self.DeclarePeriodicUnrestrictedUpdateEvent(period, period, self._update)
+            self.DeclarePeriodicUnrestrictedUpdateEvent(period, period - self._config.frame_lead_sec, self._update)
 
     # -- the device ---------------------------------------------------------------------------
 

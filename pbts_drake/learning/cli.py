@@ -182,7 +182,8 @@ def run_train(args: argparse.Namespace) -> int:
               f"{metrics['fine_tuned_from']['val_loss_before']:.4g}")
     print(f"{metrics['epochs_run']} epochs ({metrics['stop_reason']}) in {metrics['train_wall_time_s']:.0f} s; "
           f"best validation loss {metrics['best_val_loss']:.4g} at epoch {metrics['best_epoch']}")
-    if initial is not None and metrics["best_val_loss"] > metrics["fine_tuned_from"]["val_loss_before"]:
+    if (initial is not None and config.skin_aux_weight == 0  # (else "before" counts untrained skin outputs)
+            and metrics["best_val_loss"] > metrics["fine_tuned_from"]["val_loss_before"]):
         print(f"note: the fine-tuned model's best validation loss is above {args.init}'s on this data "
               "(more data, more epochs or a lower --learning-rate may help)")
     print("validation MAE: " + ", ".join(f"{k} {v:.3f}" for k, v in metrics["val_mae"].items()))

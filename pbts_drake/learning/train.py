@@ -120,7 +120,8 @@ def load_initial_model(model_dir: str | Path) -> InitialModel:
 
     model_dir = Path(model_dir)
     if not model_dir.is_dir():
-        raise ValueError(f"initial model folder {model_dir} does not exist")
+        raise ValueError(f"initial model folder {model_dir} " + ("is not a folder" if model_dir.exists() else
+                                                                  "does not exist"))
     meta_path = model_dir / META_FILE
     meta = read_meta_json(meta_path, f"initial model {model_dir}", REQUIRED_META_KEYS + ("config",))
     try:
@@ -161,7 +162,7 @@ def fine_tuning_config(initial: InitialModel, n_train: int, changes: Mapping[str
     if base.ema_decay > 0 and isinstance(n0, int) and n0 > 0 and isinstance(batch_size, int) and batch_size > 0:
         steps0, steps = math.ceil(n0 / base.batch_size), math.ceil(n_train / batch_size)
         if steps < steps0:  # the same span in epochs: (1 - decay) times steps per epoch kept
-            defaults["ema_decay"] = max(0.0, 1.0 - (1.0 - base.ema_decay) * steps0 / steps)
+            defaults["ema_decay"] = max(0.0, round(1.0 - (1.0 - base.ema_decay) * steps0 / steps, 6))
     try:
         config = base.replace(**{**defaults, **changes})
     except TypeError as e:

@@ -101,6 +101,9 @@ class TactipCamera:
 
     source: Union[int, str] = 0
     frame_period_sec: float = 0.1
+    # Frames are read this long before each multiple of the period, as the simulated sensor's,
+    # so that a controller (and a logger) at the same period sees the frame of that instant.
+    frame_lead_sec: float = 0.001
     frame_width: Optional[int] = 640  # requested of a live device (None: the device's default)
     frame_height: Optional[int] = 480
     exposure: Optional[float] = None  # CAP_PROP_EXPOSURE of a live device (backend units; None: leave it)
@@ -116,6 +119,8 @@ class TactipCamera:
     def validate(self) -> "TactipCamera":
         if not self.frame_period_sec > 0:
             raise ValueError(f"frame_period_sec must be positive, got {self.frame_period_sec}")
+        if not 0 <= self.frame_lead_sec < self.frame_period_sec:
+            raise ValueError("frame_lead_sec must be in [0, frame_period_sec)")
         if self.num_markers < 1 or self.contact_min_markers < 1 or self.max_drain_grabs < 1:
             raise ValueError("num_markers, contact_min_markers and max_drain_grabs must be at least 1")
         self.markers.validate()
