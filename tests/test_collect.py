@@ -82,12 +82,16 @@ def test_curved_collection_spreads_samples_over_the_disk_and_two_spheres(tmp_pat
     assert "objects" not in json.loads((flat / "meta.json").read_text())
     on = [SampleObject(4, i, 3) for i in range(n)]
     assert len(set(on)) >= 2
-    # The same labels and displacements, on other objects (the skin's recorded state differs).
-    from pbts_drake.learning import SKIN_COLUMNS as skin
+    # The same labels and displacements, on other objects (the skin's recorded state and where the
+    # arm was differ; the labels, from the measured pose, agree to the arm's IK tolerance).
+    from pbts_drake.learning import MEASURED_COLUMNS, SKIN_COLUMNS as skin
 
-    assert all(name in _rows(flat)[0] for name in skin)
-    assert ([{k: v for k, v in row.items() if k not in skin} for row in _rows(curved)]
-            == [{k: v for k, v in row.items() if k not in skin} for row in _rows(flat)])
+    assert all(name in _rows(flat)[0] for name in skin + MEASURED_COLUMNS)
+    for a, b in zip(_rows(curved), _rows(flat)):
+        assert a["index"] == b["index"] and a["image"] == b["image"]
+        for k in a:
+            if k not in skin + MEASURED_COLUMNS + ("index", "image"):
+                assert float(a[k]) == pytest.approx(float(b[k]), abs=1e-4), k
     changes = []
     for i, row in enumerate(_rows(curved)):
         a = cv2.imread(str(curved / row["image"]), cv2.IMREAD_GRAYSCALE)
