@@ -263,3 +263,34 @@ def test_validate_returns_self():
     s = Scenario(station=StationConfig(mount=SensorMount(mounting_offset=[0, 0, 5, 0, 0, 0])))
     assert s.validate() is s
     assert s.station.mount.mounting_offset == [0, 0, 5, 0, 0, 0]
+
+
+# --- the station's arm and sensor, chosen by YAML tag -------------------------------------------
+
+
+@pytest.mark.parametrize("driver, sensor", [
+    ("!Irb120SimDriver {mode: dynamic}", "!SimTactip {noise_std: 1.0}"),
+    ("!Irb120RapidDriver {host: 192.168.125.1, port: 5000}", "!TactipCamera {source: 0, exposure: -6}"),
+    ("!Irb120LcmDriver {period_sec: 0.005}", "!TactipCamera {source: runs/video.avi}"),
+])
+def test_driver_and_sensor_by_yaml_tag(driver, sensor):
+    from pbts_drake.scenario import Irb120LcmDriver, Irb120RapidDriver
+    from pbts_drake.sensor.config import SimTactip, TactipCamera
+
+    s = LoadScenario(data=f"station: {{driver: {driver}, sensor: {sensor}}}\nexperiment: {{estimator: posenet}}\n")
+    assert type(s.station.driver).__name__ == driver.split()[0][1:]
+    assert type(s.station.sensor).__name__ == sensor.split()[0][1:]
+    assert isinstance(s.station.driver, (Irb120SimDriver, Irb120RapidDriver, Irb120LcmDriver))
+    assert isinstance(s.station.sensor, (SimTactip, TactipCamera))
+    if isinstance(s.station.sensor, TactipCamera):
+        assert s.station.sensor.source in (0, "runs/video.avi")
+
+
+def test_a_real_sensor_needs_the_learned_estimator():
+    with pytest.raises(ValueError, match="posenet"):
+        LoadScenario(data="station: {sensor: !TactipCamera {source: 0}}\n")
+
+
+def test_nan_workspace_bound_is_refused_by_name():
+    with pytest.raises(ValueError, match="workspace_min_mm"):
+        LoadScenario(data="station: {driver: !Irb120RapidDriver {workspace_min_mm: [.nan, 0, 0]}}\n")

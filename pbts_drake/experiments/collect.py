@@ -345,6 +345,10 @@ def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacemen
     try:
         _collect(rig, scenario, feature, range(start, samples), seed, displacement, out_dir, columns,
                  progress, samples)
+    except BaseException:
+        logger.error("collection stopped with %d of %d samples in %s; the same command resumes it",
+                     _completed(out_dir, columns), samples, out_dir)
+        raise
     finally:
         rig.close()
     return meta
