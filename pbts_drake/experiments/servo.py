@@ -333,7 +333,9 @@ def RunServo(scenario: Scenario, out_dir: Path, *, meshcat: Optional[Meshcat] = 
         error = f"{type(e).__name__}: {e}"
         logger.error("servo run stopped at t = %.3f s: %s", context.get_time(), error)
     finally:
-        StationDriver(servo.station).Close()  # a hardware link: the server goes back to listening
+        driver = StationDriver(servo.station)
+        arm_status = driver.status
+        driver.Close()  # a hardware link: the server goes back to listening
         sensor = StationSensor(servo.station)
         if hasattr(sensor, "Close"):
             sensor.Close()  # a camera
@@ -342,6 +344,8 @@ def RunServo(scenario: Scenario, out_dir: Path, *, meshcat: Optional[Meshcat] = 
         recorded = {k: v[: max(scenario.experiment.steps, 0)] for k, v in recorded.items()}
     WriteTrajectory(out_dir / "trajectory.csv", recorded)
     summary = Summarize(scenario, servo.feature, recorded, error, ended_by)
+    summary["station"] = {"arm": type(driver).__name__, "sensor": type(sensor).__name__,
+                          "arm_status": {"faulted": arm_status.faulted, "message": arm_status.message}}
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     if visualizer is not None:
         visualizer.StopRecording()
