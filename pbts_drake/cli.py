@@ -208,26 +208,26 @@ def cmd_sensor_panel(args: argparse.Namespace) -> int:
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
-    from pbts_drake.experiments.collect import Collect, CollectionScenario
+    from pbts_drake.experiments.collect import Collect, CollectionStation
     from pbts_drake.pose import parse_pose6
     from pbts_drake.scenario import ObjectSpec
 
-    scenario = None
+    station = None
     if args.robot or args.camera is not None or args.object:
         if args.curved:
             raise ValueError("--curved is the simulated collection's; with --robot, --camera or --object "
                              "the stimulus is --object")
-        scenario = CollectionScenario(args.feature)
+        station = CollectionStation(args.feature)
         if args.object:
             file = args.object if "://" in args.object else str(Path(args.object).resolve())
-            pose = list(parse_pose6(args.object_pose)) if args.object_pose else scenario.station.objects[0].pose
-            scenario.station.objects = [ObjectSpec(file=file, pose=pose)]
+            pose = list(parse_pose6(args.object_pose)) if args.object_pose else station.objects[0].pose
+            station.objects = [ObjectSpec(file=file, pose=pose)]
         elif args.robot or args.camera is not None:
             raise ValueError("collecting on a real rig needs the stimulus: --object STIMULUS.sdf --object-pose POSE")
-        _apply_rig_arguments(args, scenario.station, capture_on_demand=True)
-        scenario.validate()
+        _apply_rig_arguments(args, station, capture_on_demand=True)
+        station.validate()
     meta = Collect(args.feature, args.samples, args.seed, args.out, displacement=not args.no_displacement,
-                   progress=sys.stderr.isatty(), curved=args.curved, scenario=scenario)
+                   progress=sys.stderr.isatty(), curved=args.curved, station=station)
     print(f"{args.out}: {meta['samples']} {args.feature} samples (seed {args.seed})")
     return 0
 

@@ -43,6 +43,9 @@ from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem, Outpu
 from pydrake.systems.primitives import Multiplexer
 from pydrake.systems.rendering import MultibodyPositionToGeometryPose
 
+from pbts_drake.hardware.lcm_driver import Irb120LcmArm
+from pbts_drake.hardware.rapid_driver import Irb120RapidArm
+from pbts_drake.hardware.tactip_camera import TactipCameraSensor
 from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
 from pbts_drake.paths import AddModelsFrom
 from pbts_drake.pose import format_pose6, to_transform
@@ -51,6 +54,8 @@ from pbts_drake.scenario import (
 from pbts_drake.sensor.config import SimTactip, TactipCamera
 from pbts_drake.sensor.contact import TACTIP_RENDERER, EnsureHydroelastic, MakeTactipRenderEngine, primitive_ids
 from pbts_drake.systems.arm_driver import ArmDriverSystem
+from pbts_drake.systems.irb120_sim_driver import Irb120SimArm
+from pbts_drake.systems.tactip_sensor import TactipSensor
 
 logger = logging.getLogger(__name__)
 
@@ -155,8 +160,6 @@ def StationVisualizer(station: Diagram) -> Optional[MeshcatVisualizer]:
 def _ApplySimDriver(config: Irb120SimDriver, station: StationConfig, builder: DiagramBuilder,
                     plant: MultibodyPlant, arm: ModelInstanceIndex, kinematics: Irb120Kinematics,
                     q_start: np.ndarray, control_period_sec: Optional[float]) -> ArmDriverSystem:
-    from pbts_drake.systems.irb120_sim_driver import Irb120SimArm
-
     dynamic = config.mode == "dynamic"
     driver = builder.AddNamedSystem(DRIVER_NAME, Irb120SimArm(
         kinematics, q_start, tcp_speed=config.tcp_speed_mm_s * 1e-3,
@@ -177,8 +180,6 @@ def _ApplySimDriver(config: Irb120SimDriver, station: StationConfig, builder: Di
 def _ApplyRapidDriver(config: Irb120RapidDriver, station: StationConfig, builder: DiagramBuilder,
                       plant: MultibodyPlant, arm: ModelInstanceIndex, kinematics: Irb120Kinematics,
                       q_start: np.ndarray, control_period_sec: Optional[float]) -> ArmDriverSystem:
-    from pbts_drake.hardware.rapid_driver import Irb120RapidArm
-
     return builder.AddNamedSystem(DRIVER_NAME, Irb120RapidArm(
         kinematics, SensorInFlange(kinematics), to_transform(station.start_pose), q_start, config))
 
@@ -186,8 +187,6 @@ def _ApplyRapidDriver(config: Irb120RapidDriver, station: StationConfig, builder
 def _ApplyLcmDriver(config: Irb120LcmDriver, station: StationConfig, builder: DiagramBuilder,
                     plant: MultibodyPlant, arm: ModelInstanceIndex, kinematics: Irb120Kinematics,
                     q_start: np.ndarray, control_period_sec: Optional[float]) -> ArmDriverSystem:
-    from pbts_drake.hardware.lcm_driver import Irb120LcmArm
-
     lcm = DrakeLcm(station.lcm_buses[config.lcm_bus])
     return builder.AddNamedSystem(DRIVER_NAME, Irb120LcmArm(
         kinematics, lcm, q_start, period_sec=config.period_sec,
@@ -204,8 +203,6 @@ _DRIVERS = {Irb120SimDriver: _ApplySimDriver, Irb120RapidDriver: _ApplyRapidDriv
 def _ApplySimTactip(config: SimTactip, station: StationConfig, builder: DiagramBuilder, plant: MultibodyPlant,
                     scene_graph: SceneGraph, tactip: ModelInstanceIndex, objects: list[ModelInstanceIndex],
                     X_BS_measured: OutputPort) -> LeafSystem:
-    from pbts_drake.systems.tactip_sensor import TactipSensor
-
     dome_ids = _collision_ids(plant, [tactip])
     object_ids = _collision_ids(plant, objects)
     EnsureHydroelastic(scene_graph, plant.get_source_id(), object_ids)
@@ -220,8 +217,6 @@ def _ApplySimTactip(config: SimTactip, station: StationConfig, builder: DiagramB
 def _ApplyTactipCamera(config: TactipCamera, station: StationConfig, builder: DiagramBuilder,
                        plant: MultibodyPlant, scene_graph: SceneGraph, tactip: ModelInstanceIndex,
                        objects: list[ModelInstanceIndex], X_BS_measured: OutputPort) -> LeafSystem:
-    from pbts_drake.hardware.tactip_camera import TactipCameraSensor
-
     return builder.AddNamedSystem(SENSOR_NAME, TactipCameraSensor(config))
 
 

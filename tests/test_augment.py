@@ -5,7 +5,7 @@ import pytest
 import torch
 from pydrake.math import RigidTransform
 
-from pbts_drake.experiments.collect import CollectionScenario, FeatureFrame, _Station
+from pbts_drake.experiments.collect import CollectionStation, FeatureFrame, _Station
 from pbts_drake.learning.augment import FEATURE_MIRRORS, MirrorAugmentation
 from pbts_drake.pose import to_transform
 
@@ -46,11 +46,11 @@ def _mirrored(mirror_signs, label, shift):
 def test_the_simulated_sensor_is_mirror_symmetric(feature):
     """A mirrored touch (pose and displacement) gives the mirrored image, up to a few pixels
     (the noise-free sensor; 0.2 % of the pixels)."""
-    scenario = CollectionScenario(feature)
-    scenario.station.sensor.noise_std = 0.0
-    scenario.station.sensor.brightness_variation = 0.0
-    station = _Station(scenario)
-    X_BF = FeatureFrame(scenario, feature)
+    config = CollectionStation(feature)
+    config.sensor.noise_std = 0.0
+    config.sensor.brightness_variation = 0.0
+    station = _Station(config)
+    X_BF = FeatureFrame(config, feature)
     up = X_BF.rotation().col(2)
 
     def touch(label, shift):  # the collection procedure: touch down displaced, slide, capture, lift

@@ -17,7 +17,7 @@ and an interrupted run resumes where it stopped. The folder holds ``images/{inde
 ``labels.csv`` (the label, the displacement, the simulated skin's shear and twist at capture, and
 the arm's measured pose in B at capture) and ``meta.json``.
 
-The same procedure runs on the real rig: the station's driver and sensor are whatever the scenario
+The same procedure runs on the real rig: the station's driver and sensor are whatever the config
 names (e.g. ``!Irb120RapidDriver`` and ``!TactipCamera``), moved and read through the station's
 ports alone. The label is the measured sensor pose at capture in the feature frame of the
 stimulus (its model and pose, :func:`FeatureFrame`), so a real arm's positioning error does not
@@ -43,7 +43,7 @@ import pbts_drake
 from pbts_drake.learning import MEASURED_COLUMNS, SKIN_COLUMNS
 from pbts_drake.paths import scenarios_file
 from pbts_drake.pose import COLUMN_SUFFIXES, COMPONENTS, PREDICTED_COMPONENTS, from_transform, to_transform
-from pbts_drake.scenario import Irb120SimDriver, LoadScenario, ObjectSpec, Scenario
+from pbts_drake.scenario import Irb120SimDriver, LoadScenario, ObjectSpec, StationConfig
 from pbts_drake.sensor.config import SimTactip
 from pbts_drake.station import MakeStation, StationDriver, StationSensor
 
@@ -101,28 +101,25 @@ def SampleObject(seed: int, index: int, n_objects: int) -> int:
     return int(np.random.default_rng([seed, index, 1]).integers(n_objects))
 
 
-def CollectionScenario(feature: str, curved: bool = False) -> Scenario:
+def CollectionStation(feature: str, curved: bool = False) -> StationConfig:
     """The paper's collection set-up: the flat disk (and, ``curved``, two spheres), a stiff fast
     arm, frames taken on demand."""
     if curved and feature != "surface":
         raise ValueError("curved collection is for the surface feature (the edge data are the disk's rim)")
-    scenario = LoadScenario(filename=scenarios_file(), scenario_name="disk")
+    station = LoadScenario(filename=scenarios_file(), scenario_name="disk").station
     if curved:
-        scenario.station.objects += [ObjectSpec(o.file, list(o.pose)) for o in CURVED_OBJECTS]
-    scenario.experiment.feature.name = feature
-    scenario.station.driver.interpolation_period_sec = 0.05
-    scenario.station.driver.tcp_speed_mm_s = 200.0
-    scenario.station.driver.angular_speed_deg_s = 200.0
-    scenario.station.sensor.simulate_images = False  # no periodic frames: the procedure takes them
-    scenario.experiment.control_period_sec = 5.0  # moves are waited for (blocking, as over RAPID), not timed
-    scenario.experiment.estimator = "posenet"  # (no estimator runs: the procedure moves the arm)
-    return scenario.validate()
+        station.objects += [ObjectSpec(o.file, list(o.pose)) for o in CURVED_OBJECTS]
+    station.driver.interpolation_period_sec = 0.05
+    station.driver.tcp_speed_mm_s = 200.0
+    station.driver.angular_speed_deg_s = 200.0
+    station.sensor.simulate_images = False  # no periodic frames: the procedure takes them
+    return station.validate()
 
 
-def FeatureFrame(scenario: Scenario, feature: str, object_index: int = 0) -> RigidTransform:
+def FeatureFrame(station: StationConfig, feature: str, object_index: int = 0) -> RigidTransform:
     """X_BF of the feature the data are taken on: an object's model frame (the disk's top-face
     centre, a sphere's apex) for the surface, or the disk's rim at +x for the edge."""
-    spec = scenario.station.objects[object_index]
+    spec = station.objects[object_index]
     X_BO = to_transform(spec.pose)
     if feature == "surface":
         return X_BO
@@ -139,27 +136,27 @@ ARM_ARRIVAL_TOLERANCE_RAD = np.radians(0.05)
 class _Station:
     """The station (simulated or real); moved and read through its exported ports only."""
 
-    def __init__(self, scenario: Scenario):
-        self.station = MakeStation(scenario.station)
+    def __init__(self, station: StationConfig):
+        self.station = MakeStation(station)
         self.simulator = Simulator(self.station)
         self.context = self.simulator.get_mutable_context()
         self.command = self.station.GetInputPort("irb120.X_BS_command")
         self.measured = self.station.GetOutputPort("irb120.X_BS_measured")
         self.tactip = StationSensor(self.station)
         self.tactip_context = self.tactip.GetMyContextFromRoot(self.context)
-        self.simulated_sensor = scenario.station.simulated_sensor
-        driver = scenario.station.driver
+        self.simulated_sensor = station.simulated_sensor
+        driver = station.driver
         self.simulated_arm = isinstance(driver, Irb120SimDriver)
         self.h = driver.interpolation_period_sec if self.simulated_arm else driver.period_sec
         # A real arm's driver refuses long steps (a safety limit): long moves go in shorter ones.
-        self.max_step = None if self.simulated_arm else (0.9e-3 * driver.max_step_mm, np.radians(0.9 * driver.max_step_deg))
-        self.command.FixValue(self.context, to_transform(scenario.station.start_pose))
+        self.max_step = None if self.simulated_arm else (
+            0.9e-3 * driver.max_step_mm, np.radians(0.9 * driver.max_step_deg))
+        self.command.FixValue(self.context, to_transform(station.start_pose))
         self.simulator.Initialize()
 
     def close(self) -> None:
         StationDriver(self.station).Close()
-        if hasattr(self.tactip, "Close"):
-            self.tactip.Close()
+        self.tactip.Close()
 
     def _arrived(self, X_BS: RigidTransform) -> bool:
         X = self.measured.Eval(self.context)
@@ -217,7 +214,7 @@ class _Station:
         return [skin.shear[0] * 1e3, skin.shear[1] * 1e3, np.degrees(skin.torsion)]
 
 
-def _meta(feature: str, samples: int, seed: int, displacement: bool, scenario: Scenario) -> dict:
+def _meta(feature: str, samples: int, seed: int, displacement: bool, station: StationConfig) -> dict:
     return {
         "feature": feature,
         "components": list(PREDICTED_COMPONENTS[feature]),
@@ -225,21 +222,21 @@ def _meta(feature: str, samples: int, seed: int, displacement: bool, scenario: S
         "seed": seed,
         "label_ranges": LABEL_RANGES[feature],
         "displacement_ranges": DISPLACEMENT_RANGES if displacement else NO_DISPLACEMENT,
-        "image_size": scenario.station.sensor.image_processing.size,
-        "sensor": _sensor_meta(scenario),
-        "arm": type(scenario.station.driver).__name__,
-        "object": scenario.station.objects[0].file,
-        "object_pose": list(scenario.station.objects[0].pose),
+        "image_size": station.sensor.image_processing.size,
+        "sensor": _sensor_meta(station),
+        "arm": type(station.driver).__name__,
+        "object": station.objects[0].file,
+        "object_pose": list(station.objects[0].pose),
         "version": f"pbts-drake {pbts_drake.__version__}, dataset {DATASET_VERSION}",
         "dataset_version": DATASET_VERSION,
-    } | ({"objects": [o.file for o in scenario.station.objects]} if feature == "surface" and len(scenario.station.objects) > 1
+    } | ({"objects": [o.file for o in station.objects]} if feature == "surface" and len(station.objects) > 1
          else {})
 
 
-def _sensor_meta(scenario: Scenario) -> dict:
+def _sensor_meta(station: StationConfig) -> dict:
     """The sensor's parameters (a camera's source is where it was, not what it is: left out)."""
-    sensor = dataclasses.asdict(scenario.station.sensor)
-    if not scenario.station.simulated_sensor:
+    sensor = dataclasses.asdict(station.sensor)
+    if not station.simulated_sensor:
         sensor = {"type": "TactipCamera"} | {k: v for k, v in sensor.items() if k != "source"}
     return sensor
 
@@ -268,12 +265,12 @@ def _completed(out_dir: Path, columns: list[str]) -> int:
     return done
 
 
-def _collect(rig: _Station, scenario: Scenario, feature: str, indices: range, seed: int, displacement: bool,
+def _collect(rig: _Station, station: StationConfig, feature: str, indices: range, seed: int, displacement: bool,
              out_dir: Path, columns: list[str], progress: bool, samples: int) -> None:
     """The touch-slide-capture procedure of every sample in ``indices``, appended to labels.csv."""
     # The edge data are the disk's rim; surface data may be spread over several objects.
-    n_objects = len(scenario.station.objects) if feature == "surface" else 1
-    frames = [FeatureFrame(scenario, feature, i) for i in range(n_objects)]
+    n_objects = len(station.objects) if feature == "surface" else 1
+    frames = [FeatureFrame(station, feature, i) for i in range(n_objects)]
     labels_path = out_dir / "labels.csv"
     new_file = not labels_path.exists() or indices.start == 0
     with open(labels_path, "w" if new_file else "a", newline="") as f:
@@ -311,21 +308,22 @@ def _collect(rig: _Station, scenario: Scenario, feature: str, indices: range, se
 
 
 def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacement: bool = True,
-            scenario: Optional[Scenario] = None, progress: bool = True, curved: bool = False) -> dict:
+            station: Optional[StationConfig] = None, progress: bool = True, curved: bool = False) -> dict:
     """Collects (or resumes collecting) ``samples`` labelled tactile images into ``out_dir``.
 
-    Surface samples are spread at random over the scenario's objects (each touched at its model
-    frame); ``curved`` uses :func:`CollectionScenario` with the curved objects."""
+    ``station`` is the bench (default :func:`CollectionStation`). Surface samples are spread at
+    random over its objects (each touched at its model frame); ``curved`` uses
+    :func:`CollectionStation` with the curved objects."""
     if feature not in LABEL_RANGES:
         raise ValueError(f"unknown feature {feature!r}; expected 'surface' or 'edge'")
     if samples < 1:
         raise ValueError(f"--samples must be positive, got {samples}")
-    if scenario is not None and curved:
-        raise ValueError("Collect: give either a scenario or curved=True, not both")
-    scenario = copy.deepcopy(scenario) if scenario is not None else CollectionScenario(feature, curved)
+    if station is not None and curved:
+        raise ValueError("Collect: give either a station or curved=True, not both")
+    station = copy.deepcopy(station) if station is not None else CollectionStation(feature, curved)
     out_dir = Path(out_dir)
     (out_dir / "images").mkdir(parents=True, exist_ok=True)
-    meta = _meta(feature, samples, seed, displacement, scenario)
+    meta = _meta(feature, samples, seed, displacement, station)
     meta_path = out_dir / "meta.json"
     if meta_path.exists():
         previous = json.loads(meta_path.read_text())
@@ -333,7 +331,7 @@ def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacemen
             raise ValueError(f"{out_dir} holds a different collection (feature, seed, ranges, sensor or dataset "
                              f"version {previous.get('dataset_version', '1')} against {DATASET_VERSION} differ); "
                              "use another --out")
-    columns = LabelColumns(scenario.station.simulated_sensor)
+    columns = LabelColumns(station.simulated_sensor)
     start = _completed(out_dir, columns)
     meta_path.write_text(json.dumps(meta, indent=2))
     if start >= samples:
@@ -341,9 +339,9 @@ def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacemen
         return meta
     if start:
         logger.info("resuming %s at sample %d of %d", out_dir, start, samples)
-    rig = _Station(scenario)
+    rig = _Station(station)
     try:
-        _collect(rig, scenario, feature, range(start, samples), seed, displacement, out_dir, columns,
+        _collect(rig, station, feature, range(start, samples), seed, displacement, out_dir, columns,
                  progress, samples)
     except BaseException:
         logger.error("collection stopped with %d of %d samples in %s; the same command resumes it",

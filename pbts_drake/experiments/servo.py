@@ -40,7 +40,6 @@ from pbts_drake.ground_truth import EdgeGroundTruth, SurfaceGroundTruth
 from pbts_drake.pose import COLUMN_SUFFIXES, COMPONENTS, UNITS, from_transform, si_to_pose6, to_transform, vector_to_transform
 from pbts_drake.scenario import Scenario
 from pbts_drake.hardware.tactip_camera import CameraStreamEnded
-from pbts_drake.sensor.config import SimTactip
 from pbts_drake.station import MakeStation, ObjectGeometryIds, StationDriver, StationSensor, StationVisualizer
 from pbts_drake.systems.contact_frame_ground_truth import ContactFrameGroundTruth
 from pbts_drake.paths import models_dir
@@ -76,7 +75,8 @@ def MakeGroundTruth(scenario: Scenario, station: Diagram, feature: Feature):
     if feature.name == "surface":
         return SurfaceGroundTruth(ids)
     top_normal = to_transform(scenario.station.objects[0].pose).rotation().col(2)
-    depth = None if scenario.experiment.edge_probe_depth_mm is None else scenario.experiment.edge_probe_depth_mm * 1e-3
+    probe_mm = scenario.experiment.edge_probe_depth_mm
+    depth = None if probe_mm is None else probe_mm * 1e-3
     return EdgeGroundTruth(ids, top_normal, depth)
 
 
@@ -98,7 +98,8 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None, rec
     recorded where the station has an object."""
     feature = resolve_feature(scenario.experiment.feature)
     if not record and scenario.experiment.estimator != "posenet":
-        raise ValueError(f"the {scenario.experiment.estimator!r} estimator reads the ground truth: it needs record=True")
+        raise ValueError(f"the {scenario.experiment.estimator!r} estimator reads the ground truth: "
+                         "it needs record=True")
     builder = DiagramBuilder()
     station = builder.AddNamedSystem("station", MakeStation(
         scenario.station, meshcat, control_period_sec=scenario.experiment.control_period_sec))
@@ -113,7 +114,7 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None, rec
     if scenario.experiment.estimator == "posenet":
         sensor = scenario.station.sensor
         estimator = builder.AddNamedSystem("pose_estimator", PoseEstimator(
-            ModelDir(scenario, feature), feature.name, sensor if isinstance(sensor, SimTactip) else None,
+            ModelDir(scenario, feature), feature.name, sensor if scenario.station.simulated_sensor else None,
             mirror_average=scenario.experiment.mirror_average,
             threads=scenario.experiment.estimator_threads))
         builder.Connect(station.GetOutputPort("tactip.tactile_image"), estimator.GetInputPort("tactile_image"))
@@ -139,7 +140,7 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None, rec
             loggers["true"] = LogVectorOutput(truth.GetOutputPort("X_FS_true_vector"), builder, period)
         loggers["err"] = LogVectorOutput(controller.GetOutputPort("pose_error"), builder, period)
         loggers["u"] = LogVectorOutput(controller.GetOutputPort("control_correction"), builder, period)
-        if scenario.experiment.record_contact_force and isinstance(scenario.station.sensor, SimTactip):
+        if scenario.experiment.record_contact_force and scenario.station.simulated_sensor:
             loggers["force"] = LogVectorOutput(station.GetOutputPort("tactip.contact_force"), builder, period)
     for name, sink in loggers.items():
         sink.set_name(f"log_{name}")
@@ -337,8 +338,7 @@ def RunServo(scenario: Scenario, out_dir: Path, *, meshcat: Optional[Meshcat] = 
         arm_status = driver.status
         driver.Close()  # a hardware link: the server goes back to listening
         sensor = StationSensor(servo.station)
-        if hasattr(sensor, "Close"):
-            sensor.Close()  # a camera
+        sensor.Close()  # a camera is released
     recorded = _recorded(servo, context)
     if scenario.experiment.steps >= 0:
         recorded = {k: v[: max(scenario.experiment.steps, 0)] for k, v in recorded.items()}

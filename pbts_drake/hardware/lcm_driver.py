@@ -1,9 +1,9 @@
 """The IRB 120 over LCM, Drake's way (like the iiwa driver's ``lcmt_iiwa_command`` / ``lcmt_iiwa_status``).
 
 A robot-side bridge (or :class:`Irb120LcmEmulator` for tests and dry runs) streams the arm's joint
-angles and takes joint targets. :class:`Irb120LcmArm` is the station-side LeafSystem with the
-arm-driver contract's ports (``pbts_drake.systems.arm_driver``): it turns ``X_BS_command`` into a joint target by inverse kinematics, checks it
-and publishes it; it reads the status and outputs what the arm measures.
+angles and takes joint targets. :class:`Irb120LcmArm` is the station-side LeafSystem with the arm-driver contract's ports
+(``pbts_drake.systems.arm_driver``): it turns ``X_BS_command`` into a joint target by inverse
+kinematics, checks it and publishes it; it reads the status and outputs what the arm measures.
 
 Channels and message types
 --------------------------

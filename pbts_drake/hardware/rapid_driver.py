@@ -12,8 +12,8 @@ scenario's start pose. Then, at each tick, a new ``X_BS_command`` is
 
 Any error (a refused check, ack 0, a timeout, a dropped socket, a truncated reply) faults the
 driver (its ``status`` output says why): it sends nothing more and raises
-:class:`RapidDriverError` naming the fault, so the run stops and its recorded trajectory is written. All network I/O happens in events, never in output
-calculations.
+:class:`RapidDriverError` naming the fault, so the run stops and its recorded trajectory is
+written. All network I/O happens in events, never in output calculations.
 """
 
 from __future__ import annotations

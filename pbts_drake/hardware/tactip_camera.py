@@ -331,7 +331,8 @@ class TactipCameraSensor(LeafSystem):
         """(N, 2) reference marker positions (camera pixels, NaN-padded)."""
         return context.get_abstract_state(self._reference_index).get_value().markers.copy()
 
-    def ProcessFrame(self, grey: np.ndarray, reference: Optional[_Reference], index: int) -> tuple[CameraFrame, _Reference]:
+    def ProcessFrame(self, grey: np.ndarray, reference: Optional[_Reference],
+                     index: int) -> tuple[CameraFrame, _Reference]:
         """The outputs for one grey frame (``reference`` None: the frame becomes the reference)."""
         tactile = process_frame(grey, self._config.image_processing)
         blobs = detect_markers(grey, self._config.markers)
@@ -350,15 +351,17 @@ class TactipCameraSensor(LeafSystem):
         context.SetAbstractState(self._frame_index, new)
 
 
+    def _next_frame(self, context: Context) -> CameraFrame:
+        reference = context.get_abstract_state(self._reference_index).get_value()
+        frame, _ = self.ProcessFrame(self.Read(), reference, self._frame(context).index + 1)
+        return frame
+
     def CaptureFrame(self, context: Context) -> CameraFrame:
         """Takes the next frame now into ``context`` (for procedures that grab frames at chosen
         instants, like data collection) and returns it."""
-        reference = context.get_abstract_state(self._reference_index).get_value()
-        frame, _ = self.ProcessFrame(self.Read(), reference, self._frame(context).index + 1)
+        frame = self._next_frame(context)
         context.SetAbstractState(self._frame_index, frame)
         return frame
 
     def _update(self, context: Context, state: State) -> None:
-        reference = context.get_abstract_state(self._reference_index).get_value()
-        frame, _ = self.ProcessFrame(self.Read(), reference, self._frame(context).index + 1)
-        state.get_mutable_abstract_state(self._frame_index).set_value(frame)
+        state.get_mutable_abstract_state(self._frame_index).set_value(self._next_frame(context))

@@ -121,6 +121,9 @@ class TactipSensor(LeafSystem):
     def probe(self) -> DepthProbe:
         return self._probe
 
+    def Close(self) -> None:
+        """Nothing to release (a real TacTip's camera is released here): the sensor contract."""
+
     def _frame(self, context: Context) -> TactipFrame:
         return context.get_abstract_state(self._frame_index).get_value()
 
