@@ -23,7 +23,7 @@ sysdeps:
 	-bash scripts/install-system-deps.sh
 
 demo: $(STAMP) sysdeps
-	$(VENV)/bin/pbts demo --out runs/demo
+	$(VENV)/bin/pbts demo --out runs/demo --overwrite
 
 test: $(STAMP) sysdeps
 	$(PY) -m pytest -q

@@ -28,10 +28,30 @@ def _add_servo_arguments(p: argparse.ArgumentParser) -> None:
     _add_rig_arguments(p)
     p.add_argument("--seed", type=int, help="random seed")
     p.add_argument("--out", type=Path, default=Path("runs/servo"), help="output folder (default runs/servo)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an earlier run's files in --out (and --html, --diagram); without it they are kept "
+                        "and the run is refused")
     p.add_argument("--meshcat", action="store_true", help="show the run live in Meshcat (prints the URL)")
+    _add_meshcat_host_argument(p)
     p.add_argument("--html", type=Path, help="write a self-contained Meshcat replay to this HTML file")
     p.add_argument("--diagram", type=Path, help="write the Diagram's picture (SVG with Graphviz, else .dot)")
     p.add_argument("--plot", action="store_true", help="also write deviations.png")
+
+
+def _add_meshcat_host_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--meshcat-host", default=None, metavar="HOST",
+                   help="the interface Meshcat listens on (default: localhost only; '*' opens it to the network, "
+                        "with no authentication)")
+
+
+def _meshcat(args: argparse.Namespace):
+    """A Meshcat server on the loopback interface, or on ``--meshcat-host`` if asked for."""
+    from pbts_drake.station import MESHCAT_HOST, MakeMeshcat
+
+    host = args.meshcat_host or MESHCAT_HOST
+    if host != MESHCAT_HOST:
+        logger.warning("Meshcat listens on %s: anyone who can reach it can see and change the scene", host)
+    return MakeMeshcat(host)
 
 
 def _add_rig_arguments(p: argparse.ArgumentParser) -> None:
@@ -136,15 +156,18 @@ def cmd_servo(args: argparse.Namespace) -> int:
             path.parent.mkdir(parents=True, exist_ok=True)
     meshcat = None
     if args.meshcat or args.html:
-        from pydrake.geometry import Meshcat
-        meshcat = Meshcat()
+        meshcat = _meshcat(args)
         if args.meshcat:
             print(f"Meshcat: {meshcat.web_url()}", flush=True)
     summary = RunServo(scenario, args.out, meshcat=meshcat, html_path=args.html, diagram_path=args.diagram,
-                       progress=sys.stderr.isatty())
+                       progress=sys.stderr.isatty(), overwrite=args.overwrite)
     if args.plot:
         PlotDeviations(args.out / "trajectory.csv", args.out / "deviations.png", summary)
     _print_summary(summary, args.out)
+    if summary["signal"]:
+        print(f"the run was interrupted ({summary['signal']}): {summary['steps_recorded']} steps kept",
+              file=sys.stderr)
+        return _signal_exit_code(summary["signal"])
     if args.html:
         print(f"wrote {args.html}")
     if summary["ended_by"]:
@@ -155,9 +178,14 @@ def cmd_servo(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_demo(args: argparse.Namespace) -> int:
-    from pydrake.geometry import Meshcat
+def _signal_exit_code(name: str) -> int:
+    """The shell's exit status of a process ended by the signal ``name`` (130 SIGINT, 143 SIGTERM)."""
+    import signal
 
+    return 128 + int(signal.Signals[name])
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
     from pbts_drake.experiments.plots import PlotDeviations
     from pbts_drake.experiments.servo import RunServo
     from pbts_drake.scenario import LoadScenario
@@ -165,7 +193,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from pbts_drake.paths import models_dir, scenarios_file
 
     status = 0
-    meshcat = Meshcat()
+    meshcat = _meshcat(args)
     for name in ("sphere", "disk"):
         out = args.out / name
         scenario = LoadScenario(filename=scenarios_file(), scenario_name=name)
@@ -174,11 +202,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
             scenario.experiment.estimator = "posenet"
         meshcat.Delete()
         summary = RunServo(scenario, out, meshcat=meshcat, html_path=out / "replay.html",
-                           diagram_path=out / "diagram.svg" if name == "sphere" else None)
+                           diagram_path=out / "diagram.svg" if name == "sphere" else None, overwrite=args.overwrite)
         PlotDeviations(out / "trajectory.csv", out / "deviations.png", summary)
         print(f"== {name} ({scenario.experiment.estimator}) ==")
         _print_summary(summary, out)
         print(f"wrote {out / 'deviations.png'} and {out / 'replay.html'}")
+        if summary["signal"]:
+            return _signal_exit_code(summary["signal"])
         status |= bool(summary["error"])
     return int(status)
 
@@ -277,24 +307,36 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     scenario = scenario_from_args(args)
     model = args.model or ModelDir(scenario, resolve_feature(scenario.experiment.feature))
-    result = ReplayLog(args.log, scenario, model, args.out)
+    result = ReplayLog(args.log, scenario, model, args.out, overwrite=args.overwrite)
     print(f"replayed {result['steps']} steps: max |estimate difference| {result['max_estimate_difference']:.2e}, "
           f"max |command difference| {result['max_command_difference']:.2e} (mm, deg); wrote {args.out / 'replay.csv'}")
     return 0
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from pbts_drake.experiments.bench import RunBench
+    from pbts_drake.experiments.bench import RunBench, Soak
 
+    if args.soak:
+        soak = Soak(args.soak, progress=sys.stderr.isatty())
+        out = args.out or Path("runs/soak.json")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(soak, indent=2))
+        rss = soak["rss_mib"]
+        print(f"soak: {soak['steps']} learned-loop steps ({soak['scenario']}) in {soak['wall_s']:.0f} s, "
+              f"{soak['ms_per_step']:.2f} ms/step; RSS {rss['start']:.0f} MiB at start, {rss['after_warm_up']:.0f} "
+              f"after warm-up, {rss['end']:.0f} at the end ({rss['growth_after_warm_up']:+.1f} MiB after warm-up)")
+        print(f"wrote {out}")
+        return 0
     results = RunBench(repeats=args.repeats)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=2))
+    out = args.out or Path("runs/bench.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2))
     width = max(len(r["name"]) for r in results["figures"])
     print(f"{'figure':<{width}}  {'value':>12}  unit          target")
     for r in results["figures"]:
         target = r.get("target", "")
         print(f"{r['name']:<{width}}  {r['value']:>12.4g}  {r['unit']:<12}  {target}")
-    print(f"wrote {args.out}")
+    print(f"wrote {out}")
     return 0
 
 
@@ -308,6 +350,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="trace the sphere and the disk (learned loop, or --oracle)")
     demo.add_argument("--out", type=Path, default=Path("runs/demo"))
     demo.add_argument("--oracle", action="store_true", help="close the loop on ground truth instead of PoseNet")
+    demo.add_argument("--overwrite", action="store_true", help="replace an earlier demo's files in --out")
+    _add_meshcat_host_argument(demo)
     demo.set_defaults(func=cmd_demo)
     render = sub.add_parser("render", help="render the simulated TacTip at a pose against an object")
     render.add_argument("--object", default="package://pbts_drake/objects/disk.sdf",
@@ -374,8 +418,10 @@ def build_parser() -> argparse.ArgumentParser:
     rapid_cli.add_arguments(emulator)
     emulator.set_defaults(func=rapid_cli.run)
     bench = sub.add_parser("bench", help="time the controller, driver, servo loop and sensor")
-    bench.add_argument("--out", type=Path, default=Path("runs/bench.json"))
+    bench.add_argument("--out", type=Path, help="results file (default runs/bench.json, or runs/soak.json)")
     bench.add_argument("--repeats", type=int, default=3)
+    bench.add_argument("--soak", type=int, metavar="STEPS",
+                       help="instead, run the learned loop for STEPS steps and report its memory (e.g. 10000)")
     bench.set_defaults(func=cmd_bench)
     return parser
 
@@ -383,8 +429,13 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from pbts_drake.experiments.stop_request import Interrupted
+
     try:
         return args.func(args)
+    except Interrupted as e:  # a run stopped at a step boundary on SIGINT/SIGTERM, its record kept
+        print(f"{e}", file=sys.stderr)
+        return e.exit_code
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -33,7 +33,7 @@ import logging
 from typing import Optional
 
 import numpy as np
-from pydrake.geometry import GeometryId, Meshcat, MeshcatVisualizer, MeshcatVisualizerParams, Role, SceneGraph
+from pydrake.geometry import GeometryId, Meshcat, MeshcatParams, MeshcatVisualizer, MeshcatVisualizerParams, Role, SceneGraph
 from pydrake.lcm import DrakeLcm
 from pydrake.math import RigidTransform
 from pydrake.multibody.parsing import Parser
@@ -147,6 +147,18 @@ def StationDriver(station: Diagram) -> ArmDriverSystem:
 def StationSensor(station: Diagram) -> LeafSystem:
     """The station's TacTip system (simulated ``TactipSensor`` or real ``TactipCameraSensor``)."""
     return station.GetSubsystemByName(SENSOR_NAME)
+
+
+#: Meshcat's server listens here unless asked otherwise: it has no authentication.
+MESHCAT_HOST = "localhost"
+
+
+def MakeMeshcat(host: str = MESHCAT_HOST, port: Optional[int] = None) -> Meshcat:
+    """A Meshcat server on ``host`` (loopback by default; ``"*"`` opens it to every interface)."""
+    params = MeshcatParams()
+    params.host = host
+    params.port = port
+    return Meshcat(params)
 
 
 def StationVisualizer(station: Diagram) -> Optional[MeshcatVisualizer]:

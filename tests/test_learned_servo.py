@@ -64,7 +64,7 @@ def test_learned_loop_goes_round_the_disk(tmp_path):
     assert np.max(np.abs(data["true_gamma_deg"][SETTLE:])) < 5  # the target; measured 2.4
 
 
-def test_the_loop_alone_runs_without_ground_truth_or_loggers():
+def test_the_loop_alone_runs_without_ground_truth_or_recorder():
     from pydrake.systems.analysis import Simulator
 
     from pbts_drake.experiments.servo import BuildServoDiagram
@@ -72,7 +72,7 @@ def test_the_loop_alone_runs_without_ground_truth_or_loggers():
 
     scenario = _scenario("sphere", steps=5)
     servo = BuildServoDiagram(scenario, record=False)
-    assert servo.loggers == {}
+    assert servo.log is None
     assert not servo.diagram.HasSubsystemNamed("ground_truth")
     simulator = Simulator(servo.diagram)
     simulator.Initialize()

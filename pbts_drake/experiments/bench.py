@@ -14,7 +14,8 @@ from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 
 from pbts_drake.features import resolve_feature
-from pbts_drake.pose import to_transform
+from pbts_drake.paths import scenarios_file
+from pbts_drake.pose import from_transform, to_transform
 from pbts_drake.scenario import LoadScenario, Scenario
 from pbts_drake.station import MakeKinematics, MakeStation
 from pbts_drake.systems.pbts_controller import PbtsController
@@ -74,7 +75,7 @@ def _driver_step_ms(scenario: Scenario, repeats: int, steps: int = 50) -> float:
 
 
 def _servo_step_ms(scenario: Scenario, repeats: int, record: bool = True) -> float:
-    """Wall time per control step of a servo run (``record``: with ground truth and loggers)."""
+    """Wall time per control step of a servo run (``record``: with ground truth and the recorder)."""
     from pbts_drake.experiments.servo import BuildServoDiagram
 
     def run() -> float:
@@ -150,7 +151,6 @@ def _collect_rate(feature: str, samples: int = 100) -> float:
 
 def RunBench(repeats: int = 3) -> dict:
     """Times the pieces of the loop and returns {"machine": ..., "figures": [...]}."""
-    from pbts_drake.paths import scenarios_file
 
     sphere = LoadScenario(filename=scenarios_file(), scenario_name="sphere")
     disk = LoadScenario(filename=scenarios_file(), scenario_name="disk")
@@ -208,17 +208,17 @@ def RunBench(repeats: int = 3) -> dict:
         learned.experiment.steps = 60
         add(f"learned servo step ({feature}; the loop alone: sensor, PoseNet, controller, kinematic arm)",
             _servo_step_ms(learned, repeats, record=False), "ms", "<= 3.5 ms")
-        add(f"learned servo step ({feature}), with the ground truth and the loggers of a servo run",
+        add(f"learned servo step ({feature}), with the ground truth and the recorder of a servo run",
             _servo_step_ms(learned, repeats), "ms")
-        learned.estimator_threads = 2
+        learned.experiment.estimator_threads = 2
         add(f"learned servo step ({feature}), the loop alone, PoseNet on 2 threads (estimator_threads: 2)",
             _servo_step_ms(learned, repeats, record=False), "ms", "<= 3.5 ms")
-        learned.estimator_threads = 1
-        learned.mirror_average = False
+        learned.experiment.estimator_threads = 1
+        learned.experiment.mirror_average = False
         add(f"learned servo step ({feature}), the loop alone, one image per estimate (no test-time mirroring)",
             _servo_step_ms(learned, repeats, record=False), "ms", "<= 3.5 ms")
         if feature == "surface":
-            learned.mirror_average = True
+            learned.experiment.mirror_average = True
             add(f"learned servo step ({feature}), the loop alone, averaged over all four mirrors",
                 _servo_step_ms(learned, repeats, record=False), "ms")
     return {
@@ -227,4 +227,46 @@ def RunBench(repeats: int = 3) -> dict:
         "control_period_sec": sphere.experiment.control_period_sec,
         "interpolation_period_sec": sphere.station.driver.interpolation_period_sec,
         "figures": figures,
+    }
+
+
+def _rss_mib() -> float:
+    """This process's resident memory now (Linux /proc), MiB."""
+    resident_pages = int(Path("/proc/self/statm").read_text().split()[1])
+    return resident_pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def Soak(steps: int = 10_000, scenario_name: str = "disk", samples: int = 20, progress: bool = False) -> dict:
+    """Runs the learned loop alone (as on a robot) for ``steps`` control steps in one simulation
+    and samples its resident memory: a leak shows as growth after the warm-up.
+
+    The disk's edge is a closed loop, so the servo goes round it for as long as it runs."""
+    scenario = LoadScenario(filename=scenarios_file(), scenario_name=scenario_name)
+    scenario.experiment.estimator = "posenet"
+    scenario.experiment.steps = steps
+    from pbts_drake.experiments.servo import BuildServoDiagram
+
+    servo = BuildServoDiagram(scenario, record=False)
+    simulator = Simulator(servo.diagram)
+    period = scenario.experiment.control_period_sec
+    rss = [(0, _rss_mib())]
+    start = time.perf_counter()
+    simulator.Initialize()
+    checkpoints = np.linspace(0, steps - 1, samples + 1).astype(int)[1:]
+    if progress:
+        from tqdm import tqdm
+        checkpoints = tqdm(checkpoints, desc="soak", unit="checkpoint")
+    for k in checkpoints:
+        simulator.AdvanceTo(k * period)
+        rss.append((int(k) + 1, _rss_mib()))
+    wall = time.perf_counter() - start
+    X_BS = servo.station.GetOutputPort("irb120.X_BS_measured").Eval(
+        servo.station.GetMyContextFromRoot(simulator.get_context()))
+    warm = rss[len(rss) // 10]  # after a tenth of the run: caches and allocator pools are filled
+    return {
+        "scenario": scenario_name, "steps": steps, "wall_s": wall, "ms_per_step": wall / steps * 1e3,
+        "rss_mib": {"start": rss[0][1], "after_warm_up": warm[1], "end": rss[-1][1],
+                    "growth_after_warm_up": rss[-1][1] - warm[1]},
+        "rss_samples": [{"step": k, "rss_mib": m} for k, m in rss],
+        "final_sensor_pose_mm_deg": from_transform(X_BS).round(3).tolist(),
     }

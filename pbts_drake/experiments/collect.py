@@ -41,6 +41,7 @@ from pydrake.systems.analysis import Simulator
 
 import pbts_drake
 from pbts_drake.learning import MEASURED_COLUMNS, SKIN_COLUMNS
+from pbts_drake.experiments.stop_request import Interrupted, StopRequest
 from pbts_drake.paths import scenarios_file
 from pbts_drake.pose import COLUMN_SUFFIXES, COMPONENTS, PREDICTED_COMPONENTS, from_transform, to_transform
 from pbts_drake.scenario import Irb120SimDriver, LoadScenario, ObjectSpec, StationConfig
@@ -131,6 +132,8 @@ def FeatureFrame(station: StationConfig, feature: str, object_index: int = 0) ->
 SIM_ARRIVAL_TOLERANCE_M = 1e-7
 ARM_ARRIVAL_TOLERANCE_M = 1e-4
 ARM_ARRIVAL_TOLERANCE_RAD = np.radians(0.05)
+#: The longest straight move of a collection: longer than any within the IRB 120's reach.
+MAX_MOVE_MM = 1000.0
 
 
 class _Station:
@@ -167,10 +170,15 @@ class _Station:
                 and angle <= ARM_ARRIVAL_TOLERANCE_RAD)
 
     def move(self, X_BS: RigidTransform, max_seconds: float = 10.0) -> None:
-        """Commands a MoveL and waits until the arm is there (in steps within a real driver's limits)."""
+        """Commands a MoveL and waits until the arm is there (in steps within a real driver's limits).
+
+        A move longer than ``MAX_MOVE_MM`` is refused before it starts."""
+        X_from = self.measured_pose()
+        distance = np.linalg.norm(X_BS.translation() - X_from.translation())
+        if distance * 1e3 > MAX_MOVE_MM:
+            raise ValueError(f"a collection move of {distance * 1e3:.0f} mm to {from_transform(X_BS).round(1)} is longer "
+                             f"than the limit of {MAX_MOVE_MM:g} mm: is the stimulus's pose (--object-pose) right?")
         if self.max_step is not None:
-            X_from = self.measured_pose()
-            distance = np.linalg.norm(X_BS.translation() - X_from.translation())
             angle = (X_from.rotation().inverse() @ X_BS.rotation()).ToAngleAxis().angle()
             n = int(np.ceil(max(distance / self.max_step[0], angle / self.max_step[1])))
             q0, q1 = X_from.rotation().ToQuaternion(), X_BS.rotation().ToQuaternion()
@@ -266,8 +274,9 @@ def _completed(out_dir: Path, columns: list[str]) -> int:
 
 
 def _collect(rig: _Station, station: StationConfig, feature: str, indices: range, seed: int, displacement: bool,
-             out_dir: Path, columns: list[str], progress: bool, samples: int) -> None:
-    """The touch-slide-capture procedure of every sample in ``indices``, appended to labels.csv."""
+             out_dir: Path, columns: list[str], progress: bool, samples: int, stop: StopRequest) -> None:
+    """The touch-slide-capture procedure of every sample in ``indices``, appended to labels.csv;
+    a stop request ends it between samples."""
     # The edge data are the disk's rim; surface data may be spread over several objects.
     n_objects = len(station.objects) if feature == "surface" else 1
     frames = [FeatureFrame(station, feature, i) for i in range(n_objects)]
@@ -281,6 +290,8 @@ def _collect(rig: _Station, station: StationConfig, feature: str, indices: range
             from tqdm import tqdm
             indices = tqdm(indices, desc=f"collect {feature}", unit="sample", initial=indices.start, total=samples)
         for index in indices:
+            if stop.signal is not None:
+                break
             label, shift = SamplePoses(feature, seed, index, displacement)
             X_BF = frames[SampleObject(seed, index, n_objects)]
             up = X_BF.rotation().col(2)
@@ -339,14 +350,19 @@ def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacemen
         return meta
     if start:
         logger.info("resuming %s at sample %d of %d", out_dir, start, samples)
-    rig = _Station(station)
-    try:
-        _collect(rig, station, feature, range(start, samples), seed, displacement, out_dir, columns,
-                 progress, samples)
-    except BaseException:
-        logger.error("collection stopped with %d of %d samples in %s; the same command resumes it",
-                     _completed(out_dir, columns), samples, out_dir)
-        raise
-    finally:
-        rig.close()
+    with StopRequest() as stop:
+        rig = _Station(station)
+        try:
+            _collect(rig, station, feature, range(start, samples), seed, displacement, out_dir, columns,
+                     progress, samples, stop)
+        except BaseException:
+            logger.error("collection stopped with %d of %d samples in %s; the same command resumes it",
+                         _completed(out_dir, columns), samples, out_dir)
+            raise
+        finally:
+            rig.close()
+    if stop.signal is not None:
+        raise Interrupted(stop.signal, f"the collection was interrupted ({stop.signal.name}) with "
+                                       f"{_completed(out_dir, columns)} of {samples} samples in {out_dir}; "
+                                       "the same command resumes it")
     return meta

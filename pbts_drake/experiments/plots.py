@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import io
 from pathlib import Path
 from typing import Optional
 
@@ -12,6 +13,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from pbts_drake.outputs import WriteAtomically  # noqa: E402
 from pbts_drake.pose import COLUMN_SUFFIXES, COMPONENTS  # noqa: E402
 
 _COLOURS = dict(zip(COMPONENTS, ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown"]))
@@ -48,10 +50,11 @@ def PlotDeviations(trajectory_csv: Path, out_png: Path, summary: Optional[dict] 
         if ax.get_legend_handles_labels()[0]:
             ax.legend(loc="best", fontsize=8)
     if summary:
-        fig.suptitle(f"{summary['feature']} servo on {Path(summary['object']).name}, "
+        on = Path(summary["object"]).name if summary.get("object") else "an unmodelled stimulus"
+        fig.suptitle(f"{summary['feature']} servo on {on}, "
                      f"reference {tuple(round(v, 2) for v in summary['reference'])}")
     fig.tight_layout()
-    out_png = Path(out_png)
-    fig.savefig(out_png, dpi=110)
+    png = io.BytesIO()
+    fig.savefig(png, format="png", dpi=110)
     plt.close(fig)
-    return out_png
+    return WriteAtomically(Path(out_png), png.getvalue())

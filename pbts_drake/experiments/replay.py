@@ -23,6 +23,7 @@ from pbts_drake.hardware.lcm_driver import (
     IMAGE_CHANNEL, X_BS_COMMAND_CHANNEL, X_BS_MEASURED_CHANNEL, X_FS_ESTIMATED_CHANNEL, DecodeImageMessage,
     DecodePoseSignal,
 )
+from pbts_drake.outputs import OpenNew, PrepareRunFolder
 from pbts_drake.pose import COLUMN_SUFFIXES, from_transform
 from pbts_drake.scenario import Scenario
 from pbts_drake.systems.pbts_controller import PbtsController
@@ -36,8 +37,14 @@ def ReadLog(log_file: Path) -> dict[int, dict[str, object]]:
     """The log's messages of our channels, keyed by message utime (the run's clock), then channel."""
     import lcm
 
+    if not Path(log_file).is_file():
+        raise ValueError(f"the LCM log {log_file} does not exist (or is not a file)")
     steps: dict[int, dict[str, object]] = defaultdict(dict)
-    for event in lcm.EventLog(str(log_file), "r"):
+    try:
+        events = list(lcm.EventLog(str(log_file), "r"))
+    except (OSError, ValueError) as e:
+        raise ValueError(f"cannot read the LCM log {log_file}: {e}") from None
+    for event in events:
         kind = _TYPES.get(event.channel)
         if kind is None:
             continue
@@ -47,8 +54,10 @@ def ReadLog(log_file: Path) -> dict[int, dict[str, object]]:
     return dict(sorted(steps.items()))
 
 
-def ReplayLog(log_file: Path, scenario: Scenario, model_dir: Path, out_dir: Path) -> dict:
-    """Replays ``log_file`` through a fresh estimator and controller; writes replay.csv."""
+def ReplayLog(log_file: Path, scenario: Scenario, model_dir: Path, out_dir: Path, overwrite: bool = False) -> dict:
+    """Replays ``log_file`` through a fresh estimator and controller; writes replay.csv (an earlier
+    one is kept, and the replay refused, unless ``overwrite``)."""
+    out_dir = PrepareRunFolder(out_dir, ["replay.csv"], overwrite)
     steps = ReadLog(log_file)
     complete = [t for t, m in steps.items() if len(m) == len(_TYPES)]
     if not complete:
@@ -83,9 +92,7 @@ def ReplayLog(log_file: Path, scenario: Scenario, model_dir: Path, out_dir: Path
         controller.GetInputPort("X_FS_estimated").FixValue(c_context, X_FS)
         controller.GetInputPort("X_BS_measured").FixValue(c_context, DecodePoseSignal(messages[X_BS_MEASURED_CHANNEL]))
         c_context.SetDiscreteState(controller.EvalUniquePeriodicDiscreteUpdate(c_context))
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    with open(out_dir / "replay.csv", "w", newline="") as f:
+    with OpenNew(out_dir / "replay.csv") as f:
         writer = csv.writer(f)
         writer.writerow(["step", "t_s"] + [f"{p}_{s}" for p in ("logged_est", "replayed_est", "logged_cmd",
                                                                  "replayed_cmd") for s in COLUMN_SUFFIXES])

@@ -1,28 +1,29 @@
 """Closed-loop servo runs: build the diagram, simulate, record the trajectory and deviations.
 
-The diagram is station + ground truth + estimator + PbtsController (+ Meshcat drawing), all
-recorded by Drake's vector loggers at the control period. ``RunServo`` writes
+The diagram is station + ground truth + estimator + PbtsController (+ Meshcat drawing), sampled
+once per control step by a :class:`TrajectoryRecorder`. ``RunServo`` writes, into a folder that
+holds no earlier run (or with ``overwrite``),
 
-- ``trajectory.csv``: one row per control step, columns ``step,t_s``, then ``bs_``, ``est_``,
-  ``true_``, ``err_`` and ``u_`` 6-vectors (mm, deg), then ``force_n`` (the magnitude of the
-  TacTip's hydroelastic contact force; empty if the scenario does not record it);
-- ``summary.json``: mean and standard deviation of each ground-truth component over the run (and
-  after the settling steps), the contact path length and, if any, the error that ended the run.
+- ``trajectory.csv``: one row per control step, appended and flushed as the step is made; columns
+  ``step,t_s``, then ``bs_``, ``est_``, ``true_``, ``err_`` and ``u_`` 6-vectors (mm, deg), then
+  ``force_n`` (the magnitude of the TacTip's hydroelastic contact force; empty if not recorded);
+- ``summary.json``: written (atomically) when the run starts, with ``status: running``, and again
+  at its end: the status, mean and standard deviation of each ground-truth component over the run
+  (and after the settling steps), the contact path length and, if any, what ended the run.
 
-A run that fails (an unreachable pose, a lost ground truth, a faulted arm) still writes every step
-recorded before the failure, and the error names what went wrong. A run on a recorded video ends
-when the video does (``ended_by`` in the summary), keeping every step. Without an object in the
-station (a real rig whose stimulus is not modelled) there is no ground truth: the ``true_``
+A run that fails (an unreachable pose, a lost ground truth, a faulted arm) keeps every step made
+before the failure, and the error names what went wrong. SIGINT or SIGTERM stops the run at the
+end of the step (:class:`StopRequest`): no further command, the driver closed, the summary says
+which signal. A run on a recorded video ends when the video does (``ended_by``). Without an object
+in the station (a real rig whose stimulus is not modelled) there is no ground truth: the ``true_``
 columns are empty.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import logging
-import math
 import shutil
 import subprocess
 from pathlib import Path
@@ -33,26 +34,27 @@ from pydrake.geometry import Meshcat
 from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Diagram, DiagramBuilder
-from pydrake.systems.primitives import LogVectorOutput, VectorLogSink
 
 from pbts_drake.features import Feature, resolve_feature
 from pbts_drake.ground_truth import EdgeGroundTruth, SurfaceGroundTruth
 from pbts_drake.pose import COLUMN_SUFFIXES, COMPONENTS, UNITS, from_transform, si_to_pose6, to_transform, vector_to_transform
 from pbts_drake.scenario import Scenario
 from pbts_drake.hardware.tactip_camera import CameraStreamEnded
-from pbts_drake.station import MakeStation, ObjectGeometryIds, StationDriver, StationSensor, StationVisualizer
+from pbts_drake.station import MakeMeshcat, MakeStation, ObjectGeometryIds, StationDriver, StationSensor, StationVisualizer
 from pbts_drake.systems.contact_frame_ground_truth import ContactFrameGroundTruth
+from pbts_drake.outputs import CheckOutputPath, OpenNew, PrepareRunFolder, WriteAtomically
 from pbts_drake.paths import models_dir
+from pbts_drake.experiments.stop_request import StopRequest
 from pbts_drake.systems.oracle_estimator import OracleEstimator
 from pbts_drake.systems.pose_estimator import PoseEstimator
 from pbts_drake.systems.pbts_controller import PbtsController
-from pbts_drake.systems.pose_to_vector import PoseToVector
+from pbts_drake.systems.trajectory_recorder import PREFIXES, TRAJECTORY_COLUMNS, TrajectoryLog, TrajectoryRecorder
 from pbts_drake.systems.servo_visualizer import ServoVisualizer
 
 logger = logging.getLogger(__name__)
 
-PREFIXES = ("bs", "est", "true", "err", "u")
-TRAJECTORY_COLUMNS = ["step", "t_s"] + [f"{p}_{s}" for p in PREFIXES for s in COLUMN_SUFFIXES] + ["force_n"]
+#: The files of a run folder; a folder holding any of them holds an earlier run.
+RUN_FILES = ("trajectory.csv", "summary.json", "deviations.png")
 SETTLING_STEPS = 10
 
 
@@ -64,7 +66,7 @@ class ServoDiagram:
     station: Diagram
     controller: PbtsController
     feature: Feature
-    loggers: dict[str, VectorLogSink]
+    log: Optional[TrajectoryLog]  # the recorded rows (None for the loop alone)
     visualizer: Optional[ServoVisualizer] = None
     lcm: Optional[object] = None  # the DrakeLcm the run publishes on, if any
 
@@ -91,11 +93,12 @@ def ModelDir(scenario: Scenario, feature: Feature) -> Path:
 
 
 def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None, record: bool = True) -> ServoDiagram:
-    """Wires station, ground truth, estimator and controller for ``scenario``.
+    """Wires station, ground truth, estimator, controller and recorder for ``scenario``.
 
-    ``record=False`` builds the loop alone, as it runs on a robot: no ground truth and no loggers
-    (``loggers`` is empty), e.g. to time it; it needs the learned estimator. The ground truth is
-    recorded where the station has an object."""
+    The recorder keeps each step in ``log`` (and writes it to a file given by ``log.WriteTo``).
+    ``record=False`` builds the loop alone, as it runs on a robot: no ground truth and no recorder
+    (``log`` is None), e.g. to time it; it needs the learned estimator. The ground truth is recorded
+    where the station has an object."""
     feature = resolve_feature(scenario.experiment.feature)
     if not record and scenario.experiment.estimator != "posenet":
         raise ValueError(f"the {scenario.experiment.estimator!r} estimator reads the ground truth: "
@@ -129,22 +132,21 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None, rec
     builder.Connect(measured, controller.GetInputPort("X_BS_measured"))
     builder.Connect(controller.GetOutputPort("X_BS_command"), station.GetInputPort("irb120.X_BS_command"))
 
-    period = scenario.experiment.control_period_sec
-    loggers = {}
+    log = None
     if record:
-        for name, port in (("bs", measured), ("est", estimator.GetOutputPort("X_FS_estimated"))):
-            to_vector = builder.AddNamedSystem(f"{name}_vector", PoseToVector())
-            builder.Connect(port, to_vector.get_input_port())
-            loggers[name] = LogVectorOutput(to_vector.get_output_port(), builder, period)
+        log = TrajectoryLog(max_rows=scenario.experiment.steps)
+        recorder = builder.AddNamedSystem("trajectory_recorder", TrajectoryRecorder(
+            scenario.experiment.control_period_sec, log))
+        builder.Connect(measured, recorder.GetInputPort("X_BS_measured"))
+        builder.Connect(estimator.GetOutputPort("X_FS_estimated"), recorder.GetInputPort("X_FS_estimated"))
         if with_truth:
-            loggers["true"] = LogVectorOutput(truth.GetOutputPort("X_FS_true_vector"), builder, period)
-        loggers["err"] = LogVectorOutput(controller.GetOutputPort("pose_error"), builder, period)
-        loggers["u"] = LogVectorOutput(controller.GetOutputPort("control_correction"), builder, period)
+            builder.Connect(truth.GetOutputPort("X_FS_true_vector"), recorder.GetInputPort("X_FS_true_vector"))
+        builder.Connect(controller.GetOutputPort("pose_error"), recorder.GetInputPort("pose_error"))
+        builder.Connect(controller.GetOutputPort("control_correction"), recorder.GetInputPort("control_correction"))
         if scenario.experiment.record_contact_force and scenario.station.simulated_sensor:
-            loggers["force"] = LogVectorOutput(station.GetOutputPort("tactip.contact_force"), builder, period)
-    for name, sink in loggers.items():
-        sink.set_name(f"log_{name}")
+            builder.Connect(station.GetOutputPort("tactip.contact_force"), recorder.GetInputPort("contact_force"))
 
+    period = scenario.experiment.control_period_sec
     lcm = None
     if scenario.experiment.lcm_url:
         # Each control step's image, estimate and command on LCM (lcm-logger records, lcm-spy shows).
@@ -171,37 +173,7 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None, rec
         builder.Connect(estimator.GetOutputPort("X_FS_estimated"), visualizer.GetInputPort("X_FS_estimated"))
     diagram = builder.Build()
     diagram.set_name("pbts_servo")
-    return ServoDiagram(diagram, station, controller, feature, loggers, visualizer, lcm)
-
-
-def _recorded(servo: ServoDiagram, context) -> dict[str, np.ndarray]:
-    """The logged samples (one per control step), converted to mm/deg, trimmed to equal length."""
-    data = {}
-    for name, sink in servo.loggers.items():
-        log = sink.FindLog(context)
-        if name == "force":
-            data[name] = np.linalg.norm(log.data().T, axis=1)  # (steps,) N
-        else:
-            data[name] = si_to_pose6(log.data().T)  # (steps, 6)
-        data.setdefault("t", log.sample_times())
-    n = min(len(v) for v in data.values())
-    recorded = {k: v[:n] for k, v in data.items()}
-    recorded.setdefault("true", np.full((n, 6), np.nan))  # no ground truth without an object
-    return recorded
-
-
-def WriteTrajectory(path: Path, recorded: dict[str, np.ndarray]) -> None:
-    """Writes trajectory.csv (see module docstring)."""
-    with open(path, "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(TRAJECTORY_COLUMNS)
-        for k, t in enumerate(recorded["t"]):
-            row = [k, f"{t:.6f}"]
-            for prefix in PREFIXES:
-                row += ["" if math.isnan(v) else f"{v:.6f}" for v in recorded[prefix][k]]
-            force = recorded.get("force")
-            row.append("" if force is None else f"{force[k]:.4f}")
-            writer.writerow(row)
+    return ServoDiagram(diagram, station, controller, feature, log, visualizer, lcm)
 
 
 def _stats(values: np.ndarray) -> dict[str, dict[str, Optional[float]]]:
@@ -279,76 +251,102 @@ def _loop_closure(points: np.ndarray, leave_mm: float = 20.0, return_mm: float =
     return out
 
 
-def WriteDiagram(diagram: Diagram, path: Path) -> Path:
+def WriteDiagram(diagram: Diagram, path: Path, overwrite: bool = False) -> Path:
     """Writes Drake's Graphviz picture of ``diagram``: SVG where Graphviz's ``dot`` exists, else .dot."""
     path = Path(path)
     dot_text = diagram.GetGraphvizString(max_depth=2)
     dot = shutil.which("dot")
     if path.suffix.lower() == ".svg" and dot:
-        result = subprocess.run([dot, "-Tsvg", "-o", str(path)], input=dot_text.encode(), capture_output=True)
+        result = subprocess.run([dot, "-Tsvg"], input=dot_text.encode(), capture_output=True)
         if result.returncode == 0:
-            return path
+            CheckOutputPath(path, overwrite)
+            return WriteAtomically(path, result.stdout)
         logger.warning("graphviz failed (%s); writing the .dot source instead", result.stderr.decode().strip())
     elif path.suffix.lower() == ".svg":
         logger.warning("graphviz 'dot' not found; writing the .dot source next to %s", path)
     target = path if path.suffix.lower() == ".dot" else path.with_suffix(".dot")
-    target.write_text(dot_text)
-    return target
+    CheckOutputPath(target, overwrite)
+    return WriteAtomically(target, dot_text)
+
+
+def _status(error: Optional[str], ended_by: Optional[str], signal_name: Optional[str], completed: bool) -> str:
+    if signal_name:
+        return "interrupted"
+    if error:
+        return "failed"
+    return "completed" if completed else "ended"
 
 
 def RunServo(scenario: Scenario, out_dir: Path, *, meshcat: Optional[Meshcat] = None,
              html_path: Optional[Path] = None, diagram_path: Optional[Path] = None,
-             progress: bool = False) -> dict:
-    """Simulates ``scenario.experiment.steps`` control steps and writes trajectory.csv and summary.json."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+             progress: bool = False, overwrite: bool = False) -> dict:
+    """Runs ``scenario.experiment.steps`` control steps, recording into ``out_dir`` (module docstring).
+
+    The folder is checked (and an earlier run in it refused unless ``overwrite``) before the arm
+    moves. Returns the summary; ``summary["signal"]`` names a SIGINT/SIGTERM that stopped the run."""
+    out_dir = PrepareRunFolder(out_dir, RUN_FILES, overwrite)
+    for path in (html_path, diagram_path):
+        if path is not None:
+            CheckOutputPath(path, overwrite)
     if html_path is not None and meshcat is None:
-        meshcat = Meshcat()
-    servo = BuildServoDiagram(scenario, meshcat)
-    if meshcat is not None:
-        target = to_transform(scenario.station.start_pose).translation()
-        meshcat.SetCameraPose(target + np.array([0.45, -0.55, 0.3]), target)
-    if diagram_path is not None:
-        WriteDiagram(servo.diagram, diagram_path)
-    simulator = Simulator(servo.diagram)
-    context = simulator.get_mutable_context()
-    visualizer = None
-    if meshcat is not None and html_path is not None:
-        visualizer = StationVisualizer(servo.station)
-        visualizer.StartRecording(True)
-    error = ended_by = None
-    period = scenario.experiment.control_period_sec
-    try:
-        simulator.Initialize()
-        if scenario.experiment.steps > 0:
-            iterator = range(1, scenario.experiment.steps)
-            if progress:
-                from tqdm import tqdm
-                iterator = tqdm(iterator, desc="servo", unit="step")
-            for k in iterator:
-                simulator.AdvanceTo(k * period)
-    except CameraStreamEnded as e:  # a recorded video has no more frames: the run is over
-        ended_by = str(e)
-        logger.info("servo run ended at t = %.3f s: %s", context.get_time(), ended_by)
-    except Exception as e:  # noqa: BLE001 -- the run ends, but what was recorded is kept
-        error = f"{type(e).__name__}: {e}"
-        logger.error("servo run stopped at t = %.3f s: %s", context.get_time(), error)
-    finally:
-        driver = StationDriver(servo.station)
-        arm_status = driver.status
-        driver.Close()  # a hardware link: the server goes back to listening
-        sensor = StationSensor(servo.station)
-        sensor.Close()  # a camera is released
-    recorded = _recorded(servo, context)
-    if scenario.experiment.steps >= 0:
-        recorded = {k: v[: max(scenario.experiment.steps, 0)] for k, v in recorded.items()}
-    WriteTrajectory(out_dir / "trajectory.csv", recorded)
-    summary = Summarize(scenario, servo.feature, recorded, error, ended_by)
+        meshcat = MakeMeshcat()
+    summary_path = out_dir / "summary.json"
+    servo = BuildServoDiagram(scenario, meshcat)  # moves nothing yet
+    with OpenNew(out_dir / "trajectory.csv") as trajectory_csv:
+        servo.log.WriteTo(trajectory_csv)
+        WriteAtomically(summary_path, json.dumps(
+            Summarize(scenario, servo.feature, servo.log.Recorded(), None) | {"status": "running"}, indent=2))
+        if meshcat is not None:
+            target = to_transform(scenario.station.start_pose).translation()
+            meshcat.SetCameraPose(target + np.array([0.45, -0.55, 0.3]), target)
+        if diagram_path is not None:
+            WriteDiagram(servo.diagram, diagram_path, overwrite)
+        simulator = Simulator(servo.diagram)
+        context = simulator.get_mutable_context()
+        visualizer = None
+        if meshcat is not None and html_path is not None:
+            visualizer = StationVisualizer(servo.station)
+            visualizer.StartRecording(True)
+        error = ended_by = None
+        period = scenario.experiment.control_period_sec
+        with StopRequest() as stop:
+            try:
+                simulator.Initialize()
+                steps = range(1, scenario.experiment.steps)
+                if progress:
+                    from tqdm import tqdm
+                    steps = tqdm(steps, desc="servo", unit="step")
+                for k in steps:
+                    if stop.signal is not None:
+                        break
+                    simulator.AdvanceTo(k * period)
+            except CameraStreamEnded as e:  # a recorded video has no more frames: the run is over
+                ended_by = str(e)
+                logger.info("servo run ended at t = %.3f s: %s", context.get_time(), ended_by)
+            except KeyboardInterrupt:
+                error = "KeyboardInterrupt: stopped in the middle of a step (a second signal)"
+                logger.error("servo run stopped at t = %.3f s: %s", context.get_time(), error)
+            except Exception as e:  # noqa: BLE001 -- the run ends, but what was recorded is kept
+                error = f"{type(e).__name__}: {e}"
+                logger.error("servo run stopped at t = %.3f s: %s", context.get_time(), error)
+            finally:
+                driver = StationDriver(servo.station)
+                arm_status = driver.status
+                driver.Close()  # a hardware link: the server goes back to listening
+                sensor = StationSensor(servo.station)
+                sensor.Close()  # a camera is released
+            signal_name = stop.signal.name if stop.signal is not None else None
+    if signal_name:
+        ended_by = f"interrupted by {signal_name} after {len(servo.log)} steps"
+        logger.warning("servo run %s", ended_by)
+    summary = Summarize(scenario, servo.feature, servo.log.Recorded(), error, ended_by)
+    summary["status"] = _status(error, ended_by, signal_name, summary["completed"])
+    summary["signal"] = signal_name
     summary["station"] = {"arm": type(driver).__name__, "sensor": type(sensor).__name__,
                           "arm_status": {"faulted": arm_status.faulted, "message": arm_status.message}}
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    WriteAtomically(summary_path, json.dumps(summary, indent=2))
     if visualizer is not None:
         visualizer.StopRecording()
         visualizer.PublishRecording()
-        Path(html_path).write_text(meshcat.StaticHtml())
+        WriteAtomically(html_path, meshcat.StaticHtml())
     return summary

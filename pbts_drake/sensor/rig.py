@@ -26,6 +26,11 @@ from pbts_drake.sensor.skin import SkinState
 from pbts_drake.systems.tactip_sensor import TactipFrame, TactipSensor
 
 
+#: The longest slide (a local motion over one feature).
+MAX_SLIDE_MM = 100.0
+MAX_SLIDE_DEG = 90.0
+
+
 class TactipRig:
     """Objects welded in B and a free-floating TacTip whose frame S can be put anywhere."""
 
@@ -82,10 +87,16 @@ class TactipRig:
         return self.frame(X_BS)
 
     def slide(self, X_from: RigidTransform, X_to: RigidTransform, step: float = 0.25e-3) -> TactipFrame:
-        """Touches down at X_from, slides in a straight line to X_to (frames every ``step`` m)."""
-        self.press(X_from)
+        """Touches down at X_from, slides in a straight line to X_to (frames every ``step`` m).
+
+        A slide is a local motion over one feature: one longer than ``MAX_SLIDE_MM`` or turning
+        more than ``MAX_SLIDE_DEG`` is refused (it would render for minutes)."""
         distance = np.linalg.norm(X_to.translation() - X_from.translation())
         angle = (X_from.rotation().inverse() @ X_to.rotation()).ToAngleAxis().angle()
+        if distance * 1e3 > MAX_SLIDE_MM or np.degrees(angle) > MAX_SLIDE_DEG:
+            raise ValueError(f"a slide of {distance * 1e3:.1f} mm and {np.degrees(angle):.1f} deg is longer than the "
+                             f"limit of {MAX_SLIDE_MM:g} mm and {MAX_SLIDE_DEG:g} deg; start it nearer the end pose")
+        self.press(X_from)
         n = max(1, int(np.ceil(max(distance / step, angle / np.radians(0.5)))))
         q0, q1 = X_from.rotation().ToQuaternion(), X_to.rotation().ToQuaternion()
         frame = None

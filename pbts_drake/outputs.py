@@ -1,0 +1,91 @@
+"""Writing a run's files safely: never over an earlier run, never through a symlink, never half.
+
+A run folder (:func:`PrepareRunFolder`) is created if needed and checked writable before anything
+moves. If it holds an earlier run's files it is refused, unless ``overwrite`` is given: then those
+files are removed first (a symlink is removed, never its target). New files are created with
+``O_EXCL | O_NOFOLLOW`` (:func:`OpenNew`), so a link planted at an output path is refused rather
+than followed; a file written whole (:func:`WriteAtomically`) goes to a temporary file that is
+renamed over its name, so a reader never sees half of it.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import IO, Iterable, Union
+
+
+class OutputExistsError(ValueError):
+    """An output path already holds something, and ``overwrite`` was not given."""
+
+
+def CheckOutputPath(path: Union[str, Path], overwrite: bool = False) -> Path:
+    """Makes ``path`` free for a new file: refuses a folder, or an existing file unless ``overwrite``
+    (which removes it, or the link, not its target). Its folder must exist and be writable."""
+    path = Path(path)
+    if path.is_symlink() or path.exists():
+        if path.is_dir() and not path.is_symlink():
+            raise ValueError(f"{path} is a folder, not a file: cannot write the output there")
+        if not overwrite:
+            kind = "a symbolic link" if path.is_symlink() else "a file"
+            raise OutputExistsError(f"{path} is already {kind} (an earlier run's?); nothing was overwritten: "
+                                    "give --overwrite to replace it, or another output path")
+        path.unlink()
+    parent = path.parent
+    if not parent.is_dir():
+        raise ValueError(f"cannot write {path}: the folder {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"cannot write {path}: the folder {parent} is not writable")
+    return path
+
+
+def PrepareRunFolder(out_dir: Union[str, Path], names: Iterable[str], overwrite: bool = False) -> Path:
+    """Creates ``out_dir`` (with its parents) and frees the run's file ``names`` in it (see
+    :func:`CheckOutputPath`); raises ValueError before anything is written if it cannot."""
+    out_dir = Path(out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise ValueError(f"the output folder {out_dir} is a file") from None
+    except OSError as e:
+        raise ValueError(f"cannot create the output folder {out_dir}: {e.strerror}") from None
+    names = list(names)
+    if not overwrite:  # refuse before removing anything
+        for name in names:
+            target = out_dir / name
+            if target.is_symlink() or target.exists():
+                CheckOutputPath(target, overwrite=False)
+    for name in names:
+        CheckOutputPath(out_dir / name, overwrite)
+    return out_dir
+
+
+def OpenNew(path: Union[str, Path], binary: bool = False) -> IO:
+    """Opens a new file for writing; refuses an existing file or link (never follows it)."""
+    path = Path(path)
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644)
+    except FileExistsError:
+        raise OutputExistsError(f"{path} already exists; nothing was written through it") from None
+    except OSError as e:
+        raise ValueError(f"cannot create {path}: {e.strerror}") from None
+    return os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"newline": ""}))
+
+
+def WriteAtomically(path: Union[str, Path], data: Union[str, bytes]) -> Path:
+    """Writes ``data`` to ``path`` whole: a temporary file in the same folder, renamed over ``path``
+    (a link at ``path`` is replaced, not followed)."""
+    path = Path(path)
+    binary = isinstance(data, bytes)
+    fd, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb" if binary else "w") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+    return path

@@ -1,0 +1,100 @@
+"""Services stay on loopback, motions and waits are bounded, messages name the culprit (issue 19)."""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import os
+import time
+from pathlib import Path
+
+import pytest
+
+from pbts_drake.cli import _meshcat, main
+from pbts_drake.experiments.collect import Collect, CollectionStation
+from pbts_drake.outputs import OpenNew, OutputExistsError, PrepareRunFolder, WriteAtomically
+from pbts_drake.station import MakeMeshcat
+
+
+def _listening_addresses() -> list[str]:
+    """The local addresses of this process's listening TCP sockets (from /proc)."""
+    inodes = set()
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            target = os.readlink(f"/proc/self/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    addresses = []
+    for table, width in (("/proc/net/tcp", 8), ("/proc/net/tcp6", 32)):
+        for line in Path(table).read_text().splitlines()[1:]:
+            fields = line.split()
+            if fields[3] != "0A" or fields[9] not in inodes:  # 0A: LISTEN
+                continue
+            raw = bytes.fromhex(fields[1].split(":")[0])
+            # /proc prints each 32-bit word in host (little-endian) order
+            words = b"".join(raw[i:i + 4][::-1] for i in range(0, len(raw), 4))
+            addresses.append(str(ipaddress.ip_address(words)))
+    return addresses
+
+
+def test_meshcat_listens_on_loopback_only_by_default():
+    before = set(_listening_addresses())
+    meshcat = MakeMeshcat()
+    opened = [a for a in _listening_addresses() if a not in before] or _listening_addresses()
+    assert opened and all(ipaddress.ip_address(a).is_loopback for a in opened), opened
+    del meshcat
+
+
+def test_the_command_line_meshcat_is_loopback_unless_asked(caplog):
+    meshcat = _meshcat(argparse.Namespace(meshcat_host=None))
+    assert all(ipaddress.ip_address(a).is_loopback for a in _listening_addresses())
+    del meshcat
+    opened = _meshcat(argparse.Namespace(meshcat_host="*"))
+    assert any(not ipaddress.ip_address(a).is_loopback for a in _listening_addresses())
+    assert "anyone who can reach it" in caplog.text
+    del opened
+
+
+def test_a_far_slide_is_refused_within_seconds(tmp_path, capsys):
+    start = time.monotonic()
+    code = main(["render", "--pose", "0,0,-2,0,0,0", "--slide-from", "1000000,0,-2,0,0,0", "--out", str(tmp_path)])
+    assert code == 2 and time.monotonic() - start < 30
+    assert "longer than the limit of 100 mm" in capsys.readouterr().err
+
+
+def test_a_far_collection_move_is_refused_before_it_starts(tmp_path):
+    station = CollectionStation("surface")
+    station.objects[0].pose = [375.0, 0.0, -1.0e6, 0.0, 0.0, 0.0]  # a kilometre below the base
+    start = time.monotonic()
+    with pytest.raises(ValueError, match="longer than the limit of 1000 mm"):
+        Collect("surface", 2, 0, tmp_path / "data", station=station, progress=False)
+    assert time.monotonic() - start < 60
+
+
+def test_replay_of_a_missing_log_names_the_file(tmp_path, capsys):
+    missing = tmp_path / "nowhere.lcm"
+    assert main(["replay", "--log", str(missing), "--out", str(tmp_path / "replay")]) == 2
+    assert str(missing) in capsys.readouterr().err
+
+
+def test_outputs_refuse_links_and_earlier_files(tmp_path):
+    target = tmp_path / "target.txt"
+    target.write_text("keep")
+    link = tmp_path / "out.csv"
+    link.symlink_to(target)
+    with pytest.raises(OutputExistsError):
+        OpenNew(link)
+    WriteAtomically(link, "new")
+    assert target.read_text() == "keep" and link.read_text() == "new" and not link.is_symlink()
+    folder = tmp_path / "run"
+    folder.mkdir()
+    (folder / "summary.json").write_text("{}")
+    with pytest.raises(OutputExistsError, match="--overwrite"):
+        PrepareRunFolder(folder, ["trajectory.csv", "summary.json"])
+    assert (folder / "summary.json").read_text() == "{}"
+    PrepareRunFolder(folder, ["trajectory.csv", "summary.json"], overwrite=True)
+    assert not (folder / "summary.json").exists()
+    with pytest.raises(ValueError, match="is a file"):
+        PrepareRunFolder(target, ["x"])
