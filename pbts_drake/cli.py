@@ -223,7 +223,8 @@ def cmd_render(args: argparse.Namespace) -> int:
         raise ValueError(f"--object {args.object}: no such file")
     spec = ObjectSpec(file=obj, pose=list(parse_pose6(args.object_pose)))
     slide_from = parse_pose6(args.slide_from) if args.slide_from else None
-    frame = RenderSensor(spec, parse_pose6(args.pose), args.out, slide_from6=slide_from, seed=args.seed)
+    frame = RenderSensor(spec, parse_pose6(args.pose), args.out, slide_from6=slide_from, seed=args.seed,
+                         overwrite=args.overwrite)
     state = "in contact" if frame.in_contact else "no contact"
     print(f"{state}, deepest indentation {frame.indentation_max * 1e3:.3f} mm; wrote "
           f"{args.out / 'raw.png'}, {args.out / 'tactile.png'} and {args.out / 'markers.csv'}")
@@ -361,6 +362,7 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--slide-from", help="touch down at this pose first, then slide in contact to --pose")
     render.add_argument("--seed", type=int, default=0)
     render.add_argument("--out", type=Path, default=Path("runs/render"))
+    render.add_argument("--overwrite", action="store_true", help="replace an earlier render's files in --out")
     render.set_defaults(func=cmd_render)
     panel = sub.add_parser("sensor-panel", help="the README figure of simulated TacTip images")
     panel.add_argument("--out", type=Path, default=Path("docs/tactip_panel.png"))

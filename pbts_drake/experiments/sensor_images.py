@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import csv
+import io
 from pathlib import Path
 from typing import Optional, Sequence
 
 import cv2
 import numpy as np
 
+from pbts_drake.outputs import PrepareRunFolder, WriteAtomically
 from pbts_drake.pose import to_transform
 from pbts_drake.scenario import ObjectSpec
 from pbts_drake.sensor.config import SimTactip
@@ -16,11 +18,23 @@ from pbts_drake.sensor.rig import TactipRig
 from pbts_drake.systems.tactip_sensor import TactipFrame
 
 
+RENDER_FILES = ("raw.png", "tactile.png", "markers.csv")
+
+
+def _png(image: np.ndarray) -> bytes:
+    ok, encoded = cv2.imencode(".png", image)
+    if not ok:
+        raise ValueError("OpenCV could not encode the image as PNG")
+    return encoded.tobytes()
+
+
 def RenderSensor(object_spec: ObjectSpec, pose6: Sequence[float], out_dir: Path, *,
                  slide_from6: Optional[Sequence[float]] = None, seed: int = 0,
-                 config: Optional[SimTactip] = None) -> TactipFrame:
+                 config: Optional[SimTactip] = None, overwrite: bool = False) -> TactipFrame:
     """Writes raw.png, tactile.png and markers.csv for the sensor at ``pose6`` (mm, deg, in B);
-    with ``slide_from6`` it touches down there first and slides in contact to ``pose6``."""
+    with ``slide_from6`` it touches down there first and slides in contact to ``pose6``. Earlier
+    files in ``out_dir`` are kept (and the render refused) unless ``overwrite``."""
+    out_dir = PrepareRunFolder(out_dir, RENDER_FILES, overwrite)
     config = config or SimTactip()
     config.seed = seed
     rig = TactipRig([object_spec], config)
@@ -28,14 +42,13 @@ def RenderSensor(object_spec: ObjectSpec, pose6: Sequence[float], out_dir: Path,
         frame = rig.slide(to_transform(slide_from6), to_transform(pose6))
     else:
         frame = rig.press(to_transform(pose6))
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(out_dir / "raw.png"), frame.camera_image)
-    cv2.imwrite(str(out_dir / "tactile.png"), frame.tactile_image)
-    with open(out_dir / "markers.csv", "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(["u_px", "v_px"])
-        writer.writerows([[f"{u:.3f}", f"{v:.3f}"] for u, v in frame.marker_px])
+    WriteAtomically(out_dir / "raw.png", _png(frame.camera_image))
+    WriteAtomically(out_dir / "tactile.png", _png(frame.tactile_image))
+    markers = io.StringIO()
+    writer = csv.writer(markers)
+    writer.writerow(["u_px", "v_px"])
+    writer.writerows([[f"{u:.3f}", f"{v:.3f}"] for u, v in frame.marker_px])
+    WriteAtomically(out_dir / "markers.csv", markers.getvalue())
     return frame
 
 
@@ -69,5 +82,4 @@ def SensorPanel(out_png: Path, seed: int = 0) -> Path:
     panel = np.hstack(tiles[:-1])
     out_png = Path(out_png)
     out_png.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(out_png), panel)
-    return out_png
+    return WriteAtomically(out_png, _png(panel))
