@@ -339,7 +339,16 @@ def test_inject_validates(emulator):
         emulator.inject("explode")
     with pytest.raises(ValueError, match="stall_s"):
         emulator.inject("ack0_next", stall_s=1.0)
-    assert set(FAULTS) == {"close_mid_move", "ack0_next", "truncate_next_reply", "stall_next"}
+    with pytest.raises(ValueError, match="drip_s"):
+        emulator.inject("stall_next", drip_s=0.1)
+    with pytest.raises(ValueError, match="drip_s"):
+        emulator.inject("drip", drip_s=0.0)
+    with pytest.raises(ValueError, match="joint"):
+        emulator.inject("nan_joints", joint=7)
+    with pytest.raises(ValueError, match="joint"):
+        emulator.inject("drip", joint=1)
+    assert set(FAULTS) == {"close_mid_move", "ack0_next", "truncate_next_reply", "stall_next", "nan_joints",
+                           "out_of_limits_joints", "drip"}
 
 
 def test_wire_log_equals_the_expected_encoding(emulator, client):

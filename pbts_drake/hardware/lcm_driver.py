@@ -44,6 +44,9 @@ Design of the driver
   ``LcmInterfaceSystem``; one in the same diagram on the same ``DrakeLcm`` does no harm (it
   dispatches to the same subscriber). Handling, IK and checks happen in that update; the command
   is published in a periodic publish event (and a forced one) from state, never in an output.
+- Each status's ``joint_position_measured`` passes the contract's check (finite, within the joint
+  limits give or take encoder noise); one that does not faults the driver, which then publishes
+  nothing more (the stream stops, so a bridge's watchdog stops the arm).
 - Drake runs a step's publish events before the same instant's updates, so the command published
   at t is the one solved at t - ``period_sec``: one period of latency, as with Drake's
   ``LcmPublisherSystem`` behind a discrete controller. Keep ``period_sec`` well below the
@@ -302,7 +305,8 @@ class Irb120LcmArm(ArmDriverSystem):
         q_measured = context.get_discrete_state(self._q_measured_index).get_value().copy()
         if self._status.count > book.status_count:
             message = self._status.message
-            q_measured = DecodeStatus(message)
+            q_measured = self._CheckedJoints(message.joint_position_measured,
+                                             f"{self._status_channel} joint_position_measured")
             book.has_status, book.status_utime, book.status_count = True, int(message.utime), self._status.count
             state.get_mutable_discrete_state(self._q_measured_index).set_value(q_measured)
             if book.X_goal is None:
@@ -335,7 +339,7 @@ class Irb120LcmArm(ArmDriverSystem):
         state.get_mutable_discrete_state(self._q_command_index).set_value(q_goal)
 
     def _publish(self, context: Context) -> EventStatus:
-        if context.get_abstract_state(self._book_index).get_value().X_goal is None:
+        if self.fault is not None or context.get_abstract_state(self._book_index).get_value().X_goal is None:
             return EventStatus.DidNothing()
         q = context.get_discrete_state(self._q_command_index).get_value()
         self._lcm.Publish(self._command_channel, MakeCommandMessage(q, _utime(context)).encode(), context.get_time())

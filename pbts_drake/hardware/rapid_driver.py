@@ -8,10 +8,11 @@ scenario's start pose. Then, at each tick, a new ``X_BS_command`` is
 1. checked before a byte is sent: inside the workspace box, within the maximum translation and
    rotation per command, and reachable within the joint limits (the model's IK);
 2. sent as a MoveL (``move_linear``), whose reply comes when the move is done;
-3. followed by ``get_joint_angles``: the measured joints the station reports.
+3. followed by ``get_joint_angles``: the measured joints the station reports, once they pass the
+   contract's check (finite, within the joint limits).
 
-Any error (a refused check, ack 0, a timeout, a dropped socket, a truncated reply) faults the
-driver (its ``status`` output says why): it sends nothing more and raises
+Any error (a refused check, ack 0, a timeout, a dropped socket, a truncated reply, a non-finite or
+out-of-limit reply) faults the driver (its ``status`` output says why): it sends nothing more and raises
 :class:`RapidDriverError` naming the fault, so the run stops and its recorded trajectory is
 written. All network I/O happens in events, never in output calculations.
 """
@@ -37,7 +38,8 @@ logger = logging.getLogger(__name__)
 
 
 class RapidDriverError(ArmDriverError):
-    """The RAPID driver stopped: a safety check refused a command or the robot link failed."""
+    """The RAPID driver stopped: a safety check refused a command, the robot link failed or the
+    robot reported impossible joints."""
 
 
 def pose7(X: RigidTransform) -> list[float]:
@@ -67,6 +69,8 @@ class Irb120RapidArm(ArmDriverSystem):
         - status
         - X_BS_goal
     """
+
+    fault_error = RapidDriverError
 
     def __init__(self, kinematics: Irb120Kinematics, X_tool0_S: RigidTransform, X_BS_start: RigidTransform,
                  q_guess: np.ndarray, config: Irb120RapidDriver, client: Optional[RapidClient] = None):
@@ -118,6 +122,7 @@ class Irb120RapidArm(ArmDriverSystem):
             raise RapidDriverError(f"{e}; nothing was sent") from None
 
     def _move(self, X_BS: RigidTransform) -> np.ndarray:
+        """MoveL to X_BS, then the joints the server reports (rad, not yet checked)."""
         self._client.move_linear(pose7(X_BS))
         return np.radians(self._client.get_joint_angles())
 
@@ -126,7 +131,7 @@ class Irb120RapidArm(ArmDriverSystem):
         cfg = self._config
         self._check_not_faulted()
         try:
-            q_start = self._check(self._X_BS_start, None, link.q_measured)
+            self._check(self._X_BS_start, None, link.q_measured)
             self._client.connect(cfg.host, cfg.port, cfg.connect_timeout_sec)
             logger.info("RAPID server: %s", self._client.get_info().strip())
             self._client.set_tcp(pose7(self._X_tool0_S))
@@ -134,9 +139,11 @@ class Irb120RapidArm(ArmDriverSystem):
             self._client.set_speed(cfg.tcp_speed_mm_s, cfg.angular_speed_deg_s)
             self._client.set_zone(True, 0.0, 0.0, 0.0)
             q = self._move(self._X_BS_start)
-        except (RapidError, RapidDriverError) as e:
-            self._fail(RapidDriverError(f"at start-up: {type(e).__name__}: {e}"))
-        del q_start
+        except RapidDriverError as e:
+            self._fail(RapidDriverError(f"at start-up: {e}"))
+        except RapidError as e:
+            self._fail(RapidDriverError(f"at start-up: {type(e).__name__}: {e}; nothing more is sent"))
+        q = self._CheckedJoints(q, "at start-up: the get_joint_angles reply")
         state.get_mutable_abstract_state(self._link_index).set_value(_Link(q, RigidTransform(self._X_BS_start)))
 
     def _tick(self, context: Context, state: State) -> None:
@@ -149,6 +156,9 @@ class Irb120RapidArm(ArmDriverSystem):
         try:
             self._check(X_command, X_now, link.q_measured)
             q = self._move(X_command)
-        except (RapidError, RapidDriverError) as e:
-            self._fail(e if isinstance(e, RapidDriverError) else RapidDriverError(f"{type(e).__name__}: {e}"))
+        except RapidDriverError as e:
+            self._fail(e)
+        except RapidError as e:
+            self._fail(RapidDriverError(f"{type(e).__name__}: {e}; nothing more is sent"))
+        q = self._CheckedJoints(q, "the get_joint_angles reply")
         state.get_mutable_abstract_state(self._link_index).set_value(_Link(q, X_command))

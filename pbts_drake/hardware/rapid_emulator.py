@@ -54,7 +54,8 @@ orientation is not used, as on the controller it only matters for the direction 
 
 Fault injection
 ---------------
-``inject(fault)`` arms one fault for the next command only (a later inject replaces it):
+``inject(fault)`` arms one fault for the next command only (a later inject replaces it; the
+joint faults wait for the next ``get_joint_angles``, serving other commands normally):
 
 - ``"close_mid_move"``: a motion command moves for half its duration, then the connection is
   closed with no reply and the arm stops where it is; another command: closed at once, unexecuted;
@@ -63,7 +64,12 @@ Fault injection
   least one byte, never all) is sent and the connection is closed;
 - ``"stall_next"``: no reply; with ``stall_s=None`` the server hangs on that connection (reading
   and discarding what arrives) until the client disconnects; with ``stall_s`` seconds it waits that
-  long, then executes the command and replies late.
+  long, then executes the command and replies late;
+- ``"nan_joints"``: the next ``get_joint_angles`` is answered (ack 1) with NaN for joint
+  ``joint`` (1..6, default 1) and the true angles for the others; the arm is unchanged;
+- ``"out_of_limits_joints"``: likewise, with joint ``joint`` reported 5 deg past its upper limit;
+- ``"drip"``: the command is executed, then its reply is sent one byte every ``drip_s`` seconds
+  (default 0.1; each byte is preceded by the wait).
 
 A close (99) consumes an armed fault without effect. Every received request is appended, as its
 raw bytes, to ``wire_log``, and every reply sent (in full or truncated) to ``reply_log``.
@@ -86,12 +92,18 @@ from pydrake.common.eigen_geometry import AngleAxis, Quaternion
 from pydrake.math import RigidTransform, RotationMatrix
 
 from pbts_drake.hardware.rapid_protocol import (
-    ACK_ERROR, COMMANDS, RAPID_RAWBYTES_MAX, RAPID_STRING_MAX, Command, CommandSpec, encode_ack, encode_reply)
+    ACK_ERROR, ACK_OK, COMMANDS, RAPID_RAWBYTES_MAX, RAPID_STRING_MAX, Command, CommandSpec, encode_ack, encode_reply)
 from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
 
 logger = logging.getLogger(__name__)
 
-FAULTS = ("close_mid_move", "ack0_next", "truncate_next_reply", "stall_next")
+FAULTS = ("close_mid_move", "ack0_next", "truncate_next_reply", "stall_next", "nan_joints",
+          "out_of_limits_joints", "drip")
+#: The faults that corrupt the next get_joint_angles reply, however many commands come before it.
+JOINT_FAULTS = ("nan_joints", "out_of_limits_joints")
+#: How far past its upper limit ``out_of_limits_joints`` reports the joint.
+OUT_OF_LIMITS_DEG = 5.0
+DEFAULT_DRIP_S = 0.1
 
 DEFAULT_LINEAR_SPEED_MM_S = 100.0
 DEFAULT_ANGULAR_SPEED_DEG_S = 50.0
@@ -128,6 +140,16 @@ class Irb120Model:
 
 class _CommandRejected(Exception):
     """A command the server answers with ack 0."""
+
+
+@dataclass(frozen=True)
+class _Fault:
+    """An armed fault and its options (see the module docstring)."""
+
+    name: str
+    stall_s: Optional[float] = None
+    drip_s: float = DEFAULT_DRIP_S
+    joint: int = 1
 
 
 def _pose_from_wire(values: Sequence[float], what: str) -> RigidTransform:
@@ -186,7 +208,7 @@ class RapidEmulator:
         self._X_BW = RigidTransform()
         self._speed = (DEFAULT_LINEAR_SPEED_MM_S, DEFAULT_ANGULAR_SPEED_DEG_S)
         self._zone = (True, 0.0, 0.0, 0.0)
-        self._fault: Optional[tuple[str, Optional[float]]] = None
+        self._fault: Optional[_Fault] = None
 
         #: Raw bytes of every request received, in order.
         self.wire_log: list[bytes] = []
@@ -255,16 +277,25 @@ class RapidEmulator:
         host, port = self._listener.getsockname()[:2]
         return host, port
 
-    def inject(self, fault: str, *, stall_s: Optional[float] = None) -> None:
-        """Arms ``fault`` (one of FAULTS) for the next command only."""
+    def inject(self, fault: str, *, stall_s: Optional[float] = None, drip_s: Optional[float] = None,
+               joint: Optional[int] = None) -> None:
+        """Arms ``fault`` (one of FAULTS) for the next command only (the joint faults: for the next
+        get_joint_angles). ``stall_s`` is for stall_next, ``drip_s`` for drip, ``joint`` (1..6)
+        for the joint faults."""
         if fault not in FAULTS:
             raise ValueError(f"unknown fault {fault!r}; expected one of {FAULTS}")
         if stall_s is not None and (fault != "stall_next" or not stall_s >= 0):
             raise ValueError("stall_s is a non-negative duration, for stall_next only")
+        if drip_s is not None and (fault != "drip" or not 0 < drip_s < math.inf):
+            raise ValueError("drip_s is a positive duration, for drip only")
+        if joint is not None and (fault not in JOINT_FAULTS or joint not in range(1, 7)):
+            raise ValueError(f"joint is 1..6, for {' and '.join(JOINT_FAULTS)} only")
+        armed = _Fault(fault, stall_s, DEFAULT_DRIP_S if drip_s is None else float(drip_s),
+                       1 if joint is None else int(joint))
         with self._lock:
             if self._fault is not None:
-                logger.warning("fault %s replaces the armed fault %s", fault, self._fault[0])
-            self._fault = (fault, stall_s)
+                logger.warning("fault %s replaces the armed fault %s", fault, self._fault.name)
+            self._fault = armed
 
     # -- state (for tests and users) ---------------------------------------------------------
 
@@ -372,10 +403,37 @@ class RapidEmulator:
         self.reply_log.append(reply)
         conn.sendall(reply)
 
-    def _take_fault(self) -> tuple[Optional[str], Optional[float]]:
+    def _send_dripping(self, conn: socket.socket, reply: bytes, drip_s: float) -> None:
+        """Sends ``reply`` one byte every ``drip_s`` (until stop()); logs what was sent."""
+        logger.info("RAPID emulator: injected drip: %d bytes, one every %g s", len(reply), drip_s)
+        sent = 0
+        try:
+            for sent in range(len(reply)):
+                if self._stop.wait(drip_s):
+                    return
+                conn.sendall(reply[sent:sent + 1])
+            sent = len(reply)
+        finally:
+            self.reply_log.append(reply[:sent])
+
+    def _take_fault(self, spec: Optional[CommandSpec]) -> Optional[_Fault]:
+        """The armed fault, disarmed, if it applies to a request for ``spec`` (None: unknown code)."""
         with self._lock:
-            fault, self._fault = self._fault, None
-        return fault if fault is not None else (None, None)
+            fault = self._fault
+            if fault is not None and fault.name in JOINT_FAULTS \
+                    and (spec is None or spec.code not in (Command.GET_JOINT_ANGLES, Command.CLOSE)):
+                return None  # waits for the next get_joint_angles
+            self._fault = None
+        return fault
+
+    def _corrupt_joints(self, fault: _Fault) -> bytes:
+        """An OK get_joint_angles reply with joint ``fault.joint`` corrupted (see the module docstring)."""
+        q_deg = self.joint_angles_deg
+        i = fault.joint - 1
+        q_deg[i] = math.nan if fault.name == "nan_joints" else \
+            math.degrees(self._kin.position_upper_limits[i]) + OUT_OF_LIMITS_DEG
+        logger.info("RAPID emulator: injected %s: get_joint_angles answers %s", fault.name, q_deg.tolist())
+        return struct.pack(">H" + COMMANDS[Command.GET_JOINT_ANGLES].reply_format, ACK_OK, *q_deg)
 
     def _serve_connection(self, conn: socket.socket) -> None:
         while not self._stop.is_set():
@@ -392,7 +450,8 @@ class RapidEmulator:
                     return
                 raw = head + body
             self.wire_log.append(raw)
-            fault, stall_s = self._take_fault()
+            armed = self._take_fault(spec)
+            fault = armed.name if armed is not None else None
             if spec is None:
                 logger.warning("RAPID emulator: unknown command %d (%d bytes): ack 0", code, len(raw))
                 self._send(conn, encode_ack(ACK_ERROR))
@@ -412,12 +471,18 @@ class RapidEmulator:
                 logger.info("RAPID emulator: injected close during %s", spec.name)
                 return
             if fault == "stall_next":
-                if stall_s is None:
+                if armed.stall_s is None:
                     self._hang(conn, spec)
                     return
-                if self._stop.wait(stall_s):
+                if self._stop.wait(armed.stall_s):
                     return
+            if fault in JOINT_FAULTS:
+                self._send(conn, self._corrupt_joints(armed))
+                continue
             reply = self._execute(spec, params)
+            if fault == "drip":
+                self._send_dripping(conn, reply, armed.drip_s)
+                continue
             if fault == "truncate_next_reply":
                 cut = max(1, min(len(reply) - 1, len(reply) // 2))
                 logger.info("RAPID emulator: injected truncated reply to %s (%d of %d bytes)",

@@ -13,6 +13,15 @@ The wire format (``reference/abb_rapid_protocol.md``)
 - Motion commands are answered only when the motion has finished, so the reply is the "move
   done" signal. Their receive timeout is therefore a separate, longer one (``move_timeout_s``).
 - ``close`` (99) has no reply; the server closes the socket and listens again.
+- Every float in a request or a reply is finite: the client refuses to send a non-finite value,
+  and a reply carrying one is a :class:`RapidProtocolError` naming the field.
+
+Deadlines
+---------
+A command's timeout is a deadline for its whole exchange: it starts before the request is sent,
+and the request and every byte of the reply must be through by then, however the bytes arrive.
+Bytes trickling in do not extend it, so a server that drips its reply one byte at a time is a
+:class:`RapidTimeoutError` at the deadline, like one that does not answer at all.
 
 An error reply is the 2-byte ack 0 alone (the server sends no payload with it), so the client
 never reads a payload after ack 0.
@@ -24,12 +33,15 @@ ip") with no length prefix and no terminator. The server packs the ack and the t
 RAPID ``rawbytes`` message and sends it with one ``SocketSend``; a ``rawbytes`` holds at most
 1024 bytes (and a RAPID ``string`` at most 80 characters). The client therefore reads:
 
-1. the 2-byte ack, within the reply timeout;
-2. at least one byte of text, within what is left of the reply timeout;
+1. the 2-byte ack;
+2. at least one byte of text;
 3. further text until the connection has been quiet for ``info_idle_s`` (default 0.1 s) or the
-   1024-byte ``rawbytes`` limit (ack included) is reached, whichever comes first.
+   1024-byte ``rawbytes`` limit (ack included) is reached, whichever comes first;
 
-Every ``get_info`` therefore costs at least ``info_idle_s``; it is meant for start-up, not for a
+all of it before the reply deadline. Text still arriving at the deadline (no quiet of
+``info_idle_s`` seen yet) is a :class:`RapidTimeoutError` naming get_info: the text is returned
+only once it is known to be complete, never in part. Every ``get_info`` therefore costs at least
+``info_idle_s`` and needs ``reply_timeout_s`` above it; it is meant for start-up, not for a
 control loop. The connection closing while the text is read is a :class:`RapidConnectionError`.
 
 Errors and the FAULTED state
@@ -40,7 +52,8 @@ Every failure on the wire raises a subclass of :class:`RapidError`:
   connection (a short read reports "connection closed after k of n bytes");
 - :class:`RapidCommandError`: the server answered ack 0; the message names the command;
 - :class:`RapidTimeoutError`: no (complete) reply within the timeout; names command and timeout;
-- :class:`RapidProtocolError`: an acknowledgement that is neither 0 nor 1.
+- :class:`RapidProtocolError`: an acknowledgement that is neither 0 nor 1, or a reply value that
+  is not finite (NaN or infinite).
 
 After any of these the client is FAULTED: the byte stream may be out of step with the server
 (a late reply may still arrive), so every later command raises :class:`RapidFaultedError` until
@@ -54,7 +67,6 @@ from __future__ import annotations
 import enum
 import logging
 import math
-import select
 import socket
 import struct
 import threading
@@ -105,6 +117,7 @@ class CommandSpec:
     ``request_format`` and ``reply_format`` are :mod:`struct` formats without the byte-order
     character and without the leading code/ack ``H``. ``reply_format`` is None where the reply
     payload has no fixed size (``get_info``); ``has_reply`` is False for ``close``.
+    ``reply_fields`` names the reply's values, for error messages.
     """
 
     code: int
@@ -113,6 +126,7 @@ class CommandSpec:
     reply_format: Optional[str]
     has_reply: bool = True
     is_motion: bool = False
+    reply_fields: tuple[str, ...] = ()
 
     @property
     def request_size(self) -> int:
@@ -143,8 +157,10 @@ COMMANDS: dict[int, CommandSpec] = {spec.code: spec for spec in (
     CommandSpec(Command.SET_WORK_OBJECT, "set_work_object", "7f", ""),
     CommandSpec(Command.SET_SPEED, "set_speed", "2f", ""),
     CommandSpec(Command.SET_ZONE, "set_zone", "H3f", ""),
-    CommandSpec(Command.GET_JOINT_ANGLES, "get_joint_angles", "", "6f"),
-    CommandSpec(Command.GET_POSE, "get_pose", "", "7f"),
+    CommandSpec(Command.GET_JOINT_ANGLES, "get_joint_angles", "", "6f",
+                reply_fields=tuple(f"joint_{i} (deg)" for i in range(1, 7))),
+    CommandSpec(Command.GET_POSE, "get_pose", "", "7f",
+                reply_fields=("x (mm)", "y (mm)", "z (mm)", "qw", "qx", "qy", "qz")),
     CommandSpec(Command.CLOSE, "close", "", None, has_reply=False),
 )}
 #: The protocol table, by command name.
@@ -278,7 +294,8 @@ def decode_reply(code: int, payload: bytes):
     """The payload of an OK reply (after the ack) to ``code``, decoded.
 
     get_info: str; get_joint_angles: (6,) deg; get_pose: (7,) (x, y, z mm, qw, qx, qy, qz);
-    other commands: None (their payload must be empty).
+    other commands: None (their payload must be empty). ValueError for a payload of the wrong
+    size; :class:`RapidProtocolError` for a non-finite value, naming its field.
     """
     spec = command_spec(code)
     if spec.reply_format is None:
@@ -290,7 +307,12 @@ def decode_reply(code: int, payload: bytes):
         raise ValueError(f"{spec.name} reply payload has {size} bytes, got {len(payload)}")
     if size == 0:
         return None
-    return np.array(struct.unpack(">" + spec.reply_format, payload), dtype=float)
+    values = np.array(struct.unpack(">" + spec.reply_format, payload), dtype=float)
+    bad = ~np.isfinite(values)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise RapidProtocolError(f"{spec.name} reply: {spec.reply_fields[i]} is {values[i]}, not a finite number")
+    return values
 
 
 # ----------------------------------------------------------------------------------------------
@@ -381,8 +403,9 @@ class RapidClient:
 
     ``reply_timeout_s`` bounds the reply to every non-motion command; ``move_timeout_s`` bounds
     the reply to a motion command, which comes only when the move has finished (pass
-    ``timeout_s`` to a move method to override it for one move). ``info_idle_s`` is the quiet
-    interval that ends get_info's text (see the module docstring).
+    ``timeout_s`` to a move method to override it for one move). Each is a deadline for the whole
+    exchange, not a per-byte timeout. ``info_idle_s`` is the quiet interval that ends get_info's
+    text (see the module docstring).
 
     Usage::
 
@@ -579,9 +602,11 @@ class RapidClient:
         logger.warning("RAPID client FAULTED: %s", error)
 
     def _exchange(self, spec: CommandSpec, request: bytes, timeout_s: float):
+        """Sends ``request`` and reads its reply, all before one deadline ``timeout_s`` from now."""
         sock = self._sock
+        deadline = time.monotonic() + timeout_s
         logger.debug("-> %s %s", spec.name, request.hex())
-        sock.settimeout(timeout_s)
+        sock.settimeout(timeout_s)  # since Python 3.5 a bound on the whole sendall
         try:
             sock.sendall(request)
         except (socket.timeout, TimeoutError):
@@ -589,7 +614,6 @@ class RapidClient:
                                     spec.name, timeout_s) from None
         if not spec.has_reply:
             return None
-        deadline = time.monotonic() + timeout_s
         ack = decode_ack(self._recv_exact(ACK_SIZE, spec.name, "ack", deadline, timeout_s))
         if ack == ACK_ERROR:
             raise RapidCommandError(f"{spec.name}: the RAPID server answered ack 0 (command failed)", spec.name)
@@ -629,19 +653,25 @@ class RapidClient:
             name, timeout_s)
 
     def _recv_info_text(self, name: str, deadline: float, timeout_s: float) -> bytes:
-        """get_info's text: first byte within the timeout, then until quiet for info_idle_s."""
+        """get_info's text: at least one byte, then more until quiet for info_idle_s, all before
+        ``deadline`` (see the module docstring)."""
         limit = RAPID_RAWBYTES_MAX - ACK_SIZE
         text = bytearray(self._recv_exact(1, name, "info text", deadline, timeout_s))
         sock = self._sock
         while len(text) < limit:
-            ready, _, _ = select.select([sock], [], [], self.info_idle_s)
-            if not ready:
-                break
-            sock.settimeout(self.info_idle_s)
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise RapidTimeoutError(
+                    f"{name}: the info text was still arriving at the {timeout_s:g} s timeout (got {len(text)} "
+                    f"bytes, and not the {self.info_idle_s:g} s of quiet that ends it)", name, timeout_s)
+            wait = min(self.info_idle_s, remaining)
+            sock.settimeout(wait)
             try:
                 chunk = sock.recv(limit - len(text))
             except (socket.timeout, TimeoutError):
-                break
+                if wait >= self.info_idle_s:
+                    break  # quiet for info_idle_s: the text is complete
+                continue  # the deadline came first
             if not chunk:
                 raise RapidConnectionError(
                     f"{name}: connection closed while reading the info text (after {len(text)} bytes)")

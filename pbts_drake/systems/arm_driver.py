@@ -7,8 +7,12 @@ Every driver (the simulated IRC5, RAPID, LCM) derives from :class:`ArmDriverSyst
 - output ``X_BS_measured`` (RigidTransform): the sensor pose of ``q_measured`` (the model's FK);
 - output ``status`` (:class:`ArmStatus`): whether the driver has faulted, and why.
 
-A driver that refuses a command or loses the arm records the fault (``status``, :attr:`fault`),
-sends nothing more and raises out of the simulator, so the run stops where it is and keeps what it
+Every joint reading a driver takes from the arm passes :meth:`ArmDriverSystem._CheckedJoints`
+before it reaches the state or the kinematics: non-finite joints, or joints past the model's limits
+by more than encoder noise, fault the driver.
+
+A driver that refuses a command, loses the arm or reads a broken measurement records the fault
+(``status``, :attr:`fault`), sends nothing more and raises out of the simulator, so the run stops where it is and keeps what it
 recorded. The fault lives in the system, not the context: it is the link to a robot that is
 faulted, and a new context does not mend it (:meth:`Reset` does, once the cause is dealt with).
 """
@@ -30,6 +34,8 @@ logger = logging.getLogger(__name__)
 
 ARM_DRIVER_INPUT_PORTS = ("X_BS_command",)
 ARM_DRIVER_OUTPUT_PORTS = ("X_BS_measured", "q_measured", "status")
+#: How far past a joint limit a measured joint may read (encoder noise) before it is refused.
+MEASURED_LIMIT_TOLERANCE_RAD = float(np.radians(0.5))
 
 
 @dataclass(frozen=True)
@@ -46,6 +52,9 @@ class ArmDriverError(RuntimeError):
 
 class ArmDriverSystem(LeafSystem):
     """The contract's ports and fault bookkeeping, shared by every arm driver."""
+
+    #: The error a fault found by this class raises (a driver may name its own subclass).
+    fault_error: type[ArmDriverError] = ArmDriverError
 
     def __init__(self, kinematics: Irb120Kinematics, X_BS_initial: RigidTransform):
         super().__init__()
@@ -89,6 +98,33 @@ class ArmDriverSystem(LeafSystem):
         self._fault = f"{type(error).__name__}: {error}"
         logger.error("%s: %s", self.get_name() or type(self).__name__, self._fault)
         raise error
+
+    def _CheckedJoints(self, q_rad, source: str) -> np.ndarray:
+        """The joints (rad) the arm reported in ``source``, as a float array (6,), if each is finite
+        and within the model's joint limits give or take ``MEASURED_LIMIT_TOLERANCE_RAD``;
+        otherwise records a fault naming the joint, its value and the limit, and raises it."""
+        names = self._kinematics.joint_names
+        try:
+            q = np.asarray(q_rad, dtype=float)
+        except (TypeError, ValueError) as e:
+            self._fail(self.fault_error(f"{source}: joint angles are not numbers ({e}); nothing more is sent"))
+        if q.shape != (len(names),):
+            self._fail(self.fault_error(
+                f"{source}: expected {len(names)} joint angles, got shape {q.shape}; nothing more is sent"))
+        finite = np.isfinite(q)
+        if not finite.all():
+            i = int(np.argmin(finite))
+            self._fail(self.fault_error(f"{source}: {names[i]} is {q[i]}, not a finite angle; nothing more is sent"))
+        lower, upper = self._kinematics.position_lower_limits, self._kinematics.position_upper_limits
+        below, above = q < lower - MEASURED_LIMIT_TOLERANCE_RAD, q > upper + MEASURED_LIMIT_TOLERANCE_RAD
+        if below.any() or above.any():
+            i = int(np.argmax(below | above))
+            side, limit = ("lower", lower[i]) if below[i] else ("upper", upper[i])
+            self._fail(self.fault_error(
+                f"{source}: {names[i]} is at {np.degrees(q[i]):.2f} deg, past its {side} limit "
+                f"{np.degrees(limit):.1f} deg by more than the {np.degrees(MEASURED_LIMIT_TOLERANCE_RAD):.1f} deg "
+                "allowed for encoder noise; nothing more is sent"))
+        return q
 
     def _check_not_faulted(self) -> None:
         if self._fault:
