@@ -160,7 +160,7 @@ def _broken_copy(tmp_path, name):
 
 
 @pytest.mark.parametrize("damage, message", [
-    ("garbage_weights", "cannot load model weights .*model.pt"),
+    ("garbage_weights", "model.pt is not a PoseNet weights file"),
     ("no_weights", "missing model weights .*model.pt"),
     ("unreadable_meta", "cannot read .*meta.json"),
     ("weights_do_not_fit", "model.pt do not fit the network of .*meta.json"),

@@ -498,7 +498,7 @@ def test_loading_refuses_bad_model_files(trained, tmp_path):
     with pytest.raises(ValueError, match="do not fit"):
         PosePredictor(resized)
 
-    with pytest.raises(ValueError, match="meta.json"):
+    with pytest.raises(ValueError, match="nowhere does not exist"):
         PosePredictor(tmp_path / "nowhere")
 
 
@@ -527,6 +527,7 @@ def test_search_is_resumable(surface_data, tmp_path):
 
     train_set, val_set = split(surface_data, 48, 32, seed=0)
     base = TINY.replace(max_epochs=2, filters=4, dense_units=16)
+    (tmp_path / "search").mkdir()  # (a search creates no folder for a storage it is given)
     storage = f"sqlite:///{tmp_path}/search/study.db"
     first = search(train_set, val_set, base, 2, storage=storage, study_name="s", out_dir=tmp_path / "out")
     assert first["n_trials_total"] == 2

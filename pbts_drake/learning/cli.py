@@ -14,30 +14,108 @@ import argparse
 import dataclasses
 import json
 import logging
+import math
 import sys
+import types
+import typing
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
 logger = logging.getLogger(__name__)
 
 
+def _parse_value(text: str, kind: Any) -> Any:
+    """``text`` as a value of the type ``kind`` (a PoseNetConfig field's annotation); ValueError
+    saying what the type takes. Ranges are the config's to check (:meth:`PoseNetConfig.validate`)."""
+    origin, options = typing.get_origin(kind), typing.get_args(kind)
+    if origin in (typing.Union, types.UnionType):  # e.g. "float | None", "int | tuple[int, ...]"
+        if type(None) in options and text.lower() in ("none", "null"):
+            return None
+        takes = []
+        for option in options:
+            if option is type(None):
+                takes.append("none")
+                continue
+            try:
+                return _parse_value(text, option)
+            except ValueError as e:
+                takes.append(str(e))
+        raise ValueError(" or ".join(takes))
+    if origin is tuple:  # "16,32,64" (or "[16, 32, 64]")
+        try:
+            return tuple(_parse_value(part.strip(), options[0]) for part in text.strip("[]()").split(","))
+        except ValueError as e:
+            raise ValueError(f"comma-separated values, each {e}") from None
+    if origin is dict:
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = None
+        if not isinstance(value, dict):
+            raise ValueError('a JSON object, e.g. {"x": 2.0}')
+        return value
+    if kind is bool:
+        if text.lower() not in ("true", "false"):
+            raise ValueError("true or false")
+        return text.lower() == "true"
+    if kind is int:
+        try:
+            return int(text)
+        except ValueError:
+            raise ValueError("an integer") from None
+    if kind is float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not math.isfinite(value):
+            raise ValueError("a finite number")
+        return value
+    if kind is str:
+        return text
+    raise TypeError(f"no reading of a {kind} from the command line")  # a new kind of PoseNetConfig field
+
+
 def _parse_set(items: Sequence[str] | None) -> dict[str, Any]:
-    """``["filters=24", "activation=elu"]`` -> ``{"filters": 24, "activation": "elu"}``."""
+    """``["filters=24", "activation=elu"]`` -> ``{"filters": 24, "activation": "elu"}``: each
+    value read as its PoseNetConfig field's type; ValueError naming the item for an unknown key
+    or a value that is not of the type (a number that is not finite included)."""
     from pbts_drake.learning.model import PoseNetConfig
 
-    names = {f.name for f in dataclasses.fields(PoseNetConfig)}
+    hints = typing.get_type_hints(PoseNetConfig)
+    kinds = {f.name: hints[f.name] for f in dataclasses.fields(PoseNetConfig)}
     out = {}
     for item in items or ():
         key, sep, text = item.partition("=")
         key = key.strip().replace("-", "_")
-        if not sep or key not in names:
-            raise ValueError(f"--set {item!r}: expected KEY=VALUE with KEY one of {sorted(names)}")
+        if not sep:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
+        if key not in kinds:
+            raise ValueError(f"--set {item!r}: unknown key {key!r}; the keys are {sorted(kinds)}")
         try:
-            value = json.loads(text)
-        except json.JSONDecodeError:
-            value = text
-        out[key] = value
+            out[key] = _parse_value(text.strip(), kinds[key])
+        except ValueError as e:
+            raise ValueError(f"--set {item!r}: {key} takes {e}") from None
     return out
+
+
+def _read_params(path: Path) -> dict[str, Any]:
+    """Config overrides from a JSON file: a search's best_params.json (its ``best_params``) or a
+    plain object of PoseNetConfig fields; ValueError naming the file. The values are the
+    config's to check (:meth:`PoseNetConfig.validate`)."""
+    from pbts_drake.learning.model import PoseNetConfig
+
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"--params {path}: cannot read it: {e}") from e
+    params = data.get("best_params", data) if isinstance(data, dict) else data
+    if not isinstance(params, dict):
+        raise ValueError(f"--params {path}: expected a JSON object of PoseNetConfig fields")
+    unknown = sorted(set(params) - {f.name for f in dataclasses.fields(PoseNetConfig)})
+    if unknown:
+        raise ValueError(f"--params {path}: {unknown} are not PoseNetConfig fields")
+    return params
 
 
 def _config_from_args(args: argparse.Namespace, feature: str, data=None, initial=None, n_train: int = 0):
@@ -54,8 +132,7 @@ def _config_from_args(args: argparse.Namespace, feature: str, data=None, initial
         raise ValueError("--config: a fine-tuned network is the --init model's (give one or the other)")
     changes: dict[str, Any] = {}
     if getattr(args, "params", None):
-        data = json.loads(Path(args.params).read_text())
-        changes.update(data.get("best_params", data))  # a search's best_params.json, or a plain dict
+        changes.update(_read_params(Path(args.params)))
     changes.update(_parse_set(getattr(args, "set", None)))
     if getattr(args, "epochs", None) is not None:
         changes["max_epochs"] = args.epochs
@@ -64,6 +141,8 @@ def _config_from_args(args: argparse.Namespace, feature: str, data=None, initial
     if getattr(args, "device", None):
         changes["device"] = args.device
     if getattr(args, "time_limit", None) is not None:
+        if not (math.isfinite(args.time_limit) and args.time_limit >= 0):
+            raise ValueError(f"--time-limit {args.time_limit}: expected seconds >= 0 (0: none)")
         changes["max_train_time_s"] = args.time_limit if args.time_limit > 0 else None
     if getattr(args, "learning_rate", None) is not None:
         changes["learning_rate"] = args.learning_rate
@@ -72,10 +151,7 @@ def _config_from_args(args: argparse.Namespace, feature: str, data=None, initial
     if initial is not None:
         config = fine_tuning_config(initial, n_train, changes)
     else:
-        try:
-            config = config.replace(**changes)
-        except TypeError as e:
-            raise ValueError(f"bad config override: {e}") from e
+        config = config.replace(**changes)  # validated; the keys are the config's (see _parse_set, _read_params)
     if data is not None and config.skin_aux_weight > 0 and not data.has_skin_targets:
         if "skin_aux_weight" in changes:
             raise ValueError(f"skin_aux_weight {config.skin_aux_weight}: {data.root} has no skin state to learn "
@@ -242,17 +318,17 @@ def run_search(args: argparse.Namespace) -> int:
 
     from pbts_drake.learning.search import search
 
+    if args.quiet:
+        optuna.logging.set_verbosity(optuna.logging.WARNING)
     try:
         data, train_set, val_set = _load_split(args)
         config = _config_from_args(args, data.feature, data)
-    except ValueError as e:
+        study = args.study or f"posenet-{data.feature}-{args.config}"
+        result = search(train_set, val_set, config, args.trials, storage=args.storage, study_name=study,
+                        out_dir=args.out, seed=config.seed, prune=not args.no_prune, progress=not args.quiet)
+    except ValueError as e:  # bad data, config or storage: one line
         print(f"pbts search: {e}", file=sys.stderr)
         return 2
-    study = args.study or f"posenet-{data.feature}-{args.config}"
-    if args.quiet:
-        optuna.logging.set_verbosity(optuna.logging.WARNING)
-    result = search(train_set, val_set, config, args.trials, storage=args.storage, study_name=study,
-                    out_dir=args.out, seed=config.seed, prune=not args.no_prune, progress=not args.quiet)
     print(f"study {result['study']} ({result['storage']}): {result['n_complete']} complete trials; best "
           f"validation loss {result['best_value']:.4g} (trial {result['best_trial']}) with {result['best_params']}")
     return 0

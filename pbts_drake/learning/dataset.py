@@ -26,6 +26,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import numbers
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -78,10 +79,14 @@ def check_label_ranges(ranges: Mapping[str, Sequence[float]], where: str) -> dic
     for c in COMPONENTS:
         if c not in ranges:
             raise ValueError(f"{where}: label_ranges lacks component {c!r} (needs all of {list(COMPONENTS)})")
+        value = ranges[c]
+        if not (isinstance(value, (list, tuple)) and len(value) == 2
+                and all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in value)):
+            raise ValueError(f"{where}: label_ranges[{c!r}] must be two numbers [lo, hi], got {value!r}")
         try:
-            lo, hi = (float(v) for v in ranges[c])
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"{where}: label_ranges[{c!r}] must be [lo, hi], got {ranges[c]!r}") from e
+            lo, hi = float(value[0]), float(value[1])
+        except OverflowError:  # an int beyond every float
+            lo, hi = math.inf, math.inf
         if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
             raise ValueError(f"{where}: label_ranges[{c!r}] = {[lo, hi]} is not a finite range lo <= hi")
         out[c] = (lo, hi)
@@ -264,36 +269,47 @@ class TactileDataset(torch.utils.data.Dataset):
                               skin=None if self.skin is None else self.skin[rows].contiguous())
 
 
-def read_meta_json(path: Path, what: str, required: Sequence[str] = REQUIRED_META_KEYS) -> dict:
-    """Reads and validates a dataset's or a model's meta.json: a JSON object with ``required``
-    keys, a known feature, valid components and label ranges, a positive image size and (if
-    present) a sensor object. Errors are ValueErrors that start with ``what``."""
+def read_json_object(path: Path, what: str) -> dict:
+    """The JSON object in ``path``; ValueError starting with ``what`` if the file is missing,
+    unreadable, not JSON or not an object."""
     if not path.is_file():
         raise ValueError(f"{what}: missing {path}")
     try:
-        meta = json.loads(path.read_text())
+        value = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ValueError(f"{what}: cannot read {path}: {e}") from e
-    if not isinstance(meta, dict):
-        raise ValueError(f"{what}: {path} must hold a JSON object")
+    if not isinstance(value, dict):
+        raise ValueError(f"{what}: {path} must hold a JSON object, not a {type(value).__name__}")
+    return value
+
+
+def check_meta(meta: dict, path: Path, what: str, required: Sequence[str] = REQUIRED_META_KEYS) -> dict:
+    """Checks the fields a dataset's and a model's meta.json share: the ``required`` keys, a known
+    feature, valid components and label ranges, a positive image size and (if present) a sensor
+    object. Returns ``meta`` with the components and ranges in canonical form; errors are
+    ValueErrors that start with ``what`` and ``path`` and name the field."""
+    where = f"{what}: {path}"
     missing = [k for k in required if k not in meta]
     if missing:
-        raise ValueError(f"{what}: {path} lacks {missing}")
-    if meta["feature"] not in PREDICTED_COMPONENTS:
-        raise ValueError(f"{what}: {path}: feature must be one of {list(PREDICTED_COMPONENTS)}, "
-                         f"got {meta['feature']!r}")
-    meta["components"] = list(check_components(meta["components"], str(path)))
-    meta["label_ranges"] = {c: list(r) for c, r in check_label_ranges(meta["label_ranges"], str(path)).items()}
+        raise ValueError(f"{where} lacks {missing}")
+    if not isinstance(meta["feature"], str) or meta["feature"] not in PREDICTED_COMPONENTS:
+        raise ValueError(f"{where}: feature must be one of {list(PREDICTED_COMPONENTS)}, got {meta['feature']!r}")
+    components = meta["components"]
+    if not isinstance(components, list) or not all(isinstance(c, str) for c in components):
+        raise ValueError(f"{where}: components must be a list of names, got {components!r}")
+    meta["components"] = list(check_components(components, where))
+    meta["label_ranges"] = {c: list(r) for c, r in check_label_ranges(meta["label_ranges"], where).items()}
     size = meta["image_size"]
     if not isinstance(size, int) or isinstance(size, bool) or size <= 0:
-        raise ValueError(f"{what}: {path}: image_size must be a positive integer, got {size!r}")
+        raise ValueError(f"{where}: image_size must be a positive integer, got {size!r}")
     if "sensor" in meta and not isinstance(meta["sensor"], dict):
-        raise ValueError(f"{what}: {path}: sensor must be an object")
+        raise ValueError(f"{where}: sensor must be an object, got {meta['sensor']!r}")
     return meta
 
 
 def _read_meta(root: Path) -> dict:
-    return read_meta_json(root / "meta.json", f"dataset {root}")
+    path, what = root / "meta.json", f"dataset {root}"
+    return check_meta(read_json_object(path, what), path, what)
 
 
 def _read_labels(root: Path) -> tuple[list[int], list[str], np.ndarray]:
@@ -364,7 +380,7 @@ def load_dataset(root: str | Path, threads: int = 4) -> TactileDataset:
     if n_files != len(indices):
         raise ValueError(f"dataset {root}: {root / 'labels.csv'} has {len(indices)} samples but "
                          f"{image_dir} holds {n_files} PNG files")
-    if "n_samples" in meta and int(meta["n_samples"]) != len(indices):
+    if "n_samples" in meta and meta["n_samples"] != len(indices):
         raise ValueError(f"dataset {root}: {root / 'meta.json'} says n_samples={meta['n_samples']} but "
                          f"{root / 'labels.csv'} has {len(indices)}")
     size = meta["image_size"]

@@ -21,6 +21,8 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
+import math
+import re
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -39,6 +41,18 @@ PRECISIONS = ("float32", "bfloat16", "auto")
 #: Training losses the config may name, on the labels scaled to [-1, 1]: the mean squared error
 #: (the paper's) or the mean absolute error (the metric the accuracy targets are stated in).
 LOSSES = {"mse": nn.MSELoss, "l1": nn.L1Loss}
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value: Any) -> bool:
+    """Whether ``value`` is a finite int or float (not a bool)."""
+    try:
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    except OverflowError:  # an int beyond every float
+        return False
 
 
 class WeightedLoss(nn.Module):
@@ -118,59 +132,54 @@ class PoseNetConfig:
     skin_aux_weight: float = 0.0
 
     def __post_init__(self):
-        def positive_int(name):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
-                raise ValueError(f"PoseNetConfig.{name} must be a positive integer, got {v!r}")
-
-        for name in ("conv_layers", "kernel_size", "dense_units", "batch_size", "max_epochs"):
-            positive_int(name)
         if isinstance(self.filters, list):  # from JSON
             object.__setattr__(self, "filters", tuple(self.filters))
-        widths = self.filters if isinstance(self.filters, tuple) else (self.filters,)
-        if (not widths or any(not isinstance(f, int) or isinstance(f, bool) or f <= 0 for f in widths)
-                or (isinstance(self.filters, tuple) and len(self.filters) != self.conv_layers)):
-            raise ValueError(f"PoseNetConfig.filters must be a positive integer or one per conv layer "
-                             f"({self.conv_layers}), got {self.filters!r}")
-        for name in ("patience", "lr_patience", "seed"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-                raise ValueError(f"PoseNetConfig.{name} must be a non-negative integer, got {v!r}")
-        if self.kernel_size % 2 != 1:
-            raise ValueError(f"PoseNetConfig.kernel_size must be odd ('same' padding), got {self.kernel_size}")
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(f"PoseNetConfig.activation must be one of {list(ACTIVATIONS)}, got {self.activation!r}")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"PoseNetConfig.dropout must be in [0, 1), got {self.dropout}")
-        for name in ("l1", "l2"):
-            if not getattr(self, name) >= 0.0:
-                raise ValueError(f"PoseNetConfig.{name} must be >= 0, got {getattr(self, name)}")
-        if not self.learning_rate > 0 or not self.min_learning_rate >= 0:
-            raise ValueError("PoseNetConfig: learning rates must be positive")
-        if not 0.0 < self.lr_factor < 1.0:
-            raise ValueError(f"PoseNetConfig.lr_factor must be in (0, 1), got {self.lr_factor}")
-        if self.max_train_time_s is not None and not self.max_train_time_s > 0:
-            raise ValueError(f"PoseNetConfig.max_train_time_s must be positive or None, got {self.max_train_time_s}")
-        for name in ("mirror_augmentation", "cosine_anneal", "coord_channels"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"PoseNetConfig.{name} must be true or false, got {getattr(self, name)!r}")
-        if isinstance(self.skin_aux_weight, bool) or not isinstance(self.skin_aux_weight, (int, float)) \
-                or not 0.0 <= self.skin_aux_weight < float("inf"):
-            raise ValueError(f"PoseNetConfig.skin_aux_weight must be a finite number >= 0, got {self.skin_aux_weight!r}")
-        if not 0.0 <= self.ema_decay < 1.0:
-            raise ValueError(f"PoseNetConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
-        if self.loss not in LOSSES:
-            raise ValueError(f"PoseNetConfig.loss must be one of {list(LOSSES)}, got {self.loss!r}")
-        if not isinstance(self.loss_weights, Mapping) or any(
-                k not in COMPONENTS or isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0
-                for k, v in self.loss_weights.items()):
-            raise ValueError(f"PoseNetConfig.loss_weights must map components {list(COMPONENTS)} to positive "
-                             f"numbers, got {self.loss_weights!r}")
+        self.validate()
         object.__setattr__(self, "loss_weights", {k: float(v) for k, v in self.loss_weights.items()})
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"PoseNetConfig.precision must be one of {list(PRECISIONS)}, got {self.precision!r}")
-        if self.device not in DEVICES and not self.device.startswith("cuda:"):
-            raise ValueError(f"PoseNetConfig.device must be one of {list(DEVICES)} or 'cuda:N', got {self.device!r}")
+
+    def validate(self) -> None:
+        """Raises ValueError naming the first field of the wrong type or out of range, with its value.
+
+        Every config passes here (``__post_init__`` calls it): a preset, ``replace``, a model's
+        meta.json, the command line's overrides. Numbers must be finite; integers and flags must
+        be ints and bools (not floats, not strings)."""
+        def require(ok: bool, name: str, what: str) -> None:
+            if not ok:
+                raise ValueError(f"PoseNetConfig.{name} must be {what}, got {getattr(self, name)!r}")
+
+        for name in ("conv_layers", "kernel_size", "dense_units", "batch_size", "max_epochs"):
+            value = getattr(self, name)
+            require(_is_int(value) and value > 0, name, "a positive integer")
+        for name in ("patience", "lr_patience", "seed"):
+            value = getattr(self, name)
+            require(_is_int(value) and value >= 0, name, "a non-negative integer")
+        widths = self.filters if isinstance(self.filters, tuple) else (self.filters,)
+        require(bool(widths) and all(_is_int(f) and f > 0 for f in widths)
+                and (not isinstance(self.filters, tuple) or len(self.filters) == self.conv_layers),
+                "filters", f"a positive integer or one per conv layer ({self.conv_layers})")
+        require(self.kernel_size % 2 == 1, "kernel_size", "odd ('same' padding)")
+        require(isinstance(self.activation, str) and self.activation in ACTIVATIONS, "activation",
+                f"one of {list(ACTIVATIONS)}")
+        require(_is_number(self.dropout) and 0.0 <= self.dropout < 1.0, "dropout", "a number in [0, 1)")
+        for name in ("l1", "l2", "min_learning_rate", "skin_aux_weight"):
+            value = getattr(self, name)
+            require(_is_number(value) and value >= 0.0, name, "a finite number >= 0")
+        require(_is_number(self.learning_rate) and self.learning_rate > 0.0, "learning_rate",
+                "a finite number > 0")
+        require(_is_number(self.lr_factor) and 0.0 < self.lr_factor < 1.0, "lr_factor", "a number in (0, 1)")
+        require(self.max_train_time_s is None or (_is_number(self.max_train_time_s) and self.max_train_time_s > 0),
+                "max_train_time_s", "a finite number > 0 or None")
+        require(_is_number(self.ema_decay) and 0.0 <= self.ema_decay < 1.0, "ema_decay", "a number in [0, 1)")
+        for name in ("mirror_augmentation", "cosine_anneal", "coord_channels"):
+            require(isinstance(getattr(self, name), bool), name, "true or false")
+        require(isinstance(self.loss, str) and self.loss in LOSSES, "loss", f"one of {list(LOSSES)}")
+        require(isinstance(self.loss_weights, Mapping) and all(
+                k in COMPONENTS and _is_number(v) and v > 0 for k, v in self.loss_weights.items()),
+                "loss_weights", f"a map of components {list(COMPONENTS)} to positive numbers")
+        require(isinstance(self.precision, str) and self.precision in PRECISIONS, "precision",
+                f"one of {list(PRECISIONS)}")
+        require(isinstance(self.device, str) and (self.device in DEVICES or re.fullmatch(r"cuda:\d+", self.device)
+                                                  is not None), "device", f"one of {list(DEVICES)} or 'cuda:N'")
 
     @property
     def layer_filters(self) -> tuple[int, ...]:
@@ -194,6 +203,8 @@ class PoseNetConfig:
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> "PoseNetConfig":
         """The config of a dict (e.g. a model's meta.json); unknown keys raise ValueError."""
+        if not isinstance(values, Mapping):
+            raise ValueError(f"PoseNetConfig: expected an object of fields, got {type(values).__name__}")
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(values) - names)
         if unknown:

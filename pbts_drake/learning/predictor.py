@@ -1,9 +1,10 @@
 """A trained PoseNet as a function from tactile images to paper pose 6-vectors.
 
 :class:`PosePredictor` loads a model folder written by :func:`~pbts_drake.learning.train.train`
-(``model.pt`` + ``meta.json``). The weights are read with ``torch.load(weights_only=True)``, so a
-model file cannot run code when loaded; anything that is not a plain state dict of tensors that
-fits the network described by meta.json is refused with ``ValueError``.
+(``model.pt`` + ``meta.json``) through :func:`~pbts_drake.learning.model_folder.load_model`: the
+weights are read with ``torch.load(weights_only=True)``, so a model file cannot run code when
+loaded, and anything but a valid meta.json and weights that fit its network is refused with
+``ValueError``.
 """
 
 from __future__ import annotations
@@ -22,9 +23,8 @@ import torch
 from pbts_drake.learning import COMPONENTS, as_mirror_average
 from pbts_drake.learning.augment import mirror_group
 from pbts_drake.learning.binary_input import window_codes
-from pbts_drake.learning.dataset import REQUIRED_META_KEYS, LabelScaler, read_meta_json
-from pbts_drake.learning.model import PRECISIONS, PoseNet, PoseNetConfig, resolve_device, resolve_precision
-from pbts_drake.learning.train import META_FILE, MODEL_FILE
+from pbts_drake.learning.model import PRECISIONS, resolve_device, resolve_precision
+from pbts_drake.learning.model_folder import load_model
 
 #: How many frozen graphs (by input kind and batch size) a predictor keeps (see PosePredictor._graph).
 MAX_GRAPHS = 6
@@ -41,22 +41,6 @@ def mirror_subset(feature: str, mirror_average: "bool | str") -> list[tuple[tupl
         every = max(group, key=lambda mirror: len(mirror[0]))  # the composition of all the mirrors
         return group[:1] + [every] if len(group) > 1 else group
     return group[:1]
-
-
-def load_state_dict(path: str | Path, device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
-    """Reads a state dict of tensors with ``weights_only=True``; ValueError on anything else."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"missing model weights file {path}")
-    try:
-        state = torch.load(path, map_location=device, weights_only=True)
-    except Exception as e:  # UnpicklingError for arbitrary objects, RuntimeError for corrupt zips, ...
-        raise ValueError(f"cannot load model weights {path}: not a plain tensor state dict "
-                         f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from e
-    if not isinstance(state, dict) or not state or not all(
-            isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()):
-        raise ValueError(f"model weights {path} must hold a dict of named tensors, got {type(state).__name__}")
-    return state
 
 
 def _same(a: Any, b: Any) -> bool:
@@ -125,41 +109,27 @@ class PosePredictor:
 
     Attributes: ``feature``, ``components`` (the predicted ones), ``label_ranges``,
     ``image_size``, ``sensor`` (the sensor parameters of the training data), ``meta`` (the whole
-    meta.json), ``config`` (:class:`PoseNetConfig`), ``model`` (the torch module, eval mode),
+    meta.json), ``config`` (:class:`~pbts_drake.learning.model.PoseNetConfig`), ``model`` (the torch module, eval mode),
     ``precision`` (the one predictions run in).
     """
 
     def __init__(self, model_dir: str | Path, device: str = "cpu", batch_size: int = 256,
                  mirror_average: bool | str | None = None, precision: str = "auto"):
         self.model_dir = Path(model_dir)
-        meta_path = self.model_dir / META_FILE
-        meta = read_meta_json(meta_path, f"model {self.model_dir}", REQUIRED_META_KEYS + ("config",))
-        image_size = meta["image_size"]
+        loaded = load_model(self.model_dir)
+        meta = loaded.meta
         self.meta = meta
         self.feature: str = meta["feature"]
-        self.components = tuple(meta["components"])  # validated by read_meta_json
+        self.components = tuple(meta["components"])
         self.label_ranges = {c: (lo, hi) for c, (lo, hi) in meta["label_ranges"].items()}
-        self.image_size: int = image_size
+        self.image_size: int = meta["image_size"]
         self.sensor: dict = dict(meta.get("sensor") or {})
-        self.scaler = LabelScaler(self.components, self.label_ranges)
-        try:
-            config = PoseNetConfig.from_dict(meta["config"])
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"model metadata {meta_path}: bad config: {e}") from e
+        self.scaler = loaded.scaler
         self.device = resolve_device(device)
         self._on_cpu = self.device.type == "cpu"
-        self.config = config.replace(device=str(self.device) if device != "auto" else "auto")
+        self.config = loaded.config.replace(device=str(self.device) if device != "auto" else "auto")
         self.batch_size = int(batch_size)
-        try:
-            self.model = PoseNet(self.config, self.scaler.n_outputs, image_size)
-        except ValueError as e:
-            raise ValueError(f"model metadata {meta_path}: {e}") from e
-        state = load_state_dict(self.model_dir / MODEL_FILE, self.device)
-        try:
-            self.model.load_state_dict(state, strict=True)
-        except RuntimeError as e:
-            raise ValueError(f"model weights {self.model_dir / MODEL_FILE} do not fit the network of "
-                             f"{meta_path}: {str(e).splitlines()[0]}") from e
+        self.model = loaded.network
         self.model.to(self.device).eval()
         # Test-time mirroring: by default a pair where the network was trained with mirror augmentation.
         mirror_average = as_mirror_average(mirror_average)
@@ -179,7 +149,7 @@ class PosePredictor:
         self._fused = self.precision == "bfloat16"
         # Binary tactile images skip the first convolution (a table; 3x3 kernels, on a CPU).
         self._binary_input = None
-        if self.device.type == "cpu" and self.config.kernel_size == 3 and image_size % 2 == 0:
+        if self.device.type == "cpu" and self.config.kernel_size == 3 and self.image_size % 2 == 0:
             self._binary_input = self.model.inference_module(self.precision, binary_input=True)
         # The frozen graphs by input kind and batch size, most recently used last (see _graph).
         self._graphs: "collections.OrderedDict[tuple[bool, int], torch.jit.ScriptModule]" = collections.OrderedDict()
@@ -187,7 +157,7 @@ class PosePredictor:
             self._graph(len(self._group), binary=self._binary_input is not None)
             # One estimate of a blank image through the whole path, so that the first one in a loop
             # does not also make the first layer's mirrored tables (about 2 ms).
-            self.predict(np.zeros((1, image_size, image_size), np.uint8))
+            self.predict(np.zeros((1, self.image_size, self.image_size), np.uint8))
 
     def _graph(self, batch_size: int, binary: bool) -> torch.jit.ScriptModule:
         """The network frozen for inference (TorchScript) for one batch size, reading images or

@@ -37,16 +37,13 @@ from tqdm.auto import tqdm
 
 from pbts_drake.learning import COLUMN_NAMES
 from pbts_drake.learning.augment import MirrorAugmentation
-from pbts_drake.learning.dataset import REQUIRED_META_KEYS, SKIN_OUTPUTS, LabelScaler, TactileDataset, read_meta_json
+from pbts_drake.learning.dataset import SKIN_OUTPUTS, TactileDataset
 from pbts_drake.learning.model import PoseNet, PoseNetConfig, WeightedLoss, resolve_device, resolve_precision
+from pbts_drake.learning.model_folder import META_FILE, MODEL_FILE, MODEL_FORMAT, load_model
 
 logger = logging.getLogger(__name__)
 
-MODEL_FILE = "model.pt"
-META_FILE = "meta.json"
 LOSS_FIGURE = "loss.png"
-#: Version of the model folder format (meta.json "format").
-MODEL_FORMAT = 1
 
 #: Called after every epoch with (epoch (1-based), train loss, val loss); may raise to stop
 #: (e.g. ``optuna.TrialPruned``).
@@ -114,34 +111,12 @@ class InitialModel:
 
 
 def load_initial_model(model_dir: str | Path) -> InitialModel:
-    """Reads a model folder to fine-tune (weights with ``weights_only=True``); ValueError naming
-    the file and what is wrong (missing, unreadable, or weights that do not fit its meta.json)."""
-    from pbts_drake.learning.predictor import load_state_dict  # (it imports this module)
-
-    model_dir = Path(model_dir)
-    if not model_dir.is_dir():
-        raise ValueError(f"initial model folder {model_dir} " + ("is not a folder" if model_dir.exists() else
-                                                                  "does not exist"))
-    meta_path = model_dir / META_FILE
-    meta = read_meta_json(meta_path, f"initial model {model_dir}", REQUIRED_META_KEYS + ("config",))
-    try:
-        if not isinstance(meta["config"], dict):
-            raise ValueError("not an object")
-        config = PoseNetConfig.from_dict(meta["config"])
-        network = PoseNet(config, LabelScaler(meta["components"], meta["label_ranges"]).n_outputs, meta["image_size"])
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"initial model {model_dir}: bad config in {meta_path}: {e}") from e
-    weights = model_dir / MODEL_FILE
-    state = load_state_dict(weights)
-    try:
-        network.load_state_dict(state, strict=True)
-    except RuntimeError as e:
-        raise ValueError(f"initial model weights {weights} do not fit the network of {meta_path}: "
-                         f"{str(e).splitlines()[0]}") from e
-    bad = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
-    if bad:
-        raise ValueError(f"initial model weights {weights} hold non-finite values (in {bad[0]})")
-    return InitialModel(model_dir, meta, config, state, hashlib.sha256(weights.read_bytes()).hexdigest())
+    """Reads a model folder to fine-tune (:func:`~pbts_drake.learning.model_folder.load_model`:
+    weights with ``weights_only=True``); ValueError naming the file and what is wrong."""
+    loaded = load_model(model_dir)
+    weights = loaded.path / MODEL_FILE
+    return InitialModel(loaded.path, loaded.meta, loaded.config, loaded.state,
+                        hashlib.sha256(weights.read_bytes()).hexdigest())
 
 
 def fine_tuning_config(initial: InitialModel, n_train: int, changes: Mapping[str, Any] = ()) -> PoseNetConfig:
