@@ -16,15 +16,15 @@ The wire format (``reference/abb_rapid_protocol.md``)
 - Every float in a request or a reply is finite: the client refuses to send a non-finite value,
   and a reply carrying one is a :class:`RapidProtocolError` naming the field.
 
+An error reply is the 2-byte ack 0 alone (the server sends no payload with it), so the client
+never reads a payload after ack 0.
+
 Deadlines
 ---------
 A command's timeout is a deadline for its whole exchange: it starts before the request is sent,
 and the request and every byte of the reply must be through by then, however the bytes arrive.
 Bytes trickling in do not extend it, so a server that drips its reply one byte at a time is a
 :class:`RapidTimeoutError` at the deadline, like one that does not answer at all.
-
-An error reply is the 2-byte ack 0 alone (the server sends no payload with it), so the client
-never reads a payload after ack 0.
 
 The length of ``get_info``'s reply
 ----------------------------------
