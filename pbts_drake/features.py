@@ -75,6 +75,9 @@ PAPER_FEATURES: dict[str, Feature] = {
 }
 
 
+_OVERRIDES = ("reference", "kp", "ki", "integral_bounds")  # the FeatureConfig fields that replace a paper value
+
+
 @dataclass
 class FeatureConfig:
     """Scenario-level choice of feature; any field left None takes the paper's value."""
@@ -85,22 +88,28 @@ class FeatureConfig:
     ki: Optional[list[float]] = None
     integral_bounds: Optional[list[float]] = None
 
+    def validate(self) -> "FeatureConfig":
+        """Raises ValueError whose message starts with the bad field's name; returns self."""
+        if self.name not in PAPER_FEATURES:
+            raise ValueError(f"name: unknown feature {self.name!r}; expected one of {sorted(PAPER_FEATURES)}")
+        for name in _OVERRIDES:
+            value = getattr(self, name)
+            if value is not None:
+                try:
+                    as_pose6(value)
+                except ValueError as e:
+                    raise ValueError(f"{name}: {e}") from None
+        for name in ("kp", "ki", "integral_bounds"):  # a negative gain or bound drives the error up
+            value = getattr(self, name)
+            if value is not None and np.any(as_pose6(value) < 0):
+                raise ValueError(f"{name} must be non-negative, got {list(value)}")
+        return self
+
 
 def resolve_feature(config: "FeatureConfig | str") -> Feature:
     """Merges a :class:`FeatureConfig` (or a feature name) over the paper's defaults."""
     if isinstance(config, str):
         config = FeatureConfig(name=config)
-    if config.name not in PAPER_FEATURES:
-        raise ValueError(f"unknown feature {config.name!r}; expected one of {sorted(PAPER_FEATURES)}")
-    base = PAPER_FEATURES[config.name]
-    overrides = {}
-    for f in ("reference", "kp", "ki", "integral_bounds"):
-        value = getattr(config, f)
-        if value is not None:
-            try:
-                overrides[f] = as_pose6(value)
-            except ValueError as e:
-                raise ValueError(f"feature {config.name!r}: {f}: {e}") from None
-    if "integral_bounds" in overrides and np.any(overrides["integral_bounds"] < 0):
-        raise ValueError(f"feature {config.name!r}: integral_bounds must be non-negative")
-    return dataclasses.replace(base, **overrides)
+    config.validate()
+    overrides = {name: as_pose6(getattr(config, name)) for name in _OVERRIDES if getattr(config, name) is not None}
+    return dataclasses.replace(PAPER_FEATURES[config.name], **overrides)

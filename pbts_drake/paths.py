@@ -2,15 +2,24 @@
 
 The top-level ``sdf/`` and ``models/`` folders are installed as the sub-packages
 ``pbts_drake.sdf`` and ``pbts_drake.models`` (see pyproject.toml).
+
+A model file is named by a plain path or a URI: ``package://PACKAGE/...`` (resolved with a Drake
+``PackageMap``; ``pbts_drake`` is :func:`sdf_dir`) or ``file:///ABSOLUTE/PATH``.
 """
 
 from __future__ import annotations
 
+import functools
+import os
 from importlib.resources import files
 from pathlib import Path
+from urllib.parse import urlsplit
 
 from pydrake.multibody.parsing import PackageMap, Parser
 from pydrake.multibody.tree import ModelInstanceIndex
+
+PACKAGE_SCHEME = "package://"
+FILE_SCHEME = "file://"
 
 
 def sdf_dir() -> Path:
@@ -34,9 +43,59 @@ def scenarios_file() -> Path:
     return Path(str(files("pbts_drake.scenarios") / "paper.yaml"))
 
 
+@functools.cache
+def _default_package_map() -> PackageMap:
+    package_map = PackageMap()
+    add_package(package_map)
+    return package_map
+
+
+def resolve_model_file(file: str, package_map: PackageMap | None = None) -> Path:
+    """The file that a model path or URI names (it need not exist).
+
+    A ``package://`` URI must name a package of ``package_map`` (default: Drake's packages and
+    ``pbts_drake``) and resolve, symbolic links followed, inside that package's folder, so that
+    ``..`` cannot reach files outside it. Raises ValueError naming ``file`` otherwise.
+    """
+    if not isinstance(file, str) or not file:
+        raise ValueError(f"a model file is a path or a package:// URI, got {file!r}")
+    if file.startswith(PACKAGE_SCHEME):
+        package, _, inside = file[len(PACKAGE_SCHEME):].partition("/")
+        package_map = _default_package_map() if package_map is None else package_map
+        if not package or not package_map.Contains(package):
+            raise ValueError(f"{file!r} names the package {package!r}, which is not one of "
+                             f"{sorted(package_map.GetPackageNames())}")
+        try:
+            root = os.path.realpath(package_map.GetPath(package))
+        except RuntimeError as e:
+            raise ValueError(f"cannot find the package of {file!r}: {e}") from None
+        path = os.path.realpath(os.path.join(root, inside))
+        if os.path.commonpath([root, path]) != root:
+            raise ValueError(f"{file!r} resolves to {path}, outside the package {package!r} ({root})")
+        return Path(path)
+    if file.startswith(FILE_SCHEME):
+        parts = urlsplit(file)
+        if parts.netloc not in ("", "localhost") or not parts.path.startswith("/"):
+            raise ValueError(f"{file!r}: a file:// URI needs an absolute path (file:///...)")
+        return Path(parts.path)
+    if "://" in file:
+        raise ValueError(f"{file!r}: a model URI is package://PACKAGE/PATH or file:///PATH")
+    return Path(file)
+
+
 def AddModelsFrom(parser: Parser, file: str, what: str) -> list[ModelInstanceIndex]:
-    """Loads the models of an SDF file or ``package://`` URI; a failure names ``what`` and the file."""
+    """Loads the models of an SDF file or URI; a failure names ``what`` and the file.
+
+    The file is resolved with the parser's package map by :func:`resolve_model_file` before
+    Drake reads it, so a ``package://`` URI that leaves its package is refused.
+    """
     add_package(parser.package_map())
+    try:
+        path = resolve_model_file(file, parser.package_map())
+    except ValueError as e:
+        raise ValueError(f"cannot load the {what} model: {e}") from None
+    if not path.is_file():
+        raise ValueError(f"cannot load the {what} model {file!r}: no such file {path}")
     try:
         if "://" in file:
             return parser.AddModels(url=file)

@@ -40,24 +40,34 @@ def as_pose6(pose6: Iterable[float]) -> np.ndarray:
     """Returns ``pose6`` as a float array of shape (6,), raising ValueError otherwise."""
     if isinstance(pose6, (str, bytes)):
         raise ValueError(f"a pose is 6 numbers, not the string {pose6!r} (use parse_pose6)")
-    values = np.asarray(list(pose6) if not isinstance(pose6, np.ndarray) else pose6, dtype=float)
+    try:
+        values = np.asarray(list(pose6) if not isinstance(pose6, np.ndarray) else pose6, dtype=float)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"a pose is 6 numbers (x, y, z mm; alpha, beta, gamma deg): {e}") from None
     if values.shape != (6,):
         raise ValueError(f"a pose needs 6 values (x, y, z mm; alpha, beta, gamma deg), got {values.shape}")
-    if not np.all(np.isfinite(values)):
-        raise ValueError(f"pose values must be finite, got {values.tolist()}")
+    bad = [f"{name} = {value}" for name, value in zip(COMPONENTS, values) if not np.isfinite(value)]
+    if bad:
+        raise ValueError(f"pose values must be finite, got {values.tolist()} ({', '.join(bad)})")
     return values
 
 
 def parse_pose6(text: str) -> np.ndarray:
-    """Parses ``"x,y,z,alpha,beta,gamma"`` (mm and degrees) into a 6-vector."""
+    """Parses ``"x,y,z,alpha,beta,gamma"`` (mm and degrees; commas, semicolons or spaces between) into a
+    6-vector; raises ValueError naming ``text`` unless it holds six finite numbers."""
+    if not isinstance(text, str):
+        raise ValueError(f"cannot read pose {text!r}: expected a string 'x,y,z,alpha,beta,gamma'")
     parts = text.replace(";", ",").replace(",", " ").split()
     try:
         values = [float(p) for p in parts]
-    except ValueError as e:
-        raise ValueError(f"cannot read pose {text!r}: expected 6 numbers 'x,y,z,alpha,beta,gamma'") from e
+    except ValueError:
+        raise ValueError(f"cannot read pose {text!r}: expected 6 numbers 'x,y,z,alpha,beta,gamma'") from None
     if len(values) != 6:
         raise ValueError(f"cannot read pose {text!r}: expected 6 numbers, got {len(values)}")
-    return as_pose6(values)
+    bad = [f"{name} = {part}" for name, part, value in zip(COMPONENTS, parts, values) if not np.isfinite(value)]
+    if bad:
+        raise ValueError(f"cannot read pose {text!r}: values must be finite ({', '.join(bad)})")
+    return np.array(values)
 
 
 def pose6_to_si(pose6: Iterable[float]) -> np.ndarray:

@@ -11,39 +11,187 @@ A scenario has two parts:
 
 Poses in a scenario are the paper's 6-vectors (mm, deg). A scenario file may hold one scenario or
 a mapping of named scenarios (``LoadScenario(filename=..., scenario_name=...)``).
+
+Validation: ``StationConfig.validate`` and ``Experiment.validate`` first walk their whole tree
+(dataclass fields, the ``__fields__`` of Drake's config structs, lists, dicts) and refuse any value
+not of its declared type and any non-finite number; then each config type's ``validate`` checks
+its own ranges and choices. Every ValueError starts with ``scenario:`` and the field's dotted path,
+e.g. ``scenario: station.plant_config.penetration_allowance must be finite, got nan``.
 """
 
 import dataclasses
+import functools
+import ipaddress
+import math
+import types
+import typing
+from contextlib import contextmanager
 from dataclasses import dataclass, field
+from numbers import Integral, Real
 from pathlib import Path
 from typing import Optional, Union
+from urllib.parse import parse_qsl, urlsplit
 
-import numpy as np
 import yaml
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 from pydrake.lcm import DrakeLcmParams
 from pydrake.multibody.plant import MultibodyPlantConfig
 
-from pbts_drake.features import FeatureConfig, resolve_feature
+from pbts_drake.features import FeatureConfig
 from pbts_drake.learning import as_mirror_average
+from pbts_drake.paths import resolve_model_file
 from pbts_drake.pose import as_pose6
 from pbts_drake.sensor.config import SimTactip, TactipCamera
 
 DEFAULT_JOINT_GUESS_DEG = [0.0, 10.0, 20.0, 0.0, 60.0, 0.0]
 DEFAULT_LCM_URL = "udpm://239.255.76.67:7667?ttl=0"
+LCM_URL_FORMS = "udpm://GROUP:PORT[?ttl=N] (GROUP an IPv4 multicast address) or memq://"
+_UDPM_OPTIONS = {"ttl": 255, "recv_buf_size": 2**31 - 1}  # the options LCM's udpm provider reads, and their maxima
 
 
-def _positive(where: str, names, config) -> None:
-    """Raises ValueError naming the first of ``names`` that is not a finite positive number."""
+# --- validation helpers --------------------------------------------------------------------------
+
+
+@contextmanager
+def _within(prefix: str):
+    """Puts ``prefix`` (the path of the field being checked) in front of a ValueError raised inside."""
+    try:
+        yield
+    except ValueError as e:
+        raise ValueError(f"{prefix}{e}") from None
+
+
+def _require(ok: bool, name: str, requirement: str, value) -> None:
+    """Raises ValueError ``"<name> must be <requirement>, got <value>"`` unless ``ok``."""
+    if not ok:
+        raise ValueError(f"{name} must be {requirement}, got {value!r}")
+
+
+def _positive(config, *names: str) -> None:
     for name in names:
         value = getattr(config, name)
-        if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
-            raise ValueError(f"scenario: {where}.{name} must be a finite positive number, got {value!r}")
+        _require(value > 0, name, "a finite positive number", value)  # (finite: checked by _check_typed)
 
 
-def _finite_vector(where: str, values, size: int) -> None:
-    if len(values) != size or not np.all(np.isfinite(np.asarray(values, dtype=float))):
-        raise ValueError(f"scenario: {where} needs {size} finite values, got {list(values)}")
+def _pose(name: str, pose) -> None:
+    with _within(f"{name}: "):
+        as_pose6(pose)
+
+
+def _joint_guess(config) -> None:
+    guess = config.initial_joint_guess_deg
+    _require(len(guess) == 6, "initial_joint_guess_deg", "6 joint angles (deg)", guess)
+
+
+def _model_file(file: str) -> None:
+    """Refuses a model path or URI that names no file (see paths.resolve_model_file)."""
+    path = resolve_model_file(file)
+    if not path.is_file():
+        raise ValueError(f"cannot load {file!r}: no such file {path}")
+
+
+@functools.cache
+def _field_types(cls) -> list[tuple[str, object]]:
+    """(name, declared type) of the fields of a dataclass or of a Drake config struct."""
+    if dataclasses.is_dataclass(cls):
+        hints = typing.get_type_hints(cls)
+        return [(f.name, hints[f.name]) for f in dataclasses.fields(cls)]
+    return [(f.name, f.type) for f in cls.__fields__]
+
+
+def _is_a(value, hint) -> bool:
+    """Whether ``value`` has the (non-union) type ``hint``; bools are not numbers here."""
+    if hint is type(None):
+        return value is None
+    if hint is float:
+        return isinstance(value, Real) and not isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, Integral) and not isinstance(value, bool)
+    origin = typing.get_origin(hint)
+    return isinstance(value, origin if origin is not None else hint)
+
+
+def _describe(hint) -> str:
+    if typing.get_origin(hint) in (Union, types.UnionType):
+        return " or ".join(_describe(arg) for arg in typing.get_args(hint))
+    names = {type(None): "null", float: "a number", int: "an integer", bool: "true or false", str: "a string",
+             list: "a list", dict: "a mapping"}
+    hint = typing.get_origin(hint) or hint
+    return names.get(hint, f"!{getattr(hint, '__name__', hint)}")
+
+
+def _join(path: str, name: str) -> str:
+    return f"{path}.{name}" if path else name
+
+
+def _check_typed(value, hint, path: str = "") -> None:
+    """Refuses, naming its dotted path, the first value under ``value`` that is not of its declared
+    type, and any non-finite number: the generic check run before each type's own ``validate``."""
+    if typing.get_origin(hint) in (Union, types.UnionType):
+        for arg in typing.get_args(hint):
+            if _is_a(value, arg):
+                return _check_typed(value, arg, path)
+        raise ValueError(f"{path} must be {_describe(hint)}, got {value!r}")
+    if not _is_a(value, hint):
+        raise ValueError(f"{path or 'the scenario'} must be {_describe(hint)}, got {value!r}")
+    if hint is float and not math.isfinite(value):
+        raise ValueError(f"{path} must be finite, got {value!r}")
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is list:
+        for i, item in enumerate(value):
+            _check_typed(item, args[0], f"{path}[{i}]")
+    elif origin is dict:
+        for key, item in value.items():
+            _check_typed(key, args[0], f"{path} key {key!r}")
+            _check_typed(item, args[1], f"{path}[{key!r}]")
+    elif dataclasses.is_dataclass(hint) or hasattr(hint, "__fields__"):
+        for name, field_hint in _field_types(hint):
+            _check_typed(getattr(value, name), field_hint, _join(path, name))
+
+
+def check_lcm_url(url: str) -> str:
+    """Returns ``url`` if DrakeLcm can open it (``LCM_URL_FORMS``); raises ValueError naming it otherwise."""
+    scheme, separator, rest = url.partition("://")
+    if not separator:
+        raise ValueError(f"{url!r} is not an LCM URL; expected {LCM_URL_FORMS}")
+    if scheme == "memq":
+        _require(rest == "", "a memq:// URL", "just 'memq://' (it takes no address)", url)
+        return url
+    if scheme != "udpm":
+        raise ValueError(f"{url!r}: DrakeLcm has no {scheme!r} transport; expected {LCM_URL_FORMS}")
+    parts = urlsplit(url)
+    try:
+        group = ipaddress.IPv4Address(parts.hostname or "")
+    except ValueError:
+        group = None
+    if group is None or not group.is_multicast or parts.username is not None:
+        raise ValueError(f"{url!r}: {parts.hostname!r} is not an IPv4 multicast group (224.0.0.0/4); "
+                         f"expected {LCM_URL_FORMS}")
+    try:
+        port = parts.port
+    except ValueError:
+        port = None
+    if not port or parts.path or parts.fragment:
+        raise ValueError(f"{url!r}: expected {LCM_URL_FORMS}, with a PORT in [1, 65535] and nothing after it "
+                         "but options")
+    for option, value in parse_qsl(parts.query, keep_blank_values=True):
+        if option not in _UDPM_OPTIONS:
+            raise ValueError(f"{url!r}: unknown udpm option {option!r} (LCM reads {sorted(_UDPM_OPTIONS)})")
+        if not (value.isdigit() and int(value) <= _UDPM_OPTIONS[option]):
+            raise ValueError(f"{url!r}: {option} must be an integer in [0, {_UDPM_OPTIONS[option]}], got {value!r}")
+    return url
+
+
+def _validate_plant_config(config: MultibodyPlantConfig) -> None:
+    """The fields of Drake's MultibodyPlantConfig that the dynamic arm reads, and its choices."""
+    _positive(config, "time_step", "penetration_allowance", "stiction_tolerance")
+    _require(config.sap_near_rigid_threshold >= 0, "sap_near_rigid_threshold", "non-negative",
+             config.sap_near_rigid_threshold)
+    choices = {"contact_model": ("point", "hydroelastic", "hydroelastic_with_fallback"),
+               "discrete_contact_approximation": ("", "tamsi", "sap", "similar", "lagged"),
+               "contact_surface_representation": ("triangle", "polygon")}
+    for name, allowed in choices.items():
+        _require(getattr(config, name) in allowed, name, f"one of {list(allowed)}", getattr(config, name))
 
 
 @dataclass
@@ -52,6 +200,13 @@ class ObjectSpec:
 
     file: str = "package://pbts_drake/objects/sphere.sdf"
     pose: list[float] = field(default_factory=lambda: [375.0, 0.0, 60.0, 0.0, 0.0, 0.0])
+
+    def validate(self) -> "ObjectSpec":
+        """Raises ValueError whose message starts with the bad field's name; returns self."""
+        with _within("file: "):
+            _model_file(self.file)
+        _pose("pose", self.pose)
+        return self
 
 
 @dataclass
@@ -62,6 +217,13 @@ class SensorMount:
 
     file: str = "package://pbts_drake/tactip/tactip.sdf"
     mounting_offset: list[float] = field(default_factory=lambda: [0.0] * 6)
+
+    def validate(self) -> "SensorMount":
+        """Raises ValueError whose message starts with the bad field's name; returns self."""
+        with _within("file: "):
+            _model_file(self.file)
+        _pose("mounting_offset", self.mounting_offset)
+        return self
 
 
 @dataclass
@@ -79,6 +241,14 @@ class Irb120SimDriver:
     joint_stiffness: float = 1.0e6  # N m / rad, dynamic mode
     joint_damping: float = 2.0e3  # N m s / rad, dynamic mode
     initial_joint_guess_deg: list[float] = field(default_factory=lambda: list(DEFAULT_JOINT_GUESS_DEG))
+
+    def validate(self) -> "Irb120SimDriver":
+        """Raises ValueError whose message starts with the bad field's name; returns self."""
+        _require(self.mode in ("kinematic", "dynamic"), "mode", "'kinematic' or 'dynamic'", self.mode)
+        _positive(self, "tcp_speed_mm_s", "angular_speed_deg_s", "interpolation_period_sec", "joint_stiffness",
+                  "joint_damping")
+        _joint_guess(self)
+        return self
 
 
 @dataclass
@@ -104,6 +274,20 @@ class Irb120RapidDriver:
     move_timeout_sec: float = 10.0
     initial_joint_guess_deg: list[float] = field(default_factory=lambda: list(DEFAULT_JOINT_GUESS_DEG))
 
+    def validate(self) -> "Irb120RapidDriver":
+        """Raises ValueError whose message starts with the bad field's name; returns self."""
+        _require(self.host != "" and not any(c.isspace() for c in self.host), "host", "a host name or address",
+                 self.host)
+        _require(0 < self.port < 65536, "port", "a TCP port in [1, 65535]", self.port)
+        _positive(self, "period_sec", "tcp_speed_mm_s", "angular_speed_deg_s", "max_step_mm", "max_step_deg",
+                  "connect_timeout_sec", "reply_timeout_sec", "move_timeout_sec")
+        for name in ("workspace_min_mm", "workspace_max_mm"):
+            _require(len(getattr(self, name)) == 3, name, "3 values (x, y, z mm)", getattr(self, name))
+        _require(all(lo < hi for lo, hi in zip(self.workspace_min_mm, self.workspace_max_mm)), "workspace_min_mm",
+                 f"below workspace_max_mm {self.workspace_max_mm} on every axis", self.workspace_min_mm)
+        _joint_guess(self)
+        return self
+
 
 @dataclass
 class Irb120LcmDriver:
@@ -119,6 +303,17 @@ class Irb120LcmDriver:
     command_channel: str = "IRB120_COMMAND"
     status_channel: str = "IRB120_STATUS"
     initial_joint_guess_deg: list[float] = field(default_factory=lambda: list(DEFAULT_JOINT_GUESS_DEG))
+
+    def validate(self) -> "Irb120LcmDriver":
+        """Raises ValueError whose message starts with the bad field's name; returns self."""
+        _require(self.lcm_bus != "", "lcm_bus", "the name of one of station.lcm_buses", self.lcm_bus)
+        _positive(self, "period_sec", "max_step_mm", "max_step_deg", "max_joint_step_deg")
+        for name in ("command_channel", "status_channel"):
+            _require(getattr(self, name).strip() != "", name, "an LCM channel name", getattr(self, name))
+        _require(self.status_channel != self.command_channel, "status_channel",
+                 f"other than command_channel {self.command_channel!r}", self.status_channel)
+        _joint_guess(self)
+        return self
 
 
 ArmDriver = Union[Irb120SimDriver, Irb120RapidDriver, Irb120LcmDriver]
@@ -142,41 +337,26 @@ class StationConfig:
         default_factory=lambda: {"default": DrakeLcmParams(lcm_url=DEFAULT_LCM_URL)})
 
     def validate(self) -> "StationConfig":
-        """Raises ValueError naming the first malformed field; returns self."""
-        poses = [("station.start_pose", self.start_pose), ("station.mount.mounting_offset", self.mount.mounting_offset)]
-        poses += [(f"station.objects[{i}].pose", obj.pose) for i, obj in enumerate(self.objects)]
-        for name, pose in poses:
-            try:
-                as_pose6(pose)
-            except ValueError as e:
-                raise ValueError(f"scenario: {name}: {e}") from None
-        try:
-            self.sensor.validate()
-        except ValueError as e:
-            raise ValueError(f"scenario: station.sensor: {e}") from None
-        _positive("station.plant_config", ["time_step"], self.plant_config)
-        d = self.driver
-        _finite_vector("station.driver.initial_joint_guess_deg", d.initial_joint_guess_deg, 6)
-        if isinstance(d, Irb120LcmDriver):
-            _positive("station.driver", ["period_sec", "max_step_mm", "max_step_deg", "max_joint_step_deg"], d)
-            if d.lcm_bus not in self.lcm_buses:
-                raise ValueError(f"scenario: station.driver.lcm_bus {d.lcm_bus!r} is not among station.lcm_buses "
+        """Raises ValueError naming the first malformed field (``scenario: station...``); returns self."""
+        with _within("scenario: station."):
+            _check_typed(self, StationConfig)
+            for i, spec in enumerate(self.objects):
+                with _within(f"objects[{i}]."):
+                    spec.validate()
+            for name in ("mount", "sensor", "driver"):
+                with _within(f"{name}."):
+                    getattr(self, name).validate()
+            _pose("start_pose", self.start_pose)
+            with _within("plant_config."):
+                _validate_plant_config(self.plant_config)
+            _require("" not in self.lcm_buses, "lcm_buses", "keyed by non-empty bus names", sorted(self.lcm_buses))
+            for bus, params in self.lcm_buses.items():
+                if params.lcm_url:  # (empty: DrakeLcm's default URL)
+                    with _within(f"lcm_buses[{bus!r}].lcm_url: "):
+                        check_lcm_url(params.lcm_url)
+            if isinstance(self.driver, Irb120LcmDriver) and self.driver.lcm_bus not in self.lcm_buses:
+                raise ValueError(f"driver.lcm_bus {self.driver.lcm_bus!r} is not among station.lcm_buses "
                                  f"{sorted(self.lcm_buses)}")
-        elif isinstance(d, Irb120RapidDriver):
-            _positive("station.driver", ["period_sec", "tcp_speed_mm_s", "angular_speed_deg_s", "max_step_mm",
-                                         "max_step_deg", "connect_timeout_sec", "reply_timeout_sec",
-                                         "move_timeout_sec"], d)
-            _finite_vector("station.driver.workspace_min_mm", d.workspace_min_mm, 3)
-            _finite_vector("station.driver.workspace_max_mm", d.workspace_max_mm, 3)
-            if any(lo >= hi for lo, hi in zip(d.workspace_min_mm, d.workspace_max_mm)):
-                raise ValueError("scenario: station.driver.workspace_min_mm must be below workspace_max_mm")
-            if not 0 < d.port < 65536:
-                raise ValueError(f"scenario: station.driver.port must be a TCP port, got {d.port}")
-        else:
-            if d.mode not in ("kinematic", "dynamic"):
-                raise ValueError(f"scenario: station.driver.mode must be 'kinematic' or 'dynamic', got {d.mode!r}")
-            _positive("station.driver", ["tcp_speed_mm_s", "angular_speed_deg_s", "interpolation_period_sec",
-                                         "joint_stiffness", "joint_damping"], d)
         return self
 
     def __eq__(self, other) -> bool:  # Drake's config types (plant_config, lcm_buses) have no __eq__
@@ -212,26 +392,24 @@ class Experiment:
     lcm_url: Optional[str] = None  # publish TACTIP_IMAGE, PBTS_X_FS_ESTIMATED, PBTS_X_BS_COMMAND here
 
     def validate(self) -> "Experiment":
-        """Raises ValueError naming the first malformed field; returns self."""
-        try:
-            resolve_feature(self.feature)
-        except ValueError as e:
-            raise ValueError(f"scenario: experiment.feature: {e}") from None
-        _positive("experiment", ["control_period_sec"], self)
-        if self.edge_probe_depth_mm is not None:
-            _positive("experiment", ["edge_probe_depth_mm"], self)
-        if not isinstance(self.steps, int) or self.steps < 0:
-            raise ValueError(f"scenario: experiment.steps must be an integer >= 0, got {self.steps!r}")
-        if not isinstance(self.estimator_threads, int) or self.estimator_threads < 1:
-            raise ValueError("scenario: experiment.estimator_threads must be a positive integer, "
-                             f"got {self.estimator_threads!r}")
-        try:
+        """Raises ValueError naming the first malformed field (``scenario: experiment...``); returns self."""
+        with _within("scenario: experiment."):
+            _check_typed(self, Experiment)
+            with _within("feature."):
+                self.feature.validate()
+            _positive(self, "control_period_sec")
+            if self.edge_probe_depth_mm is not None:
+                _positive(self, "edge_probe_depth_mm")
+            _require(self.steps >= 0, "steps", "an integer >= 0", self.steps)
+            _require(self.estimator in ("oracle", "posenet"), "estimator", "'oracle' or 'posenet'", self.estimator)
+            _require(self.model is None or self.model.strip() != "", "model", "a PoseNet model folder or null",
+                     self.model)
             as_mirror_average(self.mirror_average)
-        except ValueError as e:
-            raise ValueError(f"scenario: experiment.{e}") from None
-        if self.estimator not in ("oracle", "posenet"):
-            raise ValueError(f"scenario: experiment.estimator {self.estimator!r} is unknown "
-                             "(expected 'oracle' or 'posenet')")
+            _require(self.estimator_threads >= 1, "estimator_threads", "a positive integer", self.estimator_threads)
+            _require(self.seed >= 0, "seed", "an integer >= 0", self.seed)
+            if self.lcm_url is not None:
+                with _within("lcm_url: "):
+                    check_lcm_url(self.lcm_url)
         return self
 
 
@@ -243,7 +421,9 @@ class Scenario:
     experiment: Experiment = field(default_factory=Experiment)
 
     def validate(self) -> "Scenario":
-        """Raises ValueError naming the first malformed field; returns self."""
+        """Raises ValueError naming the first malformed field (``scenario: ...``); returns self."""
+        with _within("scenario: "):
+            _check_typed(self, Scenario)  # every value's type and finiteness, before any range
         self.station.validate()
         self.experiment.validate()
         if not self.station.objects and self.station.simulated_sensor:
@@ -264,9 +444,9 @@ def LoadScenario(*, filename: "str | Path | None" = None, data: "str | None" = N
         raise ValueError("LoadScenario needs exactly one of filename= or data=")
     source = f"file {filename}" if filename is not None else "YAML text"
     if filename is not None and not Path(filename).is_file():
-        raise ValueError(f"scenario file {filename} does not exist")
+        raise ValueError(f"scenario: file {filename} does not exist")
     if data is not None and not data.strip():
-        raise ValueError("the scenario YAML text is empty")
+        raise ValueError("scenario: the YAML text is empty")
     try:
         kwargs = dict(schema=Scenario, child_name=scenario_name, defaults=Scenario())
         if filename is not None:

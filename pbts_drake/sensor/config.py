@@ -4,10 +4,59 @@ Lengths in millimetres and angles in degrees here, as at every user boundary; th
 converts. Defaults describe the paper's sensor: a 40 mm dome with 127 pins, a 640x480 grey camera.
 """
 
+import math
 from dataclasses import dataclass, field
+from numbers import Integral, Real
 from typing import Optional, Union
 
 from pbts_drake.sensor.markers import MarkerDetectionConfig
+
+
+def _require(ok: bool, name: str, requirement: str, value) -> None:
+    """Raises ValueError ``"<name> must be <requirement>, got <value>"`` unless ``ok``."""
+    if not ok:
+        raise ValueError(f"{name} must be {requirement}, got {value!r}")
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, Integral) and not isinstance(value, bool)
+
+
+def _is_finite(value) -> bool:
+    return isinstance(value, Real) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _integer(config, name: str, minimum: int) -> None:
+    value = getattr(config, name)
+    _require(_is_int(value) and value >= minimum, name, f"an integer >= {minimum}", value)
+
+
+def _number(config, name: str, requirement: str, test) -> None:
+    """Refuses a value of ``name`` that is not a finite number passing ``test``."""
+    value = getattr(config, name)
+    _require(_is_finite(value) and test(value), name, requirement, value)
+
+
+def _positive(config, *names: str) -> None:
+    for name in names:
+        _number(config, name, "a finite positive number", lambda v: v > 0)
+
+
+def _non_negative(config, *names: str) -> None:
+    for name in names:
+        _number(config, name, "a finite number >= 0", lambda v: v >= 0)
+
+
+def _boolean(config, name: str) -> None:
+    _require(isinstance(getattr(config, name), bool), name, "true or false", getattr(config, name))
+
+
+def _nested(name: str, config) -> None:
+    """Validates a nested config, naming its field in front of the inner field's message."""
+    try:
+        config.validate()
+    except ValueError as e:
+        raise ValueError(f"{name}.{e}") from None
 
 
 @dataclass
@@ -19,6 +68,19 @@ class ImageProcessingConfig:
     threshold_block_size: int = 11  # adaptive mean threshold neighbourhood (px, odd)
     threshold_offset: float = -8.0  # C of cv2.adaptiveThreshold (negative: keep bright blobs)
     mask_radius_fraction: float = 0.93  # circular mask radius, fraction of size / 2
+
+    def validate(self) -> "ImageProcessingConfig":
+        """Raises ValueError whose message starts with the bad field's name; returns self."""
+        crop = self.crop
+        _require(isinstance(crop, list) and len(crop) == 4 and all(_is_int(c) for c in crop), "crop",
+                 "4 integers [x, y, width, height]", crop)
+        _require(min(crop[:2]) >= 0 and min(crop[2:]) > 0, "crop", "[x >= 0, y >= 0, width > 0, height > 0]", crop)
+        _integer(self, "size", 8)
+        _integer(self, "threshold_block_size", 3)
+        _require(self.threshold_block_size % 2 == 1, "threshold_block_size", "odd", self.threshold_block_size)
+        _number(self, "threshold_offset", "a finite number", lambda v: True)
+        _positive(self, "mask_radius_fraction")
+        return self
 
 
 @dataclass
@@ -59,35 +121,24 @@ class SimTactip:
     image_processing: ImageProcessingConfig = field(default_factory=ImageProcessingConfig)
 
     def validate(self) -> "SimTactip":
-        positive = ["frame_period_sec", "dome_radius_mm", "pin_length_mm", "marker_radius_mm", "falloff_mm",
-                    "focal_length_px", "camera_behind_centre_mm", "depth_fov_deg"]
-        for name in positive:
-            value = getattr(self, name)
-            if not value > 0:
-                raise ValueError(f"{name} must be positive, got {value}")
-        for name in ("noise_std", "brightness_variation", "gravity_sag_mm", "shear_limit_per_depth", "stretch_gain",
-                     "torsion_limit_deg_per_depth", "shear_relax_time_sec", "contact_threshold_mm"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
-        if not 0 <= self.frame_lead_sec < self.frame_period_sec:
-            raise ValueError("frame_lead_sec must be in [0, frame_period_sec)")
-        if not 0 < self.max_pin_polar_angle_deg < 90:
-            raise ValueError("max_pin_polar_angle_deg must be in (0, 90)")
-        if not 0 < self.depth_fov_deg < 170:
-            raise ValueError("depth_fov_deg must be in (0, 170)")
-        if self.pin_rings < 1:
-            raise ValueError("pin_rings must be at least 1")
-        ip = self.image_processing
-        if len(ip.crop) != 4 or min(ip.crop[2:]) <= 0:
-            raise ValueError(f"image_processing.crop must be [x, y, width, height], got {ip.crop}")
-        x, y, w, h = ip.crop
-        if x < 0 or y < 0 or x + w > self.image_width or y + h > self.image_height:
-            raise ValueError(f"image_processing.crop {ip.crop} is outside the "
-                             f"{self.image_width}x{self.image_height} camera frame")
-        if ip.threshold_block_size < 3 or ip.threshold_block_size % 2 == 0:
-            raise ValueError("image_processing.threshold_block_size must be odd and >= 3")
-        if ip.size < 8:
-            raise ValueError("image_processing.size must be >= 8")
+        """Raises ValueError whose message starts with the bad field's name; returns self."""
+        _positive(self, "frame_period_sec", "dome_radius_mm", "pin_length_mm", "marker_radius_mm", "falloff_mm",
+                  "focal_length_px", "camera_behind_centre_mm")
+        _non_negative(self, "noise_std", "brightness_variation", "gravity_sag_mm", "shear_limit_per_depth",
+                      "stretch_gain", "torsion_limit_deg_per_depth", "shear_relax_time_sec", "contact_threshold_mm")
+        _number(self, "frame_lead_sec", "in [0, frame_period_sec)", lambda v: 0 <= v < self.frame_period_sec)
+        _number(self, "max_pin_polar_angle_deg", "in (0, 90)", lambda v: 0 < v < 90)
+        _number(self, "depth_fov_deg", "in (0, 170)", lambda v: 0 < v < 170)
+        _boolean(self, "simulate_images")
+        _integer(self, "pin_rings", 1)
+        _integer(self, "depth_image_size", 8)
+        _integer(self, "image_width", 1)
+        _integer(self, "image_height", 1)
+        _integer(self, "seed", 0)
+        _nested("image_processing", self.image_processing)
+        x, y, w, h = self.image_processing.crop
+        _require(x + w <= self.image_width and y + h <= self.image_height, "image_processing.crop",
+                 f"inside the {self.image_width}x{self.image_height} camera frame", self.image_processing.crop)
         return self
 
 
@@ -117,13 +168,24 @@ class TactipCamera:
     image_processing: ImageProcessingConfig = field(default_factory=ImageProcessingConfig)
 
     def validate(self) -> "TactipCamera":
-        if not self.frame_period_sec > 0:
-            raise ValueError(f"frame_period_sec must be positive, got {self.frame_period_sec}")
-        if not 0 <= self.frame_lead_sec < self.frame_period_sec:
-            raise ValueError("frame_lead_sec must be in [0, frame_period_sec)")
-        if self.num_markers < 1 or self.contact_min_markers < 1 or self.max_drain_grabs < 1:
-            raise ValueError("num_markers, contact_min_markers and max_drain_grabs must be at least 1")
-        self.markers.validate()
-        if not self.contact_displacement_px > 0:
-            raise ValueError(f"contact_displacement_px must be positive, got {self.contact_displacement_px}")
+        """Raises ValueError whose message starts with the bad field's name; returns self."""
+        source = self.source
+        _require((_is_int(source) and source >= 0) or (isinstance(source, str) and source.strip() != ""), "source",
+                 "a device index >= 0, a device path, a video file or a stream URL", source)
+        _positive(self, "frame_period_sec", "contact_displacement_px")
+        _number(self, "frame_lead_sec", "in [0, frame_period_sec)", lambda v: 0 <= v < self.frame_period_sec)
+        for name in ("frame_width", "frame_height"):
+            if getattr(self, name) is not None:
+                _integer(self, name, 1)
+        for name in ("exposure", "auto_exposure"):
+            if getattr(self, name) is not None:
+                _number(self, name, "a finite number or null", lambda v: True)
+        _integer(self, "max_drain_grabs", 1)
+        _boolean(self, "capture_on_demand")
+        _integer(self, "num_markers", 1)
+        _integer(self, "contact_min_markers", 1)
+        _require(self.contact_min_markers <= self.num_markers, "contact_min_markers",
+                 f"at most num_markers ({self.num_markers})", self.contact_min_markers)
+        _nested("markers", self.markers)
+        _nested("image_processing", self.image_processing)
         return self
