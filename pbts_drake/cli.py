@@ -428,8 +428,28 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Options whose value is a pose 6-vector, which may start with a minus sign.
+POSE_OPTIONS = ("--object-pose", "--start", "--reference", "--pose", "--slide-from")
+
+
+def _attach_pose_values(argv: Sequence[str]) -> list[str]:
+    """``--start -1,0,...`` as ``--start=-1,0,...``: argparse would read a value that starts with a
+    minus sign (and is not a single number) as an option."""
+    argv = list(argv)
+    out = []
+    i = 0
+    while i < len(argv):
+        if argv[i] in POSE_OPTIONS and i + 1 < len(argv) and argv[i + 1][:1] == "-" and argv[i + 1][1:2].isdigit():
+            out.append(f"{argv[i]}={argv[i + 1]}")
+            i += 2
+        else:
+            out.append(argv[i])
+            i += 1
+    return out
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = build_parser().parse_args(_attach_pose_values(sys.argv[1:] if argv is None else argv))
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from pbts_drake.experiments.stop_request import Interrupted
 

@@ -98,3 +98,18 @@ def test_outputs_refuse_links_and_earlier_files(tmp_path):
     assert not (folder / "summary.json").exists()
     with pytest.raises(ValueError, match="is a file"):
         PrepareRunFolder(target, ["x"])
+
+
+def test_a_pose_that_starts_with_a_minus_sign_is_read_as_a_pose(tmp_path):
+    from pbts_drake.cli import _attach_pose_values
+
+    argv = ["servo", "--reference", "-1,0,-3,0,0,0", "--steps", "2", "--out", str(tmp_path / "run")]
+    assert _attach_pose_values(argv)[1] == "--reference=-1,0,-3,0,0,0"
+    assert main(argv) == 0
+    assert '"reference": [\n    -1.0' in (tmp_path / "run" / "summary.json").read_text()
+
+
+def test_an_lcm_url_drake_cannot_open_is_refused_before_the_run(tmp_path, capsys):
+    assert main(["servo", "--lcm", "bogus://x", "--steps", "2", "--out", str(tmp_path / "run")]) == 2
+    assert "bogus://x" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
