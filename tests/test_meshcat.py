@@ -8,13 +8,13 @@ import subprocess
 
 import numpy as np
 import pytest
-from pydrake.geometry import Cylinder, Meshcat, Sphere
+from pydrake.geometry import Cylinder, Sphere
 from pydrake.systems.analysis import Simulator
 
 from pbts_drake.paths import scenarios_file
 from pbts_drake.experiments.servo import BuildServoDiagram
 from pbts_drake.scenario import LoadScenario
-from pbts_drake.station import ObjectGeometryIds
+from pbts_drake.station import MakeMeshcat, ObjectGeometryIds
 from pbts_drake.systems.servo_visualizer import ServoVisualizer
 
 STEPS = 10
@@ -24,7 +24,7 @@ NORMAL_LENGTH = inspect.signature(ServoVisualizer).parameters["normal_length"].d
 
 @pytest.fixture(scope="module")
 def meshcat():
-    return Meshcat()
+    return MakeMeshcat()
 
 
 def run(meshcat, name: str, steps: int = STEPS):

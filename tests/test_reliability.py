@@ -16,8 +16,8 @@ from pbts_drake.outputs import OpenNew, OutputExistsError, PrepareRunFolder, Wri
 from pbts_drake.station import MakeMeshcat
 
 
-def _listening_addresses() -> list[str]:
-    """The local addresses of this process's listening TCP sockets (from /proc)."""
+def _listening_addresses() -> dict[str, str]:
+    """The local addresses of this process's listening TCP sockets, by socket inode (from /proc)."""
     inodes = set()
     for fd in os.listdir("/proc/self/fd"):
         try:
@@ -26,7 +26,7 @@ def _listening_addresses() -> list[str]:
             continue
         if target.startswith("socket:["):
             inodes.add(target[8:-1])
-    addresses = []
+    addresses = {}
     for table, width in (("/proc/net/tcp", 8), ("/proc/net/tcp6", 32)):
         for line in Path(table).read_text().splitlines()[1:]:
             fields = line.split()
@@ -35,26 +35,28 @@ def _listening_addresses() -> list[str]:
             raw = bytes.fromhex(fields[1].split(":")[0])
             # /proc prints each 32-bit word in host (little-endian) order
             words = b"".join(raw[i:i + 4][::-1] for i in range(0, len(raw), 4))
-            addresses.append(str(ipaddress.ip_address(words)))
+            addresses[fields[9]] = str(ipaddress.ip_address(words))
     return addresses
 
 
+def _opened_by(make) -> tuple[object, list[str]]:
+    """Calls ``make()``; returns what it made and the addresses of the listening sockets it opened."""
+    before = _listening_addresses()
+    made = make()
+    return made, [a for inode, a in _listening_addresses().items() if inode not in before]
+
+
 def test_meshcat_listens_on_loopback_only_by_default():
-    before = set(_listening_addresses())
-    meshcat = MakeMeshcat()
-    opened = [a for a in _listening_addresses() if a not in before] or _listening_addresses()
+    meshcat, opened = _opened_by(MakeMeshcat)
     assert opened and all(ipaddress.ip_address(a).is_loopback for a in opened), opened
-    del meshcat
 
 
 def test_the_command_line_meshcat_is_loopback_unless_asked(caplog):
-    meshcat = _meshcat(argparse.Namespace(meshcat_host=None))
-    assert all(ipaddress.ip_address(a).is_loopback for a in _listening_addresses())
-    del meshcat
-    opened = _meshcat(argparse.Namespace(meshcat_host="*"))
-    assert any(not ipaddress.ip_address(a).is_loopback for a in _listening_addresses())
+    meshcat, opened = _opened_by(lambda: _meshcat(argparse.Namespace(meshcat_host=None)))
+    assert opened and all(ipaddress.ip_address(a).is_loopback for a in opened), opened
+    open_meshcat, opened = _opened_by(lambda: _meshcat(argparse.Namespace(meshcat_host="*")))
+    assert opened and not any(ipaddress.ip_address(a).is_loopback for a in opened), opened
     assert "anyone who can reach it" in caplog.text
-    del opened
 
 
 def test_a_far_slide_is_refused_within_seconds(tmp_path, capsys):
