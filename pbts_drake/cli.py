@@ -280,7 +280,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         data_dir = args.out / "test_data"
         Collect(predictor.feature, args.samples, args.seed, data_dir, progress=sys.stderr.isatty(),
                 displacement=not args.no_displacement, curved=args.curved)
-    metrics = evaluate(predictor, load_dataset(data_dir), args.out)
+    metrics = evaluate(predictor, load_dataset(data_dir), args.out, overwrite=args.overwrite)
     print(f"test MAE on {metrics['n']} {predictor.feature} samples ({data_dir}):")
     print(format_comparison(metrics))
     print(f"wrote {args.out / 'metrics.json'}")
@@ -292,7 +292,7 @@ def cmd_shear_study(args: argparse.Namespace) -> int:
 
     results = ShearStudy(args.feature, args.out, n_train=args.n_train, n_val=args.n_val, n_test=args.n_test,
                          seed=args.seed, config=args.config, time_limit_s=args.time_limit,
-                         with_data=args.with_data, progress=sys.stderr.isatty())
+                         with_data=args.with_data, progress=sys.stderr.isatty(), overwrite=args.overwrite)
     print(f"{'component':<12}{'with':>10}{'without':>10}{'ratio':>8}   (test MAE on data with displacement)")
     for key, value in results["with_displacement"].items():
         other = results["without_displacement"][key]
@@ -392,6 +392,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--seed", type=int, default=1000, help="seed of the test data (not the training seed)")
     evaluate.add_argument("--out", type=Path, required=True, help="folder for metrics.json, plots and the test data")
     evaluate.add_argument("--data", type=Path, help="use this test dataset instead of collecting one")
+    evaluate.add_argument("--overwrite", action="store_true", help="replace an earlier evaluation in --out")
     evaluate.add_argument("--no-displacement", action="store_true", help="test data without sliding")
     evaluate.add_argument("--curved", action="store_true",
                           help="surface test data on the flat disk and two spheres (as collect --curved)")
@@ -409,6 +410,7 @@ def build_parser() -> argparse.ArgumentParser:
     study.add_argument("--config", choices=["cpu", "paper"], default="cpu")
     study.add_argument("--time-limit", type=float, help="training time limit per model (s)")
     study.add_argument("--with-data", type=Path, help="an existing dataset collected with displacement")
+    study.add_argument("--overwrite", action="store_true", help="replace the models and results of an earlier study")
     study.set_defaults(func=cmd_shear_study)
     replay = sub.add_parser("replay", help="re-run the estimator and controller on an LCM log of a run")
     _add_servo_arguments(replay)

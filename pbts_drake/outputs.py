@@ -40,6 +40,14 @@ def CheckOutputPath(path: Union[str, Path], overwrite: bool = False) -> Path:
     return path
 
 
+def RefuseEarlierRun(out_dir: Union[str, Path], names: Iterable[str]) -> None:
+    """Raises OutputExistsError if ``out_dir`` holds any of ``names`` (creates nothing)."""
+    for name in names:
+        target = Path(out_dir) / name
+        if target.is_symlink() or target.exists():
+            CheckOutputPath(target, overwrite=False)
+
+
 def PrepareRunFolder(out_dir: Union[str, Path], names: Iterable[str], overwrite: bool = False) -> Path:
     """Creates ``out_dir`` (with its parents) and frees the run's file ``names`` in it (see
     :func:`CheckOutputPath`); raises ValueError before anything is written if it cannot."""
@@ -52,10 +60,7 @@ def PrepareRunFolder(out_dir: Union[str, Path], names: Iterable[str], overwrite:
         raise ValueError(f"cannot create the output folder {out_dir}: {e.strerror}") from None
     names = list(names)
     if not overwrite:  # refuse before removing anything
-        for name in names:
-            target = out_dir / name
-            if target.is_symlink() or target.exists():
-                CheckOutputPath(target, overwrite=False)
+        RefuseEarlierRun(out_dir, names)
     for name in names:
         CheckOutputPath(out_dir / name, overwrite)
     return out_dir

@@ -115,3 +115,16 @@ def test_an_lcm_url_drake_cannot_open_is_refused_before_the_run(tmp_path, capsys
     assert main(["servo", "--lcm", "bogus://x", "--steps", "2", "--out", str(tmp_path / "run")]) == 2
     assert "bogus://x" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+def test_training_into_a_folder_with_a_model_is_refused_before_it_starts(tmp_path, capsys):
+    import shutil
+
+    from pbts_drake.paths import models_dir
+
+    model = tmp_path / "model"
+    shutil.copytree(models_dir() / "surface", model)
+    before = {p.name: p.read_bytes() for p in model.iterdir()}
+    assert main(["train", "--data", str(tmp_path / "no_data_needed"), "--out", str(model), "--epochs", "1"]) == 2
+    assert "give --overwrite" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in model.iterdir()} == before

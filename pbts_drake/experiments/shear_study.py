@@ -20,15 +20,24 @@ logger = logging.getLogger(__name__)
 
 def ShearStudy(feature: str, out_dir: Path, *, n_train: int = 2000, n_val: int = 1000, n_test: int = 1000,
                seed: int = 500, config: str = "cpu", time_limit_s: Optional[float] = None,
-               with_data: Optional[Path] = None, progress: bool = False) -> dict:
-    """Runs the study and writes ``out_dir/shear_study.json``; returns its content."""
+               with_data: Optional[Path] = None, progress: bool = False, overwrite: bool = False) -> dict:
+    """Runs the study and writes ``out_dir/shear_study.json``; returns its content.
+
+    The collected data resume; an earlier study's models and results are refused (before anything
+    is collected) unless ``overwrite``."""
     from pbts_drake.learning.dataset import load_dataset, split
     from pbts_drake.learning.evaluate import evaluate
     from pbts_drake.learning.model import preset
     from pbts_drake.learning.predictor import PosePredictor
-    from pbts_drake.learning.train import train
+    from pbts_drake.learning.evaluate import METRICS_FILE, PREDICTIONS_FIGURE
+    from pbts_drake.learning.train import MODEL_OUTPUTS, train
+    from pbts_drake.outputs import PrepareRunFolder, RefuseEarlierRun, WriteAtomically
 
-    out_dir = Path(out_dir)
+    out_dir = PrepareRunFolder(out_dir, ["shear_study.json"], overwrite)
+    if not overwrite:  # refused before anything is collected
+        for name in ("with_displacement", "without_displacement"):
+            RefuseEarlierRun(out_dir / f"model_{name}", MODEL_OUTPUTS)
+            RefuseEarlierRun(out_dir / f"test_{name}", (METRICS_FILE, PREDICTIONS_FIGURE))
     n = n_train + n_val
     data = {
         "with_displacement": with_data or out_dir / "data_with_displacement",
@@ -47,11 +56,12 @@ def ShearStudy(feature: str, out_dir: Path, *, n_train: int = 2000, n_val: int =
     for name, folder in data.items():
         train_set, val_set = split(load_dataset(folder), n_train, n_val, seed=0)
         model_dir = out_dir / f"model_{name}"
-        train(train_set, val_set, network, model_dir, progress=progress)
-        results[name] = evaluate(PosePredictor(model_dir), test_set, out_dir / f"test_{name}")["mae"]
+        train(train_set, val_set, network, model_dir, progress=progress, overwrite=overwrite)
+        evaluation = evaluate(PosePredictor(model_dir), test_set, out_dir / f"test_{name}", overwrite=overwrite)
+        results[name] = evaluation["mae"]
         logger.info("%s: test MAE %s", name, results[name])
     results["ratio_without_to_with"] = {
         k: results["without_displacement"][k] / max(results["with_displacement"][k], 1e-12)
         for k in results["with_displacement"]}
-    (out_dir / "shear_study.json").write_text(json.dumps(results, indent=2))
+    WriteAtomically(out_dir / "shear_study.json", json.dumps(results, indent=2))
     return results

@@ -181,6 +181,7 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     """Arguments of ``pbts train``."""
     _add_data_arguments(p)
     p.add_argument("--out", type=Path, required=True, help="model folder to write (model.pt, meta.json, loss.png)")
+    p.add_argument("--overwrite", action="store_true", help="replace a model already in --out (else it is kept)")
     p.add_argument("--epochs", type=int, help="maximum epochs (default: the preset's)")
     p.add_argument("--time-limit", type=float, help="stop after the epoch that passes this many seconds (0: none)")
     p.add_argument("--learning-rate", type=float, help="Adam's initial learning rate (default: the preset's)")
@@ -228,10 +229,13 @@ def _outside_ranges(data, label_ranges: dict) -> list[str]:
 
 def run_train(args: argparse.Namespace) -> int:
     """``pbts train``: trains a PoseNet, prints validation (and test) MAE; returns the exit status."""
-    from pbts_drake.learning.train import load_initial_model, train
+    from pbts_drake.learning.train import MODEL_OUTPUTS, load_initial_model, train
+    from pbts_drake.outputs import RefuseEarlierRun
 
     initial = None
     try:
+        if not args.overwrite:  # refused now, not after the training
+            RefuseEarlierRun(args.out, MODEL_OUTPUTS)
         if getattr(args, "init", None) is not None:
             initial = load_initial_model(args.init)
         data, train_set, val_set = _load_split(args, fine_tuning=initial is not None)
@@ -252,7 +256,8 @@ def run_train(args: argparse.Namespace) -> int:
                   f"{', '.join(outside)}: scaled with its ranges all the same")
         print(f"fine-tuning {args.init} on {len(train_set)} samples (validation {len(val_set)}) "
               f"of {args.data}: {config}")
-    metrics = train(train_set, val_set, config, args.out, progress=not args.quiet, init=initial)
+    metrics = train(train_set, val_set, config, args.out, progress=not args.quiet, init=initial,
+                    overwrite=args.overwrite)
     if initial is not None:
         print(f"validation loss of {args.init} on this data before fine-tuning: "
               f"{metrics['fine_tuned_from']['val_loss_before']:.4g}")
@@ -265,7 +270,7 @@ def run_train(args: argparse.Namespace) -> int:
     print("validation MAE: " + ", ".join(f"{k} {v:.3f}" for k, v in metrics["val_mae"].items()))
     print(f"wrote {args.out}")
     if args.test:
-        return _evaluate(args.out, args.test, args.out / "test", args.device or "cpu")
+        return _evaluate(args.out, args.test, args.out / "test", args.device or "cpu", args.overwrite)
     return 0
 
 
@@ -275,9 +280,10 @@ def add_evaluate_model_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", type=Path, required=True, help="test dataset folder")
     p.add_argument("--out", type=Path, help="folder for metrics.json and predictions.png (default MODEL/test)")
     p.add_argument("--device", choices=["cpu", "cuda", "auto"], default="cpu", help="torch device (default cpu)")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier evaluation in --out")
 
 
-def _evaluate(model_dir: Path, data_dir: Path, out_dir: Path, device: str) -> int:
+def _evaluate(model_dir: Path, data_dir: Path, out_dir: Path, device: str, overwrite: bool = False) -> int:
     from pbts_drake.learning.dataset import load_dataset
     from pbts_drake.learning.evaluate import evaluate, format_comparison
     from pbts_drake.learning.predictor import PosePredictor
@@ -285,7 +291,7 @@ def _evaluate(model_dir: Path, data_dir: Path, out_dir: Path, device: str) -> in
     try:
         predictor = PosePredictor(model_dir, device=device)
         test_set = load_dataset(data_dir)
-        metrics = evaluate(predictor, test_set, out_dir)
+        metrics = evaluate(predictor, test_set, out_dir, overwrite=overwrite)
     except ValueError as e:
         print(f"pbts evaluate-model: {e}", file=sys.stderr)
         return 2
@@ -297,7 +303,7 @@ def _evaluate(model_dir: Path, data_dir: Path, out_dir: Path, device: str) -> in
 
 def run_evaluate_model(args: argparse.Namespace) -> int:
     """``pbts evaluate-model``: test MAE beside the paper's; returns the exit status."""
-    return _evaluate(args.model, args.data, args.out or args.model / "test", args.device)
+    return _evaluate(args.model, args.data, args.out or args.model / "test", args.device, args.overwrite)
 
 
 def add_search_arguments(p: argparse.ArgumentParser) -> None:

@@ -7,6 +7,7 @@ component, in mm/deg) and ``OUT/predictions.png`` (prediction against truth per 
 
 from __future__ import annotations
 
+import io
 import json
 import time
 from pathlib import Path
@@ -16,6 +17,7 @@ import numpy as np
 from pbts_drake.learning import COLUMN_NAMES, UNITS, COMPONENTS
 from pbts_drake.learning.dataset import TactileDataset
 from pbts_drake.learning.predictor import PosePredictor
+from pbts_drake.outputs import PrepareRunFolder, WriteAtomically
 
 #: The paper's PoseNet test MAE per feature, keyed like the metrics (mm, deg).
 PAPER_MAE: dict[str, dict[str, float]] = {
@@ -47,12 +49,16 @@ def _plot(truth: np.ndarray, predicted: np.ndarray, components, mae: dict, path:
         ax.grid(True, alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path)
+    png = io.BytesIO()
+    fig.savefig(png, format="png")
     plt.close(fig)
+    WriteAtomically(path, png.getvalue())
 
 
-def evaluate(predictor: PosePredictor, test_set: TactileDataset, out_dir: str | Path) -> dict:
-    """Predicts every test image and writes metrics.json and predictions.png to ``out_dir``.
+def evaluate(predictor: PosePredictor, test_set: TactileDataset, out_dir: str | Path,
+             overwrite: bool = False) -> dict:
+    """Predicts every test image and writes metrics.json and predictions.png to ``out_dir`` (an
+    earlier evaluation there is refused unless ``overwrite``).
 
     Returns ``{"mae": {"z_mm": ..., ...}, "rmse": ..., "max_abs_error": ..., "bias": ...,
     "paper_mae": ..., "n": ..., "feature": ..., ...}`` over the predicted components.
@@ -63,8 +69,7 @@ def evaluate(predictor: PosePredictor, test_set: TactileDataset, out_dir: str | 
     missing = [c for c in predictor.components if c not in test_set.components]
     if missing:
         raise ValueError(f"evaluate: the test set {test_set.root} does not label {missing}")
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = PrepareRunFolder(out_dir, (METRICS_FILE, PREDICTIONS_FIGURE), overwrite)
     start = time.perf_counter()
     predicted = predictor.predict(test_set.images.numpy()[:, 0])
     seconds = time.perf_counter() - start
@@ -94,7 +99,7 @@ def evaluate(predictor: PosePredictor, test_set: TactileDataset, out_dir: str | 
         "mirror_average": predictor.mirror_average,
         "precision": predictor.precision,
     }
-    (out_dir / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + "\n")
+    WriteAtomically(out_dir / METRICS_FILE, json.dumps(metrics, indent=2) + "\n")
     _plot(truth, predicted, predictor.components, mae, out_dir / PREDICTIONS_FIGURE,
           f"{predictor.feature} PoseNet on {len(test_set)} test samples")
     return metrics

@@ -22,6 +22,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import hashlib
+import io
 import json
 import logging
 import math
@@ -40,6 +41,7 @@ from pbts_drake.learning.augment import MirrorAugmentation
 from pbts_drake.learning.dataset import SKIN_OUTPUTS, TactileDataset
 from pbts_drake.learning.model import PoseNet, PoseNetConfig, WeightedLoss, resolve_device, resolve_precision
 from pbts_drake.learning.model_folder import META_FILE, MODEL_FILE, MODEL_FORMAT, load_model
+from pbts_drake.outputs import PrepareRunFolder, WriteAtomically
 
 logger = logging.getLogger(__name__)
 
@@ -204,14 +206,22 @@ def _plot_losses(history: list[dict], best_epoch: int, path: Path, title: str, l
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path)
+    png = io.BytesIO()
+    fig.savefig(png, format="png")
     plt.close(fig)
+    WriteAtomically(path, png.getvalue())
+
+
+#: The files of a trained model's folder.
+MODEL_OUTPUTS = (MODEL_FILE, META_FILE, LOSS_FIGURE)
 
 
 def train(train_set: TactileDataset, val_set: TactileDataset, config: PoseNetConfig, out_dir: str | Path,
           progress: bool = True, epoch_callback: Optional[EpochCallback] = None,
-          init: Optional[InitialModel] = None) -> dict:
+          init: Optional[InitialModel] = None, overwrite: bool = False) -> dict:
     """Trains a PoseNet on ``train_set``, early-stopped on ``val_set``; writes ``out_dir``.
+
+    A folder that holds a model is refused before training starts, unless ``overwrite``.
 
     ``init``: fine-tune this model (its weights the start, its label ranges the scaling; ``config``
     must keep its architecture, see :func:`fine_tuning_config`).
@@ -225,8 +235,7 @@ def train(train_set: TactileDataset, val_set: TactileDataset, config: PoseNetCon
         if changed:
             raise ValueError(f"train: the config changes the initial model's network in {changed}")
     _check_compatible_sets(train_set, val_set)
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = PrepareRunFolder(out_dir, MODEL_OUTPUTS, overwrite)
     device = resolve_device(config.device)
     config = config.replace(precision=resolve_precision(config.precision, device))  # recorded as used
     seed_everything(config.seed)
@@ -368,7 +377,9 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
     predicted = scaler.unscale(predict_scaled(model, val_set.images, device).numpy())
     val_mae = mae_per_component(val_set, predicted)
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    torch.save(state, out_dir / MODEL_FILE)
+    weights = io.BytesIO()
+    torch.save(state, weights)
+    WriteAtomically(out_dir / MODEL_FILE, weights.getvalue())
     metrics = {
         "epochs_run": len(history),
         "best_epoch": best_epoch,
@@ -401,7 +412,7 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
         "torch_version": torch.__version__,
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }
-    (out_dir / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
+    WriteAtomically(out_dir / META_FILE, json.dumps(meta, indent=2) + "\n")
     _plot_losses(history, best_epoch, out_dir / LOSS_FIGURE,
                  f"{train_set.feature} PoseNet: best val {best_val:.3g} at epoch {best_epoch}", config.loss)
     return metrics
