@@ -128,3 +128,38 @@ def test_training_into_a_folder_with_a_model_is_refused_before_it_starts(tmp_pat
     assert main(["train", "--data", str(tmp_path / "no_data_needed"), "--out", str(model), "--epochs", "1"]) == 2
     assert "give --overwrite" in capsys.readouterr().err
     assert {p.name: p.read_bytes() for p in model.iterdir()} == before
+
+
+def test_a_nan_reply_mid_run_ends_the_servo_run_by_name_and_keeps_its_steps(tmp_path, capsys):
+    import json
+    import threading
+
+    from pbts_drake.hardware.rapid_emulator import RapidEmulator
+    from pbts_drake.hardware.rapid_protocol import Command
+
+    def moves(server) -> int:
+        return [int.from_bytes(r[:2], "big") for r in list(server.wire_log)].count(Command.MOVE_LINEAR)
+
+    out = tmp_path / "run"
+    with RapidEmulator("127.0.0.1", 0, time_scale=0.0) as server:
+        host, port = server.address
+
+        def inject_after_five_moves():
+            deadline = time.monotonic() + 60
+            while moves(server) < 5 and time.monotonic() < deadline:
+                time.sleep(0.002)
+            server.inject("nan_joints", joint=3)
+
+        injector = threading.Thread(target=inject_after_five_moves, daemon=True)
+        injector.start()
+        code = main(["servo", "--robot", f"rapid://{host}:{port}", "--steps", "200", "--out", str(out)])
+        injector.join()
+        codes = [int.from_bytes(r[:2], "big") for r in list(server.wire_log)]
+    assert code == 1
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "failed" and "joint_3" in summary["error"] and "nan" in summary["error"]
+    assert summary["station"]["arm_status"]["faulted"]
+    rows = (out / "trajectory.csv").read_text().splitlines()[1:]
+    assert len(rows) == summary["steps_recorded"] >= 4
+    last_joint_read = len(codes) - 1 - codes[::-1].index(Command.GET_JOINT_ANGLES)
+    assert codes[last_joint_read + 1:] == [Command.CLOSE]  # nothing but the close after the bad reply
