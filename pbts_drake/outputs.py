@@ -3,8 +3,9 @@
 A run folder (:func:`PrepareRunFolder`) is created if needed and checked writable before anything
 moves. If it holds an earlier run's files it is refused, unless ``overwrite`` is given: then those
 files are removed first (a symlink is removed, never its target). New files are created with
-``O_EXCL | O_NOFOLLOW`` (:func:`OpenNew`), so a link planted at an output path is refused rather
-than followed; a file written whole (:func:`WriteAtomically`) goes to a temporary file that is
+``O_EXCL | O_NOFOLLOW`` (:func:`OpenNew`, :func:`ReplaceFile`) and appended to with ``O_NOFOLLOW``
+(:func:`OpenForAppend`), so a link planted at an output path is refused or removed, never
+followed; a file written whole (:func:`WriteAtomically`) goes to a temporary file that is
 renamed over its name, so a reader never sees half of it.
 """
 
@@ -76,6 +77,26 @@ def OpenNew(path: Union[str, Path], binary: bool = False) -> IO:
     except OSError as e:
         raise ValueError(f"cannot create {path}: {e.strerror}") from None
     return os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"newline": ""}))
+
+
+def OpenForAppend(path: Union[str, Path]) -> IO:
+    """Opens a text file to append to (created if missing); refuses a link (never follows it)."""
+    path = Path(path)
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+    except OSError as e:
+        raise ValueError(f"cannot append to {path}: {e.strerror}") from None
+    return os.fdopen(fd, "a", newline="")
+
+
+def ReplaceFile(path: Union[str, Path], data: bytes) -> Path:
+    """Writes ``data`` as a new file at ``path``, removing what was there (a link, not its target);
+    unlike :func:`WriteAtomically` it does not wait for the disk (for many small files)."""
+    path = Path(path)
+    path.unlink(missing_ok=True)
+    with OpenNew(path, binary=True) as f:
+        f.write(data)
+    return path
 
 
 def WriteAtomically(path: Union[str, Path], data: Union[str, bytes]) -> Path:

@@ -163,3 +163,17 @@ def test_a_nan_reply_mid_run_ends_the_servo_run_by_name_and_keeps_its_steps(tmp_
     assert len(rows) == summary["steps_recorded"] >= 4
     last_joint_read = len(codes) - 1 - codes[::-1].index(Command.GET_JOINT_ANGLES)
     assert codes[last_joint_read + 1:] == [Command.CLOSE]  # nothing but the close after the bad reply
+
+
+def test_a_collection_does_not_write_through_links_planted_in_its_folder(tmp_path):
+    out = tmp_path / "data"
+    (out / "images").mkdir(parents=True)
+    victim = tmp_path / "precious.txt"
+    victim.write_text("keep me")
+    (out / "images" / "000000.png").symlink_to(victim)
+    (out / "labels.csv").symlink_to(victim)
+    Collect("surface", 2, 0, out, progress=False)
+    assert victim.read_text() == "keep me"
+    for path in (out / "images" / "000000.png", out / "labels.csv"):
+        assert path.is_file() and not path.is_symlink()
+    assert len((out / "labels.csv").read_text().splitlines()) == 3

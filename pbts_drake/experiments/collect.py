@@ -29,6 +29,7 @@ from __future__ import annotations
 import copy
 import csv
 import dataclasses
+import io
 import json
 import logging
 from pathlib import Path
@@ -42,6 +43,7 @@ from pydrake.systems.analysis import Simulator
 import pbts_drake
 from pbts_drake.learning import MEASURED_COLUMNS, SKIN_COLUMNS
 from pbts_drake.experiments.stop_request import Interrupted, StopRequest
+from pbts_drake.outputs import OpenForAppend, ReplaceFile, WriteAtomically
 from pbts_drake.paths import scenarios_file
 from pbts_drake.pose import COLUMN_SUFFIXES, COMPONENTS, PREDICTED_COMPONENTS, from_transform, to_transform
 from pbts_drake.scenario import Irb120SimDriver, LoadScenario, ObjectSpec, StationConfig
@@ -266,10 +268,11 @@ def _completed(out_dir: Path, columns: list[str]) -> int:
             break
         done += 1
     if done < len(rows):  # drop a half-written tail
-        with open(labels, "w", newline="") as f:
-            writer = csv.writer(f)
-            writer.writerow(columns)
-            writer.writerows(rows[:done])
+        kept = io.StringIO()
+        writer = csv.writer(kept)
+        writer.writerow(columns)
+        writer.writerows(rows[:done])
+        WriteAtomically(labels, kept.getvalue())
     return done
 
 
@@ -281,11 +284,12 @@ def _collect(rig: _Station, station: StationConfig, feature: str, indices: range
     n_objects = len(station.objects) if feature == "surface" else 1
     frames = [FeatureFrame(station, feature, i) for i in range(n_objects)]
     labels_path = out_dir / "labels.csv"
-    new_file = not labels_path.exists() or indices.start == 0
-    with open(labels_path, "w" if new_file else "a", newline="") as f:
+    if not labels_path.exists() or indices.start == 0:
+        header = io.StringIO()
+        csv.writer(header).writerow(columns)
+        WriteAtomically(labels_path, header.getvalue())
+    with OpenForAppend(labels_path) as f:
         writer = csv.writer(f)
-        if new_file:
-            writer.writerow(columns)
         if progress:
             from tqdm import tqdm
             indices = tqdm(indices, desc=f"collect {feature}", unit="sample", initial=indices.start, total=samples)
@@ -308,7 +312,7 @@ def _collect(rig: _Station, station: StationConfig, feature: str, indices: range
             if not frame.in_contact:  # possible far off the edge: kept, as the robot would
                 logger.debug("sample %d: no contact at the labelled pose %s", index, label.round(2))
             name = f"images/{index:06d}.png"
-            cv2.imwrite(str(out_dir / name), frame.tactile_image)
+            ReplaceFile(out_dir / name, cv2.imencode(".png", frame.tactile_image)[1].tobytes())
             measured_label = from_transform(X_BF.inverse() @ X_BS_measured)
             writer.writerow([index, name] + [f"{v:.6f}" for v in measured_label] + [f"{v:.6f}" for v in shift]
                             + [f"{v:.6f}" for v in rig.skin_values()]
@@ -344,7 +348,7 @@ def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacemen
                              "use another --out")
     columns = LabelColumns(station.simulated_sensor)
     start = _completed(out_dir, columns)
-    meta_path.write_text(json.dumps(meta, indent=2))
+    WriteAtomically(meta_path, json.dumps(meta, indent=2))
     if start >= samples:
         logger.info("%s already holds %d samples", out_dir, start)
         return meta
