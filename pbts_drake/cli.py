@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 from typing import Optional, Sequence
@@ -20,6 +21,8 @@ def _add_servo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--feature", choices=["surface", "edge"])
     p.add_argument("--start", help="initial sensor pose in B: 'x,y,z,alpha,beta,gamma' (mm, deg)")
     p.add_argument("--reference", help="reference pose F_P_R: 'x,y,z,alpha,beta,gamma' (mm, deg)")
+    p.add_argument("--vertical", action="store_true",
+                   help="edge: keep the sensor vertical, the controller acting on x, z and yaw only (the paper's 2D mode)")
     p.add_argument("--steps", type=int, help="number of control steps")
     p.add_argument("--estimator", choices=["oracle", "posenet"], help="pose estimator (default: the scenario's)")
     p.add_argument("--model", type=Path, help="PoseNet model folder (default: the shipped one for the feature)")
@@ -101,6 +104,8 @@ def scenario_from_args(args: argparse.Namespace):
         scenario.experiment.feature = FeatureConfig(name=args.feature)
     if args.reference:
         scenario.experiment.feature.reference = list(parse_pose6(args.reference))
+    if args.vertical:
+        scenario.experiment.feature.vertical = True
     if args.start:
         scenario.station.start_pose = list(parse_pose6(args.start))
     for attr in ("steps", "estimator", "seed"):
@@ -314,6 +319,30 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from pbts_drake.experiments.paper import EXPERIMENTS, Context, RunExperiments
+
+    if args.list or not args.names:
+        for name, experiment in EXPERIMENTS.items():
+            print(f"{name:<24}{experiment.title}")
+        print(f"{'all':<24}every experiment above, in turn")
+        return 0
+    unknown = [n for n in args.names if n != "all" and n not in EXPERIMENTS]
+    if unknown:
+        raise ValueError(f"unknown experiment(s) {unknown}; `pbts experiment --list` lists them")
+    ctx = Context(args.out, quick=args.quick, estimator=args.estimator, jobs=args.jobs, overwrite=args.overwrite,
+                  progress=sys.stderr.isatty())
+    results = RunExperiments(args.names, ctx)
+    for name, r in results.items():
+        traced = f", traced {r['traced']}" if "traced" in r else ""
+        print(f"{name}: {r['wall_time_s']:.0f} s{traced}; wrote {args.out / name / 'results.json'}")
+    if args.report:
+        from pbts_drake.experiments.report import WriteReport
+
+        print(f"wrote {WriteReport(args.out, args.report)}")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from pbts_drake.experiments.bench import RunBench, Soak
 
@@ -421,6 +450,18 @@ def build_parser() -> argparse.ArgumentParser:
     emulator = sub.add_parser("rapid-emulator", help="serve the RAPID socket protocol for dry runs (loopback)")
     rapid_cli.add_arguments(emulator)
     emulator.set_defaults(func=rapid_cli.run)
+    experiment = sub.add_parser("experiment", help="run one of the paper's experiments (--list), with its figures")
+    experiment.add_argument("names", nargs="*", metavar="NAME", help="experiment(s) to run, or 'all'")
+    experiment.add_argument("--list", action="store_true", help="list the experiments")
+    experiment.add_argument("--quick", action="store_true", help="a short version (a few runs and steps)")
+    experiment.add_argument("--estimator", choices=["posenet", "oracle"], default="posenet",
+                            help="the learned loop (default) or the ground truth, as a reference")
+    experiment.add_argument("--out", type=Path, default=Path("runs/experiments"))
+    experiment.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                            help="worker processes (default: one per CPU)")
+    experiment.add_argument("--overwrite", action="store_true", help="replace an earlier experiment's files in --out")
+    experiment.add_argument("--report", type=Path, help="also write the results report (e.g. docs/results.md)")
+    experiment.set_defaults(func=cmd_experiment)
     bench = sub.add_parser("bench", help="time the controller, driver, servo loop and sensor")
     bench.add_argument("--out", type=Path, help="results file (default runs/bench.json, or runs/soak.json)")
     bench.add_argument("--repeats", type=int, default=3)
