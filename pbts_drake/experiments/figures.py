@@ -101,7 +101,7 @@ def TrajectoriesFigure(results: dict, folder: Path, overwrite: bool = False) -> 
         ax = fig.add_subplot(rows, columns, i + 1, projection="3d")
         _draw_3d(ax, run, every=max(1, run["steps_recorded"] // 40), label=i == 0)
         ax.set_title(_run_title(run), fontsize=9)
-    fig.legend(loc="lower center", ncol=4, fontsize=8)
+    fig.legend(loc="lower center", ncol=4, fontsize=7, frameon=False)
     fig.suptitle(results["title"])
     return [_save(fig, folder / "trajectories.png", overwrite)]
 
