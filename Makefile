@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.pbts-installed
 
-.PHONY: demo test bench sysdeps install clean
+.PHONY: demo test bench experiments sysdeps install clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -27,6 +27,10 @@ demo: $(STAMP) sysdeps
 
 test: $(STAMP) sysdeps
 	$(PY) -m pytest -q
+
+# The paper's experiments, and docs/results.md from them (about 15 minutes on 2 cores).
+experiments: $(STAMP)
+	$(VENV)/bin/pbts experiment all --out runs/experiments --overwrite --report docs/results.md
 
 bench: $(STAMP)
 	$(VENV)/bin/pbts bench --out runs/bench.json

@@ -1,0 +1,85 @@
+"""`pbts experiment`: every experiment of the paper runs (quick), writes its results and its figure."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from pbts_drake.cli import main
+from pbts_drake.experiments.paper import EXPERIMENTS, Context, RunExperiments
+from pbts_drake.experiments.report import WriteReport
+
+
+@pytest.fixture(scope="module")
+def quick_results(tmp_path_factory):
+    out = tmp_path_factory.mktemp("experiments")
+    return out, RunExperiments(["all"], Context(out, quick=True, jobs=2))
+
+
+def test_the_list_names_every_experiment(capsys):
+    assert main(["experiment", "--list"]) == 0
+    listed = capsys.readouterr().out
+    for name in list(EXPERIMENTS) + ["all"]:
+        assert name in listed
+
+
+def test_an_unknown_experiment_is_refused_by_name(tmp_path, capsys):
+    assert main(["experiment", "sphere-everything", "--out", str(tmp_path)]) == 2
+    assert "sphere-everything" in capsys.readouterr().err
+
+
+def test_every_experiment_writes_results_and_figures(quick_results):
+    out, results = quick_results
+    assert set(results) == set(EXPERIMENTS)
+    for name, r in results.items():
+        on_disk = json.loads((out / name / "results.json").read_text())
+        assert on_disk["experiment"] == name and on_disk["quick"]
+        if "runs" in r:
+            assert r["runs"], name
+            for run in r["runs"]:
+                assert {"reference", "traced", "stopped_by", "deviation_after_settling"} <= set(run)
+                assert run["steps_recorded"] > 0, (name, run["name"], run["stopped_by"])
+                assert (out / name / run["name"] / "trajectory.csv").is_file()
+        assert r["figures"], name
+        for figure in r["figures"]:
+            image = cv2.imread(figure)
+            assert image is not None and image.shape[0] > 200 and image.shape[1] > 200, figure
+            assert np.std(image) > 10, f"{figure} is blank"
+
+
+def test_quick_servo_experiments_trace_what_they_start(quick_results):
+    _, results = quick_results
+    for name in ("sphere-directions", "sphere-yaw", "sphere-sweeps", "disk", "disk-sweeps", "surfaces",
+                 "planar-edges-vertical", "edges-3d", "soft-brain", "mounting-offset"):
+        runs = results[name]["runs"]
+        assert all(run["traced"] for run in runs), [(r["name"], r["stopped_by"]) for r in runs]
+
+
+def test_the_accuracy_experiment_reports_each_set_and_the_paper(quick_results):
+    _, results = quick_results
+    accuracy = results["posenet-accuracy"]
+    assert {s["feature"] for s in accuracy["sets"]} == {"surface", "edge"}
+    for feature, r in accuracy["features"].items():
+        assert set(r["paper_mae"]) == set(r["mae_mean"]) and all(v > 0 for v in r["mae_mean"].values())
+
+
+def test_the_report_has_every_experiment_and_its_figures(quick_results, tmp_path):
+    out, results = quick_results
+    report = WriteReport(out, tmp_path / "results.md")
+    text = report.read_text()
+    for name, r in results.items():
+        assert f"(`{name}`)" in text
+        for figure in r["figures"]:
+            copied = tmp_path / "results" / f"{name}_{figure.rsplit('/', 1)[-1]}"
+            assert copied.is_file() and f"results/{copied.name}" in text
+
+
+def test_an_experiment_keeps_an_earlier_one_unless_overwrite(quick_results, capsys):
+    out, _ = quick_results
+    before = (out / "disk" / "results.json").read_bytes()
+    assert main(["experiment", "disk", "--quick", "--out", str(out), "--jobs", "1"]) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert (out / "disk" / "results.json").read_bytes() == before
