@@ -5,6 +5,9 @@ deg, deg). Every value can be overridden from a scenario YAML through :class:`Fe
 
 - *predicted* components are those a tactile image determines (paper eqs. 4, 5, red);
 - *invariant* components leave the contact unchanged (blue) and are used for exploration.
+
+An edge can also be followed in the paper's *vertical* (2D) mode: the sensor is kept vertical and
+only x, y, z and yaw move, which traces sharp planar corners where full 3D control tips over.
 """
 
 
@@ -16,6 +19,9 @@ import numpy as np
 
 from pbts_drake.pose import COMPONENTS, PREDICTED_COMPONENTS, as_pose6, predicted_mask
 
+#: The components the sensor moves in when it is kept vertical: all but roll and pitch.
+VERTICAL_COMPONENTS: tuple[str, ...] = ("x", "y", "z", "gamma")
+
 
 @dataclass(frozen=True, eq=False)
 class Feature:
@@ -26,6 +32,7 @@ class Feature:
     kp: np.ndarray  # diagonal of K_P
     ki: np.ndarray  # diagonal of K_I
     integral_bounds: np.ndarray  # f[.] clips the integrated error to +-bounds, mm/deg
+    vertical: bool = False  # keep the sensor vertical: no roll or pitch (module docstring)
 
     def __post_init__(self):
         for name in ("reference", "kp", "ki", "integral_bounds"):
@@ -42,6 +49,14 @@ class Feature:
     def invariant(self) -> np.ndarray:
         """Boolean mask of the exploration (invariant) components."""
         return ~self.predicted
+
+    @property
+    def free(self) -> np.ndarray:
+        """Boolean mask of the components the controller may move: all six, or x, y, z and yaw
+        when the sensor is kept vertical."""
+        if self.vertical:
+            return np.array([c in VERTICAL_COMPONENTS for c in COMPONENTS])
+        return np.ones(len(COMPONENTS), dtype=bool)
 
     @property
     def predicted_components(self) -> tuple[str, ...]:
@@ -87,6 +102,7 @@ class FeatureConfig:
     kp: Optional[list[float]] = None
     ki: Optional[list[float]] = None
     integral_bounds: Optional[list[float]] = None
+    vertical: bool = False  # keep the sensor vertical (edge only): control x, z and yaw, as in 2D
 
     def validate(self) -> "FeatureConfig":
         """Raises ValueError whose message starts with the bad field's name; returns self."""
@@ -103,6 +119,13 @@ class FeatureConfig:
             value = getattr(self, name)
             if value is not None and np.any(as_pose6(value) < 0):
                 raise ValueError(f"{name} must be non-negative, got {list(value)}")
+        if not isinstance(self.vertical, bool):
+            raise ValueError(f"vertical must be true or false, got {self.vertical!r}")
+        if self.vertical and self.name != "edge":
+            raise ValueError(f"vertical: the vertical mode is for the edge feature only, not {self.name!r}")
+        if self.vertical and self.reference is not None and np.any(as_pose6(self.reference)[3:5] != 0):
+            raise ValueError(f"vertical: the sensor is kept vertical, so the reference's alpha and beta must "
+                             f"be 0, got {list(self.reference)}")
         return self
 
 
@@ -112,4 +135,4 @@ def resolve_feature(config: "FeatureConfig | str") -> Feature:
         config = FeatureConfig(name=config)
     config.validate()
     overrides = {name: as_pose6(getattr(config, name)) for name in _OVERRIDES if getattr(config, name) is not None}
-    return dataclasses.replace(PAPER_FEATURES[config.name], **overrides)
+    return dataclasses.replace(PAPER_FEATURES[config.name], vertical=config.vertical, **overrides)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.math import RigidTransform
+from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.common.eigen_geometry import Quaternion
 from pydrake.systems.framework import BasicVector, Context, DiscreteValues, LeafSystem, ValueProducer
 
@@ -29,6 +29,23 @@ def _unpack(packed: np.ndarray) -> RigidTransform:
     return RigidTransform(Quaternion(q / vector_norm(q)), np.asarray(packed[4:7]))
 
 
+#: The largest tilt (rad) of a start pose that counts as vertical.
+_VERTICAL_TOLERANCE_RAD = 1e-6
+
+
+def tilt_from_vertical(X_BS: RigidTransform) -> float:
+    """The angle (rad) between the sensor's z-axis and B's z-axis: 0 for a sensor pointing straight down."""
+    return float(np.arccos(np.clip(X_BS.rotation().matrix()[2, 2], -1.0, 1.0)))
+
+
+def project_to_vertical(X_BS: RigidTransform) -> RigidTransform:
+    """The vertical sensor pose nearest in heading: the same origin, the sensor pointing straight down
+    (its z-axis along B's z) and its x-axis along the horizontal heading of the given one."""
+    R = X_BS.rotation().matrix()
+    yaw = np.arctan2(R[1, 0], R[0, 0])  # for R = Rz(g) Ry(b) Rx(a), the heading of x is g
+    return RigidTransform(RotationMatrix.MakeZRotation(yaw), X_BS.translation())
+
+
 class PbtsController(LeafSystem):
     """Pose-based tactile servo controller (discrete PI on the SE(3) pose error).
 
@@ -42,6 +59,12 @@ class PbtsController(LeafSystem):
 
     E, I and U are 6-vectors (x, y, z [m]; roll, pitch, yaw [rad]) in the sensor frame; the gains
     are dimensionless, so they equal the paper's values in mm/deg.
+
+    With ``feature.vertical`` (the paper's 2D mode for planar edges) the sensor is kept pointing
+    straight down in B: the estimate's and the error's roll and pitch are dropped (their integrals
+    stay zero), and eq. 10 starts from the measured pose projected to its yaw about B's z
+    (:func:`project_to_vertical`), so the command is vertical and a tilt of the arm cannot
+    accumulate. The start pose must then be vertical.
 
     .. pydrake_system::
 
@@ -64,9 +87,14 @@ class PbtsController(LeafSystem):
         super().__init__()
         if not period_sec > 0:
             raise ValueError(f"controller period must be positive, got {period_sec}")
+        if feature.vertical and tilt_from_vertical(X_BS_initial) > _VERTICAL_TOLERANCE_RAD:
+            raise ValueError(
+                "the vertical mode needs a vertical start pose (the sensor pointing straight down, "
+                f"alpha = beta = 0), got one tilted {np.degrees(tilt_from_vertical(X_BS_initial)):.3g} deg")
         self._feature = feature
         self._period_sec = float(period_sec)
-        self._mask = feature.predicted.copy()
+        self._free = feature.free.copy()  # the components the sensor may move in
+        self._mask = feature.predicted & self._free
         self._X_FR = to_transform(feature.reference)
         self._kp = feature.kp.copy()
         self._ki = feature.ki.copy()
@@ -114,7 +142,7 @@ class PbtsController(LeafSystem):
 
     def _calc_law(self, context: Context, value: AbstractValue) -> None:
         X_FS = mask_transform(self._estimate_port.Eval(context), self._mask)
-        error = transform_to_vector(pose_error_transform(X_FS, self._X_FR))
+        error = np.where(self._free, transform_to_vector(pose_error_transform(X_FS, self._X_FR)), 0.0)
         integral = context.get_discrete_state(self._integral_index).get_value() + error
         integral = np.clip(integral, -self._bounds, self._bounds)
         correction = self._kp * error + self._ki * integral
@@ -122,7 +150,10 @@ class PbtsController(LeafSystem):
 
     def _update(self, context: Context, discrete_state: DiscreteValues) -> None:
         _, integral, correction = self._law.Eval(context)
-        X_BS_command = self._measured_port.Eval(context) @ vector_to_transform(correction)
+        X_BS = self._measured_port.Eval(context)
+        if self._feature.vertical:
+            X_BS = project_to_vertical(X_BS)
+        X_BS_command = X_BS @ vector_to_transform(correction)
         discrete_state.set_value(self._integral_index, integral)
         discrete_state.set_value(self._command_index, _pack(X_BS_command))
 
