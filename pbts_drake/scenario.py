@@ -211,18 +211,32 @@ class ObjectSpec:
 
 @dataclass
 class SensorMount:
-    """The TacTip's body on the flange: its model and an optional mounting offset (mm, deg) on tool0.
+    """The TacTip's body on the flange tool0: its model, where it really sits and what the arm knows.
 
-    The same for the simulated and the real sensor: the kinematics of the sensor frame S use it."""
+    Both 6-vectors (mm, deg) pose the TacTip body's mount frame in tool0; zero is the nominal
+    mount (the model's frames as they are, the default sensor's apex 89.1 mm out of the flange):
+
+    - ``mounting_offset``: where the sensor physically sits, an error of the rig that the arm does
+      not know. Only the simulated plant uses it (the body's geometry, so what the simulated
+      TacTip senses, and the station's ``tactip.X_BS_true``);
+    - ``tcp_calibration``: the measured correction the user enters. The arm's kinematics use the
+      nominal mount corrected by it: the drivers' IK and FK (``X_BS_measured``) and the TCP that
+      the RAPID driver sets.
+
+    With the two equal the error is cancelled. A ``mounting_offset`` left uncalibrated is what the
+    paper's Fig. 12c shows: the servo keeps the real sensor on its reference, so the measured
+    sensor pose precesses by the error's tilt as the wrist turns."""
 
     file: str = "package://pbts_drake/tactip/tactip.sdf"
     mounting_offset: list[float] = field(default_factory=lambda: [0.0] * 6)
+    tcp_calibration: list[float] = field(default_factory=lambda: [0.0] * 6)
 
     def validate(self) -> "SensorMount":
         """Raises ValueError whose message starts with the bad field's name; returns self."""
         with _within("file: "):
             _model_file(self.file)
         _pose("mounting_offset", self.mounting_offset)
+        _pose("tcp_calibration", self.tcp_calibration)
         return self
 
 

@@ -1,14 +1,24 @@
 """The station: the one swap point between simulation and hardware.
 
 ``MakeStation(config, meshcat=None)`` builds a Diagram from a :class:`~pbts_drake.scenario.StationConfig`
-whose exported ports are the same whatever drives the arm and whatever senses:
+whose exported ports are the same whatever drives the arm and whatever senses (but for the
+evaluation-only ``tactip.X_BS_true``, which a real rig cannot know):
 
 - input ``irb120.X_BS_command``: the commanded sensor pose in the base frame B;
 - outputs ``irb120.X_BS_measured`` (RigidTransform), ``irb120.q_measured`` (6, rad) and
   ``irb120.status`` (:class:`~pbts_drake.systems.arm_driver.ArmStatus`): the arm-driver contract;
 - outputs ``tactip.camera_image``, ``tactip.tactile_image``, ``tactip.marker_positions``,
   ``tactip.in_contact``, ``tactip.contact_force``: the sensor contract (simulated or real);
-- output ``query_object``: SceneGraph queries on the arm, sensor and objects (ground truth).
+- output ``query_object``: SceneGraph queries on the arm, sensor and objects (ground truth);
+- output ``tactip.X_BS_true`` (RigidTransform), where the arm or the sensor is simulated: where
+  the sensor really is, the plant's sensor frame at the measured joints with the physical
+  ``mount.mounting_offset``, for evaluation (a real arm with a real camera has no such port).
+
+Two kinematics of the sensor frame S: the arm's (``MakeKinematics``: the nominal mount corrected
+by the known ``mount.tcp_calibration``), which the drivers' IK, FK (``X_BS_measured``) and RAPID
+TCP use, and the physical one (``physical=True``: ``mount.mounting_offset``), which places the
+sensor body in the plant and so decides what the simulated TacTip senses. An offset the
+calibration does not cancel is an error of the rig that the arm does not know.
 
 The driver is chosen by the config's type (its YAML tag), one ``_Apply...`` function each:
 
@@ -23,8 +33,9 @@ The sensor likewise: ``!SimTactip`` (the simulated TacTip on the plant's geometr
 the arm at its measured joints (and carries the objects for ground truth and the simulated sensor).
 
 Inner systems are found by name (``station.GetSubsystemByName``): ``irb120_driver``, ``tactip``,
-``scene_graph``, ``meshcat_visualizer`` (with a Meshcat) and, in dynamic mode, ``plant``. Objects
-are welded to the world at their poses under model instances named ``object_<i>::<model>``.
+``scene_graph``, ``sensor_pose_true`` (with ``tactip.X_BS_true``), ``meshcat_visualizer`` (with a
+Meshcat) and, in dynamic mode, ``plant``. Objects are welded to the world at their poses under
+model instances named ``object_<i>::<model>``.
 """
 
 from __future__ import annotations
@@ -33,13 +44,14 @@ import logging
 from typing import Optional
 
 import numpy as np
+from pydrake.common.value import AbstractValue
 from pydrake.geometry import GeometryId, Meshcat, MeshcatParams, MeshcatVisualizer, MeshcatVisualizerParams, Role, SceneGraph
 from pydrake.lcm import DrakeLcm
 from pydrake.math import RigidTransform
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant
 from pydrake.multibody.tree import ModelInstanceIndex, PdControllerGains
-from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem, OutputPort
+from pydrake.systems.framework import Context, Diagram, DiagramBuilder, LeafSystem, OutputPort
 from pydrake.systems.primitives import Multiplexer
 from pydrake.systems.rendering import MultibodyPositionToGeometryPose
 
@@ -65,9 +77,17 @@ OBJECT_PREFIX = "object_"
 DRIVER_NAME = "irb120_driver"
 SENSOR_NAME = "tactip"
 SENSOR_OUTPUT_PORTS = ("camera_image", "tactile_image", "marker_positions", "in_contact", "contact_force")
+TRUE_POSE_NAME = "sensor_pose_true"
+TRUE_POSE_PORT = "tactip.X_BS_true"
 
 
-def _add_arm_and_mount(plant: MultibodyPlant, mount: SensorMount) -> tuple[ModelInstanceIndex, ModelInstanceIndex]:
+def _X_tool0_mount(mount: SensorMount, physical: bool) -> RigidTransform:
+    """The TacTip body on tool0: where it really is (``physical``) or where the arm believes it is."""
+    return to_transform(mount.mounting_offset if physical else mount.tcp_calibration)
+
+
+def _add_arm_and_mount(plant: MultibodyPlant, mount: SensorMount,
+                       physical: bool) -> tuple[ModelInstanceIndex, ModelInstanceIndex]:
     parser = Parser(plant)
     (arm,) = AddModelsFrom(parser, "package://pbts_drake/irb120/irb120.sdf", "arm")
     plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("base_link", arm))
@@ -76,7 +96,7 @@ def _add_arm_and_mount(plant: MultibodyPlant, mount: SensorMount) -> tuple[Model
         raise ValueError(f"sensor file {mount.file} must hold one model, got {len(sensor_models)}")
     tactip = sensor_models[0]
     body = plant.GetBodyByName("tactip_body", tactip).body_frame()
-    plant.WeldFrames(plant.GetFrameByName("tool0", arm), body, to_transform(mount.mounting_offset))
+    plant.WeldFrames(plant.GetFrameByName("tool0", arm), body, _X_tool0_mount(mount, physical))
     return arm, tactip
 
 
@@ -97,21 +117,24 @@ def _collision_ids(plant: MultibodyPlant, instances: list[ModelInstanceIndex]) -
             for g in plant.GetCollisionGeometriesForBody(plant.get_body(b))]
 
 
-def MakeControlPlant(config: StationConfig) -> MultibodyPlant:
-    """The arm and sensor alone (no objects): the model for IK and the tracking controller."""
+def MakeControlPlant(config: StationConfig, *, physical: bool = False) -> MultibodyPlant:
+    """The arm and sensor alone (no objects), the sensor where the arm believes it is (the nominal
+    mount and ``tcp_calibration``: the model for IK), or, ``physical``, where it really is."""
     plant = MultibodyPlant(0.0)
-    _add_arm_and_mount(plant, config.mount)
+    _add_arm_and_mount(plant, config.mount, physical)
     plant.Finalize()
     return plant
 
 
-def MakeKinematics(config: StationConfig) -> Irb120Kinematics:
-    plant = MakeControlPlant(config)
+def MakeKinematics(config: StationConfig, *, physical: bool = False) -> Irb120Kinematics:
+    """Kinematics of S as the arm knows them (the drivers'), or, ``physical``, as they really are."""
+    plant = MakeControlPlant(config, physical=physical)
     return Irb120Kinematics(plant, plant.GetFrameByName(SENSOR_FRAME), ARM_JOINTS)
 
 
 def SensorInFlange(kinematics: Irb120Kinematics) -> RigidTransform:
-    """X_tool0_S: the sensor frame S in ABB's flange frame tool0 (mounting offset included)."""
+    """X_tool0_S: the sensor frame S in ABB's flange frame tool0, as ``kinematics`` place it (the
+    arm's: the TCP, ``tcp_calibration`` included)."""
     plant = kinematics.plant
     return plant.CalcRelativeTransform(plant.CreateDefaultContext(), plant.GetFrameByName("tool0"),
                                        plant.GetFrameByName(SENSOR_FRAME))
@@ -124,6 +147,30 @@ def SolveStartConfiguration(kinematics: Irb120Kinematics, config: StationConfig)
         return kinematics.Solve(to_transform(config.start_pose), q_guess)
     except UnreachablePoseError as e:
         raise UnreachablePoseError(f"start pose {format_pose6(config.start_pose, 1)}: {e}") from None
+
+
+class SensorPose(LeafSystem):
+    """The pose X_BS of the sensor frame at the arm's joints, by ``kinematics``' FK: with the
+    physical kinematics (``MakeKinematics(config, physical=True)``), where the sensor really is.
+
+    .. pydrake_system::
+
+        name: SensorPose
+        input_ports:
+        - q
+        output_ports:
+        - X_BS
+    """
+
+    def __init__(self, kinematics: Irb120Kinematics):
+        super().__init__()
+        self._kinematics = kinematics
+        self._q = self.DeclareVectorInputPort("q", len(kinematics.joint_names))
+        self.DeclareAbstractOutputPort("X_BS", lambda: AbstractValue.Make(RigidTransform()), self._calc,
+                                       {self.all_input_ports_ticket()})
+
+    def _calc(self, context: Context, output: AbstractValue) -> None:
+        output.set_value(self._kinematics.CalcSensorPose(self._q.Eval(context)))
 
 
 def ObjectGeometryIds(station: Diagram, object_index: int = 0) -> list[GeometryId]:
@@ -142,6 +189,13 @@ def ObjectGeometryIds(station: Diagram, object_index: int = 0) -> list[GeometryI
 def StationDriver(station: Diagram) -> ArmDriverSystem:
     """The station's arm driver (simulated, RAPID or LCM): ``irb120_driver``."""
     return station.GetSubsystemByName(DRIVER_NAME)
+
+
+def EvaluationSensorPose(station: Diagram) -> OutputPort:
+    """The sensor pose to evaluate against: ``tactip.X_BS_true`` where the station simulates it,
+    else (a real rig) the arm's ``irb120.X_BS_measured``."""
+    name = TRUE_POSE_PORT if station.HasOutputPort(TRUE_POSE_PORT) else "irb120.X_BS_measured"
+    return station.GetOutputPort(name)
 
 
 def StationSensor(station: Diagram) -> LeafSystem:
@@ -214,21 +268,22 @@ _DRIVERS = {Irb120SimDriver: _ApplySimDriver, Irb120RapidDriver: _ApplyRapidDriv
 
 def _ApplySimTactip(config: SimTactip, station: StationConfig, builder: DiagramBuilder, plant: MultibodyPlant,
                     scene_graph: SceneGraph, tactip: ModelInstanceIndex, objects: list[ModelInstanceIndex],
-                    X_BS_measured: OutputPort) -> LeafSystem:
+                    X_BS_true: OutputPort, X_BS_true_start: RigidTransform) -> LeafSystem:
+    """The simulated TacTip senses where it really is: at ``X_BS_true`` (mounting offset included)."""
     dome_ids = _collision_ids(plant, [tactip])
     object_ids = _collision_ids(plant, objects)
     EnsureHydroelastic(scene_graph, plant.get_source_id(), object_ids)
     sensor = builder.AddNamedSystem(SENSOR_NAME, TactipSensor(
-        config, dome_ids, to_transform(station.start_pose),
-        refine_on=primitive_ids(scene_graph.model_inspector(), object_ids)))
+        config, dome_ids, X_BS_true_start, refine_on=primitive_ids(scene_graph.model_inspector(), object_ids)))
     builder.Connect(scene_graph.get_query_output_port(), sensor.GetInputPort("query_object"))
-    builder.Connect(X_BS_measured, sensor.GetInputPort("X_BS_measured"))
+    builder.Connect(X_BS_true, sensor.GetInputPort("X_BS_measured"))  # (the sensor's name for its pose input)
     return sensor
 
 
 def _ApplyTactipCamera(config: TactipCamera, station: StationConfig, builder: DiagramBuilder,
                        plant: MultibodyPlant, scene_graph: SceneGraph, tactip: ModelInstanceIndex,
-                       objects: list[ModelInstanceIndex], X_BS_measured: OutputPort) -> LeafSystem:
+                       objects: list[ModelInstanceIndex], X_BS_true: Optional[OutputPort],
+                       X_BS_true_start: Optional[RigidTransform]) -> LeafSystem:
     return builder.AddNamedSystem(SENSOR_NAME, TactipCameraSensor(config))
 
 
@@ -253,7 +308,7 @@ def MakeStation(config: StationConfig, meshcat: Optional[Meshcat] = None, *,
     plant.set_name("plant")
     scene_graph.set_name("scene_graph")
     scene_graph.AddRenderer(TACTIP_RENDERER, MakeTactipRenderEngine())
-    arm, tactip = _add_arm_and_mount(plant, config.mount)
+    arm, tactip = _add_arm_and_mount(plant, config.mount, physical=True)
     # The TacTip's contact renderer must see the objects alone: the arm and sensor keep their
     # illustration role (Meshcat) but lose the perception role.
     for instance in (arm, tactip):
@@ -277,8 +332,14 @@ def MakeStation(config: StationConfig, meshcat: Optional[Meshcat] = None, *,
         to_geometry = builder.AddNamedSystem("plant_geometry", MultibodyPositionToGeometryPose(plant))
         builder.Connect(driver.GetOutputPort("q_measured"), to_geometry.get_input_port())
         builder.Connect(to_geometry.get_output_port(), scene_graph.get_source_pose_port(plant.get_source_id()))
+    X_BS_true = X_BS_true_start = None
+    if config.simulated_arm or config.simulated_sensor:  # the plant knows where the sensor really is
+        physical = MakeKinematics(config, physical=True)
+        true_pose = builder.AddNamedSystem(TRUE_POSE_NAME, SensorPose(physical))
+        builder.Connect(driver.GetOutputPort("q_measured"), true_pose.get_input_port())
+        X_BS_true, X_BS_true_start = true_pose.get_output_port(), physical.CalcSensorPose(q_start)
     sensor = _SENSORS[type(config.sensor)](config.sensor, config, builder, plant, scene_graph, tactip, objects,
-                                           driver.GetOutputPort("X_BS_measured"))
+                                           X_BS_true, X_BS_true_start)
     if meshcat is not None:
         visualizer = MeshcatVisualizer.AddToBuilder(
             builder, scene_graph, meshcat, MeshcatVisualizerParams(role=Role.kIllustration, prefix="station"))
@@ -290,6 +351,8 @@ def MakeStation(config: StationConfig, meshcat: Optional[Meshcat] = None, *,
     for name in SENSOR_OUTPUT_PORTS:
         builder.ExportOutput(sensor.GetOutputPort(name), f"tactip.{name}")
     builder.ExportOutput(scene_graph.get_query_output_port(), "query_object")
+    if X_BS_true is not None:
+        builder.ExportOutput(X_BS_true, TRUE_POSE_PORT)
     station = builder.Build()
     station.set_name("station")
     return station

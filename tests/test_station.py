@@ -14,7 +14,7 @@ from pbts_drake.systems.irb120_sim_driver import PATH_ORIENTATION_TOLERANCE_RAD,
 EXPORTED_INPUTS = {"irb120.X_BS_command"}
 EXPORTED_OUTPUTS = {"irb120.X_BS_measured", "irb120.q_measured", "irb120.status",
                     "tactip.camera_image", "tactip.tactile_image", "tactip.marker_positions",
-                    "tactip.in_contact", "tactip.contact_force", "query_object"}
+                    "tactip.in_contact", "tactip.contact_force", "query_object", "tactip.X_BS_true"}
 
 
 def _ports(system):
@@ -168,18 +168,23 @@ def test_unreachable_command_raises_and_the_arm_holds_still(mode):
     assert status.faulted and "unreachable" in status.message
 
 
-def test_mounting_offset_moves_the_sensor_frame():
-    """With a 5 mm / 2 deg mounting offset, the same joint angles put S elsewhere."""
+def test_mounting_offset_moves_the_physical_sensor_frame_and_calibration_the_arms():
+    """With a 5 mm / 2 deg mounting offset the same joint angles put the real S elsewhere; the
+    arm's kinematics move only by the TCP calibration."""
     plain = MakeKinematics(Scenario().station)
     offset = Scenario()
     offset.station.mount.mounting_offset = [0, 5, 0, 2, 0, 0]
-    shifted = MakeKinematics(offset.station)
     q = np.radians([0, 10, 20, 0, 60, 0])
-    delta = plain.CalcSensorPose(q).inverse() @ shifted.CalcSensorPose(q)
     X_MS = RigidTransform(RotationMatrix.MakeYRotation(np.pi), [0, 0, 0.0891])  # S in the mount frame
     expected = X_MS.inverse() @ to_transform(offset.station.mount.mounting_offset) @ X_MS
+    physical = MakeKinematics(offset.station, physical=True)
+    delta = plain.CalcSensorPose(q).inverse() @ physical.CalcSensorPose(q)
     assert delta.IsNearlyEqualTo(expected, 1e-9)
     assert np.linalg.norm(delta.translation()) > 1e-3
+    assert MakeKinematics(offset.station).CalcSensorPose(q).IsNearlyEqualTo(plain.CalcSensorPose(q), 1e-12)
+    offset.station.mount.tcp_calibration = list(offset.station.mount.mounting_offset)
+    calibrated = MakeKinematics(offset.station)
+    assert calibrated.CalcSensorPose(q).IsNearlyEqualTo(physical.CalcSensorPose(q), 1e-12)
 
 
 def test_ik_through_the_wrist_singularity(kinematics):

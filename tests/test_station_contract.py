@@ -29,7 +29,7 @@ DRIVERS = ["sim_kinematic", "sim_dynamic", "rapid", "lcm"]
 STATION_PORTS = ({"irb120.X_BS_command"},
                  {"irb120.X_BS_measured", "irb120.q_measured", "irb120.status", "tactip.camera_image",
                   "tactip.tactile_image", "tactip.marker_positions", "tactip.in_contact", "tactip.contact_force",
-                  "query_object"})
+                  "query_object", "tactip.X_BS_true"})  # (the true pose: a simulated arm or sensor)
 #: How close a move's measurement comes to its command: exact for the kinematic sim, the tracking
 #: error of stiff PD joints for the dynamic one, the wire's float32 and the emulator's IK otherwise.
 MOVE_TOLERANCE_M = {"sim_kinematic": 1e-7, "sim_dynamic": 5e-5, "rapid": 1e-5, "lcm": 1e-5}

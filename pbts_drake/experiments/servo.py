@@ -40,7 +40,8 @@ from pbts_drake.ground_truth import EdgeGroundTruth, SurfaceGroundTruth
 from pbts_drake.pose import COLUMN_SUFFIXES, COMPONENTS, UNITS, from_transform, si_to_pose6, to_transform, vector_to_transform
 from pbts_drake.scenario import Scenario
 from pbts_drake.hardware.tactip_camera import CameraStreamEnded
-from pbts_drake.station import MakeMeshcat, MakeStation, ObjectGeometryIds, StationDriver, StationSensor, StationVisualizer
+from pbts_drake.station import (
+    EvaluationSensorPose, MakeMeshcat, MakeStation, ObjectGeometryIds, StationDriver, StationSensor, StationVisualizer)
 from pbts_drake.systems.contact_frame_ground_truth import ContactFrameGroundTruth
 from pbts_drake.outputs import CheckOutputPath, OpenNew, PrepareRunFolder, WriteAtomically
 from pbts_drake.paths import models_dir
@@ -112,7 +113,8 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None, rec
     if with_truth:
         truth = builder.AddNamedSystem("ground_truth", ContactFrameGroundTruth(MakeGroundTruth(scenario, station, feature)))
         builder.Connect(station.GetOutputPort("query_object"), truth.GetInputPort("query_object"))
-        builder.Connect(measured, truth.GetInputPort("X_BS_measured"))
+        # Where the sensor really is (a simulated arm or sensor), not where the arm believes it is.
+        builder.Connect(EvaluationSensorPose(station), truth.GetInputPort("X_BS_measured"))
 
     if scenario.experiment.estimator == "posenet":
         sensor = scenario.station.sensor

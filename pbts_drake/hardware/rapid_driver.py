@@ -1,9 +1,10 @@
 """The IRB 120 over the RAPID socket protocol, with the arm-driver contract's ports.
 
 The driver keeps the user's RAPID server: at initialisation it connects, logs get_info, sets the
-TCP to the TacTip apex (frame S in tool0, from the model, mounting offset included), the work
-object to the base frame B, the speed and a fine-point zone, and moves the arm (MoveL) to the
-scenario's start pose. Then, at each tick, a new ``X_BS_command`` is
+TCP to the TacTip apex (frame S in tool0 as the arm's kinematics place it: the nominal mount
+corrected by the known ``mount.tcp_calibration``, never the unknown ``mount.mounting_offset``),
+the work object to the base frame B, the speed and a fine-point zone, and moves the arm (MoveL)
+to the scenario's start pose. Then, at each tick, a new ``X_BS_command`` is
 
 1. checked before a byte is sent: inside the workspace box, within the maximum translation and
    rotation per command, and reachable within the joint limits (the model's IK);
