@@ -44,14 +44,13 @@ import logging
 from typing import Optional
 
 import numpy as np
-from pydrake.common.value import AbstractValue
 from pydrake.geometry import GeometryId, Meshcat, MeshcatParams, MeshcatVisualizer, MeshcatVisualizerParams, Role, SceneGraph
 from pydrake.lcm import DrakeLcm
 from pydrake.math import RigidTransform
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant
 from pydrake.multibody.tree import ModelInstanceIndex, PdControllerGains
-from pydrake.systems.framework import Context, Diagram, DiagramBuilder, LeafSystem, OutputPort
+from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem, OutputPort
 from pydrake.systems.primitives import Multiplexer
 from pydrake.systems.rendering import MultibodyPositionToGeometryPose
 
@@ -67,6 +66,7 @@ from pbts_drake.sensor.config import SimTactip, TactipCamera
 from pbts_drake.sensor.contact import TACTIP_RENDERER, EnsureHydroelastic, MakeTactipRenderEngine, primitive_ids
 from pbts_drake.systems.arm_driver import ArmDriverSystem
 from pbts_drake.systems.irb120_sim_driver import Irb120SimArm
+from pbts_drake.systems.sensor_pose import SensorPose
 from pbts_drake.systems.tactip_sensor import TactipSensor
 
 logger = logging.getLogger(__name__)
@@ -147,30 +147,6 @@ def SolveStartConfiguration(kinematics: Irb120Kinematics, config: StationConfig)
         return kinematics.Solve(to_transform(config.start_pose), q_guess)
     except UnreachablePoseError as e:
         raise UnreachablePoseError(f"start pose {format_pose6(config.start_pose, 1)}: {e}") from None
-
-
-class SensorPose(LeafSystem):
-    """The pose X_BS of the sensor frame at the arm's joints, by ``kinematics``' FK: with the
-    physical kinematics (``MakeKinematics(config, physical=True)``), where the sensor really is.
-
-    .. pydrake_system::
-
-        name: SensorPose
-        input_ports:
-        - q
-        output_ports:
-        - X_BS
-    """
-
-    def __init__(self, kinematics: Irb120Kinematics):
-        super().__init__()
-        self._kinematics = kinematics
-        self._q = self.DeclareVectorInputPort("q", len(kinematics.joint_names))
-        self.DeclareAbstractOutputPort("X_BS", lambda: AbstractValue.Make(RigidTransform()), self._calc,
-                                       {self.all_input_ports_ticket()})
-
-    def _calc(self, context: Context, output: AbstractValue) -> None:
-        output.set_value(self._kinematics.CalcSensorPose(self._q.Eval(context)))
 
 
 def ObjectGeometryIds(station: Diagram, object_index: int = 0) -> list[GeometryId]:
