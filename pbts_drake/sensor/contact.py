@@ -16,6 +16,16 @@ Exact refinement on primitives
     (``ComputeSignedDistanceToPoint``) along the ray, which is exact for primitives. Meshes are
     rendered as they are, so their depth is already exact and needs no refinement.
 
+Object compliance
+    Where the dome (skin hydroelastic modulus E_skin) and a compliant object (E_obj) overlap by d,
+    both give way, as two springs in series: the skin by d * E_obj / (E_skin + E_obj), which is
+    what the pins see, and the object by the rest. A rigid object (rigid hydroelastic, no modulus)
+    gives nothing, so the skin takes all of d. The moduli are the geometries' hydroelastic
+    properties in SceneGraph (the compliant objects marked so by ``EnsureHydroelastic``, which the
+    station and the rig call on their objects). Each pixel's object is known from a label image
+    (MultibodyPlant labels a body's perception geometry with its body index), rendered only where
+    the objects' shares differ; the skin's share scales the indentation map, pixel by pixel.
+
 Contact force
     The dome's proximity geometry is a compliant hydroelastic sphere; the object is rigid or
     compliant hydroelastic. ``ComputeContactSurfaces`` gives the contact surface with its pressure
@@ -30,8 +40,9 @@ from typing import Iterable
 
 import numpy as np
 from pydrake.geometry import (
-    ClippingRange, DepthRange, DepthRenderCamera, GeometryId, HydroelasticContactRepresentation,
-    MakeRenderEngineVtk, QueryObject, RenderCameraCore, RenderEngine, RenderEngineVtkParams,
+    ClippingRange, ColorRenderCamera, DepthRange, DepthRenderCamera, GeometryId, GeometryVersion,
+    HydroelasticContactRepresentation, MakeRenderEngineVtk, QueryObject, RenderCameraCore, RenderEngine,
+    RenderEngineVtkParams, Role,
 )
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.sensors import CameraInfo
@@ -70,9 +81,9 @@ class DepthProbe:
         render_info = CameraInfo(self.size, self.size, info.focal_x(), info.focal_y(),
                                  info.center_x() + RENDER_PIXEL_OFFSET, info.center_y() + RENDER_PIXEL_OFFSET)
         near, far = 0.1 * self.radius, 1.25 * self.radius
-        self.camera = DepthRenderCamera(
-            RenderCameraCore(renderer, render_info, ClippingRange(0.5 * near, 1.1 * far), RigidTransform()),
-            DepthRange(near, far))
+        core = RenderCameraCore(renderer, render_info, ClippingRange(0.5 * near, 1.1 * far), RigidTransform())
+        self.camera = DepthRenderCamera(core, DepthRange(near, far))
+        self.label_camera = ColorRenderCamera(core, False)  # the same pixels, labelled by object
         # The camera frame D: z out through the apex (-z_S), x = x_S, y = -y_S, origin at C.
         self.X_SD = RigidTransform(RotationMatrix.MakeXRotation(np.pi), [0.0, 0.0, self.radius])
         u = (np.arange(self.size) - info.center_x()) / info.focal_x()
@@ -98,6 +109,12 @@ class DepthProbe:
                                               X_BS @ self.X_SD)
         return np.asarray(image.data)[:, :, 0]
 
+    def render_labels(self, query_object: QueryObject, X_BS: RigidTransform) -> np.ndarray:
+        """The render label (int) of the object each pixel of :meth:`render` sees."""
+        image = query_object.RenderLabelImage(self.label_camera, query_object.inspector().world_frame_id(),
+                                              X_BS @ self.X_SD)
+        return np.asarray(image.data)[:, :, 0]
+
     def indentation(self, depth: np.ndarray) -> np.ndarray:
         """Indentation map (m, float32): how far inside the dome the object surface is, per ray."""
         distance = depth * self._ray_scale
@@ -106,25 +123,118 @@ class DepthProbe:
         return np.maximum(self.radius - distance, 0.0).astype(np.float32, copy=False)
 
 
+#: The proximity property (group, name) that :func:`EnsureHydroelastic` gives compliant object
+#: geometries. In a context SceneGraph fills its default modulus into rigid geometries too, and the
+#: compliance type is not readable from Python; at build time a modulus marks a compliant geometry
+#: (Drake's parser drops one declared on a rigid geometry).
+COMPLIANT_OBJECT = ("tactip", "compliant_object")
+
+
+def HydroelasticModulus(inspector, geometry_id: GeometryId) -> "float | None":
+    """The hydroelastic modulus (Pa) of a proximity geometry; None where it has none."""
+    properties = inspector.GetProximityProperties(geometry_id)
+    if properties is None or not properties.HasProperty("hydroelastic", "hydroelastic_modulus"):
+        return None
+    return float(properties.GetProperty("hydroelastic", "hydroelastic_modulus"))
+
+
+def ObjectModulus(inspector, geometry_id: GeometryId) -> "float | None":
+    """An object geometry's hydroelastic modulus (Pa) where it is compliant (marked
+    :data:`COMPLIANT_OBJECT`); None where it is rigid."""
+    properties = inspector.GetProximityProperties(geometry_id)
+    if properties is None or not properties.HasProperty(*COMPLIANT_OBJECT):
+        return None
+    return HydroelasticModulus(inspector, geometry_id)
+
+
+def SkinShare(skin_modulus: "float | None", object_modulus: "float | None") -> float:
+    """The skin's part of an overlap with an object, two springs in series (see module docstring):
+    E_obj / (E_skin + E_obj); 1 against a rigid object (``object_modulus`` None). A dome without a
+    modulus (``skin_modulus`` None) is not modelled as compliant: it takes the whole overlap."""
+    if object_modulus is None or skin_modulus is None:
+        return 1.0
+    return object_modulus / (skin_modulus + object_modulus)
+
+
+class ObjectCompliance:
+    """The skin's share of the depth probe's indentation, object by object (see module docstring).
+
+    The shares are read from the SceneGraph inspector of the query object and kept until its
+    proximity or perception geometry changes."""
+
+    def __init__(self, probe: DepthProbe, dome_ids: Iterable[GeometryId]):
+        self._probe = probe
+        self._dome_ids = list(dome_ids)
+        self._version: "GeometryVersion | None" = None
+        self._shares: dict[int, float] = {}  # render label -> the skin's share
+        self._uniform: "float | None" = 1.0  # the share of every object, where they agree
+
+    def _read(self, inspector) -> None:
+        version = inspector.geometry_version()
+        if self._version is not None and self._version.IsSameAs(version, Role.kProximity) \
+                and self._version.IsSameAs(version, Role.kPerception):
+            return
+        dome = [m for m in (HydroelasticModulus(inspector, g) for g in self._dome_ids) if m is not None]
+        skin_modulus = dome[0] if dome else None
+        moduli: dict[int, "float | None"] = {}  # render label -> the modulus of that body's geometry
+        for geometry_id in inspector.GetAllGeometryIds(Role.kPerception):
+            perception = inspector.GetPerceptionProperties(geometry_id)
+            if perception.HasProperty("label", "id"):  # a body's geometries share its label
+                proximity = [g for g in inspector.GetGeometries(inspector.GetFrameId(geometry_id), Role.kProximity)
+                             if g not in self._dome_ids]
+                label = int(perception.GetProperty("label", "id"))
+                moduli[label] = ObjectModulus(inspector, proximity[0]) if proximity else None
+        if skin_modulus is None and any(m is not None for m in moduli.values()):
+            logger.warning("the TacTip's dome has no hydroelastic modulus: compliant objects are sensed as rigid")
+        shares = {label: SkinShare(skin_modulus, modulus) for label, modulus in moduli.items()}
+        self._shares = {label: share for label, share in shares.items() if share != 1.0}
+        values = set(shares.values())
+        self._uniform = values.pop() if len(values) == 1 else (1.0 if not values else None)
+        self._version = GeometryVersion(version)
+        if self._shares:
+            logger.info("TacTip skin modulus %s Pa; the skin's share of the indentation per object label: %s",
+                        skin_modulus, self._shares)
+
+    def share(self, query_object: QueryObject, X_BS: RigidTransform) -> "float | np.ndarray":
+        """The skin's share of the indentation seen from the sensor at X_BS: one number where every
+        object has the same (1 where all are rigid), else a map (float32) over the depth image."""
+        self._read(query_object.inspector())
+        if self._uniform is not None:
+            return self._uniform
+        labels = self._probe.render_labels(query_object, X_BS)
+        shares = np.ones(labels.shape, np.float32)
+        for label, share in self._shares.items():
+            shares[labels == label] = share
+        return shares
+
+
 def EnsureHydroelastic(scene_graph, source_id, geometry_ids: Iterable[GeometryId],
                        resolution_hint: float = 0.005) -> list[GeometryId]:
     """Gives rigid hydroelastic properties to object geometries that have none, so that the
-    TacTip's contact force is defined on any object; returns the ids it changed."""
+    TacTip's contact force is defined on any object, and marks the compliant ones
+    (:data:`COMPLIANT_OBJECT`), so that the sensor senses their compliance; returns the ids it
+    changed."""
     from pydrake.geometry import AddRigidHydroelasticProperties, ProximityProperties, RoleAssign
 
-    changed = []
+    made_rigid, changed = 0, []
     inspector = scene_graph.model_inspector()
     for geometry_id in geometry_ids:
         properties = inspector.GetProximityProperties(geometry_id)
-        if properties is None or properties.HasProperty("hydroelastic", "compliance_type"):
+        if properties is None or properties.HasProperty(*COMPLIANT_OBJECT):
             continue
         updated = ProximityProperties(properties)
-        AddRigidHydroelasticProperties(resolution_hint, updated)
+        if not properties.HasProperty("hydroelastic", "compliance_type"):
+            AddRigidHydroelasticProperties(resolution_hint, updated)
+            made_rigid += 1
+        elif properties.HasProperty("hydroelastic", "hydroelastic_modulus"):
+            updated.AddProperty(*COMPLIANT_OBJECT, True)
+        else:
+            continue  # rigid already
         scene_graph.AssignRole(source_id, geometry_id, updated, RoleAssign.kReplace)
         changed.append(geometry_id)
-    if changed:
+    if made_rigid:
         logger.info("gave %d object geometr%s rigid hydroelastic properties (for the contact force)",
-                    len(changed), "y" if len(changed) == 1 else "ies")
+                    made_rigid, "y" if made_rigid == 1 else "ies")
     return changed
 
 

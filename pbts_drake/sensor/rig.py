@@ -107,10 +107,8 @@ class TactipRig:
         return frame
 
     def indentation_at_pins(self, X_BS: RigidTransform) -> np.ndarray:
-        """The raw indentation (m) along each pin's ray, from the depth probe (no smoothing)."""
-        probe = self.sensor.probe
-        query = self._place(X_BS)
-        return self.sensor.PinIndentation(query, X_BS, probe.indentation(probe.render(query, X_BS)))
+        """The skin's raw indentation (m) along each pin's ray, from the depth probe (no smoothing)."""
+        return self.sensor.SensedIndentation(self._place(X_BS), X_BS)[1]
 
     def force(self, X_BS: RigidTransform) -> np.ndarray:
         """Hydroelastic contact force on the dome at X_BS (N, in S)."""

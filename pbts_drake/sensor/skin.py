@@ -196,6 +196,12 @@ class SkinModel:
             torsion *= decay
         return SkinState(shear, torsion, RigidTransform(X_BS), in_contact)  # a copy: X_BS may be a port's cache
 
+    def pin_share(self, share: np.ndarray) -> np.ndarray:
+        """A per-pixel share map (see contact.ObjectCompliance) at the pins: the nearest pixel's,
+        so that a pin takes the share of one object."""
+        return cv2.remap(share, self._pin_map_u, self._pin_map_v, cv2.INTER_NEAREST,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=1.0)[0]
+
     def pin_indentation(self, indentation: np.ndarray) -> np.ndarray:
         """The indentation map sampled along each pin's ray (m)."""
         return self.sample_pins(indentation)

@@ -11,7 +11,7 @@ from pydrake.systems.framework import Context, LeafSystem, State
 from pydrake.systems.sensors import ImageGrey8U
 
 from pbts_drake.sensor.config import SimTactip
-from pbts_drake.sensor.contact import DepthProbe, contact_force, refine_along_rays
+from pbts_drake.sensor.contact import DepthProbe, ObjectCompliance, contact_force, refine_along_rays
 from pbts_drake.sensor.image_processing import process_cropped
 from pbts_drake.sensor.rendering import CameraRenderer
 from pbts_drake.sensor.skin import SkinModel, SkinState
@@ -44,9 +44,10 @@ class TactipSensor(LeafSystem):
 
     At the start and every ``frame_period_sec`` (``frame_lead_sec`` ahead of the period's
     multiples, so that a controller at the same period reads the frame of where the arm now is)
-    it renders the object's depth from the dome centre, turns it into
-    skin indentation, advances the skin's shear state, moves the 127 markers, draws the camera
-    frame and processes it with the shared OpenCV pipeline. The image outputs hold the last frame.
+    it renders the object's depth from the dome centre, turns it into skin indentation (the
+    skin's share of the overlap, against a compliant object), advances the skin's shear state,
+    moves the 127 markers, draws the camera frame and processes it with the shared OpenCV
+    pipeline. The image outputs hold the last frame.
     With ``simulate_images`` false it has no periodic frames: it holds the rest frame until
     :meth:`CaptureFrame` takes one. ``contact_force`` is the hydroelastic force on the dome (N, in
     S), evaluated from the current geometry when asked for.
@@ -84,6 +85,7 @@ class TactipSensor(LeafSystem):
         self._camera = CameraRenderer(config)
         self._dome_ids = list(dome_geometry_ids)
         self._refine_ids = frozenset(refine_on) if refine_on else None
+        self._compliance = ObjectCompliance(self._probe, self._dome_ids)
         self._period = config.frame_period_sec
         n = self._skin.num_pins
         self._query_port = self.DeclareAbstractInputPort("query_object", AbstractValue.Make(QueryObject()))
@@ -152,19 +154,44 @@ class TactipSensor(LeafSystem):
     def CalcFrame(self, query_object: QueryObject, X_BS: RigidTransform, skin_state: SkinState,
                   index: int) -> tuple[TactipFrame, SkinState]:
         """One frame from the geometry: the new frame and the advanced skin state."""
-        indentation = self._probe.indentation(self._probe.render(query_object, X_BS))
-        pins = self.PinIndentation(query_object, X_BS, indentation)
+        geometric, share = self._overlap(query_object, X_BS)
+        indentation = self._sensed(geometric, share)
+        pins = self.PinIndentation(query_object, X_BS, geometric, share)
         new_state = self._skin.update_state(skin_state, indentation, X_BS, self._period)
         return self._render(indentation, new_state, X_BS, index, pins), new_state
 
-    def PinIndentation(self, query_object: QueryObject, X_BS: RigidTransform, indentation: np.ndarray) -> np.ndarray:
-        """Indentation along each pin's ray (m): the rendered map, refined on primitives."""
-        pins = self._skin.pin_indentation(indentation)
-        if self._refine_ids is None or not np.any(pins > 0):
-            return pins
-        C_B = X_BS @ np.array([0.0, 0.0, self._probe.radius])
-        directions_B = self._skin.directions @ X_BS.rotation().matrix().T
-        return refine_along_rays(query_object, self._refine_ids, C_B, directions_B, pins, self._probe.radius)
+    def _overlap(self, query_object: QueryObject, X_BS: RigidTransform) -> tuple[np.ndarray, "float | np.ndarray"]:
+        """The geometric indentation map (m) and the skin's share of it (see ObjectCompliance)."""
+        geometric = self._probe.indentation(self._probe.render(query_object, X_BS))
+        share = self._compliance.share(query_object, X_BS) if np.any(geometric > 0) else 1.0
+        return geometric, share
+
+    @staticmethod
+    def _sensed(geometric: np.ndarray, share: "float | np.ndarray") -> np.ndarray:
+        """The skin's indentation map: its share of the geometric one (that array itself on rigid
+        objects, so that their numbers are untouched)."""
+        if isinstance(share, float) and share == 1.0:
+            return geometric
+        return (geometric * share).astype(np.float32, copy=False)
+
+    def SensedIndentation(self, query_object: QueryObject, X_BS: RigidTransform) -> tuple[np.ndarray, np.ndarray]:
+        """The skin's indentation (m): the map over the depth image and the values along the pins'
+        rays."""
+        geometric, share = self._overlap(query_object, X_BS)
+        return self._sensed(geometric, share), self.PinIndentation(query_object, X_BS, geometric, share)
+
+    def PinIndentation(self, query_object: QueryObject, X_BS: RigidTransform, geometric: np.ndarray,
+                       share: "float | np.ndarray" = 1.0) -> np.ndarray:
+        """The skin's indentation along each pin's ray (m): the geometric map, refined on
+        primitives, times the skin's ``share`` there (one number, or a map like ``geometric``)."""
+        pins = self._skin.pin_indentation(geometric)
+        if self._refine_ids is not None and np.any(pins > 0):
+            C_B = X_BS @ np.array([0.0, 0.0, self._probe.radius])
+            directions_B = self._skin.directions @ X_BS.rotation().matrix().T
+            pins = refine_along_rays(query_object, self._refine_ids, C_B, directions_B, pins, self._probe.radius)
+        if isinstance(share, float):
+            return pins if share == 1.0 else pins * share
+        return pins * self._skin.pin_share(share)
 
     def CaptureFrame(self, context: Context, draw: bool = True, noise_key: "int | None" = None) -> TactipFrame:
         """Takes a frame now, from the present inputs, into ``context`` (for procedures that
@@ -173,12 +200,13 @@ class TactipSensor(LeafSystem):
         frame is kept). ``noise_key`` seeds this frame's camera noise (default: the frame index)."""
         query_object, X_BS = self._query_port.Eval(context), self._pose_port.Eval(context)
         previous = self._frame(context)
-        indentation = self._probe.indentation(self._probe.render(query_object, X_BS))
+        geometric, share = self._overlap(query_object, X_BS)
+        indentation = self._sensed(geometric, share)
         skin_state = self._skin.update_state(self.GetSkinState(context), indentation, X_BS, self._period)
         context.SetAbstractState(self._skin_index, skin_state)
         if not draw:
             return previous
-        pins = self.PinIndentation(query_object, X_BS, indentation)
+        pins = self.PinIndentation(query_object, X_BS, geometric, share)
         index = previous.index + 1
         frame = self._render(indentation, skin_state, X_BS, index if noise_key is None else noise_key, pins)
         frame.index = index
