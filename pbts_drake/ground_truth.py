@@ -12,16 +12,36 @@ Surface feature
 Edge feature (prisms: side walls parallel to the model's +z axis, the "up" direction n)
     The object's extent along n comes from its oriented bounding boxes (``ComputeObbInWorld``).
     p is moved down along n by a probe depth (default: the smaller of 10 mm and half the
-    object's thickness) to q, inside the slab; there the signed distance to the object is the
+    object's thickness) to q, kept at least that depth (at most half the thickness) inside the
+    slab however high or low the sensor is; there the signed distance to the object is the
     in-plane distance to the side wall and its gradient g is the outward wall normal. Above the
     wall point, from a point just inside it and above the object, the signed distance finds the
     top surface and its normal. F has its origin on the rim, z = the top surface's normal there,
     x = g made orthogonal to z (the outward edge normal in the top face), y = z x x (along the
     edge), giving F_P_S = (x, 0, z; alpha, beta, gamma) (eq. 5). A rounded rim (a lid's fillet)
-    is stepped over: the top is sought further in until its normal settles, and the rim is the
-    top's tangent plane extended to the wall. A flat top gives z = n; a
-    curved top (the saddle and wave edges, "3D edges") tilts F with the surface. Where the
-    probe's nearest surface is not a side wall, the ground truth is unknown (``None``).
+    is stepped over: the top is sought further in until its normal settles, and the rim is where
+    the top's tangent plane meets the wall above the wall point. A flat top gives z = n; a curved
+    top (the saddle and wave edges, "3D edges") tilts F with the surface.
+
+Corners: F is the nearest feature's frame
+    F belongs to the point of the object nearest to the probe, with the signed distance's gradient
+    there as its normal. Outside a convex corner that point is the corner itself and the normal
+    points from it to the probe, so F turns about the corner as the sensor goes round it; inside,
+    and at a concave corner, it is the foot on the nearer wall (on the bisector, either wall, as the
+    query finds it). On the surface itself (|d| < 10 um) the gradient is not defined at a corner or
+    a mesh edge (Drake returns an arbitrary direction there), so the normal is the gradient
+    averaged over a 0.05 mm ring (edge, in the plane normal to n) or cross (surface) about the
+    point: a wall's own normal, and at a symmetric corner the bisector of its two walls' normals.
+    The top is sought inward along the negated averaged normal at the wall point (into the corner
+    at a corner, where the probe's own normal may point past it); an inset that leaves a narrow top
+    (near a sharp point) ends the search.
+
+Where it is undefined
+    An edge has no frame where the probe is nearer the top or bottom face than any wall (the sensor
+    more than the probe depth, 10 mm by default, in from every wall) or no top is found above the
+    wall: ``CalcContactFrame`` returns ``None``. Nothing here raises for a sensor pose;
+    :class:`NoGroundTruth` is a configuration error (no geometry, a half space for an edge, a probe
+    deeper than the object).
 """
 
 from __future__ import annotations
@@ -34,7 +54,13 @@ from pydrake.math import RigidTransform, RotationMatrix
 
 
 class NoGroundTruth(RuntimeError):
-    """Raised where the contact frame is not defined by the geometry (e.g. no geometry at all)."""
+    """The ground truth cannot be set up for this object and feature (a configuration error)."""
+
+
+#: Within this distance of the surface the signed distance's own gradient is not used (m).
+_ON_SURFACE = 1e-5
+#: Radius of the ring (edge) or cross (surface) over which the gradient is averaged there (m).
+_AVERAGING_RADIUS = 5e-5
 
 
 def _nearest(query_object: QueryObject, p_BQ: np.ndarray, geometry_ids: frozenset):
@@ -45,6 +71,19 @@ def _nearest(query_object: QueryObject, p_BQ: np.ndarray, geometry_ids: frozense
     return nearest
 
 
+def _averaged_gradient(query_object: QueryObject, p_BQ: np.ndarray, geometry_ids: frozenset,
+                       directions: np.ndarray) -> Optional[np.ndarray]:
+    """The signed distance's gradient at ``p_BQ`` as a central difference over the symmetric set
+    ``directions`` (unit rows) at ``_AVERAGING_RADIUS``: defined at corners and on mesh edges too."""
+    gradient = np.zeros(3)
+    for u in directions:
+        hit = _nearest(query_object, p_BQ + _AVERAGING_RADIUS * u, geometry_ids)
+        if hit is None:
+            return None
+        gradient += hit.distance * u
+    return _unit(gradient)
+
+
 def _unit(v: np.ndarray) -> Optional[np.ndarray]:
     norm = np.linalg.norm(v)
     return None if norm < 1e-9 else v / norm
@@ -53,6 +92,9 @@ def _unit(v: np.ndarray) -> Optional[np.ndarray]:
 def _frame(origin: np.ndarray, x_axis: np.ndarray, z_axis: np.ndarray) -> RigidTransform:
     y_axis = np.cross(z_axis, x_axis)
     return RigidTransform(RotationMatrix(np.column_stack([x_axis, y_axis, z_axis])), origin)
+
+
+_CROSS = np.vstack([np.eye(3), -np.eye(3)])
 
 
 class SurfaceGroundTruth:
@@ -69,7 +111,10 @@ class SurfaceGroundTruth:
         nearest = _nearest(query_object, p, self._ids)
         if nearest is None:
             return None
-        z_axis = _unit(np.asarray(nearest.grad_W).reshape(3))
+        if abs(nearest.distance) < _ON_SURFACE:
+            z_axis = _averaged_gradient(query_object, p, self._ids, _CROSS)
+        else:
+            z_axis = _unit(np.asarray(nearest.grad_W).reshape(3))
         if z_axis is None:
             return None
         x_S = X_BS.rotation().col(0)
@@ -82,7 +127,8 @@ class SurfaceGroundTruth:
 class EdgeGroundTruth:
     """Contact frame of the top edge of a prism-like object, nearest to the sensor apex."""
 
-    _INSETS = (0.5e-3, 1e-3, 2e-3, 4e-3, 8e-3)  # where the top surface is sought, inside the wall (m)
+    _INSETS = (0.05e-3, 0.5e-3, 1e-3, 2e-3, 4e-3, 8e-3)  # where the top is sought, inside the wall (m)
+    _RING_POINTS = 8  # directions of the averaging ring
 
     def __init__(self, geometry_ids: Sequence[GeometryId], top_normal_B: np.ndarray,
                  probe_depth: Optional[float] = None):
@@ -94,6 +140,12 @@ class EdgeGroundTruth:
             raise ValueError("the top-face normal must be non-zero")
         self._probe_depth = probe_depth
         self._slab: Optional[tuple[float, float, float]] = None  # (top, bottom, probe depth) along n
+        e1 = _unit(np.cross(self._n, [1.0, 0, 0]))
+        if e1 is None:
+            e1 = _unit(np.cross(self._n, [0, 1.0, 0]))
+        e2 = np.cross(self._n, e1)
+        angles = 2 * np.pi * np.arange(self._RING_POINTS) / self._RING_POINTS
+        self._ring = np.outer(np.cos(angles), e1) + np.outer(np.sin(angles), e2)  # in the plane normal to n
 
     def _calc_slab(self, query_object: QueryObject) -> tuple[float, float, float]:
         heights = []
@@ -124,8 +176,9 @@ class EdgeGroundTruth:
             if hit is None:
                 return None
             if hit.distance < 1e-6:
-                # The gradient on the surface itself is ill-defined on a mesh: take it just above.
-                above = _nearest(query_object, p + 1e-4 * n, self._ids)
+                # The gradient on the surface itself is ill-defined on a mesh: take it just above
+                # (close enough that a rim nearby, at a narrow point of the top, is not nearer).
+                above = _nearest(query_object, p + 1e-6 * n, self._ids)
                 normal = None if above is None else _unit(np.asarray(above.grad_W).reshape(3))
                 if normal is None or normal.dot(n) < 0.3:
                     return None
@@ -141,42 +194,65 @@ class EdgeGroundTruth:
             self._slab = self._calc_slab(query_object)
         return self._slab[0]
 
+    def _wall_normal(self, query_object: QueryObject, point: np.ndarray) -> Optional[np.ndarray]:
+        """The averaged outward wall normal at ``point`` in the plane normal to n (module docstring)."""
+        gradient = _averaged_gradient(query_object, point, self._ids, self._ring)
+        return None if gradient is None else _unit(gradient - gradient.dot(self._n) * self._n)
+
+    def _top_inside(self, query_object: QueryObject, wall_point: np.ndarray, inward: np.ndarray, top: float):
+        """(point, normal) of the top surface, sought at growing insets from ``wall_point`` along
+        ``inward`` until its normal settles (a rounded rim is stepped over, and insets that leave
+        a narrow top end the search); None where none of them is over the top."""
+        found = []
+        for inset in self._INSETS:
+            surface = self._surface_below(query_object, wall_point + inset * inward, top)
+            if surface is None:
+                if found:
+                    break
+                continue
+            found.append(surface)
+            if len(found) >= 2 and found[-2][1].dot(found[-1][1]) > np.cos(np.radians(2.0)):
+                found.pop()
+                break
+        return found[-1] if found else None
+
     def CalcContactFrame(self, query_object: QueryObject, X_BS: RigidTransform) -> Optional[RigidTransform]:
         """X_BF for the sensor at X_BS, or None where the nearest edge is not determined."""
         top = self.top_height(query_object)
         _, bottom, depth = self._slab
         n = self._n
         p = X_BS.translation()
-        probe_height = min(max(p.dot(n) - depth, bottom + 1e-4), top - 1e-4)
+        # At least the probe depth (or half the thickness) from the top and bottom faces, however
+        # high or low the sensor is, so that the probe's nearest surface is a wall within that range.
+        margin = min(depth, 0.5 * (top - bottom))
+        probe_height = min(max(p.dot(n) - depth, bottom + margin), top - margin)
         q = p - (p.dot(n) - probe_height) * n
         nearest = _nearest(query_object, q, self._ids)
         if nearest is None:
             return None
-        grad = np.asarray(nearest.grad_W).reshape(3)
-        # The nearest surface must be a side wall, not the top or bottom face (|grad . n| ~ 1). The
-        # bound allows for a probe that lies on a mesh wall itself, where the gradient tilts a little.
-        if abs(grad.dot(n)) > 1e-3:
-            return None
-        wall_normal = _unit(grad - grad.dot(n) * n)
-        if wall_normal is None:
-            return None
-        wall_point = q - nearest.distance * wall_normal
-        # The top surface above the wall, at growing insets from it until its normal settles: a
-        # rounded (filleted) rim is stepped over, and the rim is the top's tangent plane extended
-        # to the wall (the edge of the flat part).
-        found = []
-        for inset in self._INSETS:
-            surface = self._surface_below(query_object, wall_point - inset * wall_normal, top)
-            if surface is None:
+        if abs(nearest.distance) < _ON_SURFACE:  # on the wall: there the gradient is averaged
+            wall_normal = averaged_normal = self._wall_normal(query_object, q)
+            if wall_normal is None:
                 return None
-            found.append((inset, *surface))
-            if len(found) >= 2 and found[-2][2].dot(found[-1][2]) > np.cos(np.radians(2.0)):
-                found.pop()
-                break
-        inset, top_point, z_axis = found[-1]
+            wall_point = q
+        else:
+            grad = np.asarray(nearest.grad_W).reshape(3)
+            # The nearest surface must be a side wall, not the top or bottom face (|grad . n| ~ 1).
+            if abs(grad.dot(n)) > 1e-3:
+                return None
+            wall_normal = _unit(grad - grad.dot(n) * n)
+            if wall_normal is None:
+                return None
+            wall_point = q - nearest.distance * wall_normal
+            averaged_normal = self._wall_normal(query_object, wall_point)
+        # Inward along the averaged normal: the wall's own normal, or at a corner into the corner.
+        surface = None if averaged_normal is None else self._top_inside(query_object, wall_point, -averaged_normal, top)
+        if surface is None:
+            return None
+        top_point, z_axis = surface
         x_axis = _unit(wall_normal - wall_normal.dot(z_axis) * z_axis)
         if x_axis is None:
             return None
-        # Back out to the wall along the top surface's tangent plane.
-        rim = top_point + (inset / x_axis.dot(wall_normal)) * x_axis
+        # The rim straight above the wall point, on the top's tangent plane (the edge of its flat part).
+        rim = wall_point + ((top_point - wall_point).dot(z_axis) / n.dot(z_axis)) * n
         return _frame(rim, x_axis, z_axis)

@@ -10,7 +10,7 @@ from pydrake.systems.framework import DiagramBuilder
 from pbts_drake.ground_truth import EdgeGroundTruth, NoGroundTruth, SurfaceGroundTruth
 from pbts_drake.paths import add_package
 from pbts_drake.pose import from_transform, to_transform
-from pbts_drake.systems.contact_frame_ground_truth import ContactFrameGroundTruth
+from pbts_drake.systems.contact_frame_ground_truth import ContactFrameGroundTruth, IsDefined
 
 from unshipped_objects import write_trefoil
 
@@ -152,16 +152,24 @@ def test_surface_on_a_non_convex_mesh_wall(tmp_path):
     assert pose[2] == pytest.approx(_trefoil_distance_mm(p_xy), abs=0.05)
 
 
-def test_ground_truth_system_reports_nan_where_unknown(disk):
+def test_ground_truth_system_reports_nan_and_a_flag_where_unknown(disk):
     query, ids = disk
     system = ContactFrameGroundTruth(EdgeGroundTruth(ids, np.array([0, 0, 1.0])))
     context = system.CreateDefaultContext()
     system.GetInputPort("query_object").FixValue(context, query)
     system.GetInputPort("X_BS_measured").FixValue(context, RigidTransform([0.35, 0.02, 0.197]))
     assert np.all(np.isnan(system.GetOutputPort("X_FS_true_vector").Eval(context)))
-    with pytest.raises(NoGroundTruth, match="no contact frame"):
-        system.GetOutputPort("X_FS_true").Eval(context)
+    assert system.GetOutputPort("ground_truth_defined").Eval(context)[0] == 0.0
+    # The poses are all NaN, not an exception: the ground truth never stops a run.
+    for port in ("X_FS_true", "X_BF_true"):
+        X = system.GetOutputPort(port).Eval(context)
+        assert not IsDefined(X) and np.all(np.isnan(X.GetAsMatrix34()))
     # On the rim it is defined.
     system.GetInputPort("X_BS_measured").FixValue(
         context, RigidTransform(RotationMatrix.MakeZRotation(0.3), [0.35 + 0.055 * np.cos(0.3), 0.02 + 0.055 * np.sin(0.3), 0.197]))
     np.testing.assert_allclose(system.GetOutputPort("X_FS_true_vector").Eval(context), [0, 0, -0.003, 0, 0, 0], atol=1e-8)
+    assert system.GetOutputPort("ground_truth_defined").Eval(context)[0] == 1.0
+    X_FS = system.GetOutputPort("X_FS_true").Eval(context)
+    np.testing.assert_allclose(from_transform(X_FS), [0, 0, -3, 0, 0, 0], atol=1e-5)
+    rim = [0.35 + 0.055 * np.cos(0.3), 0.02 + 0.055 * np.sin(0.3), 0.2]
+    np.testing.assert_allclose(system.GetOutputPort("X_BF_true").Eval(context).translation(), rim, atol=1e-8)
