@@ -125,7 +125,8 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None, rec
         builder.Connect(station.GetOutputPort("tactip.tactile_image"), estimator.GetInputPort("tactile_image"))
         builder.Connect(station.GetOutputPort("tactip.in_contact"), estimator.GetInputPort("in_contact"))
     else:
-        estimator = builder.AddNamedSystem("pose_estimator", OracleEstimator(feature))
+        estimator = builder.AddNamedSystem("pose_estimator", OracleEstimator(
+            feature, scenario.experiment.control_period_sec))
         builder.Connect(truth.GetOutputPort("X_FS_true"), estimator.GetInputPort("X_FS_true"))
 
     controller = builder.AddNamedSystem("pbts_controller", PbtsController(
@@ -226,7 +227,8 @@ def Summarize(scenario: Scenario, feature: Feature, recorded: dict[str, np.ndarr
         "settling_steps": SETTLING_STEPS,
         "deviation_from_reference_after_settling": _stats(deviation[SETTLING_STEPS:]),
         "max_abs_depth_error_after_settling_mm": (
-            float(np.nanmax(np.abs(settled[:, 2] - reference[2]))) if len(settled) else None),
+            float(np.nanmax(np.abs(settled[:, 2] - reference[2]))) if np.isfinite(settled[:, 2]).any() else None),
+        "steps_without_ground_truth": int(np.isnan(true).any(axis=1).sum()) if scenario.station.objects else None,
         "contact_path_length_mm": float(np.nansum(steps) * 1e3),
         "force_n": ({"mean": float(np.mean(recorded["force"])), "std": float(np.std(recorded["force"]))}
                     if "force" in recorded and len(recorded["force"]) else None),
