@@ -14,8 +14,11 @@ import shutil
 from datetime import datetime, timezone
 from pathlib import Path
 
-from pbts_drake.experiments.figures import SweepSlopes
-from pbts_drake.experiments.paper import EXPERIMENTS
+import numpy as np
+
+from pbts_drake.experiments.figures import CommandedAxisTilt, SweepSlopes
+from pbts_drake.experiments.paper import EXPERIMENTS, SETTLING_STEPS
+from pbts_drake.experiments.plots import ReadTrajectory
 from pbts_drake.outputs import WriteAtomically
 
 #: What differs from the paper and why, per experiment (our reading of the measured numbers).
@@ -53,6 +56,24 @@ def _extra(name: str, results: dict) -> list[str]:
     if name == "sphere-yaw":
         return ["Loop closure (nearest return to the start after leaving it by 20 mm): "
                 + ", ".join(f"{r['name']} {_fmt(r.get('loop_closure_mm'))} mm" for r in results["runs"]) + "."]
+    if name == "mounting-offset":
+        lines = []
+        for run in results["runs"]:
+            tilt = CommandedAxisTilt(run)
+            turned = np.degrees(np.unwrap(np.arctan2(tilt[:, 1], tilt[:, 0])))
+            magnitude = np.hypot(*tilt.T)[SETTLING_STEPS:]
+            lines.append(f"- {run['name']}: the arm's sensor axis tilts {magnitude.min():.2f}-{magnitude.max():.2f} deg "
+                         f"from the start's, its direction turning {abs(turned[-1] - turned[SETTLING_STEPS]):.0f} deg "
+                         "round the disk.")
+        return lines
+    if name == "planar-edges-vertical":
+        tilts = []
+        for run in results["runs"]:
+            data = ReadTrajectory(Path(run["folder"]) / "trajectory.csv")
+            tilt = np.degrees(np.arccos(np.clip(np.cos(np.radians(data["bs_alpha_deg"]))
+                                                * np.cos(np.radians(data["bs_beta_deg"])), -1, 1)))
+            tilts.append(f"{run['name']} {tilt.max():.4f} deg")
+        return ["Largest tilt of the sensor axis from vertical: " + ", ".join(tilts) + "."]
     if name == "posenet-accuracy":
         lines = ["| feature | component | ours (mean of the sets) | each set | paper |", "|---|---|---|---|---|"]
         for feature, r in results["features"].items():
