@@ -22,7 +22,62 @@ from pbts_drake.experiments.plots import ReadTrajectory
 from pbts_drake.outputs import WriteAtomically
 
 #: What differs from the paper and why, per experiment (our reading of the measured numbers).
-DISCUSSION: dict[str, str] = {}
+DISCUSSION: dict[str, str] = {
+    "sphere-directions": (
+        "The depth stays within about 0.15 mm all the way out, where the paper's drifts to about "
+        "0.4 mm as the tip turns horizontal: our gravity sag is small at these tilts (80 steps "
+        "reach about 30 deg), and the surface PoseNet was trained on curved surfaces as well as "
+        "the flat disk. Roll and pitch biases are a few tenths of a degree, in the paper a few "
+        "degrees."),
+    "sphere-yaw": "As in the paper, the circles close at the apex (to a few tenths of a mm).",
+    "sphere-sweeps": (
+        "Each true component follows its own reference with a slope near 1, the others staying "
+        "within a few tenths; the paper's pitch deviation is smaller than its roll, ours is similar "
+        "for both."),
+    "disk": "Within the paper's bounds on every component.",
+    "disk-sweeps": (
+        "The true x follows r_x with a slope near 1 over the paper's range [-3, 2] mm. The yaw is "
+        "the weak component: off the edge's centre (r_x < 0, the sensor over the top face) the edge "
+        "PoseNet's yaw estimate wanders, and the largest yaw deviation over a lap exceeds the "
+        "paper's 3 deg at some references (docs/tuning_edge_yaw.md has what was tried)."),
+    "surfaces": (
+        "All three traced. The wave's and head's steep flanks give the largest angular deviations "
+        "(several degrees), where the surface curves faster than the PoseNet's training data did."),
+    "planar-edges": (
+        "As in the paper, full 3D control fails at the teardrop's point: the sensor rolls over the "
+        "point, lies on its side and the wrist runs out of range (joint 5). Unlike the paper, the "
+        "spiral is traced in 3D too: our model's inner tip is a 12.5 mm radius cap "
+        "(sdf/objects/README.md), which the edge PoseNet follows; the paper's tip may be sharper."),
+    "planar-edges-vertical": (
+        "With the sensor kept vertical every planar contour is traced all the way round with the "
+        "learned loop, as in the paper. The large yaw maxima are at the teardrop's point and the "
+        "volute's corners, where the edge normal turns faster than the servo (it catches up within a "
+        "few steps)."),
+    "edges-3d": (
+        "All three traced. The lid is traced about 2 mm inward of its rim: its top edge is rounded "
+        "(5 mm radius), and the edge PoseNet, trained on the disk's square edge, reads the rounded "
+        "profile as an edge further in than the ground truth's rim (where the top's tangent plane "
+        "meets the wall). The wave edge's pitch is "
+        "biased by several degrees where its top slopes."),
+    "soft-brain": (
+        "The brain is softer than the TacTip's skin (hydroelastic modulus 5e4 Pa against 1e5), so "
+        "it takes two thirds of the shared deformation. The learned loop, trained on rigid objects, "
+        "holds the sensed depth at 3 mm and so presses several millimetres further into the brain's "
+        "undeformed surface than into a rigid object; the oracle (the geometric ground truth) holds "
+        "3 mm. The paper does not report its depth on the brain."),
+    "mounting-offset": (
+        "As in the paper's Fig. 12c: with a 1.5 deg mounting error the arm does not know, the arm's "
+        "sensor axis tilts 1.5 deg and the tilt's direction turns once round as the wrist goes round "
+        "the disk, while the true sensor stays normal to the edge (the oracle: true roll and pitch "
+        "within 0.13 deg). With the error entered as the TCP calibration there is no precession."),
+    "posenet-accuracy": (
+        "The shipped models meet the paper's MAE on every component, as the mean of three fresh test "
+        "sets (seeds 1001-1003, not the training seed)."),
+    "shear": (
+        "A small study (1000 training samples, 90 s of training each) on the CPU: the network "
+        "trained with the unlabelled displacement is the better one on test data with displacement, "
+        "as the paper argues."),
+}
 
 
 def _fmt(value, digits: int = 2) -> str:
