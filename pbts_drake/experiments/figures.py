@@ -210,12 +210,16 @@ def MountingOffsetFigure(results: dict, folder: Path, overwrite: bool = False) -
     for run in results["runs"]:
         tilt = CommandedAxisTilt(run)
         line = "-" if "uncalibrated" in run["name"] else ":"
-        axes[0].plot(np.hypot(*tilt.T), linestyle=line, label=f"{run['name']}: |tilt|")
+        if "uncalibrated" in run["name"]:  # the precession: the tilt's two components in B
+            axes[0].plot(tilt[:, 0], label=f"{run['name']}: x")
+            axes[0].plot(tilt[:, 1], label=f"{run['name']}: y")
+        else:
+            axes[0].plot(np.hypot(*tilt.T), linestyle=line, label=f"{run['name']}: |tilt|")
         data = ReadTrajectory(Path(run["folder"]) / "trajectory.csv")
         true_tilt = np.degrees(np.arccos(np.cos(np.radians(data["true_alpha_deg"]))
                                          * np.cos(np.radians(data["true_beta_deg"]))))
         axes[1].plot(true_tilt, linestyle=line, label=run["name"])
-    axes[0].set(title="arm's sensor axis: tilt from the start (deg)", xlabel="step")
+    axes[0].set(title="arm's sensor axis: tilt from the start, in B (deg)", xlabel="step")
     axes[1].set(title="true sensor tilt from the edge's normal (deg)", xlabel="step")
     for ax in axes:
         ax.grid(True, alpha=0.3)
