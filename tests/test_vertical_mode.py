@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from pydrake.math import RigidTransform
 from scipy.spatial.transform import Rotation
+from test_pbts_controller import command, out6
 
 from pbts_drake.experiments.plots import ReadTrajectory
 from pbts_drake.experiments.servo import RunServo
@@ -20,7 +21,6 @@ from pbts_drake.systems.pbts_controller import PbtsController, project_to_vertic
 
 MM = 1e-3
 DEG = np.pi / 180
-TO_SI = np.array([MM, MM, MM, DEG, DEG, DEG])
 SETTLE = 10
 # A vertical sensor pose in B (pointing straight down, yawed) and a tilted one.
 B_P_S_VERTICAL = np.array([400.0, 20.0, 200.0, 0.0, 0.0, 60.0])
@@ -39,15 +39,6 @@ def make(vertical=True, X0=None, **overrides):
 def fix(controller, context, estimate6, measured6):
     controller.GetInputPort("X_FS_estimated").FixValue(context, to_transform(estimate6))
     controller.GetInputPort("X_BS_measured").FixValue(context, to_transform(measured6))
-
-
-def out6(controller, context, name):
-    """A 6-vector output in paper units (mm, deg)."""
-    return controller.GetOutputPort(name).Eval(context) / TO_SI
-
-
-def command(controller, context):
-    return controller.GetOutputPort("X_BS_command").Eval(context)
 
 
 def update(controller, context):
