@@ -1,8 +1,7 @@
 """The station: the one swap point between simulation and hardware.
 
 ``MakeStation(config, meshcat=None)`` builds a Diagram from a :class:`~pbts_drake.scenario.StationConfig`
-whose exported ports are the same whatever drives the arm and whatever senses (but for the
-evaluation-only ``tactip.X_BS_true``, which a real rig cannot know):
+whose exported ports are the same whatever drives the arm and whatever senses:
 
 - input ``irb120.X_BS_command``: the commanded sensor pose in the base frame B;
 - outputs ``irb120.X_BS_measured`` (RigidTransform), ``irb120.q_measured`` (6, rad) and
@@ -10,9 +9,10 @@ evaluation-only ``tactip.X_BS_true``, which a real rig cannot know):
 - outputs ``tactip.camera_image``, ``tactip.tactile_image``, ``tactip.marker_positions``,
   ``tactip.in_contact``, ``tactip.contact_force``: the sensor contract (simulated or real);
 - output ``query_object``: SceneGraph queries on the arm, sensor and objects (ground truth);
-- output ``tactip.X_BS_true`` (RigidTransform), where the arm or the sensor is simulated: where
-  the sensor really is, the plant's sensor frame at the measured joints with the physical
-  ``mount.mounting_offset``, for evaluation (a real arm with a real camera has no such port).
+- output ``tactip.X_BS_true`` (RigidTransform), for evaluation: where the arm or the sensor is
+  simulated, where the sensor really is (the plant's sensor frame at the measured joints with the
+  physical ``mount.mounting_offset``); on a real rig (real arm and camera), which cannot know
+  that, the arm's measured pose.
 
 Two kinematics of the sensor frame S: the arm's (``MakeKinematics``: the nominal mount corrected
 by the known ``mount.tcp_calibration``), which the drivers' IK, FK (``X_BS_measured``) and RAPID
@@ -168,10 +168,8 @@ def StationDriver(station: Diagram) -> ArmDriverSystem:
 
 
 def EvaluationSensorPose(station: Diagram) -> OutputPort:
-    """The sensor pose to evaluate against: ``tactip.X_BS_true`` where the station simulates it,
-    else (a real rig) the arm's ``irb120.X_BS_measured``."""
-    name = TRUE_POSE_PORT if station.HasOutputPort(TRUE_POSE_PORT) else "irb120.X_BS_measured"
-    return station.GetOutputPort(name)
+    """The sensor pose to evaluate against (``tactip.X_BS_true``, see module docstring)."""
+    return station.GetOutputPort(TRUE_POSE_PORT)
 
 
 def StationSensor(station: Diagram) -> LeafSystem:
@@ -308,12 +306,11 @@ def MakeStation(config: StationConfig, meshcat: Optional[Meshcat] = None, *,
         to_geometry = builder.AddNamedSystem("plant_geometry", MultibodyPositionToGeometryPose(plant))
         builder.Connect(driver.GetOutputPort("q_measured"), to_geometry.get_input_port())
         builder.Connect(to_geometry.get_output_port(), scene_graph.get_source_pose_port(plant.get_source_id()))
-    X_BS_true = X_BS_true_start = None
-    if config.simulated_arm or config.simulated_sensor:  # the plant knows where the sensor really is
-        physical = MakeKinematics(config, physical=True)
-        true_pose = builder.AddNamedSystem(TRUE_POSE_NAME, SensorPose(physical))
-        builder.Connect(driver.GetOutputPort("q_measured"), true_pose.get_input_port())
-        X_BS_true, X_BS_true_start = true_pose.get_output_port(), physical.CalcSensorPose(q_start)
+    # Where the plant is the arm or the sensor it knows where the sensor really is; a real rig does not.
+    physical = MakeKinematics(config, physical=config.simulated_arm or config.simulated_sensor)
+    true_pose = builder.AddNamedSystem(TRUE_POSE_NAME, SensorPose(physical))
+    builder.Connect(driver.GetOutputPort("q_measured"), true_pose.get_input_port())
+    X_BS_true, X_BS_true_start = true_pose.get_output_port(), physical.CalcSensorPose(q_start)
     sensor = _SENSORS[type(config.sensor)](config.sensor, config, builder, plant, scene_graph, tactip, objects,
                                            X_BS_true, X_BS_true_start)
     if meshcat is not None:
@@ -327,8 +324,7 @@ def MakeStation(config: StationConfig, meshcat: Optional[Meshcat] = None, *,
     for name in SENSOR_OUTPUT_PORTS:
         builder.ExportOutput(sensor.GetOutputPort(name), f"tactip.{name}")
     builder.ExportOutput(scene_graph.get_query_output_port(), "query_object")
-    if X_BS_true is not None:
-        builder.ExportOutput(X_BS_true, TRUE_POSE_PORT)
+    builder.ExportOutput(X_BS_true, TRUE_POSE_PORT)
     station = builder.Build()
     station.set_name("station")
     return station

@@ -118,16 +118,19 @@ def test_the_station_exports_where_the_sensor_really_is():
     np.testing.assert_allclose(from_transform(X_BS_true), config.start_pose, atol=1e-6)
 
 
-def test_a_real_rig_has_no_true_pose_and_is_evaluated_on_the_measured_one(tmp_path):
+def test_a_real_rig_is_evaluated_on_the_arms_measured_pose(tmp_path):
     video = tmp_path / "grey.avi"
     writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"FFV1"), 10.0, (640, 480), False)
     for _ in range(2):
         writer.write(np.full((480, 640), 128, np.uint8))
     writer.release()
-    station = MakeStation(StationConfig(sensor=TactipCamera(source=str(video)),
+    mount = SensorMount(mounting_offset=[0.0, 0.0, 0.0, 1.5, 0.0, 0.0])  # a sim parameter: a real rig cannot know it
+    station = MakeStation(StationConfig(sensor=TactipCamera(source=str(video)), mount=mount,
                                         driver=Irb120RapidDriver(host="127.0.0.1", port=1)))
-    assert not station.HasOutputPort(TRUE_POSE_PORT)
-    assert EvaluationSensorPose(station).get_name() == "irb120.X_BS_measured"
+    assert EvaluationSensorPose(station).get_name() == TRUE_POSE_PORT  # the same ports as every station
+    context = station.CreateDefaultContext()
+    X_BS_true = EvaluationSensorPose(station).Eval(context)
+    assert X_BS_true.IsNearlyEqualTo(station.GetOutputPort("irb120.X_BS_measured").Eval(context), 1e-12)
 
 
 def test_the_rapid_driver_sets_the_calibrated_tcp_not_the_mounting_error():
