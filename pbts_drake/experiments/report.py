@@ -36,10 +36,14 @@ DISCUSSION: dict[str, str] = {
         "for both."),
     "disk": "Within the paper's bounds on every component.",
     "disk-sweeps": (
-        "The true x follows r_x with a slope near 1 over the paper's range [-3, 2] mm. The yaw is "
-        "the weak component: off the edge's centre (r_x < 0, the sensor over the top face) the edge "
-        "PoseNet's yaw estimate wanders, and the largest yaw deviation over a lap exceeds the "
-        "paper's 3 deg at some references (docs/tuning_edge_yaw.md has what was tried)."),
+        "The true x follows r_x with a slope near 1 over the paper's range [-3, 2] mm, and z and yaw "
+        "follow theirs. The yaw is the weak component: off the edge's centre (r_x < 0, the sensor "
+        "over the top face) the largest yaw deviation over a lap exceeds the paper's 3 deg. The edge "
+        "PoseNet's yaw estimate is biased there (up to -3.6 deg at r_x = -1) and noisier (s.d. "
+        "2.4-3.2 deg against 0.9 at r_x = 0): the servo's skin state (shear and twist at their "
+        "friction limits) is rare in the paper's uniform training data. Fine-tuning on data taken in "
+        "that state halves the bias but does not yet hold the yaw within 4 deg at every r_x "
+        "(docs/tuning_edge_yaw.md)."),
     "surfaces": (
         "All three traced. The wave's and head's steep flanks give the largest angular deviations "
         "(several degrees), where the surface curves faster than the PoseNet's training data did."),
