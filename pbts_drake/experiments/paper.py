@@ -285,7 +285,7 @@ def _shear(ctx: Context, folder: Path) -> dict:
     from pbts_drake.experiments.shear_study import ShearStudy
 
     sizes = dict(n_train=60, n_val=30, n_test=40, time_limit_s=5) if ctx.quick else \
-        dict(n_train=1000, n_val=300, n_test=500, time_limit_s=90)
+        dict(n_train=1500, n_val=500, n_test=1000, time_limit_s=150)
     return ShearStudy("surface", folder, seed=500, progress=ctx.progress, overwrite=ctx.overwrite, **sizes)
 
 

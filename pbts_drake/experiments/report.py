@@ -78,9 +78,11 @@ DISCUSSION: dict[str, str] = {
         "The shipped models meet the paper's MAE on every component, as the mean of three fresh test "
         "sets (seeds 1001-1003, not the training seed)."),
     "shear": (
-        "A small study (1000 training samples, 90 s of training each) on the CPU: the network "
-        "trained with the unlabelled displacement is the better one on test data with displacement, "
-        "as the paper argues."),
+        "A small study on the CPU (1500 training samples and 150 s of training each, against the "
+        "paper's 5000 on a GPU): the network trained with the unlabelled displacement is 1.5-2 times "
+        "better on test data with displacement, as the paper argues. The margin needs training to get "
+        "far enough: with 1000 samples and 90 s each, both networks were undertrained and came out "
+        "within 10 % of each other."),
 }
 
 
