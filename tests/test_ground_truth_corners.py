@@ -9,21 +9,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pydrake.math import RigidTransform, RotationMatrix
-from pydrake.multibody.parsing import Parser
-from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
 from pydrake.systems.analysis import Simulator
-from pydrake.systems.framework import DiagramBuilder
 
 from pbts_drake.experiments.plots import ReadTrajectory
 from pbts_drake.experiments.servo import RunServo
 from pbts_drake.features import resolve_feature
 from pbts_drake.ground_truth import EdgeGroundTruth
-from pbts_drake.paths import add_package
 from pbts_drake.pose import from_transform, to_transform
 from pbts_drake.scenario import LoadScenario
 from pbts_drake.systems.contact_frame_ground_truth import ContactFrameGroundTruth, IsDefined, UndefinedTransform
 from pbts_drake.systems.oracle_estimator import OracleEstimator
 
+from test_object_library import _scene as object_scene
 from unshipped_objects import write_extruded_mesh
 
 REPO = Path(__file__).resolve().parents[1]
@@ -34,9 +31,6 @@ TEARDROP_MM = np.array([325.0, 0.0])  # objects.yaml: the teardrop's origin in B
 VOLUTE_MM = np.array([317.5, 0.0])
 TIP_STEP = 181  # where the ground truth used to stop the oracle run: the sensor on the point
 
-_KEEP_ALIVE = []  # a QueryObject is valid only while its diagram and context live
-
-
 def _generator():
     spec = importlib.util.spec_from_file_location("make_objects", REPO / "scripts" / "make_objects.py")
     module = importlib.util.module_from_spec(spec)
@@ -46,19 +40,8 @@ def _generator():
 
 
 def _scene(url_or_file, p_BO_mm):
-    builder = DiagramBuilder()
-    plant, scene_graph = AddMultibodyPlantSceneGraph(builder, 0.0)
-    parser = Parser(plant)
-    add_package(parser.package_map())
-    (model,) = parser.AddModels(url=url_or_file) if "://" in url_or_file else parser.AddModels(file_name=url_or_file)
     X_BO = RigidTransform([p_BO_mm[0] * 1e-3, p_BO_mm[1] * 1e-3, TOP_MM * 1e-3])
-    plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("__model__", model), X_BO)
-    plant.Finalize()
-    diagram = builder.Build()
-    context = diagram.CreateDefaultContext()
-    _KEEP_ALIVE.append((diagram, context))
-    query = scene_graph.get_query_output_port().Eval(scene_graph.GetMyContextFromRoot(context))
-    ids = [g for b in plant.GetBodyIndices(model) for g in plant.GetCollisionGeometriesForBody(plant.get_body(b))]
+    _, _, query, ids = object_scene(url_or_file, X_WO=X_BO)
     return query, EdgeGroundTruth(ids, UP)
 
 

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import yaml
 from pydrake.geometry import MakeRenderEngineVtk, RenderEngineVtkParams, Role
+from pydrake.math import RigidTransform
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
 from pydrake.systems.framework import DiagramBuilder
@@ -64,7 +65,9 @@ def read_obj(path: Path):
     return np.array(v), np.array(vn), np.array(f), np.array(fn)
 
 
-def _scene(url, with_renderer=False):
+def _scene(url, with_renderer=False, X_WO=None):
+    """The one model of ``url`` (a package:// URI or a file) welded at ``X_WO``; returns the plant,
+    scene graph, a live QueryObject and the model's collision geometries."""
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlantSceneGraph(builder, 0.0)
     if with_renderer:  # visuals get a perception role: the VTK engine loads (and checks) each mesh
@@ -72,10 +75,10 @@ def _scene(url, with_renderer=False):
     parser = Parser(plant)
     parser.SetStrictParsing()
     add_package(parser.package_map())
-    models = parser.AddModels(url=url)
+    models = parser.AddModels(url=url) if "://" in url else parser.AddModels(file_name=url)
     assert len(models) == 1
     (model,) = models
-    plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("__model__", model))
+    plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("__model__", model), X_WO or RigidTransform())
     plant.Finalize()
     diagram = builder.Build()
     context = diagram.CreateDefaultContext()
