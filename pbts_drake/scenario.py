@@ -467,11 +467,13 @@ def LoadScenario(*, filename: "str | Path | None" = None, data: "str | None" = N
             scenario = yaml_load_typed(filename=str(filename), **kwargs)
         else:
             scenario = yaml_load_typed(data=data, **kwargs)
-    except (RuntimeError, KeyError, TypeError, ValueError, AssertionError, yaml.YAMLError) as e:
+    except (RuntimeError, KeyError, TypeError, ValueError, AttributeError, AssertionError, yaml.YAMLError) as e:
         where = f" (scenario {scenario_name!r})" if scenario_name else ""
         detail = str(e) or type(e).__name__
         if isinstance(e, KeyError) and scenario_name:
             detail = f"no scenario named {scenario_name!r}"
+        elif isinstance(e, AttributeError):  # Drake's reader meets a key that is not text
+            detail = "every key must be a name"
         raise ValueError(f"malformed scenario in {source}{where}: {detail}") from None
     return scenario.validate()
 

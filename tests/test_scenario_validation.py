@@ -252,3 +252,10 @@ def test_object_validate_works_on_its_own():
     assert ObjectSpec().validate() == ObjectSpec()
     with pytest.raises(ValueError, match=r"^file: .*outside the package"):
         ObjectSpec(file=ESCAPE).validate()
+
+
+@pytest.mark.parametrize("text", ["?", "{1: 2}", "{null: 3}"])
+def test_a_mapping_with_keys_that_are_not_names_is_refused(text):
+    """Found by the property test: Drake's loader fails on non-string keys with AttributeError."""
+    with pytest.raises(ValueError, match="malformed scenario"):
+        LoadScenario(data=text)
