@@ -585,20 +585,12 @@ def test_learning_does_not_import_drake():
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
 
 
-def test_predictor_reads_binary_images_through_the_table(trained):
-    """Binary images go through the first-layer table, others through the convolution: both give
-    the network's outputs."""
+def test_predictor_gives_the_networks_outputs_for_binary_and_grey_images(trained):
+    """The frozen inference graph computes the trained network's function on any uint8 image."""
     out, _, _, val_set = trained
     predictor = PosePredictor(out, mirror_average=False, precision="float32")
     binary = val_set.images.numpy()[:8, 0]
     grey = binary // 2  # 0 / 127: not binary
-    _, through_table = predictor._inputs(binary)
-    _, through_table_grey = predictor._inputs(grey)
-    assert through_table and not through_table_grey
-    for value in (1, 254):  # one pixel off the two levels is enough to take the convolution
-        nearly = binary.copy()
-        nearly[3, SIZE // 2, SIZE // 2] = value
-        assert not predictor._inputs(nearly)[1]
     for images in (binary, grey):
         with torch.inference_mode():
             eager = predictor.model(torch.from_numpy(images[:, None])).numpy()

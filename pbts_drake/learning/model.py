@@ -359,24 +359,16 @@ class PoseNet(nn.Module):
         self.head[-1] = kept
         self.n_outputs = n
 
-    def inference_module(self, precision: str = "float32", binary_input: bool = False) -> nn.Module:
+    def inference_module(self, precision: str = "float32") -> nn.Module:
         """This network for inference, computed as conv -> activation -> pool (the paper's order
         and the same function, so that freezing fuses each activation into its convolution), in
         eval mode. ``"float32"`` shares this network's weights; ``"bfloat16"`` runs the conv
         layers on a bfloat16 copy of their weights (the precision autocast trains them in), the
         dense head in float32. With coordinate channels the first layer becomes a one-channel
-        convolution of the image plus the fixed map of its response to the coordinates.
-        ``binary_input``: the module reads the first layer of binarised images looked up in a table
-        instead (:class:`~pbts_drake.learning.binary_input.BinaryInputPoseNet`; 3x3 kernels only)."""
+        convolution of the image plus the fixed map of its response to the coordinates."""
         if precision not in ("float32", "bfloat16"):
             raise ValueError(f"PoseNet.inference_module: precision must be float32 or bfloat16, got {precision!r}")
-        module = _InferenceOrder(self, torch.float32 if precision == "float32" else torch.bfloat16)
-        if binary_input:
-            from pbts_drake.learning.binary_input import BinaryInputPoseNet
-
-            module = BinaryInputPoseNet(module.first_conv, module.features[0], module.position_bias_float32,
-                                        module.features[2:], module.head, module.dtype)
-        return module.eval()
+        return _InferenceOrder(self, torch.float32 if precision == "float32" else torch.bfloat16).eval()
 
     def with_coords(self, images: torch.Tensor) -> torch.Tensor:
         """(N, 1, H, W) float images -> the first layer's input (the coordinate channels appended
@@ -416,7 +408,6 @@ class _InferenceOrder(nn.Module):
                 bias = nn.functional.conv2d(model.coords, first.weight[:, 1:], padding=first.padding)
             layers[0] = image_conv
             position_bias = bias.to(dtype).contiguous(memory_format=torch.channels_last)
-        self.position_bias_float32 = None if position_bias is None else bias  # for the binary-input table
         self.register_buffer("position_bias", position_bias)
         if dtype != torch.float32:
             layers = [copy.deepcopy(layer).to(dtype) for layer in layers]

@@ -16,13 +16,11 @@ import warnings
 from pathlib import Path
 from typing import Any, Mapping
 
-import cv2
 import numpy as np
 import torch
 
 from pbts_drake.learning import COMPONENTS, as_mirror_average
 from pbts_drake.learning.augment import mirror_group
-from pbts_drake.learning.binary_input import window_codes
 from pbts_drake.learning.model import PRECISIONS, resolve_device, resolve_precision
 from pbts_drake.learning.model_folder import load_model
 
@@ -69,13 +67,6 @@ def _sensor_mismatches(expected: Mapping, actual: Mapping, prefix: str = "") -> 
     return out
 
 
-def _is_binary(images: np.ndarray) -> bool:
-    """Whether every pixel of the uint8 images is 0 or 255: their sum is 255 times the number of
-    non-zero pixels exactly when no pixel lies in between (two OpenCV reductions, no temporaries)."""
-    rows = images.reshape(-1, images.shape[-1])
-    return cv2.sumElems(rows)[0] == 255.0 * cv2.countNonZero(rows)
-
-
 @contextlib.contextmanager
 def _onednn_fusion(enabled: bool):
     """oneDNN Graph fusion of TorchScript graphs (a process-wide switch) on, inside the block."""
@@ -103,9 +94,7 @@ class PosePredictor:
     with bfloat16 autocast runs its conv layers in bfloat16 where the CPU computes it natively
     (AMX / AVX512-BF16), fused by oneDNN Graph (about 3x faster for one image than float32 on
     this machine, the same test MAE); anything else runs in float32. ``"float32"`` always
-    predicts in float32 (the same numbers on any CPU). Binary images (0/255, as the tactile image
-    pipeline makes them) skip the first convolution: it is looked up in a table of 4x4 windows
-    (:mod:`~pbts_drake.learning.binary_input`, the same outputs); other images are convolved.
+    predicts in float32 (the same numbers on any CPU).
 
     Attributes: ``feature``, ``components`` (the predicted ones), ``label_ranges``,
     ``image_size``, ``sensor`` (the sensor parameters of the training data), ``meta`` (the whole
@@ -138,8 +127,6 @@ class PosePredictor:
         self.mirror_average: bool | str = mirror_average
         self._group = mirror_subset(self.feature, mirror_average)
         self._signs = np.array([signs for _, signs in self._group])
-        # The group's dims are of (N, 1, H, W) tensors; window codes are (N, H/2, W/2).
-        self._code_axes = [tuple(d - 1 for d in dims) for dims, _ in self._group]
         if precision not in PRECISIONS:
             raise ValueError(f"PosePredictor: precision must be one of {list(PRECISIONS)}, got {precision!r}")
         self.precision = "float32"
@@ -147,21 +134,13 @@ class PosePredictor:
                 and resolve_precision("auto", self.device) == "bfloat16"):
             self.precision = "bfloat16"
         self._fused = self.precision == "bfloat16"
-        # Binary tactile images skip the first convolution (a table; 3x3 kernels, on a CPU).
-        self._binary_input = None
-        if self.device.type == "cpu" and self.config.kernel_size == 3 and self.image_size % 2 == 0:
-            self._binary_input = self.model.inference_module(self.precision, binary_input=True)
-        # The frozen graphs by input kind and batch size, most recently used last (see _graph).
-        self._graphs: "collections.OrderedDict[tuple[bool, int], torch.jit.ScriptModule]" = collections.OrderedDict()
+        # The frozen graphs by batch size, most recently used last (see _graph).
+        self._graphs: "collections.OrderedDict[int, torch.jit.ScriptModule]" = collections.OrderedDict()
         if self._on_cpu:  # the graph one image needs (with its mirrors); other batch sizes when first used
-            self._graph(len(self._group), binary=self._binary_input is not None)
-            # One estimate of a blank image through the whole path, so that the first one in a loop
-            # does not also make the first layer's mirrored tables (about 2 ms).
-            self.predict(np.zeros((1, self.image_size, self.image_size), np.uint8))
+            self._graph(len(self._group))
 
-    def _graph(self, batch_size: int, binary: bool) -> torch.jit.ScriptModule:
-        """The network frozen for inference (TorchScript) for one batch size, reading images or
-        (``binary``) their first layer looked up from a table (:mod:`~pbts_drake.learning.binary_input`).
+    def _graph(self, batch_size: int) -> torch.jit.ScriptModule:
+        """The network frozen for inference (TorchScript) for one batch size.
 
         In float32 with oneDNN weight layouts (the same outputs, to float rounding, in about half
         the time of the eager module); a bfloat16 network fused by oneDNN Graph. The graph executor
@@ -170,19 +149,14 @@ class PosePredictor:
         its own graph, warmed up by three runs before its first prediction, and a given image gets
         the same estimate on every call. The last ``MAX_GRAPHS`` are kept.
         """
-        key = (binary, batch_size)
+        key = batch_size
         graph = self._graphs.get(key)
         if graph is not None:
             self._graphs.move_to_end(key)
             return graph
         side = self.image_size
-        if binary:
-            table = self._binary_input.table  # the input: its looked-up rows (BinaryInputPoseNet.first_layer)
-            module, example = self._binary_input, torch.zeros((batch_size, side // 2, side // 2, table.shape[1]),
-                                                              dtype=table.dtype)
-        else:
-            module, example = (self.model.inference_module(self.precision),
-                               torch.zeros((batch_size, 1, side, side), dtype=torch.uint8))
+        module = self.model.inference_module(self.precision)
+        example = torch.zeros((batch_size, 1, side, side), dtype=torch.uint8)
         with torch.inference_mode(), warnings.catch_warnings(), _onednn_fusion(self._fused):
             warnings.simplefilter("ignore")  # tracing notes the uint8 branch of forward: inputs are always uint8
             graph = torch.jit.freeze(torch.jit.trace(module, example))
@@ -195,16 +169,11 @@ class PosePredictor:
             self._graphs.popitem(last=False)
         return graph
 
-    def _inputs(self, chunk: np.ndarray) -> tuple[torch.Tensor, bool]:
-        """The network's input for ``chunk`` (N, H, W) uint8 and its mirrors (stacked in the order
-        of the mirror group): the first layer looked up from the window codes where the images are
-        binary and the table is exact for them, else the images."""
-        if self._binary_input is not None and _is_binary(chunk):
-            codes = window_codes(chunk)
-            if self._binary_input.accepts(codes):
-                return self._binary_input.first_layer(codes, self._code_axes), True
+    def _inputs(self, chunk: np.ndarray) -> torch.Tensor:
+        """The network's input for ``chunk`` (N, H, W) uint8: the images and their mirrors, stacked
+        in the order of the mirror group."""
         x = torch.from_numpy(np.ascontiguousarray(chunk)).unsqueeze(1)
-        return torch.cat([x.flip(dims) if dims else x for dims, _ in self._group]), False
+        return torch.cat([x.flip(dims) if dims else x for dims, _ in self._group])
 
     @property
     def predicted_mask(self) -> np.ndarray:
@@ -257,11 +226,11 @@ class PosePredictor:
         return np.concatenate([self._predict_chunk(images[i:i + step]) for i in range(0, len(images), step)])
 
     def _predict_chunk(self, chunk: np.ndarray) -> np.ndarray:
-        inputs, binary = self._inputs(chunk)
+        inputs = self._inputs(chunk)
         if self._on_cpu:
             with _onednn_fusion(True) if self._fused else contextlib.nullcontext():
-                scaled = self._graph(len(inputs), binary)(inputs).float().numpy()
-        else:  # the eager network (no tables off the CPU: the inputs are images)
+                scaled = self._graph(len(inputs))(inputs).float().numpy()
+        else:  # the eager network
             scaled = self.model(inputs.to(self.device)).float().cpu().numpy()
         each = self.scaler.unscale(scaled).reshape(len(self._group), -1, 6) * self._signs[:, None, :]
         return each.sum(axis=0) / len(self._group)  # np.mean's sum and division, without its dispatch
