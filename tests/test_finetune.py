@@ -232,7 +232,7 @@ def test_fine_tuning_defaults():
     config = fine_tuning_config(initial, 320)  # 10 steps an epoch against 157
     assert config.learning_rate == pytest.approx(1e-4)
     assert config.ema_decay == pytest.approx(1 - 0.002 * 157 / 10)  # 0.9686
-    assert config.precision in ("auto", "float32") and config.device == "cpu"
+    assert config.precision == "float32" and config.device == "cpu"
     assert fine_tuning_config(initial, 5000).ema_decay == base.ema_decay
     config = fine_tuning_config(initial, 320, {"learning_rate": 5e-4, "ema_decay": 0.0, "max_epochs": 3})
     assert (config.learning_rate, config.ema_decay, config.max_epochs) == (5e-4, 0.0, 3)

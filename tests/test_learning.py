@@ -325,54 +325,42 @@ def test_coord_channels_tell_the_network_where_it_looks(surface_data, tmp_path):
     np.testing.assert_allclose(predictor.predict(images[:1]), predictor.predict(images)[:1], atol=1e-4)
 
 
-def test_auto_precision_is_resolved_and_recorded(surface_data, tmp_path):
-    from pbts_drake.learning.model import resolve_precision
+def test_precision_is_float32_unless_bfloat16_is_asked_for():
+    """No precision is chosen from the CPU's flags: the presets train in float32, and "auto" is
+    refused by name."""
+    from pbts_drake.learning.model import CPU_DEFAULT, PAPER
 
-    cpu = torch.device("cpu")
-    assert resolve_precision("float32", cpu) == "float32" and resolve_precision("bfloat16", cpu) == "bfloat16"
-    resolved = resolve_precision("auto", cpu)
-    assert resolved in ("float32", "bfloat16")
-    train_set, val_set = split(surface_data, 32, 16, seed=0)
-    train(train_set, val_set, TINY.replace(precision="auto", max_epochs=1), tmp_path / "m", progress=False)
-    assert json.loads((tmp_path / "m" / "meta.json").read_text())["config"]["precision"] == resolved
+    assert all(c.precision == "float32" for preset in (CPU_DEFAULT, PAPER) for c in preset.values())
+    with pytest.raises(ValueError, match="precision"):
+        PoseNetConfig(precision="auto")
 
 
-def test_bfloat16_trained_network_predicts_in_its_training_precision(surface_data, tmp_path):
-    """A network trained with bfloat16 autocast predicts in bfloat16 where the CPU has it natively
-    (fused by oneDNN Graph), close to the eager autocast network and the same on every call;
-    ``precision="float32"`` predicts in float32. The weights are float32 either way."""
-    from pbts_drake.learning.model import resolve_precision
-
+def test_bfloat16_trained_network_predicts_in_float32_by_default(surface_data, tmp_path):
+    """A network trained with bfloat16 autocast predicts in float32 unless bfloat16 is asked for,
+    which then matches the autocast network and gives the same numbers on every call. The
+    weights are float32 either way."""
     train_set, val_set = split(surface_data, 64, 32, seed=0)
     train(train_set, val_set, TINY.replace(precision="bfloat16", max_epochs=2), tmp_path / "m", progress=False)
+    assert json.loads((tmp_path / "m" / "meta.json").read_text())["config"]["precision"] == "bfloat16"
     assert all(v.dtype == torch.float32 for v in torch.load(tmp_path / "m/model.pt", weights_only=True).values())
-    exact = PosePredictor(tmp_path / "m", mirror_average=False, precision="float32")
+    exact = PosePredictor(tmp_path / "m", mirror_average=False)
     assert exact.precision == "float32"
     images = val_set.images.numpy()[:, 0]
     float32 = PoseNet(exact.config.replace(precision="float32"), 3, SIZE).eval()
     float32.load_state_dict(exact.model.state_dict())
+    autocast = PoseNet(exact.config.replace(precision="bfloat16"), 3, SIZE).eval()
+    autocast.load_state_dict(exact.model.state_dict())
     with torch.inference_mode():
         expected = float32(torch.from_numpy(images[:, None])).numpy()
-        autocast = exact.model(torch.from_numpy(images[:, None])).numpy()
+        expected_bf16 = autocast(torch.from_numpy(images[:, None])).numpy()
     np.testing.assert_allclose(exact.scaler.scale(exact.predict(images)), expected, atol=1e-5)
 
-    auto = PosePredictor(tmp_path / "m", mirror_average=False)
-    assert auto.precision == resolve_precision("auto", torch.device("cpu"))
-    got = auto.predict(images)
-    np.testing.assert_allclose(auto.scaler.scale(got), autocast, atol=0.05)
-    np.testing.assert_array_equal(auto.predict(images), got)  # the same fused graph every time
-    single = np.array([auto.predict_one(image) for image in images[:5]])
-    np.testing.assert_array_equal(single, np.array([auto.predict_one(image) for image in images[:5]]))
-    other = PosePredictor(tmp_path / "m", mirror_average=False)
-    np.testing.assert_array_equal(np.array([other.predict_one(image) for image in images[:5]]), single)
-    # Each batch size has its own graph; evicted and made again, it gives the same numbers.
-    from pbts_drake.learning.predictor import MAX_GRAPHS
-
-    for n in range(2, MAX_GRAPHS + 3):
-        np.testing.assert_allclose(auto.scaler.scale(auto.predict(images[:n])), autocast[:n], atol=0.05)
-    if auto.precision == "bfloat16":
-        assert 0 < len(auto._graphs) <= MAX_GRAPHS
-    np.testing.assert_array_equal(np.array([auto.predict_one(image) for image in images[:5]]), single)
+    bf16 = PosePredictor(tmp_path / "m", mirror_average=False, precision="bfloat16")
+    got = bf16.predict(images)
+    np.testing.assert_allclose(bf16.scaler.scale(got), expected_bf16, atol=1e-5)
+    np.testing.assert_array_equal(bf16.predict(images), got)
+    single = np.array([bf16.predict_one(image) for image in images[:5]])
+    np.testing.assert_array_equal(single, np.array([bf16.predict_one(image) for image in images[:5]]))
     with pytest.raises(ValueError, match="precision"):
         PosePredictor(tmp_path / "m", precision="float16")
 
@@ -508,7 +496,7 @@ def test_evaluate_writes_metrics(trained, tmp_path):
     assert set(metrics["mae"]) == {"z_mm", "alpha_deg", "beta_deg"}
     saved = json.loads((tmp_path / "eval/metrics.json").read_text())
     assert saved["mae"] == metrics["mae"] and saved["n"] == len(val_set)
-    assert saved["precision"] == "float32"  # TINY trains in float32, so it predicts in float32
+    assert saved["precision"] == "float32"
     assert set(saved["paper_mae"]) == set(PAPER_MAE["surface"])
     assert (tmp_path / "eval/predictions.png").is_file()
     assert "alpha_deg" in format_comparison(metrics)

@@ -193,7 +193,7 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
                         "(not the network's). Defaults differ from its own: the learning rate a tenth of "
                         "its (full steps would undo much of what it learnt, and overfit a small data set), "
                         "the moving average of the weights (ema_decay) spanning as many epochs as in its "
-                        "training, precision auto where it was bfloat16, device cpu, and --n-val 20%% of "
+                        "training, precision float32, device cpu, and --n-val 20%% of "
                         "--data, --n-train the rest")
     # Unset: "cpu" and 5000 each unless --init (a --config with --init is refused).
     p.set_defaults(config=None, n_train=None, n_val=None)

@@ -11,16 +11,13 @@ dense kernels (not the biases), added to the loss (MSE, or MAE) during training.
 
 Two presets, each per feature: :data:`PAPER` (the paper's table; 256 filters; heavy on a CPU)
 and :data:`CPU_DEFAULT` (much smaller: 16-16-32-64-64 (surface) or 16-32-64-64-64 (edge, with coordinate channels and
-x weighted up in the loss) kernels, the MAE loss, bfloat16 where the CPU has it, mirror
-augmentation, a moving average of the weights; 14 minutes on a 2-core CPU, the accuracy measured
-in ``TUNING.md``).
+x weighted up in the loss) kernels, the MAE loss, mirror augmentation, a moving average of the weights; 14 minutes on a 2-core CPU,
+tuned as docs/posenet_tuning.md records).
 """
 
 from __future__ import annotations
 
-import copy
 import dataclasses
-import functools
 import math
 import re
 from dataclasses import dataclass, field
@@ -35,9 +32,9 @@ from pbts_drake.learning import COMPONENTS
 ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU}
 #: Devices the config may name (besides explicit "cuda:N").
 DEVICES = ("cpu", "cuda", "auto")
-#: Arithmetic of the conv layers: float32, or bfloat16 autocast (weights stay float32; fast on
-#: CPUs with AMX/AVX512-BF16 and on GPUs).
-PRECISIONS = ("float32", "bfloat16", "auto")
+#: Arithmetic of the conv layers: float32, or bfloat16 autocast (the weights stay float32). Which
+#: is faster depends on the hardware: measure both (``pbts bench``); float32 is the default.
+PRECISIONS = ("float32", "bfloat16")
 #: Training losses the config may name, on the labels scaled to [-1, 1]: the mean squared error
 #: (the paper's) or the mean absolute error (the metric the accuracy targets are stated in).
 LOSSES = {"mse": nn.MSELoss, "l1": nn.L1Loss}
@@ -80,11 +77,10 @@ class PoseNetConfig:
     restored); the learning rate is multiplied by ``lr_factor`` after ``lr_patience`` epochs without
     improvement, down to ``min_learning_rate``; ``max_train_time_s`` (optional) stops training
     after the epoch that passes that wall time. ``device``: "cpu" (default), "cuda[:N]", or
-    "auto" (CUDA when available). ``precision``: "float32" (default), "auto" (bfloat16 where the
-    device computes it natively, see :func:`resolve_precision`) or "bfloat16" (autocast of
-    the conv layers; the dense layers and the loss stay float32; AMX makes it about twice as fast
-    to train on this CPU; the weights are float32, and a CPU predicts in the precision trained in
-    where it can, see :class:`~pbts_drake.learning.predictor.PosePredictor`). ``mirror_augmentation``: train on
+    "auto" (CUDA when available). ``precision``: "float32" (default) or "bfloat16" (autocast of
+    the conv layers; the dense layers, the loss and the weights stay float32): faster only where
+    the hardware computes bfloat16 natively (a GPU, a CPU with AMX), so it is asked for, not
+    chosen by this code. ``mirror_augmentation``: train on
     randomly mirrored images with their labels' signs changed (the set-up's symmetries, see
     :mod:`~pbts_drake.learning.augment`). ``ema_decay``: validate and keep an exponential moving
     average of the weights with this decay per step (0: off; the raw weights). ``cosine_anneal``:
@@ -212,26 +208,6 @@ class PoseNetConfig:
         return cls(**dict(values))
 
 
-def resolve_precision(precision: str, device: torch.device) -> str:
-    """``"auto"`` -> "bfloat16" on a CUDA device or a CPU with native bfloat16 (AVX512-BF16/AMX
-    through oneDNN), else "float32"; other values unchanged."""
-    if precision != "auto":
-        return precision
-    return "bfloat16" if _native_bfloat16(device.type) else "float32"
-
-
-@functools.lru_cache(maxsize=None)
-def _native_bfloat16(device_type: str) -> bool:
-    """Whether this machine's CUDA device or CPU computes bfloat16 natively (asked once: a
-    network with ``precision="auto"`` resolves it on every forward pass)."""
-    if device_type == "cuda":
-        return bool(torch.cuda.is_bf16_supported())
-    try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):  # a build without oneDNN
-        return False
-
-
 def resolve_device(device: str) -> torch.device:
     """``"auto"`` -> CUDA when available, else CPU; otherwise ``torch.device(device)``."""
     if device == "auto":
@@ -252,17 +228,17 @@ PAPER: dict[str, PoseNetConfig] = {
 }
 
 _CPU_COMMON = dict(conv_layers=5, kernel_size=3, batch_size=32, learning_rate=1e-3, max_epochs=200, patience=8,
-                   lr_patience=2, lr_factor=0.5, max_train_time_s=14 * 60.0, loss="l1", precision="auto",
+                   lr_patience=2, lr_factor=0.5, max_train_time_s=14 * 60.0, loss="l1",
                    activation="relu", dropout=0.1, l1=0.0, l2=1e-5, mirror_augmentation=True, ema_decay=0.998)
 
-#: Small PoseNets that train on a 2-core CPU in minutes (measurements in TUNING.md), per feature.
+#: Small PoseNets that train on a 2-core CPU in minutes (docs/posenet_tuning.md), per feature.
 CPU_DEFAULT: dict[str, PoseNetConfig] = {
-    # The surface's depth weighed twice: the sphere loop's bound (0.2 mm) is its tightest (TUNING.md, fifth round).
+    # The surface's depth weighed twice: the sphere loop's bound (0.2 mm) is its tightest (docs/posenet_tuning.md, fifth round).
     "surface": PoseNetConfig(**_CPU_COMMON, filters=(16, 16, 32, 64, 64), dense_units=128, loss_weights={"z": 2.0}),
     # The edge's x and gamma need more capacity, the learning rate annealed to the budget's end, and
     # x (the tightest target) more of the loss than beta (the loosest), with the pixel coordinates;
     # the skin's shear and twist as auxiliary outputs, and gamma weighed twice, keep the disk loop's
-    # yaw reading unbiased (TUNING.md, sixth and seventh rounds).
+    # yaw reading unbiased (docs/posenet_tuning.md, sixth and seventh rounds).
     "edge": PoseNetConfig(**_CPU_COMMON, filters=(16, 32, 64, 64, 64), dense_units=256, cosine_anneal=True,
                           coord_channels=True, loss_weights={"x": 2.0, "beta": 0.5, "gamma": 2.0},
                           skin_aux_weight=1.0),
@@ -359,17 +335,6 @@ class PoseNet(nn.Module):
         self.head[-1] = kept
         self.n_outputs = n
 
-    def inference_module(self, precision: str = "float32") -> nn.Module:
-        """This network for inference, computed as conv -> activation -> pool (the paper's order
-        and the same function, so that freezing fuses each activation into its convolution), in
-        eval mode. ``"float32"`` shares this network's weights; ``"bfloat16"`` runs the conv
-        layers on a bfloat16 copy of their weights (the precision autocast trains them in), the
-        dense head in float32. With coordinate channels the first layer becomes a one-channel
-        convolution of the image plus the fixed map of its response to the coordinates."""
-        if precision not in ("float32", "bfloat16"):
-            raise ValueError(f"PoseNet.inference_module: precision must be float32 or bfloat16, got {precision!r}")
-        return _InferenceOrder(self, torch.float32 if precision == "float32" else torch.bfloat16).eval()
-
     def with_coords(self, images: torch.Tensor) -> torch.Tensor:
         """(N, 1, H, W) float images -> the first layer's input (the coordinate channels appended
         where the config asks for them), channels-last."""
@@ -381,47 +346,10 @@ class PoseNet(nn.Module):
         if images.dtype == torch.uint8:
             images = images.float().mul_(1.0 / 255.0)
         images = self.with_coords(images)
-        if self.config.precision != "float32" and resolve_precision(self.config.precision, images.device) == "bfloat16":
+        if self.config.precision == "bfloat16":
             with torch.autocast(images.device.type, dtype=torch.bfloat16):
                 features = self.features(images)
             features = features.float()
         else:
             features = self.features(images)
         return self.head(features)
-
-
-class _InferenceOrder(nn.Module):
-    """See :meth:`PoseNet.inference_module`."""
-
-    def __init__(self, model: PoseNet, dtype: torch.dtype):
-        super().__init__()
-        layers = list(model.features)  # conv, pool, activation per layer (see PoseNet.__init__)
-        position_bias = None
-        if model.coords is not None:
-            # The first layer's response to the fixed coordinate channels is a fixed map: add it to
-            # a one-channel convolution of the image (the same function, no concatenation).
-            first = layers[0]
-            with torch.no_grad():
-                image_conv = nn.Conv2d(1, first.out_channels, first.kernel_size, padding=first.padding)
-                image_conv.weight.copy_(first.weight[:, :1])
-                image_conv.bias.copy_(first.bias)
-                bias = nn.functional.conv2d(model.coords, first.weight[:, 1:], padding=first.padding)
-            layers[0] = image_conv
-            position_bias = bias.to(dtype).contiguous(memory_format=torch.channels_last)
-        self.register_buffer("position_bias", position_bias)
-        if dtype != torch.float32:
-            layers = [copy.deepcopy(layer).to(dtype) for layer in layers]
-        self.first_conv = layers[0]
-        reordered: list[nn.Module] = [layers[2], layers[1]]  # the first layer's activation, pool
-        for conv, pool, activation in zip(layers[3::3], layers[4::3], layers[5::3]):
-            reordered += [conv, activation, pool]
-        self.features = nn.Sequential(*reordered)
-        self.head = model.head
-        self.dtype = dtype
-
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        images = images.float().mul_(1.0 / 255.0).contiguous(memory_format=torch.channels_last).to(self.dtype)
-        first = self.first_conv(images)
-        if self.position_bias is not None:
-            first = first + self.position_bias
-        return self.head(self.features(first).float())

@@ -9,10 +9,7 @@ loaded, and anything but a valid meta.json and weights that fit its network is r
 
 from __future__ import annotations
 
-import collections
-import contextlib
 import math
-import warnings
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -21,12 +18,8 @@ import torch
 
 from pbts_drake.learning import COMPONENTS, as_mirror_average
 from pbts_drake.learning.augment import mirror_group
-from pbts_drake.learning.model import PRECISIONS, resolve_device, resolve_precision
+from pbts_drake.learning.model import PRECISIONS, resolve_device
 from pbts_drake.learning.model_folder import load_model
-
-#: How many frozen graphs (by input kind and batch size) a predictor keeps (see PosePredictor._graph).
-MAX_GRAPHS = 6
-
 
 def mirror_subset(feature: str, mirror_average: "bool | str") -> list[tuple[tuple[int, ...], np.ndarray]]:
     """The mirrors (image dims reversed, signs) an estimate averages over, identity first:
@@ -67,17 +60,6 @@ def _sensor_mismatches(expected: Mapping, actual: Mapping, prefix: str = "") -> 
     return out
 
 
-@contextlib.contextmanager
-def _onednn_fusion(enabled: bool):
-    """oneDNN Graph fusion of TorchScript graphs (a process-wide switch) on, inside the block."""
-    before = torch.jit.onednn_fusion_enabled()
-    torch.jit.enable_onednn_fusion(enabled)
-    try:
-        yield
-    finally:
-        torch.jit.enable_onednn_fusion(before)
-
-
 class PosePredictor:
     """Loads a trained PoseNet folder and predicts paper 6-vectors from tactile images.
 
@@ -89,12 +71,9 @@ class PosePredictor:
     pair costs half of the four images and gives z 0.044 mm, alpha 0.315 deg, beta 0.302 deg
     against 0.042, 0.288, 0.272 (one image: 0.051, 0.377, 0.361).
 
-    On a CPU the predictions run a frozen TorchScript copy of the network. ``precision``:
-    ``"auto"`` (default) predicts in the precision the network was trained in: a network trained
-    with bfloat16 autocast runs its conv layers in bfloat16 where the CPU computes it natively
-    (AMX / AVX512-BF16), fused by oneDNN Graph (about 3x faster for one image than float32 on
-    this machine, the same test MAE); anything else runs in float32. ``"float32"`` always
-    predicts in float32 (the same numbers on any CPU).
+    ``precision``: ``"float32"`` (default: the same numbers on any CPU) or ``"bfloat16"`` (the
+    conv layers autocast, whatever precision the network was trained in; faster only where the
+    hardware computes bfloat16 natively).
 
     Attributes: ``feature``, ``components`` (the predicted ones), ``label_ranges``,
     ``image_size``, ``sensor`` (the sensor parameters of the training data), ``meta`` (the whole
@@ -103,7 +82,7 @@ class PosePredictor:
     """
 
     def __init__(self, model_dir: str | Path, device: str = "cpu", batch_size: int = 256,
-                 mirror_average: bool | str | None = None, precision: str = "auto"):
+                 mirror_average: bool | str | None = None, precision: str = "float32"):
         self.model_dir = Path(model_dir)
         loaded = load_model(self.model_dir)
         meta = loaded.meta
@@ -115,7 +94,6 @@ class PosePredictor:
         self.sensor: dict = dict(meta.get("sensor") or {})
         self.scaler = loaded.scaler
         self.device = resolve_device(device)
-        self._on_cpu = self.device.type == "cpu"
         self.config = loaded.config.replace(device=str(self.device) if device != "auto" else "auto")
         self.batch_size = int(batch_size)
         self.model = loaded.network
@@ -129,45 +107,8 @@ class PosePredictor:
         self._signs = np.array([signs for _, signs in self._group])
         if precision not in PRECISIONS:
             raise ValueError(f"PosePredictor: precision must be one of {list(PRECISIONS)}, got {precision!r}")
-        self.precision = "float32"
-        if (precision != "float32" and self.device.type == "cpu" and self.config.precision == "bfloat16"
-                and resolve_precision("auto", self.device) == "bfloat16"):
-            self.precision = "bfloat16"
-        self._fused = self.precision == "bfloat16"
-        # The frozen graphs by batch size, most recently used last (see _graph).
-        self._graphs: "collections.OrderedDict[int, torch.jit.ScriptModule]" = collections.OrderedDict()
-        if self._on_cpu:  # the graph one image needs (with its mirrors); other batch sizes when first used
-            self._graph(len(self._group))
-
-    def _graph(self, batch_size: int) -> torch.jit.ScriptModule:
-        """The network frozen for inference (TorchScript) for one batch size.
-
-        In float32 with oneDNN weight layouts (the same outputs, to float rounding, in about half
-        the time of the eager module); a bfloat16 network fused by oneDNN Graph. The graph executor
-        profiles a graph's first runs and fuses it for the shape it saw; other shapes then take a
-        slower path (an edge estimate of two images: 1.4 against 0.8 ms). So each batch size gets
-        its own graph, warmed up by three runs before its first prediction, and a given image gets
-        the same estimate on every call. The last ``MAX_GRAPHS`` are kept.
-        """
-        key = batch_size
-        graph = self._graphs.get(key)
-        if graph is not None:
-            self._graphs.move_to_end(key)
-            return graph
-        side = self.image_size
-        module = self.model.inference_module(self.precision)
-        example = torch.zeros((batch_size, 1, side, side), dtype=torch.uint8)
-        with torch.inference_mode(), warnings.catch_warnings(), _onednn_fusion(self._fused):
-            warnings.simplefilter("ignore")  # tracing notes the uint8 branch of forward: inputs are always uint8
-            graph = torch.jit.freeze(torch.jit.trace(module, example))
-            if not self._fused:
-                graph = torch.jit.optimize_for_inference(graph)
-            for _ in range(3):
-                graph(example)
-        self._graphs[key] = graph
-        while len(self._graphs) > MAX_GRAPHS:
-            self._graphs.popitem(last=False)
-        return graph
+        self.precision = precision
+        self.model.config = self.model.config.replace(precision=precision)  # what forward() computes in
 
     def _inputs(self, chunk: np.ndarray) -> torch.Tensor:
         """The network's input for ``chunk`` (N, H, W) uint8: the images and their mirrors, stacked
@@ -226,14 +167,9 @@ class PosePredictor:
         return np.concatenate([self._predict_chunk(images[i:i + step]) for i in range(0, len(images), step)])
 
     def _predict_chunk(self, chunk: np.ndarray) -> np.ndarray:
-        inputs = self._inputs(chunk)
-        if self._on_cpu:
-            with _onednn_fusion(True) if self._fused else contextlib.nullcontext():
-                scaled = self._graph(len(inputs))(inputs).float().numpy()
-        else:  # the eager network
-            scaled = self.model(inputs.to(self.device)).float().cpu().numpy()
+        scaled = self.model(self._inputs(chunk).to(self.device)).float().cpu().numpy()
         each = self.scaler.unscale(scaled).reshape(len(self._group), -1, 6) * self._signs[:, None, :]
-        return each.sum(axis=0) / len(self._group)  # np.mean's sum and division, without its dispatch
+        return each.mean(axis=0)
 
     def predict_one(self, image: np.ndarray) -> np.ndarray:
         """One uint8 (H, W) image -> its (6,) pose 6-vector (mm, deg)."""

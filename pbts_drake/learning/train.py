@@ -39,7 +39,7 @@ from tqdm.auto import tqdm
 from pbts_drake.learning import COLUMN_NAMES
 from pbts_drake.learning.augment import MirrorAugmentation
 from pbts_drake.learning.dataset import SKIN_OUTPUTS, TactileDataset
-from pbts_drake.learning.model import PoseNet, PoseNetConfig, WeightedLoss, resolve_device, resolve_precision
+from pbts_drake.learning.model import PoseNet, PoseNetConfig, WeightedLoss, resolve_device
 from pbts_drake.learning.model_folder import META_FILE, MODEL_FILE, MODEL_FORMAT, load_model
 from pbts_drake.outputs import PrepareRunFolder, WriteAtomically
 
@@ -127,12 +127,12 @@ def fine_tuning_config(initial: InitialModel, n_train: int, changes: Mapping[str
     Defaults that differ from the initial model's: the learning rate times
     :data:`FINE_TUNE_LR_FACTOR`; the moving average of the weights (``ema_decay``) over as many
     epochs as in the initial training (on fewer samples, fewer steps: else it would hardly leave
-    the initial weights); precision "auto" where it was "bfloat16" (emulated bfloat16 is several
-    times slower); device "cpu". ``changes`` may not alter :data:`ARCHITECTURE_FIELDS`."""
+    the initial weights); precision float32 (bfloat16, where the model was trained in it, is
+    asked for with ``changes``); device "cpu". ``changes`` may not alter :data:`ARCHITECTURE_FIELDS`."""
     base = initial.config
     defaults: dict[str, Any] = {"learning_rate": base.learning_rate * FINE_TUNE_LR_FACTOR, "device": "cpu"}
     if base.precision == "bfloat16":
-        defaults["precision"] = "auto"
+        defaults["precision"] = "float32"
     changes = dict(changes)
     batch_size = changes.get("batch_size", base.batch_size)
     n0 = initial.meta.get("n_train")
@@ -237,7 +237,6 @@ def train(train_set: TactileDataset, val_set: TactileDataset, config: PoseNetCon
     _check_compatible_sets(train_set, val_set)
     out_dir = PrepareRunFolder(out_dir, MODEL_OUTPUTS, overwrite)
     device = resolve_device(config.device)
-    config = config.replace(precision=resolve_precision(config.precision, device))  # recorded as used
     seed_everything(config.seed)
     deterministic_before = torch.are_deterministic_algorithms_enabled()
     if device.type == "cpu":
