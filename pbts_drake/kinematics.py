@@ -22,7 +22,6 @@ from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import Frame, JacobianWrtVariable
 from pydrake.solvers import Solve
 
-from pbts_drake.norms import vector_norm
 from pbts_drake.pose import format_pose6, from_transform
 
 logger = logging.getLogger(__name__)
@@ -149,9 +148,9 @@ class Irb120Kinematics:
         R_target, p_target = X_target.rotation(), X_target.translation()
         damping = 1e-6
         residual = self._residual(R_target, p_target, q)
-        error = vector_norm(residual)
+        error = np.linalg.norm(residual)
         for _ in range(max_iterations):
-            if vector_norm(residual[3:]) < position_tolerance and vector_norm(residual[:3]) < orientation_tolerance:
+            if np.linalg.norm(residual[3:]) < position_tolerance and np.linalg.norm(residual[:3]) < orientation_tolerance:
                 return q, True
             # The context holds q (its residual was the last one evaluated).
             J = self._plant.CalcJacobianSpatialVelocity(
@@ -168,14 +167,14 @@ class Irb120Kinematics:
                 if clamp:
                     q_next = self._clamp(q_next)
                 residual_next = self._residual(R_target, p_target, q_next)
-                error_next = vector_norm(residual_next)
+                error_next = np.linalg.norm(residual_next)
                 if error_next < error or damping > 1.0:
                     break
                 damping *= 10.0
             if not error_next < error:
                 # No step reduces the error: converged to rounding, or stalled.
-                return q, bool(vector_norm(residual[3:]) < STALL_POSITION_TOLERANCE_M
-                               and vector_norm(residual[:3]) < STALL_ORIENTATION_TOLERANCE_RAD)
+                return q, bool(np.linalg.norm(residual[3:]) < STALL_POSITION_TOLERANCE_M
+                               and np.linalg.norm(residual[:3]) < STALL_ORIENTATION_TOLERANCE_RAD)
             q, residual, error = q_next, residual_next, error_next
             damping = max(1e-12, damping / 10.0)
         return q, False

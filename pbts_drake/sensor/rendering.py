@@ -12,7 +12,6 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from pbts_drake.norms import row_norms
 from pbts_drake.sensor.config import SimTactip
 
 _SHIFT = 4  # cv2 sub-pixel bits
@@ -71,7 +70,7 @@ class CameraRenderer:
         pixels = self.project(markers_S)
         view = markers_S - self._camera_S
         depth = -view[:, 2]
-        view /= row_norms(view, keepdims=True)
+        view /= np.linalg.norm(view, axis=1, keepdims=True)
         foreshortening = np.abs(np.sum(view * normals_S, axis=1))
         radius_px = self.f * self.marker_radius / depth
         # The minor axis lies along the normal's projection in the image.

@@ -44,7 +44,6 @@ import cv2
 import numpy as np
 from pydrake.math import RigidTransform, RollPitchYaw
 
-from pbts_drake.norms import row_norms, vector_norm
 from pbts_drake.sensor.config import SimTactip
 from pbts_drake.sensor.contact import DepthProbe
 from pbts_drake.sensor.pins import pin_directions, tangent_frames
@@ -154,7 +153,7 @@ class SkinModel:
         deepest = int(np.argmax(indentation))
         v, u = divmod(deepest, indentation.shape[1])
         ray_S = self._rays_S[v, u]
-        ray_S = ray_S / vector_norm(ray_S)  # normalised on its own (the array-wise norms differ in the last bit)
+        ray_S = ray_S / np.linalg.norm(ray_S)
         return self._centre_S + (self.radius - float(indentation.flat[deepest])) * ray_S
 
     def _stretch(self, indentation: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -164,10 +163,10 @@ class SkinModel:
             return np.zeros_like(self.directions)
         # np.tensordot's own product: a (1, H W) row times the (H W, 3) rays.
         centre = np.dot(indentation.reshape(1, -1), self._pixel_rays_flat_S).reshape(3)
-        centre /= vector_norm(centre)
+        centre /= np.linalg.norm(centre)
         cosine = self.directions @ centre
         away = self.directions * cosine[:, None] - centre  # tangent at u, pointing away from u*
-        sine = row_norms(away)
+        sine = np.linalg.norm(away, axis=1)
         away /= np.maximum(sine, 1e-12)[:, None]
         return (self.config.stretch_gain * w * sine)[:, None] * away
 
@@ -184,7 +183,7 @@ class SkinModel:
             R_rel = state.X_BS_previous.rotation().inverse() @ X_BS.rotation()
             torsion -= RollPitchYaw(R_rel).yaw_angle()
             limit = self.config.shear_limit_per_depth * depth
-            norm = vector_norm(shear)
+            norm = np.linalg.norm(shear)
             if norm > limit:  # slip at the friction limit
                 shear *= limit / norm
             torsion_limit = self._torsion_limit_rad_per_depth * depth * 1e3
@@ -219,7 +218,7 @@ class SkinModel:
             + ((samples[3] - samples[4]) / (2 * _GRADIENT_STEP))[:, None] * self.tangents[1]
         # The pin stands along the deformed skin's inward normal -n, n = (u + grad w) / |u + grad w|.
         normal = self.directions + grad
-        normal /= row_norms(normal, keepdims=True)
+        normal /= np.linalg.norm(normal, axis=1, keepdims=True)
         markers = self._centre_S + (self.radius - w)[:, None] * self.directions - self.pin_length * normal
         markers += self._stretch(indentation, w)
         # Global shifts: shear and gravity sag, weighted towards the centre; torsion about z.

@@ -12,7 +12,6 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import Context, EventStatus, State
 
 from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
-from pbts_drake.norms import vector_norm
 from pbts_drake.shared_value import SharedWhenCopied
 from pbts_drake.systems.arm_driver import ArmDriverSystem
 
@@ -141,7 +140,7 @@ class Irb120SimArm(ArmDriverSystem):
     def _duration(self, X_from: RigidTransform, X_to: RigidTransform, q_from: np.ndarray,
                   q_to: np.ndarray) -> tuple[float, str]:
         """The move's duration and what limits it."""
-        distance = vector_norm(X_to.translation() - X_from.translation())
+        distance = np.linalg.norm(X_to.translation() - X_from.translation())
         angle = (X_from.rotation().inverse() @ X_to.rotation()).ToAngleAxis().angle()
         candidates = [(distance / self._tcp_speed, "the TCP speed"), (angle / self._angular_speed, "the angular speed")]
         # The IRC5 slows a move down where an axis would exceed its speed limit (e.g. near a

@@ -9,7 +9,6 @@ from pydrake.common.eigen_geometry import Quaternion
 from pydrake.systems.framework import BasicVector, Context, DiscreteValues, LeafSystem, ValueProducer
 
 from pbts_drake.features import Feature
-from pbts_drake.norms import vector_norm
 from pbts_drake.pose import (
     mask_transform,
     pose6_to_si,
@@ -26,7 +25,7 @@ def _pack(X: RigidTransform) -> np.ndarray:
 
 def _unpack(packed: np.ndarray) -> RigidTransform:
     q = np.asarray(packed[:4])
-    return RigidTransform(Quaternion(q / vector_norm(q)), np.asarray(packed[4:7]))
+    return RigidTransform(Quaternion(q / np.linalg.norm(q)), np.asarray(packed[4:7]))
 
 
 #: The largest tilt (rad) of a start pose that counts as vertical.
