@@ -58,21 +58,11 @@ class Irb120Kinematics:
         self._joint_names = [j.name() for j in self._joints]
         if plant.num_positions() != len(self._joints):
             raise ValueError("the kinematics plant must have only the arm's joints as positions")
-        # The plant's positions are the joints in order: q goes in as it is, without a scatter, and
-        # the Jacobian's columns are the joints' (one velocity per joint).
-        self._in_order = self._indices == list(range(len(self._joints)))
-        self._jacobian_in_order = self._in_order and plant.num_velocities() == len(self._joints)
         self._origin = np.zeros(3)
         self._world = plant.world_frame()
         # Joints whose range is more than a full turn (the IRB 120's joint 6, +-400 deg).
         self._full_turn = (self._q_upper - self._q_lower) > 2 * np.pi
         self._identity = np.eye(6)  # the damping of J J^T, whose size is the spatial velocity's
-        # The last forward kinematics (q's bytes, X_BS): in a servo step the sensor's pose and the
-        # driver's next move both ask for the pose at the same joints.
-        self._last_pose: Optional[tuple[bytes, RigidTransform]] = None
-        # The joints the context holds (their bytes): setting the same ones again would only throw
-        # away the plant's kinematics cache (a move starts at the joints the last one ended on).
-        self._q_in_context: Optional[bytes] = None
 
     @property
     def plant(self) -> MultibodyPlant:
@@ -95,35 +85,16 @@ class Irb120Kinematics:
     def velocity_limits(self) -> np.ndarray:
         return self._v_max.copy()
 
-    def _set(self, q: np.ndarray, key: Optional[bytes] = None) -> None:
-        """Puts q in the context; ``key``: q's bytes, where the caller has them already."""
-        if key is None:
-            key = q.tobytes()
-        if key == self._q_in_context:
-            return
-        if self._in_order:
-            self._plant.SetPositions(self._context, q)
-        else:
-            full = np.zeros(self._plant.num_positions())
-            full[self._indices] = q
-            self._plant.SetPositions(self._context, full)
-        self._q_in_context = key
+    def _set(self, q: np.ndarray) -> None:
+        """Puts the joints q in the plant's context."""
+        positions = np.zeros(self._plant.num_positions())
+        positions[self._indices] = q
+        self._plant.SetPositions(self._context, positions)
 
     def CalcSensorPose(self, q: np.ndarray) -> RigidTransform:
         """X_BS at joint angles q (rad)."""
-        q = np.asarray(q, dtype=float)
-        key = q.tobytes()  # a copy: the caller's array may change
-        last = self._last_pose
-        if last is not None and key == last[0]:
-            return RigidTransform(last[1])
-        self._set(q, key)
-        X_BS = self._frame_S.CalcPoseInWorld(self._context)
-        self._last_pose = (key, RigidTransform(X_BS))
-        return X_BS
-
-    def _clamp(self, q: np.ndarray) -> np.ndarray:
-        """q within the joint limits: np.clip's result (NaN stays NaN), without its dispatch."""
-        return np.minimum(np.maximum(q, self._q_lower), self._q_upper)
+        self._set(np.asarray(q, dtype=float))
+        return self._frame_S.CalcPoseInWorld(self._context)
 
     def CheckLimits(self, q: np.ndarray) -> Optional[str]:
         """None within the joint limits, else a message naming the violated joint."""
@@ -155,8 +126,7 @@ class Irb120Kinematics:
             # The context holds q (its residual was the last one evaluated).
             J = self._plant.CalcJacobianSpatialVelocity(
                 self._context, JacobianWrtVariable.kQDot, self._frame_S, self._origin, world, world)
-            if not self._jacobian_in_order:
-                J = J[:, self._indices]
+            J = J[:, self._indices]
             JJt = J @ J.T
             while True:
                 dq = J.T @ np.linalg.solve(JJt + damping * self._identity, residual)
@@ -165,7 +135,7 @@ class Irb120Kinematics:
                     dq *= 0.3 / step
                 q_next = q + dq
                 if clamp:
-                    q_next = self._clamp(q_next)
+                    q_next = np.clip(q_next, self._q_lower, self._q_upper)
                 residual_next = self._residual(R_target, p_target, q_next)
                 error_next = np.linalg.norm(residual_next)
                 if error_next < error or damping > 1.0:
@@ -201,7 +171,7 @@ class Irb120Kinematics:
                orientation_tolerance: float) -> Optional[np.ndarray]:
         """Newton from a guess already close to X_target, to the given tolerances (m, rad): the
         joints within limits, or None where that does not converge (then use :meth:`Solve`)."""
-        q, ok = self._newton(X_target, self._clamp(np.asarray(q_guess, dtype=float)),
+        q, ok = self._newton(X_target, np.clip(np.asarray(q_guess, dtype=float), self._q_lower, self._q_upper),
                              clamp=True, max_iterations=10, position_tolerance=position_tolerance,
                              orientation_tolerance=orientation_tolerance)
         return q if ok and self.CheckLimits(q) is None else None
@@ -231,7 +201,7 @@ class Irb120Kinematics:
 
     def Solve(self, X_target: RigidTransform, q_guess: np.ndarray) -> np.ndarray:
         """Joint angles (rad, within limits) putting S at X_target, near q_guess."""
-        q_guess = self._clamp(np.asarray(q_guess, dtype=float))
+        q_guess = np.clip(np.asarray(q_guess, dtype=float), self._q_lower, self._q_upper)
         q, ok = self._newton(X_target, q_guess, clamp=True)
         if ok and self.CheckLimits(q) is None:
             return q

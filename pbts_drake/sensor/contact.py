@@ -119,7 +119,7 @@ class DepthProbe:
         """Indentation map (m, float32): how far inside the dome the object surface is, per ray."""
         distance = depth * self._ray_scale
         distance = np.where(depth <= 0, self._near, distance)  # closer than the near plane
-        # inf (nothing) -> 0; np.maximum is np.clip's lower bound without its dispatch (NaN stays NaN)
+        # nothing in front (inf) and the dome's outside give 0; NaN stays NaN
         return np.maximum(self.radius - distance, 0.0).astype(np.float32, copy=False)
 
 
