@@ -357,16 +357,32 @@ def cmd_bench(args: argparse.Namespace) -> int:
               f"after warm-up, {rss['end']:.0f} at the end ({rss['growth_after_warm_up']:+.1f} MiB after warm-up)")
         print(f"wrote {out}")
         return 0
+    speed_paths = None
+    if args.speed_paths:
+        try:
+            speed_paths = json.loads(args.speed_paths.read_text())
+        except (OSError, ValueError) as error:
+            raise ValueError(f"--speed-paths {args.speed_paths}: {error}") from error
     results = RunBench(repeats=args.repeats)
     out = args.out or Path("runs/bench.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2))
     width = max(len(r["name"]) for r in results["figures"])
-    print(f"{'figure':<{width}}  {'value':>12}  unit          target")
+    print(f"{'figure':<{width}}  {'value':>12}  {'first steps':>12}  unit          target")
     for r in results["figures"]:
-        target = r.get("target", "")
-        print(f"{r['name']:<{width}}  {r['value']:>12.4g}  {r['unit']:<12}  {target}")
+        first = f"{r['first_steps']:>12.4g}" if "first_steps" in r else " " * 12
+        print(f"{r['name']:<{width}}  {r['value']:>12.4g}  {first}  {r['unit']:<12}  {r.get('target', '')}")
+    peer = results.get("peer")
+    if peer and peer.get("over_learned_edge_step"):
+        print(f"tactile_gym {peer['env']}: {peer['step_ms']:.2f} ms a step, "
+              f"{peer['over_learned_edge_step']:.1f}x the learned edge step")
+    elif not peer:
+        print("tactile_gym is not installed: no peer step (docs/performance.md says how to add it)")
     print(f"wrote {out}")
+    if args.report:
+        from pbts_drake.experiments.bench import WritePerformanceReport
+
+        print(f"wrote {WritePerformanceReport(results, args.report, speed_paths)}")
     return 0
 
 
@@ -464,7 +480,10 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.set_defaults(func=cmd_experiment)
     bench = sub.add_parser("bench", help="time the controller, driver, servo loop and sensor")
     bench.add_argument("--out", type=Path, help="results file (default runs/bench.json, or runs/soak.json)")
-    bench.add_argument("--repeats", type=int, default=3)
+    bench.add_argument("--repeats", type=int, default=5, help="runs per figure; each figure is their median")
+    bench.add_argument("--report", type=Path, metavar="MD", help="also write this markdown report (docs/performance.md)")
+    bench.add_argument("--speed-paths", type=Path, metavar="JSON",
+                       help="the alternating-runs table of the speed paths to put in the report")
     bench.add_argument("--soak", type=int, metavar="STEPS",
                        help="instead, run the learned loop for STEPS steps and report its memory (e.g. 10000)")
     bench.set_defaults(func=cmd_bench)

@@ -11,6 +11,7 @@ import re
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -371,7 +372,13 @@ def test_unreachable_mid_run_keeps_the_recorded_rows(tmp_path, capsys):
 
 def test_bench(tmp_path, capsys):
     target = tmp_path / "sub" / "bench.json"  # the folder does not exist yet
-    rc, out, err = run_cli(capsys, "bench", "--repeats", "1", "--out", target)
+    speed_paths = tmp_path / "speed_paths.json"
+    speed_paths.write_text(json.dumps({"method": "alternating runs", "paths": [
+        {"path": "a table", "decision": "removed", "change": "abc1234",
+         "sphere": {"with_ms": 3.0, "without_ms": 3.03}, "disk": {"with_ms": 4.0, "without_ms": 3.96}}]}))
+    report = tmp_path / "docs" / "performance.md"
+    rc, out, err = run_cli(capsys, "bench", "--repeats", "1", "--out", target, "--report", report,
+                           "--speed-paths", speed_paths)
     assert rc == 0, err
     results = json.loads(target.read_text())
     figures = {f["name"]: f for f in results["figures"]}
@@ -380,11 +387,45 @@ def test_bench(tmp_path, capsys):
     step = figures[bare]
     assert step["unit"] == "ms"
     assert math.isfinite(step["value"]) and step["value"] > 0
+    assert math.isfinite(step["first_steps"]) and step["first_steps"] > 0  # a fresh diagram's first steps
     for figure in results["figures"]:
         assert math.isfinite(figure["value"]) and figure["value"] > 0, figure
     assert figures["TacTip frames/s, sphere (primitive)"]["unit"] == "frames/s"
     assert figures["TacTip frames/s, head (11k-triangle mesh)"]["unit"] == "frames/s"
+    assert results["machine"]["cpu"] and results["machine"]["cpus"] >= 1
     assert bare in out and f"wrote {target}" in out
+    text = report.read_text()
+    assert results["machine"]["cpu"] in text and bare in text
+    assert "| a table | removed | 3.000 -> 3.030 (+1.0 %) | 4.000 -> 3.960 (-1.0 %) | abc1234 |" in text
+
+
+def test_bench_times_a_peer_environment_first_steps_apart():
+    """The peer's step is timed through the gym interface, its first steps apart from the rest."""
+    from pbts_drake.experiments.bench import FIRST_STEPS, PeerStepMs
+
+    class SlowStart:
+        """A loopback stand-in for a gym environment: its first steps take 20 ms, later ones 2 ms."""
+
+        class action_space:
+            @staticmethod
+            def sample():
+                return 0
+
+        def __init__(self):
+            self.steps = 0
+
+        def reset(self):
+            self.steps = 0
+
+        def step(self, action):
+            self.steps += 1
+            time.sleep(0.02 if self.steps <= FIRST_STEPS else 0.002)
+
+        def close(self):
+            pass
+
+    first, steady = PeerStepMs(SlowStart, repeats=1, steps=10)
+    assert first > 15 and 1.5 < steady < first / 3
 
 
 # --- the console script ---------------------------------------------------------------------------

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import platform
+import statistics
 from pathlib import Path
 import time
-from typing import Callable
+from typing import Callable, Optional
 
 import numpy as np
 from pydrake.math import RigidTransform
@@ -21,8 +23,13 @@ from pbts_drake.station import MakeKinematics, MakeStation
 from pbts_drake.systems.pbts_controller import PbtsController
 
 
-def _best_of(repeats: int, run: Callable[[], float]) -> float:
-    return min(run() for _ in range(max(1, repeats)))
+#: Steps of a fresh servo diagram timed apart from the steady state (its first estimates and
+#: moves warm caches, allocate and, for PoseNet, choose kernels).
+FIRST_STEPS = 10
+
+
+def _median_of(repeats: int, run: Callable[[], float]) -> float:
+    return statistics.median(run() for _ in range(max(1, repeats)))
 
 
 def _controller_update_us(repeats: int, n: int = 2000) -> float:
@@ -38,7 +45,7 @@ def _controller_update_us(repeats: int, n: int = 2000) -> float:
             estimate.FixValue(context, X)
             controller.EvalUniquePeriodicDiscreteUpdate(context)
         return (time.perf_counter() - start) / n * 1e6
-    return _best_of(repeats, run)
+    return _median_of(repeats, run)
 
 
 def _ik_us(repeats: int, n: int = 500) -> float:
@@ -52,7 +59,7 @@ def _ik_us(repeats: int, n: int = 500) -> float:
         for X in targets:
             q_now = kinematics.Solve(X, q_now)
         return (time.perf_counter() - start) / n * 1e6
-    return _best_of(repeats, run)
+    return _median_of(repeats, run)
 
 
 def _driver_step_ms(scenario: Scenario, repeats: int, steps: int = 50) -> float:
@@ -71,21 +78,30 @@ def _driver_step_ms(scenario: Scenario, repeats: int, steps: int = 50) -> float:
             command.FixValue(context, to_transform(start_pose + [k, 0, 0, 0, 0, 0]))
             simulator.AdvanceTo(k * period)
         return (time.perf_counter() - start) / steps * 1e3
-    return _best_of(repeats, run)
+    return _median_of(repeats, run)
 
 
-def _servo_step_ms(scenario: Scenario, repeats: int, record: bool = True) -> float:
-    """Wall time per control step of a servo run (``record``: with ground truth and the recorder)."""
+def _servo_step_ms(scenario: Scenario, repeats: int, record: bool = True) -> tuple[float, float]:
+    """Wall time per control step of a servo run (``record``: with ground truth and the recorder):
+    the medians over ``repeats`` fresh diagrams of its first :data:`FIRST_STEPS` steps and of the
+    steps after them (the steady state)."""
     from pbts_drake.experiments.servo import BuildServoDiagram
 
-    def run() -> float:
+    period = scenario.experiment.control_period_sec
+    steps = scenario.experiment.steps
+
+    def run() -> tuple[float, float]:
         servo = BuildServoDiagram(scenario, record=record)
         simulator = Simulator(servo.diagram)
         simulator.Initialize()
         start = time.perf_counter()
-        simulator.AdvanceTo((scenario.experiment.steps - 1) * scenario.experiment.control_period_sec)
-        return (time.perf_counter() - start) / scenario.experiment.steps * 1e3
-    return _best_of(repeats, run)
+        simulator.AdvanceTo(FIRST_STEPS * period)
+        warm = time.perf_counter()
+        simulator.AdvanceTo((steps - 1) * period)
+        end = time.perf_counter()
+        return (warm - start) / FIRST_STEPS * 1e3, (end - warm) / (steps - 1 - FIRST_STEPS) * 1e3
+    runs = [run() for _ in range(max(1, repeats))]
+    return statistics.median(r[0] for r in runs), statistics.median(r[1] for r in runs)
 
 
 def _sensor_fps(object_file: str, object_pose6, sensor_pose6, repeats: int, n: int = 200) -> float:
@@ -103,7 +119,7 @@ def _sensor_fps(object_file: str, object_pose6, sensor_pose6, repeats: int, n: i
         for X in poses:
             rig.frame(X)
         return n / (time.perf_counter() - start)
-    return max(run() for _ in range(max(1, repeats)))
+    return _median_of(repeats, run)
 
 
 def _inference(model_dir, repeats: int, mirror_average: "bool | str | None") -> tuple[float, float]:
@@ -135,7 +151,7 @@ def _inference(model_dir, repeats: int, mirror_average: "bool | str | None") -> 
         for _ in range(5):
             predictor.predict(images)
         return 5 * len(images) / (time.perf_counter() - start)
-    return min(one() for _ in range(repeats)), max(batch() for _ in range(repeats))
+    return _median_of(repeats, one), _median_of(repeats, batch)
 
 
 def _collect_rate(feature: str, samples: int = 100) -> float:
@@ -149,33 +165,91 @@ def _collect_rate(feature: str, samples: int = 100) -> float:
         return samples / (time.perf_counter() - start)
 
 
-def RunBench(repeats: int = 3) -> dict:
-    """Times the pieces of the loop and returns {"machine": ..., "figures": [...]}."""
+def _cpu_model() -> str:
+    """The CPU's model name (Linux /proc/cpuinfo), else what platform reports."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def Machine() -> dict:
+    """What the figures were measured on."""
+    import torch
+    import pydrake
+
+    return {"cpu": _cpu_model(), "cpus": os.cpu_count(), "platform": platform.platform(),
+            "python": platform.python_version(), "torch": torch.__version__,
+            "drake": getattr(pydrake, "__version__", "unknown"), "load_average_1min": os.getloadavg()[0]}
+
+
+def PeerStepMs(make_env: Callable[[], object], repeats: int, steps: int = 50) -> tuple[float, float]:
+    """A gym environment's step (ms): the medians over ``repeats`` fresh environments of its
+    first :data:`FIRST_STEPS` steps and of the ``steps`` after them, with random actions."""
+    def run() -> tuple[float, float]:
+        env = make_env()
+        env.reset()
+        times = []
+        for _ in range(FIRST_STEPS + steps):
+            action = env.action_space.sample()
+            start = time.perf_counter()
+            env.step(action)
+            times.append(time.perf_counter() - start)
+        env.close()
+        return 1e3 * sum(times[:FIRST_STEPS]) / FIRST_STEPS, 1e3 * sum(times[FIRST_STEPS:]) / steps
+    runs = [run() for _ in range(max(1, repeats))]
+    return statistics.median(r[0] for r in runs), statistics.median(r[1] for r in runs)
+
+
+#: The peer's environment timed beside our edge step: tactile_gym's TacTip edge following.
+TACTILE_GYM_ENV = "edge_follow-v0"
+
+
+def _tactile_gym_env() -> Optional[Callable[[], object]]:
+    """A factory of tactile_gym's edge-following environment (a TacTip in PyBullet), or None
+    where tactile_gym is not installed (docs/performance.md says how to install it)."""
+    if importlib.util.find_spec("tactile_gym") is None:
+        return None
+    import gym
+    import tactile_gym.rl_envs  # noqa: F401  (registers the environments)
+
+    return lambda: gym.make(TACTILE_GYM_ENV)
+
+
+def RunBench(repeats: int = 5) -> dict:
+    """Times the pieces of the loop and returns {"machine": ..., "figures": [...]}: each figure
+    the median over ``repeats`` runs; servo steps also with ``first_steps``, the median of a fresh
+    diagram's first :data:`FIRST_STEPS` steps (the value is the steady state after them)."""
 
     sphere = LoadScenario(filename=scenarios_file(), scenario_name="sphere")
     disk = LoadScenario(filename=scenarios_file(), scenario_name="disk")
-    # The bare loop (the issue-2 figure): no images, no force logging; then the whole station.
+    # The bare loop: no images, no force logging; then the whole station.
     bare_sphere = LoadScenario(filename=scenarios_file(), scenario_name="sphere")
     bare_sphere.station.sensor.simulate_images = False
     bare_sphere.experiment.record_contact_force = False
     dynamic = LoadScenario(filename=scenarios_file(), scenario_name="sphere_dynamic")
-    dynamic.experiment.steps = 20
+    dynamic.experiment.steps = 2 * FIRST_STEPS
     figures = []
 
-    def add(name: str, value: float, unit: str, target: str = "") -> None:
-        figures.append({"name": name, "value": float(value), "unit": unit, "target": target})
+    def add(name: str, value: "float | tuple[float, float]", unit: str, target: str = "") -> dict:
+        figure = {"name": name, "unit": unit, "target": target}
+        if isinstance(value, tuple):
+            figure["first_steps"], value = float(value[0]), value[1]
+        figure["value"] = float(value)
+        figures.append(figure)
+        return figure
 
     add("controller update", _controller_update_us(repeats), "us")
     add("IK solve (1 step, warm start)", _ik_us(repeats), "us")
     add("driver IK+motion per control step", _driver_step_ms(bare_sphere, repeats), "ms")
-    bare_ms = _servo_step_ms(bare_sphere, repeats)
-    add("oracle servo step, sphere, kinematic (no images, no force)", bare_ms, "ms", "<= 2 ms")
-    sphere_ms = _servo_step_ms(sphere, repeats)
-    add("oracle servo step, sphere, kinematic, with TacTip frames + force", sphere_ms, "ms")
-    disk_ms = _servo_step_ms(disk, repeats)
-    add("oracle servo step, disk edge, kinematic, with TacTip frames + force", disk_ms, "ms")
-    dynamic_ms = _servo_step_ms(dynamic, 1)
-    add("oracle servo step, sphere, dynamic", dynamic_ms, "ms")
+    add("oracle servo step, sphere, kinematic (no images, no force)", _servo_step_ms(bare_sphere, repeats),
+        "ms", "<= 2 ms")
+    add("oracle servo step, sphere, kinematic, with TacTip frames + force", _servo_step_ms(sphere, repeats), "ms")
+    add("oracle servo step, disk edge, kinematic, with TacTip frames + force", _servo_step_ms(disk, repeats), "ms")
+    add("oracle servo step, sphere, dynamic", _servo_step_ms(dynamic, 1), "ms")
     add("TacTip frames/s, sphere (primitive)",
         _sensor_fps("package://pbts_drake/objects/sphere.sdf", [0, 0, 0, 0, 0, 0], [0, 0, 147, 0, 0, 0], repeats),
         "frames/s", ">= 500")
@@ -185,6 +259,7 @@ def RunBench(repeats: int = 3) -> dict:
     from pbts_drake.paths import models_dir
 
     add("collection, surface", _collect_rate("surface"), "samples/s", ">= 100")
+    learned_steps = {}
     for feature in ("surface", "edge"):
         model = models_dir() / feature
         if not (model / "model.pt").is_file():
@@ -194,10 +269,6 @@ def RunBench(repeats: int = 3) -> dict:
         add(f"PoseNet inference ({feature}), batch 64", per_second, "images/s")
         per_estimate, _ = _inference(model, repeats, mirror_average=None)
         add(f"PoseNet estimate ({feature}), as the loop makes it (the model's test-time mirroring)", per_estimate, "ms")
-        if feature == "surface":
-            per_estimate, _ = _inference(model, repeats, mirror_average=True)
-            add(f"PoseNet estimate ({feature}), averaged over all four mirrors (mirror_average: true)",
-                per_estimate, "ms")
         meta = json.loads((model / "meta.json").read_text())
         wall = (meta.get("metrics") or {}).get("train_wall_time_s") or meta.get("train_wall_time_s")
         if wall:
@@ -206,27 +277,28 @@ def RunBench(repeats: int = 3) -> dict:
         learned.experiment.estimator = "posenet"
         learned.experiment.record_contact_force = False
         learned.experiment.steps = 60
-        add(f"learned servo step ({feature}; the loop alone: sensor, PoseNet, controller, kinematic arm)",
+        learned_steps[feature] = add(
+            f"learned servo step ({feature}; the loop alone: sensor, PoseNet, controller, kinematic arm)",
             _servo_step_ms(learned, repeats, record=False), "ms", "<= 3.5 ms")
         add(f"learned servo step ({feature}), with the ground truth and the recorder of a servo run",
             _servo_step_ms(learned, repeats), "ms")
-        learned.experiment.estimator_threads = 2
-        add(f"learned servo step ({feature}), the loop alone, PoseNet on 2 threads (estimator_threads: 2)",
-            _servo_step_ms(learned, repeats, record=False), "ms", "<= 3.5 ms")
-        learned.experiment.estimator_threads = 1
         learned.experiment.mirror_average = False
         add(f"learned servo step ({feature}), the loop alone, one image per estimate (no test-time mirroring)",
-            _servo_step_ms(learned, repeats, record=False), "ms", "<= 3.5 ms")
-        if feature == "surface":
-            learned.experiment.mirror_average = True
-            add(f"learned servo step ({feature}), the loop alone, averaged over all four mirrors",
-                _servo_step_ms(learned, repeats, record=False), "ms")
+            _servo_step_ms(learned, repeats, record=False), "ms")
+    peer = None
+    make_peer = _tactile_gym_env()
+    if make_peer is not None:
+        peer_step = add(f"tactile_gym step ({TACTILE_GYM_ENV}, PyBullet TacTip)", PeerStepMs(make_peer, repeats), "ms")
+        peer = {"env": TACTILE_GYM_ENV, "step_ms": peer_step["value"]}
+        if "edge" in learned_steps:
+            peer["over_learned_edge_step"] = peer_step["value"] / learned_steps["edge"]["value"]
     return {
-        "machine": {"platform": platform.platform(), "python": platform.python_version(),
-                    "cpus": os.cpu_count()},
+        "machine": Machine(),
+        "repeats": repeats,
         "control_period_sec": sphere.experiment.control_period_sec,
         "interpolation_period_sec": sphere.station.driver.interpolation_period_sec,
         "figures": figures,
+        "peer": peer,
     }
 
 
@@ -270,3 +342,53 @@ def Soak(steps: int = 10_000, scenario_name: str = "disk", samples: int = 20, pr
         "rss_samples": [{"step": k, "rss_mib": m} for k, m in rss],
         "final_sensor_pose_mm_deg": from_transform(X_BS).round(3).tolist(),
     }
+
+
+def _speed_path_rows(speed_paths: list[dict]) -> list[str]:
+    rows = ["| speed path | decision | sphere step, with -> without (ms) | disk step, with -> without (ms) | change |",
+            "|---|---|---|---|---|"]
+    for path in speed_paths:
+        cells = []
+        for name in ("sphere", "disk"):
+            d = path[name]
+            cells.append(f"{d['with_ms']:.3f} -> {d['without_ms']:.3f} ({100 * (d['without_ms'] / d['with_ms'] - 1):+.1f} %)")
+        rows.append(f"| {path['path']} | {path['decision']} | {cells[0]} | {cells[1]} | {path.get('change', '')} |")
+    return rows
+
+
+def WritePerformanceReport(results: dict, path: Path, speed_paths: Optional[dict] = None) -> Path:
+    """docs/performance.md from a :func:`RunBench` result, with the table of the speed paths
+    judged by alternating runs (``speed_paths``: their JSON, see scripts/compare_step.py)."""
+    machine = results["machine"]
+    lines = ["# Performance", "",
+             "Generated by `pbts bench --report docs/performance.md --speed-paths docs/speed_paths.json`"
+             " (`make bench`); do not edit by hand. Earlier measurements and what was ruled out:"
+             " [performance_history.md](performance_history.md).", "",
+             f"Machine: {machine['cpu']}, {machine['cpus']} cores; {machine['platform']}; Python "
+             f"{machine['python']}, torch {machine['torch']}, drake {machine['drake']}; load average "
+             f"{machine['load_average_1min']:.2f} at the start.", "",
+             f"Each figure is the median of {results['repeats']} runs. A servo step's value is the steady"
+             f" state; *first steps* is the median over fresh diagrams of their first {FIRST_STEPS} steps.", "",
+             "| figure | value | first steps | unit | target |", "|---|---|---|---|---|"]
+    for figure in results["figures"]:
+        first = f"{figure['first_steps']:.4g}" if "first_steps" in figure else ""
+        lines.append(f"| {figure['name']} | {figure['value']:.4g} | {first} | {figure['unit']} | {figure['target']} |")
+    lines.append("")
+    peer = results.get("peer")
+    if peer:
+        ratio = peer.get("over_learned_edge_step")
+        lines.append(f"tactile_gym's `{peer['env']}` step took {peer['step_ms']:.2f} ms"
+                     + (f", {ratio:.1f} times our learned edge step." if ratio else "."))
+    else:
+        lines += ["tactile_gym was not installed here, so the peer's step was not measured. To compare in the"
+                  " same run, install it beside the project (it is not on PyPI):"
+                  " `git clone https://github.com/dexterousrobot/tactile_gym && .venv/bin/pip install -e"
+                  " tactile_gym`; `pbts bench` then times its `edge_follow-v0` step and prints the ratio."]
+    if speed_paths:
+        lines += ["", "## Speed paths", "", speed_paths.get("method", ""), "",
+                  *_speed_path_rows(speed_paths["paths"])]
+        for note in speed_paths.get("notes", []):
+            lines += ["", note]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+    return path
