@@ -4,9 +4,10 @@
 
 Each run is a fresh process with the checkout first on ``PYTHONPATH``: it builds the learned loop
 (sensor, PoseNet, controller, kinematic arm; no recorder) for the sphere and the disk, steps it 10
-times to warm up and times the next ``--steps`` steps. Runs alternate old, new, old, new, ... so
-that a change of load hits both alike; the medians over the pairs and the new/old ratio are
-printed. This is how a speed path is judged (docs/performance.md).
+times to warm up, then times each of the next ``--steps`` steps and takes their median (robust to
+the odd stall of a shared machine). Runs alternate old, new, old, new, ... so that a change of
+load hits both alike; the medians over the pairs and the new/old ratio are printed. This is how a
+speed path is judged (docs/performance.md).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import sys
 from pathlib import Path
 
 CHILD = r"""
-import json, sys, time
+import json, statistics, sys, time
 import torch
 torch.set_num_threads(1)
 import pbts_drake
@@ -40,9 +41,12 @@ for name in ("sphere", "disk"):
     simulator = Simulator(servo.diagram)
     simulator.Initialize()
     simulator.AdvanceTo(10 * period)
-    start = time.perf_counter()
-    simulator.AdvanceTo((10 + steps) * period)
-    result[name] = (time.perf_counter() - start) / steps * 1e3
+    times = []
+    for k in range(11, 11 + steps):
+        start = time.perf_counter()
+        simulator.AdvanceTo(k * period)
+        times.append(time.perf_counter() - start)
+    result[name] = statistics.median(times) * 1e3
 print(json.dumps(result))
 """
 
@@ -62,7 +66,7 @@ def main(argv=None) -> int:
     parser.add_argument("old", type=Path)
     parser.add_argument("new", type=Path)
     parser.add_argument("--pairs", type=int, default=5)
-    parser.add_argument("--steps", type=int, default=60)
+    parser.add_argument("--steps", type=int, default=60, help="timed steps per scenario (the sphere's arc allows about 80)")
     parser.add_argument("--out", type=Path)
     args = parser.parse_args(argv)
     runs = {"old": [], "new": []}
