@@ -33,7 +33,7 @@ experiments: $(STAMP)
 	$(VENV)/bin/pbts experiment all --out runs/experiments --overwrite --report docs/results.md
 
 bench: $(STAMP)
-	$(VENV)/bin/pbts bench --out runs/bench.json
+	$(VENV)/bin/pbts bench --out runs/bench.json --report docs/performance.md --speed-paths docs/speed_paths.json
 
 clean:
 	rm -rf runs build *.egg-info
