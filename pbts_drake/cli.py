@@ -24,6 +24,14 @@ def _add_servo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vertical", action="store_true",
                    help="edge: keep the sensor vertical, the controller acting on x, z and yaw only (the paper's 2D mode)")
     p.add_argument("--steps", type=int, help="number of control steps")
+    p.add_argument("--control", choices=["discrete", "velocity"],
+                   help="the paper's discrete PI controller (default), or the same law as a twist through "
+                        "differential IK, a command every tick of the arm interface")
+    p.add_argument("--speed", type=float, metavar="MM_S", help="velocity control: the slide's speed (mm/s)")
+    p.add_argument("--frame-rate", type=float, default=60.0, metavar="HZ",
+                   help="velocity control: the TacTip's frame rate, and so the estimate's (default 60)")
+    p.add_argument("--command-rate", type=float, default=250.0, metavar="HZ",
+                   help="velocity control: the simulated arm's command rate (default 250)")
     p.add_argument("--estimator", choices=["oracle", "posenet"], help="pose estimator (default: the scenario's)")
     p.add_argument("--model", type=Path, help="PoseNet model folder (default: the shipped one for the feature)")
     p.add_argument("--mode", choices=["kinematic", "dynamic"], help="simulated arm: kinematic or dynamic")
@@ -83,7 +91,7 @@ def scenario_from_args(args: argparse.Namespace):
     from pbts_drake.features import FeatureConfig
     from pbts_drake.paths import scenarios_file
     from pbts_drake.pose import parse_pose6
-    from pbts_drake.scenario import LoadScenario, ObjectSpec
+    from pbts_drake.scenario import LoadScenario, ObjectSpec, WithVelocityControl
 
     if args.scenario_file is not None:  # a file of named scenarios, or one unnamed scenario
         scenario = LoadScenario(filename=args.scenario_file, scenario_name=args.scenario_name)
@@ -122,6 +130,14 @@ def scenario_from_args(args: argparse.Namespace):
         scenario.experiment.model = str(args.model)
         if args.estimator is None:
             scenario.experiment.estimator = "posenet"
+    if args.speed is not None and args.control != "velocity" and scenario.experiment.control != "velocity":
+        raise ValueError("--speed sets the slide of velocity control: add --control velocity")
+    if args.control == "velocity":
+        scenario = WithVelocityControl(scenario, args.speed, args.command_rate, args.frame_rate)
+    elif args.control == "discrete":
+        scenario.experiment.control = "discrete"
+    elif args.speed is not None:
+        scenario.experiment.speed_mm_s = args.speed
     return scenario.validate()
 
 

@@ -96,6 +96,13 @@ class Irb120Kinematics:
         self._set(np.asarray(q, dtype=float))
         return self._frame_S.CalcPoseInWorld(self._context)
 
+    def CalcJacobian(self, q: np.ndarray) -> np.ndarray:
+        """J (6x6) at joint angles q: the spatial velocity [w; v] of S in B per joint rate."""
+        self._set(np.asarray(q, dtype=float))
+        J = self._plant.CalcJacobianSpatialVelocity(
+            self._context, JacobianWrtVariable.kQDot, self._frame_S, self._origin, self._world, self._world)
+        return J[:, self._indices]
+
     def CheckLimits(self, q: np.ndarray) -> Optional[str]:
         """None within the joint limits, else a message naming the violated joint."""
         q = np.asarray(q, dtype=float)

@@ -19,6 +19,7 @@ its own ranges and choices. Every ValueError starts with ``scenario:`` and the f
 e.g. ``scenario: station.plant_config.penetration_allowance must be finite, got nan``.
 """
 
+import copy
 import dataclasses
 import functools
 import ipaddress
@@ -404,6 +405,12 @@ class Experiment:
     edge_probe_depth_mm: Optional[float] = None
     record_contact_force: bool = True  # fill trajectory.csv's force_n (about 1 ms per step)
     lcm_url: Optional[str] = None  # publish TACTIP_IMAGE, PBTS_X_FS_ESTIMATED, PBTS_X_BS_COMMAND here
+    # "discrete": the paper's PI controller, one pose command per control period; "velocity": the
+    # same law as a twist, joint rates by differential IK, a command per tick of the arm interface
+    # (the sim arm's interpolation period), control_period_sec its time constant
+    control: str = "discrete"
+    speed_mm_s: Optional[float] = None  # velocity control: the slide's speed (default: K_P r / period)
+    joint_acceleration_limit_deg_s2: float = 1000.0  # velocity control: differential IK's bound
 
     def validate(self) -> "Experiment":
         """Raises ValueError naming the first malformed field (``scenario: experiment...``); returns self."""
@@ -421,6 +428,10 @@ class Experiment:
             as_mirror_average(self.mirror_average)
             _require(self.estimator_threads >= 1, "estimator_threads", "a positive integer", self.estimator_threads)
             _require(self.seed >= 0, "seed", "an integer >= 0", self.seed)
+            _require(self.control in ("discrete", "velocity"), "control", "'discrete' or 'velocity'", self.control)
+            if self.speed_mm_s is not None:
+                _positive(self, "speed_mm_s")
+            _positive(self, "joint_acceleration_limit_deg_s2")
             if self.lcm_url is not None:
                 with _within("lcm_url: "):
                     check_lcm_url(self.lcm_url)
@@ -445,6 +456,14 @@ class Scenario:
         if self.experiment.estimator == "oracle" and not self.station.objects:
             raise ValueError("scenario: the oracle estimator reads the ground truth, which needs an object "
                              "(station.objects)")
+        if self.experiment.control == "velocity":
+            if not self.station.simulated_arm:
+                raise ValueError("scenario: experiment.control: velocity control streams a command every tick of "
+                                 "the arm interface; of the drivers, only the simulated arm (!Irb120SimDriver) "
+                                 "takes it")
+            if self.experiment.feature.vertical:
+                raise ValueError("scenario: experiment.feature.vertical: the vertical mode is for the discrete "
+                                 "controller (experiment.control: discrete)")
         if not self.station.simulated_sensor and self.experiment.estimator == "oracle":
             raise ValueError("scenario: a real TacTip (!TactipCamera) needs the learned estimator "
                              "(experiment.estimator: posenet)")
@@ -481,3 +500,23 @@ def LoadScenario(*, filename: "str | Path | None" = None, data: "str | None" = N
 def replace(scenario: Scenario, **changes) -> Scenario:
     """A copy of ``scenario`` with fields replaced (validated)."""
     return dataclasses.replace(scenario, **changes).validate()
+
+
+def WithVelocityControl(scenario: Scenario, speed_mm_s: Optional[float] = None, command_rate_hz: float = 250.0,
+                        frame_rate_hz: float = 60.0) -> Scenario:
+    """A copy of ``scenario`` under velocity control: a command every tick of the simulated arm at
+    ``command_rate_hz`` (its interpolation period), the TacTip (and so the estimate) at
+    ``frame_rate_hz``, the slide at ``speed_mm_s`` (default: the discrete law's, K_P r per control
+    period)."""
+    if not command_rate_hz > 0 or not frame_rate_hz > 0:
+        raise ValueError(f"velocity control: the command rate ({command_rate_hz} Hz) and the frame rate "
+                         f"({frame_rate_hz} Hz) must be positive")
+    scenario = copy.deepcopy(scenario)
+    scenario.experiment.control = "velocity"
+    scenario.experiment.speed_mm_s = speed_mm_s
+    if isinstance(scenario.station.driver, Irb120SimDriver):
+        scenario.station.driver.interpolation_period_sec = 1.0 / command_rate_hz
+    sensor = scenario.station.sensor
+    sensor.frame_period_sec = 1.0 / frame_rate_hz
+    sensor.frame_lead_sec = min(sensor.frame_lead_sec, 0.5 * sensor.frame_period_sec)
+    return scenario.validate()

@@ -41,7 +41,8 @@ from pbts_drake.pose import COLUMN_SUFFIXES, COMPONENTS, UNITS, from_transform, 
 from pbts_drake.scenario import Scenario
 from pbts_drake.hardware.tactip_camera import CameraStreamEnded
 from pbts_drake.station import (
-    EvaluationSensorPose, MakeMeshcat, MakeStation, ObjectGeometryIds, StationDriver, StationSensor, StationVisualizer)
+    EvaluationSensorPose, MakeKinematics, MakeMeshcat, MakeStation, ObjectGeometryIds, SolveStartConfiguration,
+    StationDriver, StationSensor, StationVisualizer)
 from pbts_drake.systems.contact_frame_ground_truth import ContactFrameGroundTruth
 from pbts_drake.outputs import CheckOutputPath, OpenNew, PrepareRunFolder, WriteAtomically
 from pbts_drake.paths import models_dir
@@ -49,6 +50,7 @@ from pbts_drake.experiments.stop_request import StopRequest
 from pbts_drake.systems.oracle_estimator import OracleEstimator
 from pbts_drake.systems.pose_estimator import PoseEstimator
 from pbts_drake.systems.pbts_controller import PbtsController
+from pbts_drake.systems.pbts_velocity_controller import PbtsVelocityController
 from pbts_drake.systems.trajectory_recorder import PREFIXES, TRAJECTORY_COLUMNS, TrajectoryLog, TrajectoryRecorder
 from pbts_drake.systems.servo_visualizer import ServoVisualizer
 
@@ -101,6 +103,7 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None, rec
     (``log`` is None), e.g. to time it; it needs the learned estimator. The ground truth is recorded
     where the station has an object."""
     feature = resolve_feature(scenario.experiment.feature)
+    velocity = scenario.experiment.control == "velocity"
     if not record and scenario.experiment.estimator != "posenet":
         raise ValueError(f"the {scenario.experiment.estimator!r} estimator reads the ground truth: "
                          "it needs record=True")
@@ -125,14 +128,27 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None, rec
         builder.Connect(station.GetOutputPort("tactip.tactile_image"), estimator.GetInputPort("tactile_image"))
         builder.Connect(station.GetOutputPort("tactip.in_contact"), estimator.GetInputPort("in_contact"))
     else:
-        estimator = builder.AddNamedSystem("pose_estimator", OracleEstimator(
-            feature, scenario.experiment.control_period_sec))
+        # The ground truth sampled as the estimate would be: each control period, or each camera
+        # frame under velocity control.
+        estimate_period = scenario.experiment.control_period_sec
+        if velocity:
+            estimate_period = scenario.station.sensor.frame_period_sec
+        estimator = builder.AddNamedSystem("pose_estimator", OracleEstimator(feature, estimate_period))
         builder.Connect(truth.GetOutputPort("X_FS_true"), estimator.GetInputPort("X_FS_true"))
 
-    controller = builder.AddNamedSystem("pbts_controller", PbtsController(
-        feature, scenario.experiment.control_period_sec, to_transform(scenario.station.start_pose)))
+    if velocity:
+        kinematics = MakeKinematics(scenario.station)
+        controller = builder.AddNamedSystem("pbts_controller", PbtsVelocityController(
+            feature, scenario.station.driver.interpolation_period_sec, kinematics,
+            SolveStartConfiguration(kinematics, scenario.station),
+            time_constant_sec=scenario.experiment.control_period_sec, speed_mm_s=scenario.experiment.speed_mm_s,
+            joint_acceleration_limit_rad_s2=np.radians(scenario.experiment.joint_acceleration_limit_deg_s2)))
+        builder.Connect(station.GetOutputPort("irb120.q_measured"), controller.GetInputPort("q_measured"))
+    else:
+        controller = builder.AddNamedSystem("pbts_controller", PbtsController(
+            feature, scenario.experiment.control_period_sec, to_transform(scenario.station.start_pose)))
+        builder.Connect(measured, controller.GetInputPort("X_BS_measured"))
     builder.Connect(estimator.GetOutputPort("X_FS_estimated"), controller.GetInputPort("X_FS_estimated"))
-    builder.Connect(measured, controller.GetInputPort("X_BS_measured"))
     builder.Connect(controller.GetOutputPort("X_BS_command"), station.GetInputPort("irb120.X_BS_command"))
 
     log = None
