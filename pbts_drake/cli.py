@@ -341,7 +341,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if args.list or not args.names:
         for name, experiment in EXPERIMENTS.items():
             print(f"{name:<24}{experiment.title}")
-        print(f"{'all':<24}every experiment above, in turn")
+        print(f"{'all':<24}every one of the paper's experiments above, in turn")
         return 0
     unknown = [n for n in args.names if n != "all" and n not in EXPERIMENTS]
     if unknown:

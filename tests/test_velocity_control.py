@@ -1,6 +1,7 @@
 """Velocity-based PBTS control: the PI law as a twist, joint rates by differential IK (issue 22)."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -122,3 +123,27 @@ def test_the_command_line_runs_velocity_control_and_refuses_a_speed_without_it(t
     assert saved["status"] == "completed"
     assert main(["servo", "--speed", "15", "--steps", "3", "--out", str(tmp_path / "other")]) == 2
     assert "--control velocity" in capsys.readouterr().err
+
+
+def test_the_fastest_speed_within_the_discrete_loop_is_judged_on_depth_and_edge_position():
+    from pbts_drake.experiments.paper import FastestWithinDiscrete
+
+    def run(name, speed, x, z, gamma, traced=True):
+        return {"name": name, "traced": traced, "swept": None if speed is None else {"component": "speed", "value": speed},
+                "max_abs_deviation_after_settling": {"x_mm": x, "z_mm": z, "gamma_deg": gamma}}
+
+    runs = [run("discrete", None, 0.3, 0.3, 2.0), run("speed_10", 10, 0.2, 0.25, 3.0), run("speed_20", 20, 0.29, 0.3, 1.0),
+            run("speed_40", 40, 0.35, 0.2, 1.0), run("speed_80", 80, 0.1, 0.1, 1.0, traced=False)]
+    assert FastestWithinDiscrete(runs) == 20  # 40 is off the edge by more; 80 did not finish
+    assert FastestWithinDiscrete(runs[1:]) is None  # no discrete run to judge by
+
+
+def test_the_velocity_disk_experiment_compares_with_the_discrete_loop(tmp_path):
+    from pbts_drake.experiments.paper import EXPERIMENTS, Context, RunExperiments
+
+    assert EXPERIMENTS["velocity-disk"].beyond_paper and not EXPERIMENTS["disk"].beyond_paper
+    results = RunExperiments(["velocity-disk"], Context(tmp_path, quick=True, estimator="oracle"))["velocity-disk"]
+    names = [r["name"] for r in results["runs"]]
+    assert names == ["discrete", "speed_20"] and results["traced"] == "2/2"
+    assert results["fastest_speed_within_discrete_mm_s"] in (None, 20.0)
+    assert all(Path(f).is_file() for f in results["figures"])

@@ -234,6 +234,48 @@ def _mounting_offset(ctx: Context) -> list[PaperRun]:
 
 MOUNTING_ERROR = [0.0, 0.0, 0.0, 1.5, 0.0, 0.0]  # mm, deg: a roll of the TacTip on the flange
 
+#: Velocity control's slide speeds (mm/s) tried on the sphere and the disk.
+VELOCITY_SPEEDS = (10.0, 20.0, 40.0, 80.0)
+#: The path each velocity run covers (mm): the sphere's arc of the discrete run, once round the disk.
+VELOCITY_PATHS_MM = {"sphere": 80.0, "disk": 350.0}
+
+
+def _velocity(name: str, ctx: Context) -> list[PaperRun]:
+    """The discrete loop and velocity control at each of :data:`VELOCITY_SPEEDS` over the same path."""
+    from pbts_drake.scenario import WithVelocityControl
+
+    path = VELOCITY_PATHS_MM[name]
+    discrete = _scenario(name, steps=int(path) + SETTLING_STEPS, estimator=ctx.estimator, quick_steps=30,
+                         quick=ctx.quick)
+    runs = [PaperRun("discrete", discrete)]
+    for speed in VELOCITY_SPEEDS[1:2] if ctx.quick else VELOCITY_SPEEDS:
+        steps = math.ceil(path / speed / discrete.experiment.control_period_sec) + 15
+        scenario = _scenario(name, steps=steps, estimator=ctx.estimator, quick_steps=30, quick=ctx.quick)
+        runs.append(PaperRun(f"speed_{speed:g}", WithVelocityControl(scenario, speed_mm_s=speed), ("speed", speed)))
+    return runs
+
+
+#: The deviations velocity control must keep within the discrete loop's: the depth, and an edge's
+#: horizontal position.
+VELOCITY_CRITERIA = ("z_mm", "x_mm")
+
+
+def FastestWithinDiscrete(runs: list[dict]) -> Optional[float]:
+    """The fastest traced velocity run whose largest depth (and, on an edge, horizontal) deviation
+    after settling is within the discrete run's, or None."""
+    discrete = next((r for r in runs if r["name"] == "discrete"), None)
+    if discrete is None:
+        return None
+    bound = {k: v for k, v in discrete["max_abs_deviation_after_settling"].items() if k in VELOCITY_CRITERIA}
+    fastest = None
+    for run in runs:
+        if run["swept"] is None or not run["traced"]:
+            continue
+        deviation = run["max_abs_deviation_after_settling"]
+        if all(deviation[k] is not None and bound[k] is not None and deviation[k] <= bound[k] for k in bound):
+            fastest = max(fastest or 0.0, run["swept"]["value"])
+    return fastest
+
 
 @dataclasses.dataclass(frozen=True)
 class PaperExperiment:
@@ -245,6 +287,7 @@ class PaperExperiment:
     runs: Optional[Callable[[Context], list[PaperRun]]] = None
     figure: Optional[str] = None  # name of the plotting function in figures.py
     run: Optional[Callable[[Context, Path], dict]] = None  # experiments that are not servo runs
+    beyond_paper: bool = False  # not one of the paper's: left out of ``all`` and of docs/results.md
 
 
 def _accuracy(ctx: Context, folder: Path) -> dict:
@@ -322,6 +365,12 @@ EXPERIMENTS: dict[str, PaperExperiment] = {e.name: e for e in [
     PaperExperiment("shear", "Shear insensitivity: trained with and without the displacement",
                     "training with the unlabelled displacement makes PoseNet insensitive to shear",
                     figure="ShearFigure", run=_shear),
+    PaperExperiment("velocity-sphere", "Velocity control over the sphere (beyond the paper)",
+                    "future work: velocity control through differential kinematics",
+                    lambda ctx: _velocity("sphere", ctx), "TrajectoriesFigure", beyond_paper=True),
+    PaperExperiment("velocity-disk", "Velocity control round the disk (beyond the paper)",
+                    "future work: velocity control through differential kinematics",
+                    lambda ctx: _velocity("disk", ctx), "TrajectoriesFigure", beyond_paper=True),
 ]}
 
 
@@ -338,6 +387,8 @@ def RunExperiment(name: str, ctx: Context) -> dict:
     if experiment.runs is not None:
         results["runs"] = RunServoSet(experiment.runs(ctx), folder, ctx)
         results["traced"] = f"{sum(r['traced'] for r in results['runs'])}/{len(results['runs'])}"
+        if name.startswith("velocity-"):
+            results["fastest_speed_within_discrete_mm_s"] = FastestWithinDiscrete(results["runs"])
     else:
         results.update(experiment.run(ctx, folder))
     results["wall_time_s"] = time.perf_counter() - start
@@ -351,6 +402,6 @@ def RunExperiment(name: str, ctx: Context) -> dict:
 
 
 def RunExperiments(names: list[str], ctx: Context) -> dict[str, dict]:
-    """Runs each of ``names`` (``all``: every experiment) in turn."""
-    names = list(EXPERIMENTS) if names == ["all"] else names
+    """Runs each of ``names`` (``all``: every one of the paper's) in turn."""
+    names = [n for n, e in EXPERIMENTS.items() if not e.beyond_paper] if names == ["all"] else names
     return {name: RunExperiment(name, ctx) for name in names}

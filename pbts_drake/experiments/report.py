@@ -155,8 +155,8 @@ def WriteReport(runs_dir: Path, report: Path) -> Path:
     runs_dir, report = Path(runs_dir), Path(report)
     figures_dir = report.parent / "results"
     figures_dir.mkdir(parents=True, exist_ok=True)
-    found = {name: json.loads((runs_dir / name / "results.json").read_text()) for name in EXPERIMENTS
-             if (runs_dir / name / "results.json").is_file()}
+    found = {name: json.loads((runs_dir / name / "results.json").read_text()) for name, e in EXPERIMENTS.items()
+             if not e.beyond_paper and (runs_dir / name / "results.json").is_file()}
     if not found:
         raise ValueError(f"{runs_dir} holds no experiment results (run `pbts experiment all --out {runs_dir}`)")
     total = sum(r["wall_time_s"] for r in found.values())
