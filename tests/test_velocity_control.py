@@ -101,7 +101,6 @@ def test_a_twist_that_no_joint_rate_makes_stops_the_run_naming_the_joint():
     feature = resolve_feature("edge")
     controller = PbtsVelocityController(feature, 0.004, kinematics, q, time_constant_sec=0.1)
     context = controller.CreateDefaultContext()
-    controller.GetInputPort("q_measured").FixValue(context, q)
     # The estimate yawed -10 deg: the law turns the sensor +yaw about its axis, joint 6 upwards.
     estimate = to_transform([0, 0, -3, 0, 0, -10])
     controller.GetInputPort("X_FS_estimated").FixValue(context, estimate)
@@ -147,3 +146,13 @@ def test_the_velocity_disk_experiment_compares_with_the_discrete_loop(tmp_path):
     assert names == ["discrete", "speed_20"] and results["traced"] == "2/2"
     assert results["fastest_speed_within_discrete_mm_s"] in (None, 20.0)
     assert all(Path(f).is_file() for f in results["figures"])
+
+
+def test_the_dynamic_arm_follows_velocity_control(tmp_path):
+    """The commanded joints are integrated, not reset to the lagging measured ones, so the PD-servoed
+    arm of the dynamic mode slides at the set speed too."""
+    summary = RunServo(velocity_scenario("sphere_dynamic", speed=20.0, steps=30), tmp_path / "run")
+    rows = ReadTrajectory(tmp_path / "run" / "trajectory.csv")
+    settled = rows["step"] > 15
+    assert np.abs(rows["true_z_mm"][settled] + 3).max() < 0.05
+    assert 50 < summary["contact_path_length_mm"] < 62  # 2.9 s at 20 mm/s

@@ -143,7 +143,6 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None, rec
             SolveStartConfiguration(kinematics, scenario.station),
             time_constant_sec=scenario.experiment.control_period_sec, speed_mm_s=scenario.experiment.speed_mm_s,
             joint_acceleration_limit_rad_s2=np.radians(scenario.experiment.joint_acceleration_limit_deg_s2)))
-        builder.Connect(station.GetOutputPort("irb120.q_measured"), controller.GetInputPort("q_measured"))
     else:
         controller = builder.AddNamedSystem("pbts_controller", PbtsController(
             feature, scenario.experiment.control_period_sec, to_transform(scenario.station.start_pose)))

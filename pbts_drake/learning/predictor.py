@@ -67,9 +67,8 @@ class PosePredictor:
     it, signs undone): ``False`` one image; ``"pair"`` the image and its mirror through all the
     feature's mirrors (a surface: its 180 degree rotation; an edge: its one mirror); ``True`` every
     composition of the mirrors (a surface: four images). The default, None, is ``"pair"`` for a
-    network trained with mirror augmentation, else ``False``: on the shipped surface model the
-    pair costs half of the four images and gives z 0.044 mm, alpha 0.315 deg, beta 0.302 deg
-    against 0.042, 0.288, 0.272 (one image: 0.051, 0.377, 0.361).
+    network trained with mirror augmentation, else ``False`` (the accuracy of each:
+    docs/posenet.md).
 
     ``precision``: ``"float32"`` (default: the same numbers on any CPU) or ``"bfloat16"`` (the
     conv layers autocast, whatever precision the network was trained in; faster only where the

@@ -172,9 +172,7 @@ def _check_compatible_sets(train_set: TactileDataset, val_set: TactileDataset) -
 def predict_scaled(model: PoseNet, images: torch.Tensor, device: torch.device, batch_size: int = 32) -> torch.Tensor:
     """(N, k) scaled network outputs for uint8 (N, 1, H, W) images, in eval mode, on the CPU.
 
-    Small batches: the first layers' activations of 32 images stay in a CPU's caches (on this
-    2-core machine 5000 validation images take 2.3 s at batch 32 against 4.9 s at 256, a third of
-    an edge training epoch)."""
+    Small batches, so that the first layers' activations stay in the CPU's caches."""
     was_training = model.training
     model.eval()
     outputs = [model(images[i:i + batch_size].to(device)).float().cpu() for i in range(0, len(images), batch_size)]

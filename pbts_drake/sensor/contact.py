@@ -60,9 +60,9 @@ def MakeTactipRenderEngine() -> RenderEngine:
     """The VTK engine of the depth probe (add it to SceneGraph as :data:`TACTIP_RENDERER`).
 
     Where OpenGL is Mesa's software rasteriser (llvmpipe, as on headless machines), a 64x64 depth
-    image renders faster in the calling thread than split over rasteriser threads (0.6 against
-    0.75-0.85 ms a frame on 2 cores), so ``LP_NUM_THREADS`` defaults to 0 here; a value already in
-    the environment is kept. It takes effect where this process has not yet made a GL context."""
+    image is too small to split over rasteriser threads, so ``LP_NUM_THREADS`` defaults to 0 (render
+    in the calling thread); a value already in the environment is kept. It takes effect where this
+    process has not yet made a GL context (timings: docs/performance.md)."""
     os.environ.setdefault("LP_NUM_THREADS", "0")
     return MakeRenderEngineVtk(RenderEngineVtkParams())
 

@@ -42,7 +42,7 @@ class CameraRenderer:
         self._base_crop = np.ascontiguousarray(self._base[y:y + h, x:x + w])
         rng = np.random.default_rng(config.seed + 7919)
         # Each noise frame as its positive and negative parts (uint8): adding one and subtracting the
-        # other with saturation is the signed addition, several times faster than a mixed-type add.
+        # other with saturation is the signed addition, in uint8 throughout.
         self._noise = []
         for _ in range(noise_bank_size if config.noise_std > 0 else 0):
             noise = np.clip(rng.normal(0, config.noise_std, (h, w)), -127, 127).astype(np.int16)

@@ -48,7 +48,11 @@ class PbtsVelocityController(LeafSystem):
         V  <- V + (R_BS V_S - V) h / tau           (smoothed over ``twist_smoothing_sec``)
         v   = DoDifferentialInverseKinematics(q, v, V, J(q))   (joint position, velocity and
                                                                  acceleration limits)
-        q_command <- q_command + v h,   X_BS_command = FK(q_command)
+        q  <- q + v h,   X_BS_command = FK(q)
+
+    q is the commanded joints, integrated from ``q_initial`` (as Drake's
+    DifferentialInverseKinematicsIntegrator does): a dynamic arm that lags its command still gets
+    the whole motion, and the tactile estimate closes the loop on where the sensor really is.
 
     ``speed_mm_s`` (optional) replaces the slide's speed: the reference's invariant components
     (the direction of exploration) move at that speed instead of K_P r / T. The command is a pose
@@ -59,7 +63,6 @@ class PbtsVelocityController(LeafSystem):
         name: PbtsVelocityController
         input_ports:
         - X_FS_estimated
-        - q_measured
         output_ports:
         - X_BS_command
         - V_BS_command
@@ -121,7 +124,6 @@ class PbtsVelocityController(LeafSystem):
         self._params.set_joint_centering_gain(np.zeros((6, 6)))
 
         self._estimate_port = self.DeclareAbstractInputPort("X_FS_estimated", AbstractValue.Make(RigidTransform()))
-        self._q_port = self.DeclareVectorInputPort("q_measured", 6)
         self._integral_index = self.DeclareDiscreteState(6)
         # [q_command; v_command; how many ticks in a row differential IK has found no motion]
         self._joint_index = self.DeclareDiscreteState(np.concatenate([q_initial, np.zeros(7)]))
@@ -159,9 +161,8 @@ class PbtsVelocityController(LeafSystem):
 
     def _update(self, context: Context, discrete_state: DiscreteValues) -> None:
         _, integral, correction = self._law(context)
-        q = self._q_port.Eval(context)
         state = context.get_discrete_state(self._joint_index).get_value()
-        v_last, stalled = state[6:12], state[12]
+        q, v_last, stalled = state[:6], state[6:12], state[12]
         V_BS = context.get_discrete_state(self._twist_index).get_value()
         V_BS = V_BS + self._smoothing * (self._twist(correction, q) - V_BS)
         result = DoDifferentialInverseKinematics(q, v_last, V_BS, self._kinematics.CalcJacobian(q), self._params)

@@ -57,10 +57,8 @@ class PoseEstimator(LeafSystem):
                  device: str = "cpu", mirror_average: "bool | str | None" = None, threads: int = 1):
         super().__init__()
         # torch's intra-op threads (process-wide). One is the safe default: the workers spin
-        # between calls and can starve the renderer and the rest of the loop when the machine is
-        # busy (measured once: 150 ms a step with two threads on two loaded cores), or where the
-        # two cores share one physical core (this 2-vCPU development machine: 3.8 -> 4.2-4.4 ms a
-        # learned edge step, see the README). Two helped on an older build (5.7 -> 4.7 ms).
+        # between calls and can starve the renderer and the rest of the loop on a busy machine
+        # (docs/performance.md).
         if device == "cpu":
             import torch
 

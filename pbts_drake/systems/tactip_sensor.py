@@ -73,9 +73,8 @@ class TactipSensor(LeafSystem):
         rendered depth is then refined to the exact surface along the pins' rays).
         ``opencv_threads``: OpenCV's worker threads, set here for the whole process (as
         PoseEstimator sets torch's); None leaves them as they are. One by default: a frame's
-        OpenCV calls are too small to split (a 384x384 crop at most), and handing a share to a
-        sleeping worker costs more than it saves (the noise's cv2.add on a crop out of the cache:
-        62-71 us on two threads, 25 us on one, on the 2-vCPU development machine)."""
+        OpenCV calls are too small to split (a 384x384 crop at most): waking a worker for a
+        share costs more than it saves (docs/performance.md)."""
         super().__init__()
         if opencv_threads is not None:
             cv2.setNumThreads(int(opencv_threads))
