@@ -641,3 +641,24 @@ def test_skin_aux_outputs_are_trained_and_dropped(tmp_path):
     assert set(metrics["val_mae"]) == {"x_mm", "z_mm", "alpha_deg", "beta_deg", "gamma_deg"}
     with pytest.raises(ValueError, match="skin_aux_weight"):
         PoseNetConfig(skin_aux_weight=-1.0)
+
+
+def test_the_predictor_keeps_the_faster_first_layer_with_the_same_outputs(trained):
+    """Binary images take the table where it is kept, grey ones the convolution; either way the
+    network's outputs. Which one a predictor keeps is timed at load, or fixed by first_layer=."""
+    out, _, _, val_set = trained
+    table = PosePredictor(out, mirror_average=False, first_layer="table")
+    convolution = PosePredictor(out, mirror_average=False, first_layer="convolution")
+    timed = PosePredictor(out, mirror_average=False)
+    assert (table.first_layer, convolution.first_layer) == ("table", "convolution")
+    assert timed.first_layer in ("table", "convolution")
+    binary = val_set.images.numpy()[:8, 0]
+    grey = binary // 2
+    assert table._inputs(binary)[1] and not table._inputs(grey)[1] and not convolution._inputs(binary)[1]
+    for images in (binary, grey):
+        with torch.inference_mode():
+            eager = table.model(torch.from_numpy(images[:, None])).numpy()
+        for predictor in (table, convolution, timed):
+            np.testing.assert_allclose(predictor.scaler.scale(predictor.predict(images)), eager, atol=1e-5)
+    with pytest.raises(ValueError, match="first_layer"):
+        PosePredictor(out, first_layer="lookup")

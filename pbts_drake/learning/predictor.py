@@ -10,14 +10,17 @@ loaded, and anything but a valid meta.json and weights that fit its network is r
 from __future__ import annotations
 
 import math
+import statistics
+import time
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Optional
 
 import numpy as np
 import torch
 
 from pbts_drake.learning import COMPONENTS, as_mirror_average
 from pbts_drake.learning.augment import mirror_group
+from pbts_drake.learning.binary_input import BinaryInputPoseNet, is_binary, window_codes
 from pbts_drake.learning.model import PRECISIONS, resolve_device
 from pbts_drake.learning.model_folder import load_model
 
@@ -74,14 +77,21 @@ class PosePredictor:
     conv layers autocast, whatever precision the network was trained in; faster only where the
     hardware computes bfloat16 natively).
 
+    Binary images (0/255, as the tactile image pipeline makes them) may skip the first
+    convolution, looked up in a table instead (:mod:`~pbts_drake.learning.binary_input`, the same
+    outputs to float rounding). Which is faster depends on the CPU, so a float32 predictor on a
+    CPU times both on an estimate of a blank tactile image when it loads, and keeps the faster
+    (``first_layer``: ``"table"`` or ``"convolution"``); ``first_layer=`` fixes the choice.
+
     Attributes: ``feature``, ``components`` (the predicted ones), ``label_ranges``,
     ``image_size``, ``sensor`` (the sensor parameters of the training data), ``meta`` (the whole
     meta.json), ``config`` (:class:`~pbts_drake.learning.model.PoseNetConfig`), ``model`` (the torch module, eval mode),
-    ``precision`` (the one predictions run in).
+    ``precision`` (the one predictions run in), ``first_layer``.
     """
 
     def __init__(self, model_dir: str | Path, device: str = "cpu", batch_size: int = 256,
-                 mirror_average: bool | str | None = None, precision: str = "float32"):
+                 mirror_average: bool | str | None = None, precision: str = "float32",
+                 first_layer: Optional[str] = None):
         self.model_dir = Path(model_dir)
         loaded = load_model(self.model_dir)
         meta = loaded.meta
@@ -108,12 +118,51 @@ class PosePredictor:
             raise ValueError(f"PosePredictor: precision must be one of {list(PRECISIONS)}, got {precision!r}")
         self.precision = precision
         self.model.config = self.model.config.replace(precision=precision)  # what forward() computes in
+        if first_layer not in (None, "table", "convolution"):
+            raise ValueError(f"PosePredictor: first_layer must be 'table' or 'convolution', got {first_layer!r}")
+        self._table = None
+        self.first_layer = "convolution"
+        if (first_layer != "convolution" and self.device.type == "cpu" and precision == "float32"
+                and self.config.kernel_size == 3 and self.image_size % 2 == 0):
+            self._table = BinaryInputPoseNet.FromPoseNet(self.model)
+            self._code_axes = [tuple(d - 1 for d in dims) for dims, _ in self._group]  # dims of (N, H, W)
+            self.first_layer = first_layer or self._faster_first_layer()
+            if self.first_layer == "convolution":
+                self._table = None
 
-    def _inputs(self, chunk: np.ndarray) -> torch.Tensor:
-        """The network's input for ``chunk`` (N, H, W) uint8: the images and their mirrors, stacked
-        in the order of the mirror group."""
+    def _faster_first_layer(self, repeats: int = 15) -> str:
+        """Times estimates of a blank (masked) tactile image by table and by convolution,
+        alternately, and names the faster by its median."""
+        from pbts_drake.sensor.config import ImageProcessingConfig
+        from pbts_drake.sensor.image_processing import circular_mask
+
+        fraction = (self.sensor.get("image_processing") or {}).get(
+            "mask_radius_fraction", ImageProcessingConfig().mask_radius_fraction)
+        rng = np.random.default_rng(0)
+        image = ((rng.random((1, self.image_size, self.image_size)) > 0.7) * 255).astype(np.uint8)
+        image &= circular_mask(self.image_size, fraction)
+        times = {"table": [], "convolution": []}
+        table = self._table
+        for k in range(repeats + 2):
+            for name in times:
+                self._table = table if name == "table" else None
+                start = time.perf_counter()
+                self.predict(image)
+                if k >= 2:  # after a warm-up
+                    times[name].append(time.perf_counter() - start)
+        self._table = table
+        return min(times, key=lambda name: statistics.median(times[name]))
+
+    def _inputs(self, chunk: np.ndarray) -> tuple[torch.Tensor, bool]:
+        """The network's input for ``chunk`` (N, H, W) uint8 and its mirrors (stacked in the order
+        of the mirror group), and whether it is the looked-up first layer: so where the table is
+        kept, the images are binary and the table is exact for them; else the images."""
+        if self._table is not None and is_binary(chunk):
+            codes = window_codes(chunk)
+            if self._table.accepts(codes):
+                return self._table.first_layer(codes, self._code_axes), True
         x = torch.from_numpy(np.ascontiguousarray(chunk)).unsqueeze(1)
-        return torch.cat([x.flip(dims) if dims else x for dims, _ in self._group])
+        return torch.cat([x.flip(dims) if dims else x for dims, _ in self._group]), False
 
     @property
     def predicted_mask(self) -> np.ndarray:
@@ -166,7 +215,9 @@ class PosePredictor:
         return np.concatenate([self._predict_chunk(images[i:i + step]) for i in range(0, len(images), step)])
 
     def _predict_chunk(self, chunk: np.ndarray) -> np.ndarray:
-        scaled = self.model(self._inputs(chunk).to(self.device)).float().cpu().numpy()
+        inputs, looked_up = self._inputs(chunk)
+        network = self._table if looked_up else self.model
+        scaled = network(inputs.to(self.device)).float().cpu().numpy()
         each = self.scaler.unscale(scaled).reshape(len(self._group), -1, 6) * self._signs[:, None, :]
         return each.mean(axis=0)
 
