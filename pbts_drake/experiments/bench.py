@@ -271,7 +271,9 @@ def RunBench(repeats: int = 5) -> dict:
         add(f"PoseNet estimate ({feature}), as the loop makes it (the model's test-time mirroring)", per_estimate, "ms")
         meta = json.loads((model / "meta.json").read_text())
         wall = (meta.get("metrics") or {}).get("train_wall_time_s") or meta.get("train_wall_time_s")
-        if wall:
+        if wall and "fine_tuned_from" in meta:
+            add(f"PoseNet training wall time ({feature}, the shipped model's last fine-tune)", float(wall) / 60, "min")
+        elif wall:
             add(f"PoseNet training wall time ({feature}, shipped model)", float(wall) / 60, "min", "<= 15 min")
         learned = LoadScenario(filename=scenarios_file(), scenario_name="sphere" if feature == "surface" else "disk")
         learned.experiment.estimator = "posenet"
@@ -285,6 +287,15 @@ def RunBench(repeats: int = 5) -> dict:
         learned.experiment.mirror_average = False
         add(f"learned servo step ({feature}), the loop alone, one image per estimate (no test-time mirroring)",
             _servo_step_ms(learned, repeats, record=False), "ms")
+        if feature == "edge":
+            from pbts_drake.scenario import WithVelocityControl
+
+            learned.experiment.mirror_average = None
+            velocity = WithVelocityControl(learned, speed_mm_s=20.0)
+            ticks = velocity.experiment.control_period_sec / velocity.station.driver.interpolation_period_sec
+            first, steady = _servo_step_ms(velocity, repeats, record=False)
+            add("velocity loop (edge, 20 mm/s): wall time per 4 ms command tick, with the 60 fps TacTip and PoseNet",
+                (first / ticks, steady / ticks), "ms", "<= 4 ms")
     peer = None
     make_peer = _tactile_gym_env()
     if make_peer is not None:
