@@ -356,7 +356,7 @@ def Soak(steps: int = 10_000, scenario_name: str = "disk", samples: int = 20, pr
 
 
 def _speed_path_rows(speed_paths: list[dict]) -> list[str]:
-    rows = ["| speed path | decision | sphere step, with -> without (ms) | disk step, with -> without (ms) | change |",
+    rows = ["| speed path | decision | sphere step (ms): with -> without it | disk step (ms): with -> without it | commit |",
             "|---|---|---|---|---|"]
     for path in speed_paths:
         cells = []

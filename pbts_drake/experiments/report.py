@@ -34,16 +34,21 @@ DISCUSSION: dict[str, str] = {
         "Each true component follows its own reference with a slope near 1, the others staying "
         "within a few tenths; the paper's pitch deviation is smaller than its roll, ours is similar "
         "for both."),
-    "disk": "Within the paper's bounds on every component.",
+    "disk": (
+        "Depth and yaw within the paper's bounds (largest 0.12 mm and 1.7 deg). The horizontal "
+        "position sits about 0.25 mm outward of the edge all the way round and reaches 0.38 mm, over "
+        "the paper's 0.3 mm: the price of the edge PoseNet fine-tuned to hold the yaw over the r_x "
+        "sweep (see below); the model trained on the paper's uniform data alone kept x within 0.28 mm "
+        "but the depth 0.34 mm off."),
     "disk-sweeps": (
         "The true x follows r_x with a slope near 1 over the paper's range [-3, 2] mm, and z and yaw "
-        "follow theirs. The yaw is the weak component: off the edge's centre (r_x < 0, the sensor "
-        "over the top face) the largest yaw deviation over a lap exceeds the paper's 3 deg. The edge "
-        "PoseNet's yaw estimate is biased there (up to -3.6 deg at r_x = -1) and noisier (s.d. "
-        "2.4-3.2 deg against 0.9 at r_x = 0): the servo's skin state (shear and twist at their "
-        "friction limits) is rare in the paper's uniform training data. Fine-tuning on data taken in "
-        "that state halves the bias but does not yet hold the yaw within 4 deg at every r_x "
-        "(docs/tuning_edge_yaw.md)."),
+        "follow theirs. Over the r_x sweep the yaw stays within about 3.5 deg after the start, as in "
+        "the paper; its largest value, at r_x = -2, is at step 10, the end of the start's transient. "
+        "That needed an edge PoseNet fine-tuned on data taken in the servo's skin state (shear and "
+        "twist at their friction limits), which is rare in the paper's uniform training data: the "
+        "model trained on the uniform data alone let the yaw reach 8.2 deg at r_x = -1 "
+        "(docs/tuning_edge_yaw.md). The yaw still wanders at the shallow contact of r_z = -2 mm and "
+        "at the yaw reference of -10 deg."),
     "surfaces": (
         "All three traced. The wave's and head's steep flanks give the largest angular deviations "
         "(several degrees), where the surface curves faster than the PoseNet's training data did."),
@@ -79,8 +84,9 @@ DISCUSSION: dict[str, str] = {
         "sets (seeds 1001-1003, not the training seed)."),
     "shear": (
         "A small study on the CPU (1500 training samples and 150 s of training each, against the "
-        "paper's 5000 on a GPU): the network trained with the unlabelled displacement is 1.5-2 times "
-        "better on test data with displacement, as the paper argues. The margin needs training to get "
+        "paper's 5000 on a GPU): the network trained with the unlabelled displacement is better on "
+        "test data with displacement, as the paper argues: 1.3-1.4 times in this run, 1.5-2 times in "
+        "an earlier one (each training is time-limited, so the margin varies with the machine's load). The margin needs training to get "
         "far enough: with 1000 samples and 90 s each, both networks were undertrained and came out "
         "within 10 % of each other."),
 }
