@@ -178,12 +178,17 @@ def _cpu_model() -> str:
 
 def Machine() -> dict:
     """What the figures were measured on."""
-    import torch
-    import pydrake
+    from importlib.metadata import PackageNotFoundError, version
 
+    import torch
+
+    try:
+        drake = version("drake")
+    except PackageNotFoundError:  # a Drake built from source
+        drake = "unknown"
     return {"cpu": _cpu_model(), "cpus": os.cpu_count(), "platform": platform.platform(),
-            "python": platform.python_version(), "torch": torch.__version__,
-            "drake": getattr(pydrake, "__version__", "unknown"), "load_average_1min": os.getloadavg()[0]}
+            "python": platform.python_version(), "torch": torch.__version__, "drake": drake,
+            "load_average_1min": os.getloadavg()[0]}
 
 
 def PeerStepMs(make_env: Callable[[], object], repeats: int, steps: int = 50) -> tuple[float, float]:
