@@ -33,7 +33,7 @@ def test_an_unknown_experiment_is_refused_by_name(tmp_path, capsys):
 
 def test_every_experiment_writes_results_and_figures(quick_results):
     out, results = quick_results
-    assert set(results) == set(EXPERIMENTS)
+    assert set(results) == {name for name, e in EXPERIMENTS.items() if not e.beyond_paper}  # "all": the paper's
     for name, r in results.items():
         on_disk = json.loads((out / name / "results.json").read_text())
         assert on_disk["experiment"] == name and on_disk["quick"]
