@@ -196,17 +196,35 @@ def _validate_plant_config(config: MultibodyPlantConfig) -> None:
 
 
 @dataclass
+class Turntable:
+    """An object's motion: turning at ``speed_deg_s`` about the vertical axis (B's z) through
+    ``axis_mm`` (x, y in B, mm), from its pose at t = 0."""
+
+    speed_deg_s: float = 2.0
+    axis_mm: list[float] = field(default_factory=lambda: [350.0, 0.0])
+
+    def validate(self) -> "Turntable":
+        _require(len(self.axis_mm) == 2, "axis_mm", "[x, y] in mm", self.axis_mm)
+        return self
+
+
+@dataclass
 class ObjectSpec:
-    """An object to touch: an SDF file (path or package:// URI) holding one model, posed in B."""
+    """An object to touch: an SDF file (path or package:// URI) holding one model, posed in B;
+    ``motion`` (optional, the kinematic sim arm only) moves it, e.g. on a :class:`Turntable`."""
 
     file: str = "package://pbts_drake/objects/sphere.sdf"
     pose: list[float] = field(default_factory=lambda: [375.0, 0.0, 60.0, 0.0, 0.0, 0.0])
+    motion: Optional[Turntable] = None
 
     def validate(self) -> "ObjectSpec":
         """Raises ValueError whose message starts with the bad field's name; returns self."""
         with _within("file: "):
             _model_file(self.file)
         _pose("pose", self.pose)
+        if self.motion is not None:
+            with _within("motion."):
+                self.motion.validate()
         return self
 
 
@@ -369,6 +387,10 @@ class StationConfig:
                 if params.lcm_url:  # (empty: DrakeLcm's default URL)
                     with _within(f"lcm_buses[{bus!r}].lcm_url: "):
                         check_lcm_url(params.lcm_url)
+            moving = [i for i, spec in enumerate(self.objects) if spec.motion is not None]
+            if moving and not (isinstance(self.driver, Irb120SimDriver) and self.driver.mode == "kinematic"):
+                raise ValueError(f"objects[{moving[0]}].motion: a moving object needs the kinematic simulated "
+                                 "arm (driver: !Irb120SimDriver, mode: kinematic)")
             if isinstance(self.driver, Irb120LcmDriver) and self.driver.lcm_bus not in self.lcm_buses:
                 raise ValueError(f"driver.lcm_bus {self.driver.lcm_bus!r} is not among station.lcm_buses "
                                  f"{sorted(self.lcm_buses)}")

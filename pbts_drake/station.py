@@ -49,7 +49,7 @@ from pydrake.lcm import DrakeLcm
 from pydrake.math import RigidTransform
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant
-from pydrake.multibody.tree import ModelInstanceIndex, PdControllerGains
+from pydrake.multibody.tree import FixedOffsetFrame, ModelInstanceIndex, PdControllerGains, RevoluteJoint
 from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem, OutputPort
 from pydrake.systems.primitives import Multiplexer
 from pydrake.systems.rendering import MultibodyPositionToGeometryPose
@@ -66,6 +66,7 @@ from pbts_drake.sensor.config import SimTactip, TactipCamera
 from pbts_drake.sensor.contact import TACTIP_RENDERER, EnsureHydroelastic, MakeTactipRenderEngine, primitive_ids
 from pbts_drake.systems.arm_driver import ArmDriverSystem
 from pbts_drake.systems.irb120_sim_driver import Irb120SimArm
+from pbts_drake.systems.object_motion import PlantPositions
 from pbts_drake.systems.sensor_pose import SensorPose
 from pbts_drake.systems.tactip_sensor import TactipSensor
 
@@ -107,7 +108,16 @@ def _add_objects(plant: MultibodyPlant, config: StationConfig) -> list[ModelInst
         if len(models) != 1:
             raise ValueError(f"object file {spec.file!r} must hold exactly one model, it holds {len(models)}")
         (instance,) = models
-        plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("__model__", instance), to_transform(spec.pose))
+        X_BO = to_transform(spec.pose)
+        model_frame = plant.GetFrameByName("__model__", instance)
+        if spec.motion is None:
+            plant.WeldFrames(plant.world_frame(), model_frame, X_BO)
+        else:  # a turntable: a revolute joint about B's z through the axis, at the object's pose at 0
+            X_BA = RigidTransform([spec.motion.axis_mm[0] * 1e-3, spec.motion.axis_mm[1] * 1e-3, X_BO.translation()[2]])
+            axis_in_world = plant.AddFrame(FixedOffsetFrame(f"turntable_{i}_axis", plant.world_frame(), X_BA))
+            axis_on_object = plant.AddFrame(FixedOffsetFrame(f"turntable_{i}_axis", model_frame,
+                                                             X_BO.InvertAndCompose(X_BA), instance))
+            plant.AddJoint(RevoluteJoint(f"turntable_{i}", axis_in_world, axis_on_object, [0.0, 0.0, 1.0]))
         instances.append(instance)
     return instances
 
@@ -304,7 +314,13 @@ def MakeStation(config: StationConfig, meshcat: Optional[Meshcat] = None, *,
                                            control_period_sec)
     if not dynamic:
         to_geometry = builder.AddNamedSystem("plant_geometry", MultibodyPositionToGeometryPose(plant))
-        builder.Connect(driver.GetOutputPort("q_measured"), to_geometry.get_input_port())
+        positions = driver.GetOutputPort("q_measured")
+        speeds = [np.radians(spec.motion.speed_deg_s) for spec in config.objects if spec.motion is not None]
+        if speeds:  # the turntables' joints come after the arm's
+            plant_positions = builder.AddNamedSystem("plant_positions", PlantPositions(len(ARM_JOINTS), speeds))
+            builder.Connect(positions, plant_positions.get_input_port())
+            positions = plant_positions.get_output_port()
+        builder.Connect(positions, to_geometry.get_input_port())
         builder.Connect(to_geometry.get_output_port(), scene_graph.get_source_pose_port(plant.get_source_id()))
     # Where the plant is the arm or the sensor it knows where the sensor really is; a real rig does not.
     physical = MakeKinematics(config, physical=config.simulated_arm or config.simulated_sensor)

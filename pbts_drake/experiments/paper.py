@@ -260,6 +260,25 @@ def _velocity(name: str, ctx: Context) -> list[PaperRun]:
 VELOCITY_CRITERIA = ("z_mm", "x_mm")
 
 
+#: The turntable of ``moving-disk``: its speed, and its axis's offset from the disk's centre (mm, along B's x).
+TURNTABLE_SPEED_DEG_S = 2.0
+TURNTABLE_OFFSET_MM = 20.0
+
+
+def _moving_disk(ctx: Context) -> list[PaperRun]:
+    """The disk at rest, and turning on a turntable whose axis is off its centre (so its rim moves)."""
+    from pbts_drake.scenario import Turntable
+
+    runs = []
+    for name, speed in (("static", None), (f"turntable_{TURNTABLE_SPEED_DEG_S:g}_deg_s", TURNTABLE_SPEED_DEG_S)):
+        scenario = _scenario("disk", steps=360, estimator=ctx.estimator, quick_steps=60, quick=ctx.quick)
+        if speed is not None:
+            pose = scenario.station.objects[0].pose
+            scenario.station.objects[0].motion = Turntable(speed, [pose[0] + TURNTABLE_OFFSET_MM, pose[1]])
+        runs.append(PaperRun(name, scenario.validate()))
+    return runs
+
+
 def FastestWithinDiscrete(runs: list[dict]) -> Optional[float]:
     """The fastest traced velocity run whose largest depth (and, on an edge, horizontal) deviation
     after settling is within the discrete run's, or None."""
@@ -365,6 +384,8 @@ EXPERIMENTS: dict[str, PaperExperiment] = {e.name: e for e in [
     PaperExperiment("shear", "Shear insensitivity: trained with and without the displacement",
                     "training with the unlabelled displacement makes PoseNet insensitive to shear",
                     figure="ShearFigure", run=_shear),
+    PaperExperiment("moving-disk", "Tracking a disk turning on a turntable (beyond the paper)",
+                    "future work: tracking moving objects", _moving_disk, "TrajectoriesFigure", beyond_paper=True),
     PaperExperiment("velocity-sphere", "Velocity control over the sphere (beyond the paper)",
                     "future work: velocity control through differential kinematics",
                     lambda ctx: _velocity("sphere", ctx), "TrajectoriesFigure", beyond_paper=True),
