@@ -236,7 +236,8 @@ MOUNTING_ERROR = [0.0, 0.0, 0.0, 1.5, 0.0, 0.0]  # mm, deg: a roll of the TacTip
 
 #: Velocity control's slide speeds (mm/s) tried on the sphere and the disk.
 VELOCITY_SPEEDS = (10.0, 20.0, 40.0, 80.0)
-#: The path each velocity run covers (mm): the sphere's arc of the discrete run, once round the disk.
+#: The path each run covers (mm), after 10 settling steps: the sphere's arc of the discrete run,
+#: once round the disk (the arm's reach and joint 6's range end the paths a little further on).
 VELOCITY_PATHS_MM = {"sphere": 80.0, "disk": 350.0}
 
 
@@ -248,8 +249,10 @@ def _velocity(name: str, ctx: Context) -> list[PaperRun]:
     discrete = _scenario(name, steps=int(path) + SETTLING_STEPS, estimator=ctx.estimator, quick_steps=30,
                          quick=ctx.quick)
     runs = [PaperRun("discrete", discrete)]
+    # The discrete loop slides 1 mm a step (K_P r per period): each speed covers the same path in time.
+    discrete_speed = 1.0 / discrete.experiment.control_period_sec
     for speed in VELOCITY_SPEEDS[1:2] if ctx.quick else VELOCITY_SPEEDS:
-        steps = math.ceil(path / speed / discrete.experiment.control_period_sec) + 15
+        steps = math.ceil(discrete.experiment.steps * discrete_speed / speed)
         scenario = _scenario(name, steps=steps, estimator=ctx.estimator, quick_steps=30, quick=ctx.quick)
         runs.append(PaperRun(f"speed_{speed:g}", WithVelocityControl(scenario, speed_mm_s=speed), ("speed", speed)))
     return runs
