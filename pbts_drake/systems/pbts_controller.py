@@ -45,6 +45,28 @@ def project_to_vertical(X_BS: RigidTransform) -> RigidTransform:
     return RigidTransform(RotationMatrix.MakeZRotation(yaw), X_BS.translation())
 
 
+class PiLaw:
+    """The paper's PI law on the SE(3) pose error of a feature (eqs. 1, 9 and the anti-windup f),
+    shared by the discrete and the velocity controllers: E of the estimate's predicted components,
+    the integral clipped to the bounds, and U = K_P E + K_I I (6-vectors, m and rad, in S)."""
+
+    def __init__(self, feature: Feature):
+        self.free = feature.free.copy()  # the components the sensor may move in
+        self._mask = feature.predicted & self.free
+        self._X_FR = to_transform(feature.reference)
+        self._kp = feature.kp.copy()
+        self._ki = feature.ki.copy()
+        self._bounds = pose6_to_si(feature.integral_bounds)
+
+    def __call__(self, X_FS_estimated: RigidTransform, integral: np.ndarray,
+                 weight: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """E, the integral after adding ``weight`` E to ``integral``, and U."""
+        X_FS = mask_transform(X_FS_estimated, self._mask)
+        error = np.where(self.free, transform_to_vector(pose_error_transform(X_FS, self._X_FR)), 0.0)
+        integral = np.clip(integral + weight * error, -self._bounds, self._bounds)
+        return error, integral, self._kp * error + self._ki * integral
+
+
 class PbtsController(LeafSystem):
     """Pose-based tactile servo controller (discrete PI on the SE(3) pose error).
 
@@ -92,12 +114,7 @@ class PbtsController(LeafSystem):
                 f"alpha = beta = 0), got one tilted {np.degrees(tilt_from_vertical(X_BS_initial)):.3g} deg")
         self._feature = feature
         self._period_sec = float(period_sec)
-        self._free = feature.free.copy()  # the components the sensor may move in
-        self._mask = feature.predicted & self._free
-        self._X_FR = to_transform(feature.reference)
-        self._kp = feature.kp.copy()
-        self._ki = feature.ki.copy()
-        self._bounds = pose6_to_si(feature.integral_bounds)
+        self._pi_law = PiLaw(feature)
 
         self._estimate_port = self.DeclareAbstractInputPort("X_FS_estimated", AbstractValue.Make(RigidTransform()))
         self._measured_port = self.DeclareAbstractInputPort("X_BS_measured", AbstractValue.Make(RigidTransform()))
@@ -140,12 +157,8 @@ class PbtsController(LeafSystem):
         context.SetDiscreteState(self._command_index, _pack(X_BS))
 
     def _calc_law(self, context: Context, value: AbstractValue) -> None:
-        X_FS = mask_transform(self._estimate_port.Eval(context), self._mask)
-        error = np.where(self._free, transform_to_vector(pose_error_transform(X_FS, self._X_FR)), 0.0)
-        integral = context.get_discrete_state(self._integral_index).get_value() + error
-        integral = np.clip(integral, -self._bounds, self._bounds)
-        correction = self._kp * error + self._ki * integral
-        value.set_value(np.array([error, integral, correction]))
+        value.set_value(np.array(self._pi_law(self._estimate_port.Eval(context),
+                                              context.get_discrete_state(self._integral_index).get_value())))
 
     def _update(self, context: Context, discrete_state: DiscreteValues) -> None:
         _, integral, correction = self._law.Eval(context)

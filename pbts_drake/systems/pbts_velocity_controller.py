@@ -16,14 +16,8 @@ from pydrake.systems.framework import Context, DiscreteValues, LeafSystem
 
 from pbts_drake.features import Feature
 from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
-from pbts_drake.pose import (
-    mask_transform,
-    pose6_to_si,
-    pose_error_transform,
-    to_transform,
-    transform_to_vector,
-    vector_to_transform,
-)
+from pbts_drake.pose import pose6_to_si, vector_to_transform
+from pbts_drake.systems.pbts_controller import PiLaw
 
 def twist_in_sensor_frame(correction: np.ndarray, time_constant_sec: float) -> np.ndarray:
     """The twist [w; v] (rad/s, m/s, in S) that makes the correction U (an SE(3) 6-vector in S,
@@ -100,11 +94,7 @@ class PbtsVelocityController(LeafSystem):
         self._T = float(time_constant_sec)
         self._smoothing = min(1.0, self._h / twist_smoothing_sec) if twist_smoothing_sec > 0 else 1.0
         self._kinematics = kinematics
-        self._free = feature.free.copy()
-        self._mask = feature.predicted & self._free
-        self._X_FR = to_transform(feature.reference)
-        self._kp, self._ki = feature.kp.copy(), feature.ki.copy()
-        self._bounds = pose6_to_si(feature.integral_bounds)
+        self._pi_law = PiLaw(feature)
         reference = pose6_to_si(feature.reference)
         slide = np.where(feature.invariant, reference, 0.0)
         self._slide_velocity = None  # the invariant components' velocity (m/s, rad/s), if set by the speed
@@ -144,11 +134,8 @@ class PbtsVelocityController(LeafSystem):
 
     def _law(self, context: Context) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """E, the integral after this tick and U (m, rad)."""
-        X_FS = mask_transform(self._estimate_port.Eval(context), self._mask)
-        error = np.where(self._free, transform_to_vector(pose_error_transform(X_FS, self._X_FR)), 0.0)
-        integral = context.get_discrete_state(self._integral_index).get_value() + error * self._h / self._T
-        integral = np.clip(integral, -self._bounds, self._bounds)
-        return error, integral, self._kp * error + self._ki * integral
+        return self._pi_law(self._estimate_port.Eval(context),
+                            context.get_discrete_state(self._integral_index).get_value(), self._h / self._T)
 
     def _twist(self, correction: np.ndarray, q: np.ndarray) -> np.ndarray:
         """The commanded twist of S in B, [w; v] (rad/s, m/s)."""
