@@ -1,0 +1,195 @@
+"""The EGM wire (ABB's egm.proto over UDP) and the robot-side emulator, on 127.0.0.1.
+
+Time bounds are generous: they check what is sent and when it stops, not how fast anything is.
+"""
+
+import time
+
+import numpy as np
+import pytest
+
+from pbts_drake.hardware import egm_pb2
+from pbts_drake.hardware.egm_emulator import EgmEmulator
+from pbts_drake.hardware.egm_protocol import (
+    EgmProtocolError, EgmSocket, RobotMessage, SensorMessage, decode_robot, decode_sensor, encode_robot,
+    encode_sensor, seq_diff)
+from pbts_drake.hardware.rapid_emulator import Irb120Model
+
+Q = np.radians([10.0, -20.0, 30.0, -40.0, 50.0, -60.0])
+
+
+def test_robot_message_round_trip_in_egm_units():
+    message = RobotMessage(seqno=7, tm_ms=1234, q_feedback=Q, q_planned=Q + 0.01, motors="on", mci="running",
+                           rapid="running", convergence_met=True,
+                           pose_feedback=(np.array([0.375, 0.0, 0.207]), np.array([0.0, 1.0, 0.0, 0.0])))
+    data = encode_robot(message)
+    raw = egm_pb2.EgmRobot.FromString(data)  # ABB's layout: degrees, mm, MSGTYPE_DATA
+    assert raw.header.seqno == 7 and raw.header.tm == 1234 and raw.header.mtype == egm_pb2.EgmHeader.MSGTYPE_DATA
+    np.testing.assert_allclose(raw.feedBack.joints.joints, [10, -20, 30, -40, 50, -60])
+    assert raw.feedBack.cartesian.pos.x == pytest.approx(375.0) and raw.feedBack.cartesian.orient.u1 == 1.0
+    assert raw.mciState.state == egm_pb2.EgmMCIState.MCI_RUNNING
+    back = decode_robot(data)
+    assert (back.seqno, back.tm_ms, back.motors, back.mci, back.rapid) == (7, 1234, "on", "running", "running")
+    assert back.running and back.convergence_met
+    np.testing.assert_allclose(back.q_feedback, Q)
+    np.testing.assert_allclose(back.q_planned, Q + 0.01)
+    np.testing.assert_allclose(back.pose_feedback[0], [0.375, 0.0, 0.207])
+    stopped = decode_robot(encode_robot(RobotMessage(8, 1238, Q, motors="off", mci="stopped", rapid="stopped")))
+    assert not stopped.running and stopped.describe_state() == "motors off, MCI stopped, RAPID stopped"
+
+
+def test_sensor_message_round_trip_joints_and_pose():
+    data = encode_sensor(SensorMessage(3, 99, q=Q))
+    raw = egm_pb2.EgmSensor.FromString(data)
+    assert raw.header.mtype == egm_pb2.EgmHeader.MSGTYPE_CORRECTION
+    np.testing.assert_allclose(raw.planned.joints.joints, np.degrees(Q))
+    np.testing.assert_allclose(decode_sensor(data).q, Q)
+    pose = decode_sensor(encode_sensor(SensorMessage(4, 100, position=np.array([0.4, -0.1, 0.2]),
+                                                     quaternion=np.array([0.0, 0.0, 1.0, 0.0]))))
+    assert pose.q is None
+    np.testing.assert_allclose(pose.position, [0.4, -0.1, 0.2])
+    np.testing.assert_allclose(pose.quaternion, [0, 0, 1, 0])
+    with pytest.raises(ValueError, match="either joints"):
+        encode_sensor(SensorMessage(5, 0))
+
+
+@pytest.mark.parametrize("data, words", [
+    (b"\xff\xff\xff", "not an EgmRobot"),
+    (egm_pb2.EgmRobot(header=egm_pb2.EgmHeader(seqno=1, tm=2)).SerializeToString(), "no feedBack.joints"),
+    (egm_pb2.EgmRobot().SerializeToString(), "without header"),
+])
+def test_broken_robot_messages_are_refused_by_name(data, words):
+    with pytest.raises(EgmProtocolError, match=words):
+        decode_robot(data)
+
+
+def test_non_finite_and_miscounted_joints_are_refused():
+    robot = egm_pb2.EgmRobot(header=egm_pb2.EgmHeader(seqno=1, tm=2))
+    robot.feedBack.joints.joints.extend([0, 0, float("nan"), 0, 0, 0])
+    with pytest.raises(EgmProtocolError, match=r"seqno 1: feedBack.joints \(deg\)\[2\] is nan"):
+        decode_robot(robot.SerializeToString())
+    del robot.feedBack.joints.joints[:]
+    robot.feedBack.joints.joints.extend([0, 0, 0])
+    with pytest.raises(EgmProtocolError, match="expected 6 values, got 3"):
+        decode_robot(robot.SerializeToString())
+    sensor = egm_pb2.EgmSensor(header=egm_pb2.EgmHeader(seqno=1))
+    sensor.planned.cartesian.pos.CopyFrom(egm_pb2.EgmCartesian(x=1, y=0, z=0))
+    sensor.planned.cartesian.orient.CopyFrom(egm_pb2.EgmQuaternion(u0=2, u1=0, u2=0, u3=0))
+    with pytest.raises(EgmProtocolError, match="not normalised"):
+        decode_sensor(sensor.SerializeToString())
+
+
+def test_counters_wrap():
+    assert seq_diff(5, 3) == 2 and seq_diff(3, 5) == -2
+    assert seq_diff(1, 2**32 - 2) == 3 and seq_diff(2**32 - 2, 1) == -3
+
+
+def test_the_socket_stamps_arrival_not_the_read():
+    with EgmSocket() as a, EgmSocket() as b:
+        b.send(b"hello", a.address)
+        time.sleep(0.1)
+        datagram = a.receive(1.0)
+        assert datagram.data == b"hello" and datagram.sender == b.address
+        assert time.time() - datagram.arrival_s > 0.05  # the kernel's stamp, 0.1 s before the read
+        assert a.receive(0.0) is None and a.receive_pending() == []
+
+
+# ----------------------------------------------------------------------------------------------
+# The emulator, against a bare socket as the sensor
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def model():
+    return Irb120Model.FromStation()
+
+
+def _listen(sensor, seconds, reply=None):
+    """The RobotMessages received for ``seconds`` (with arrival times), replying ``reply(message)``."""
+    out = []
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        datagram = sensor.receive(max(0.0, deadline - time.monotonic()))
+        if datagram is None:
+            break
+        message = decode_robot(datagram.data)
+        out.append((message, datagram.arrival_s))
+        if reply is not None:
+            target = reply(message)
+            if target is not None:
+                sensor.send(encode_sensor(SensorMessage(len(out), 0, q=target)), datagram.sender)
+    return out
+
+
+def test_the_emulator_streams_every_cycle_and_follows_a_joint_target_within_velocity_limits(model):
+    q0 = model.q_start
+    target = q0 + np.radians([20.0, -5.0, 5.0, 30.0, -10.0, 90.0])
+    with EgmSocket() as sensor, EgmEmulator(sensor.address, model=model) as robot:
+        messages = _listen(sensor, 1.2, reply=lambda m: target)
+        assert robot.address != sensor.address
+    seqnos = [m.seqno for m, _ in messages]
+    assert seqnos == list(range(seqnos[0], seqnos[0] + len(seqnos)))  # one per cycle, none lost
+    assert 200 < len(messages) < 320  # 1.2 s at 250 Hz (generous: a loaded machine)
+    tm = np.array([m.tm_ms for m, _ in messages])
+    assert np.median(np.diff(tm)) == 4
+    q = np.array([m.q_feedback for m, _ in messages])
+    steps = np.abs(np.diff(q, axis=0)).max(axis=0)
+    assert np.all(steps <= model.kinematics.velocity_limits * 0.004 + 1e-9)  # one cycle's worth at most
+    np.testing.assert_allclose(q[-1], target, atol=1e-9)  # joint 6 (90 deg at 400 deg/s) is there by 0.25 s
+    assert messages[-1][0].convergence_met and messages[-1][0].running
+    np.testing.assert_allclose(messages[-1][0].q_planned, target)
+
+
+def test_a_target_past_the_joint_limits_is_an_mci_error_and_the_arm_stops(model):
+    q0 = model.q_start
+    beyond = q0.copy()
+    beyond[2] = model.kinematics.position_upper_limits[2] + 0.1
+    with EgmSocket() as sensor, EgmEmulator(sensor.address, model=model):
+        first = _listen(sensor, 0.1, reply=lambda m: q0 + np.radians([0, 0, 0, 0, 0, 10.0]))
+        later = _listen(sensor, 0.3, reply=lambda m: beyond)
+    assert first[-1][0].mci == "running"
+    last = later[-1][0]
+    assert last.mci == "error" and not last.running
+    q = np.array([m.q_feedback for m, _ in later if m.mci == "error"])
+    assert (q == q[0]).all()  # held still
+    assert q[0][2] <= model.kinematics.position_upper_limits[2]
+
+
+def test_the_emulator_takes_a_pose_target(model):
+    X = model.kinematics.CalcSensorPose(model.q_start)
+    p = X.translation() + [0.002, 0.0, -0.001]
+    quaternion = X.rotation().ToQuaternion().wxyz()
+    with EgmSocket() as sensor, EgmEmulator(sensor.address, model=model):
+        deadline = time.monotonic() + 0.5
+        while time.monotonic() < deadline:
+            datagram = sensor.receive(0.5)
+            sensor.send(encode_sensor(SensorMessage(1, 0, position=p, quaternion=quaternion)), datagram.sender)
+        message = decode_robot(sensor.receive(0.5).data)
+    np.testing.assert_allclose(message.pose_feedback[0], p, atol=1e-6)
+
+
+def test_loss_lateness_and_silence_are_as_set(model):
+    with EgmSocket() as sensor, EgmEmulator(sensor.address, model=model, loss=0.1, late_every=50, late_s=0.05,
+                                           silent_after_cycles=300, seed=3) as robot:
+        messages = _listen(sensor, 2.0)
+        cycles = robot.cycles
+    seqnos = np.array([m.seqno for m, _ in messages])
+    assert seqnos.max() == 299 and cycles > 300  # silent from cycle 300 on, while the cycle goes on
+    assert 15 < 300 - len(seqnos) < 50  # 10 % of 300 lost
+    late = [i for i, s in enumerate(seqnos) if s % 50 == 49]
+    assert late and all(seqnos[i] < seqnos[i - 1] for i in late if seqnos[i] < 250)  # overtaken by the next ones
+    offsets = np.array([arrival - m.tm_ms * 1e-3 for m, arrival in messages])
+    assert np.min(offsets[late]) - np.min(offsets) > 0.04
+
+
+def test_injected_stops_say_so(model):
+    with EgmSocket() as sensor, EgmEmulator(sensor.address, model=model) as robot:
+        _listen(sensor, 0.05)
+        robot.inject("motors_off")
+        time.sleep(0.05)
+        sensor.receive_pending()
+        message = decode_robot(sensor.receive(0.5).data)
+        assert (message.motors, message.mci) == ("off", "stopped") and not message.running
+        assert robot.state[0] == "off"
+        with pytest.raises(ValueError, match="unknown fault"):
+            robot.inject("fire")
