@@ -24,6 +24,11 @@ def _add_servo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vertical", action="store_true",
                    help="edge: keep the sensor vertical, the controller acting on x, z and yaw only (the paper's 2D mode)")
     p.add_argument("--steps", type=int, help="number of control steps")
+    p.add_argument("--switch-to", choices=["edge"],
+                   help="explore the surface (--feature surface, along the reference's x) until the edge "
+                        "detector sees an edge, then trace the edge")
+    p.add_argument("--edge-detector", type=Path, help="--switch-to: the edge detector folder "
+                                                       "(default: the shipped models/edge_detector)")
     p.add_argument("--control", choices=["discrete", "velocity"],
                    help="the paper's discrete PI controller (default), or the same law as a twist through "
                         "differential IK, a command every tick of the arm interface")
@@ -116,6 +121,17 @@ def scenario_from_args(args: argparse.Namespace):
         scenario.experiment.feature.vertical = True
     if args.start:
         scenario.station.start_pose = list(parse_pose6(args.start))
+    if args.switch_to:
+        from pbts_drake.scenario import EXPLORE_REFERENCE, FeatureSwitchConfig
+
+        if scenario.experiment.switch is None:
+            scenario.experiment.switch = FeatureSwitchConfig(to=FeatureConfig(name=args.switch_to))
+        if scenario.experiment.feature.reference is None and not args.reference:
+            scenario.experiment.feature.reference = list(EXPLORE_REFERENCE)
+    if args.edge_detector:
+        if scenario.experiment.switch is None:
+            raise ValueError("--edge-detector is the feature switch's: add --switch-to edge")
+        scenario.experiment.switch.detector = str(args.edge_detector)
     for attr in ("steps", "estimator", "seed"):
         if getattr(args, attr) is not None:
             setattr(scenario.experiment, attr, getattr(args, attr))
@@ -284,6 +300,20 @@ def cmd_collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train_edge_detector(args: argparse.Namespace) -> int:
+    from pbts_drake.learning.edge_detector import train_edge_detector
+
+    if args.epochs < 1:
+        raise ValueError(f"--epochs must be at least 1, got {args.epochs}")
+    if (args.out / "model.pt").exists() and not args.overwrite:
+        raise ValueError(f"{args.out} already holds a model; give --overwrite to replace it")
+    meta = train_edge_detector(args.surface, args.edge, args.val_surface, args.val_edge, args.out,
+                               epochs=args.epochs, seed=args.seed)
+    logger.info("edge detector in %s: validation accuracy %.4f on %d images", args.out,
+                meta["validation"]["accuracy"], meta["validation"]["samples"])
+    return 0
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     """Collects an independent test set through the station (unless --data) and reports MAE."""
     from pbts_drake.experiments.collect import Collect
@@ -447,6 +477,17 @@ def build_parser() -> argparse.ArgumentParser:
     train = sub.add_parser("train", help="train a PoseNet on collected data")
     learning_cli.add_train_arguments(train)
     train.set_defaults(func=learning_cli.run_train)
+    detector = sub.add_parser("train-edge-detector",
+                              help="train the feature switch's edge detector on surface and edge collections")
+    detector.add_argument("--surface", type=Path, nargs="+", required=True, help="surface collections (no edge)")
+    detector.add_argument("--edge", type=Path, nargs="+", required=True, help="edge collections")
+    detector.add_argument("--val-surface", type=Path, nargs="+", required=True, help="validation surface collections")
+    detector.add_argument("--val-edge", type=Path, nargs="+", required=True, help="validation edge collections")
+    detector.add_argument("--out", type=Path, required=True, help="the detector folder to write")
+    detector.add_argument("--epochs", type=int, default=6)
+    detector.add_argument("--seed", type=int, default=0)
+    detector.add_argument("--overwrite", action="store_true", help="replace a detector in --out")
+    detector.set_defaults(func=cmd_train_edge_detector)
     evaluate = sub.add_parser("evaluate", help="test a PoseNet on fresh data collected through the station")
     evaluate.add_argument("--model", type=Path, required=True, help="trained model folder")
     evaluate.add_argument("--samples", type=int, default=2000)

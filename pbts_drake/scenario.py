@@ -38,7 +38,7 @@ from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 from pydrake.lcm import DrakeLcmParams
 from pydrake.multibody.plant import MultibodyPlantConfig
 
-from pbts_drake.features import FeatureConfig
+from pbts_drake.features import FeatureConfig, resolve_feature
 from pbts_drake.learning import as_mirror_average
 from pbts_drake.paths import resolve_model_file
 from pbts_drake.pose import as_pose6
@@ -433,6 +433,7 @@ class Experiment:
     control: str = "discrete"
     speed_mm_s: Optional[float] = None  # velocity control: the slide's speed (default: K_P r / period)
     joint_acceleration_limit_deg_s2: float = 1000.0  # velocity control: differential IK's bound
+    switch: Optional[FeatureSwitchConfig] = None  # explore the surface, then trace its edge
 
     def validate(self) -> "Experiment":
         """Raises ValueError naming the first malformed field (``scenario: experiment...``); returns self."""
@@ -454,10 +455,53 @@ class Experiment:
             if self.speed_mm_s is not None:
                 _positive(self, "speed_mm_s")
             _positive(self, "joint_acceleration_limit_deg_s2")
+            if self.switch is not None:
+                with _within("switch."):
+                    self.switch.validate()
+                _require(self.feature.name == "surface", "feature.name",
+                         "'surface' (a feature switch explores a surface first)", self.feature.name)
+                reference = resolve_feature(self.feature).reference
+                _require(reference[0] > abs(reference[1]), "feature.reference",
+                         f"a reference heading within 45 deg of the sensor's x-axis (r_x > |r_y|) under a feature "
+                         f"switch, e.g. {EXPLORE_REFERENCE}", list(reference))
+                _require(self.control == "discrete", "control", "'discrete' under a feature switch", self.control)
             if self.lcm_url is not None:
                 with _within("lcm_url: "):
                     check_lcm_url(self.lcm_url)
         return self
+
+
+@dataclass
+class FeatureSwitchConfig:
+    """Explore with ``experiment.feature`` (the surface, along its reference's invariant x and y)
+    until the edge detector sees an edge, then servo on ``to`` (the edge).
+
+    The exploration must head within 45 deg of the sensor's x-axis (r_x > |r_y|): the edge model
+    reads the sensor's yaw to the edge within +-45 deg of meeting it head-on."""
+
+    to: FeatureConfig = field(default_factory=lambda: FeatureConfig(name="edge"))
+    model: Optional[str] = None  # the PoseNet of ``to`` (default: the shipped models/<to.name>)
+    detector: Optional[str] = None  # edge detector folder (default: the shipped models/edge_detector)
+    confidence: float = 0.5  # the edge probability that counts as an edge
+    frames: int = 2  # control steps in a row at that probability before switching
+
+    def validate(self) -> "FeatureSwitchConfig":
+        """Raises ValueError whose message starts with the bad field's name; returns self."""
+        with _within("to."):
+            self.to.validate()
+        _require(self.to.name == "edge", "to.name", "'edge' (the switch goes from a surface to its edge)",
+                 self.to.name)
+        _require(not self.to.vertical, "to.vertical", "false (the vertical mode is not switched to)", self.to.vertical)
+        for name in ("model", "detector"):
+            _require(getattr(self, name) is None or getattr(self, name).strip() != "", name, "a folder or null",
+                     getattr(self, name))
+        _require(0 < self.confidence < 1, "confidence", "a probability in (0, 1)", self.confidence)
+        _require(self.frames >= 1, "frames", "an integer >= 1", self.frames)
+        return self
+
+
+#: The surface reference of ``pbts servo --switch-to``: explore along the sensor's x-axis at the paper's depth.
+EXPLORE_REFERENCE = [1.0, 0.0, -3.0, 0.0, 0.0, 0.0]
 
 
 @dataclass

@@ -25,7 +25,7 @@ from pbts_drake.scenario import LoadScenario
 
 SUFFIXES = ["x_mm", "y_mm", "z_mm", "alpha_deg", "beta_deg", "gamma_deg"]
 PREFIXES = ["bs", "est", "true", "err", "u"]
-EXPECTED_HEADER = ["step", "t_s"] + [f"{p}_{s}" for p in PREFIXES for s in SUFFIXES] + ["force_n"]
+EXPECTED_HEADER = ["step", "t_s"] + [f"{p}_{s}" for p in PREFIXES for s in SUFFIXES] + ["force_n", "feature"]
 GROUND_TRUTH_KEYS = SUFFIXES  # summary.json names the ground-truth components like the CSV suffixes
 
 

@@ -100,8 +100,9 @@ def _map(function: Callable, jobs: list, ctx: Context, what: str) -> list:
         return list(results)
 
 
-def _max_abs_deviation(folder: Path, reference: list[float], predicted) -> dict[str, Optional[float]]:
-    """Per predicted component, the largest |true - reference| after the settling steps."""
+def _max_abs_deviation(folder: Path, reference: list[float], predicted,
+                       first_step: int = 0) -> dict[str, Optional[float]]:
+    """Per predicted component, the largest |true - reference| from ``first_step`` on, after the settling steps."""
     from pbts_drake.experiments.plots import ReadTrajectory
 
     path = folder / "trajectory.csv"
@@ -109,19 +110,26 @@ def _max_abs_deviation(folder: Path, reference: list[float], predicted) -> dict[
     out = {}
     for c, u, r in zip(COMPONENTS, UNITS, reference):
         if c in predicted:
-            values = data.get(f"true_{c}_{u}", np.array([]))[SETTLING_STEPS:] - r
+            values = data.get(f"true_{c}_{u}", np.array([]))[first_step + SETTLING_STEPS:] - r
             values = values[np.isfinite(values)]
             out[f"{c}_{u}"] = float(np.max(np.abs(values))) if len(values) else None
     return out
 
 
 def _run_result(run: PaperRun, summary: dict, folder: Path) -> dict:
-    """The results.json entry of one run (see module docstring)."""
+    """The results.json entry of one run (see module docstring). A run that switched features is
+    judged on the feature it switched to, from the switch on."""
     feature = run.scenario.experiment.feature.name
     deviation = summary.get("deviation_from_reference_after_settling") or {}
-    predicted = PREDICTED_COMPONENTS[feature]
     reference = list(run.scenario.experiment.feature.reference)
-    return {
+    switch, first_step = summary.get("switch"), 0
+    if switch is not None and switch["step"] is not None:
+        from pbts_drake.features import resolve_feature
+
+        feature, first_step = switch["to"], switch["step"]
+        reference = list(resolve_feature(run.scenario.experiment.switch.to).reference)
+    predicted = PREDICTED_COMPONENTS[feature]
+    result = {
         "name": run.name,
         "folder": str(folder),
         "object": run.scenario.station.objects[0].file if run.scenario.station.objects else None,
@@ -138,11 +146,14 @@ def _run_result(run: PaperRun, summary: dict, folder: Path) -> dict:
         "deviation_after_settling": {k: v for k, v in deviation.items() if k.split("_")[0] in predicted},
         "true_after_settling": {k: v for k, v in (summary.get("ground_truth_after_settling") or {}).items()
                                 if k.split("_")[0] in predicted},
-        "max_abs_deviation_after_settling": _max_abs_deviation(folder, reference, predicted),
+        "max_abs_deviation_after_settling": _max_abs_deviation(folder, reference, predicted, first_step),
         "contact_path_length_mm": summary.get("contact_path_length_mm"),
         "loop_closed_at_step": summary.get("loop_closed_at_step"),
         "loop_closure_mm": summary.get("loop_closure_mm"),
     }
+    if run.scenario.experiment.switch is not None:
+        result["switch"] = switch
+    return result
 
 
 def RunServoSet(runs: list[PaperRun], folder: Path, ctx: Context) -> list[dict]:
@@ -282,6 +293,33 @@ def _moving_disk(ctx: Context) -> list[PaperRun]:
     return runs
 
 
+#: The starts of ``explore-then-trace``: (run name, scenario, its file, start offset from the
+#: object's top-face origin (x, y mm in B), heading of the exploration (deg about B's z), steps).
+EXPLORE_STARTS = (
+    ("disk_centre_0deg", "disk", None, (0.0, 0.0), 0.0, 420),
+    ("disk_offcentre_135deg", "disk", None, (-15.0, 10.0), 135.0, 430),
+    ("clover_centre_0deg", "clover", OBJECTS_FILE, (0.0, 0.0), 0.0, 440),
+)
+
+
+def _explore_then_trace(ctx: Context) -> list[PaperRun]:
+    """From inside a flat top, explore along the sensor's x until the edge detector sees the rim,
+    then trace the rim all the way round."""
+    from pbts_drake.features import FeatureConfig
+    from pbts_drake.scenario import EXPLORE_REFERENCE, FeatureSwitchConfig
+
+    runs = []
+    for name, base, file, (dx, dy), heading, steps in EXPLORE_STARTS[:2] if ctx.quick else EXPLORE_STARTS:
+        scenario = _scenario(base, file, steps=steps, estimator=ctx.estimator, quick_steps=90, quick=ctx.quick)
+        edge = scenario.experiment.feature
+        x, y, z = scenario.station.objects[0].pose[:3]
+        scenario.station.start_pose = [x + dx, y + dy, z - 3.0, 0.0, 0.0, heading]
+        scenario.experiment.feature = FeatureConfig(name="surface", reference=list(EXPLORE_REFERENCE))
+        scenario.experiment.switch = FeatureSwitchConfig(to=FeatureConfig(name="edge", reference=edge.reference))
+        runs.append(PaperRun(name, scenario.validate()))
+    return runs
+
+
 def FastestWithinDiscrete(runs: list[dict]) -> Optional[float]:
     """The fastest traced velocity run whose largest depth (and, on an edge, horizontal) deviation
     after settling is within the discrete run's, or None."""
@@ -392,6 +430,9 @@ EXPERIMENTS: dict[str, PaperExperiment] = {e.name: e for e in [
     PaperExperiment("velocity-sphere", "Velocity control over the sphere (beyond the paper)",
                     "future work: velocity control through differential kinematics",
                     lambda ctx: _velocity("sphere", ctx), "TrajectoriesFigure", beyond_paper=True),
+    PaperExperiment("explore-then-trace", "Explore a flat top, switch at its edge, trace it (beyond the paper)",
+                    "future work: explore a smooth part until an edge, then trace its boundary",
+                    _explore_then_trace, "TrajectoriesFigure", beyond_paper=True),
     PaperExperiment("velocity-disk", "Velocity control round the disk (beyond the paper)",
                     "future work: velocity control through differential kinematics",
                     lambda ctx: _velocity("disk", ctx), "TrajectoriesFigure", beyond_paper=True),

@@ -20,12 +20,13 @@ _COLOURS = dict(zip(COMPONENTS, ["tab:blue", "tab:orange", "tab:green", "tab:red
 
 
 def ReadTrajectory(path: Path) -> dict[str, np.ndarray]:
-    """trajectory.csv as columns of floats (NaN for empty cells)."""
+    """trajectory.csv as columns of floats (NaN for empty cells); ``feature`` as names."""
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
     if not rows:
         return {}
-    return {key: np.array([float(r[key]) if r[key] != "" else np.nan for r in rows]) for key in rows[0]}
+    return {key: np.array([r[key] for r in rows]) if key == "feature"
+            else np.array([float(r[key]) if r[key] != "" else np.nan for r in rows]) for key in rows[0]}
 
 
 def PlotDeviations(trajectory_csv: Path, out_png: Path, summary: Optional[dict] = None) -> Path:

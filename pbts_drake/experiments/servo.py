@@ -6,7 +6,8 @@ holds no earlier run (or with ``overwrite``),
 
 - ``trajectory.csv``: one row per control step, appended and flushed as the step is made; columns
   ``step,t_s``, then ``bs_``, ``est_``, ``true_``, ``err_`` and ``u_`` 6-vectors (mm, deg), then
-  ``force_n`` (the magnitude of the TacTip's hydroelastic contact force; empty if not recorded);
+  ``force_n`` (the magnitude of the TacTip's hydroelastic contact force; empty if not recorded),
+  then ``feature`` (the feature the step servoed on: it changes where a feature switch switched);
 - ``summary.json``: written (atomically) when the run starts, with ``status: running``, and again
   at its end: the status, mean and standard deviation of each ground-truth component over the run
   (and after the settling steps), the contact path length and, if any, what ended the run.
@@ -38,12 +39,14 @@ from pydrake.systems.framework import Diagram, DiagramBuilder
 from pbts_drake.features import Feature, resolve_feature
 from pbts_drake.ground_truth import EdgeGroundTruth, SurfaceGroundTruth
 from pbts_drake.pose import COLUMN_SUFFIXES, COMPONENTS, UNITS, from_transform, si_to_pose6, to_transform, vector_to_transform
-from pbts_drake.scenario import Scenario
+from pbts_drake.scenario import CommandPeriod, Scenario
 from pbts_drake.hardware.tactip_camera import CameraStreamEnded
 from pbts_drake.station import (
     EvaluationSensorPose, MakeKinematics, MakeMeshcat, MakeStation, ObjectGeometryIds, SolveStartConfiguration,
     StationDriver, StationSensor, StationVisualizer)
 from pbts_drake.systems.contact_frame_ground_truth import ContactFrameGroundTruth
+from pbts_drake.systems.edge_detector import EdgeDetector
+from pbts_drake.systems.feature_switch import FeatureSwitch
 from pbts_drake.outputs import CheckOutputPath, OpenNew, PrepareRunFolder, WriteAtomically
 from pbts_drake.paths import models_dir
 from pbts_drake.experiments.stop_request import StopRequest
@@ -72,6 +75,8 @@ class ServoDiagram:
     log: Optional[TrajectoryLog]  # the recorded rows (None for the loop alone)
     visualizer: Optional[ServoVisualizer] = None
     lcm: Optional[object] = None  # the DrakeLcm the run publishes on, if any
+    features: tuple[Feature, ...] = ()  # every feature servoed on: (feature,) or (explore, trace)
+    feature_switch: Optional[FeatureSwitch] = None
 
 
 def MakeGroundTruth(scenario: Scenario, station: Diagram, feature: Feature):
@@ -86,13 +91,22 @@ def MakeGroundTruth(scenario: Scenario, station: Diagram, feature: Feature):
 
 
 def ModelDir(scenario: Scenario, feature: Feature) -> Path:
-    """The PoseNet folder of a scenario: its ``model``, else the shipped one for the feature."""
-    if scenario.experiment.model:
-        return Path(scenario.experiment.model)
+    """The PoseNet folder of a scenario's feature: its ``model`` (the switch's ``model`` for the
+    feature switched to), else the shipped one for the feature."""
+    switch = scenario.experiment.switch
+    model = switch.model if switch is not None and feature.name == switch.to.name else scenario.experiment.model
+    if model:
+        return Path(model)
     shipped = models_dir() / feature.name
     if not (shipped / "model.pt").is_file():
         raise ValueError(f"no shipped PoseNet for the {feature.name} feature in {shipped}; give --model DIR")
     return shipped
+
+
+def DetectorDir(scenario: Scenario) -> Path:
+    """The edge detector folder of a feature switch: its ``detector``, else the shipped one."""
+    switch = scenario.experiment.switch
+    return Path(switch.detector) if switch.detector else models_dir() / "edge_detector"
 
 
 def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None, record: bool = True) -> ServoDiagram:
@@ -103,6 +117,8 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None, rec
     (``log`` is None), e.g. to time it; it needs the learned estimator. The ground truth is recorded
     where the station has an object."""
     feature = resolve_feature(scenario.experiment.feature)
+    switch = scenario.experiment.switch
+    features = (feature,) + ((resolve_feature(switch.to),) if switch is not None else ())
     velocity = scenario.experiment.control == "velocity"
     if not record and scenario.experiment.estimator != "posenet":
         raise ValueError(f"the {scenario.experiment.estimator!r} estimator reads the ground truth: "
@@ -111,60 +127,74 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None, rec
     station = builder.AddNamedSystem("station", MakeStation(
         scenario.station, meshcat, control_period_sec=scenario.experiment.control_period_sec))
     measured = station.GetOutputPort("irb120.X_BS_measured")
+    period = scenario.experiment.control_period_sec
 
+    # One ground truth and one estimator per feature; the first feature's keep the plain names.
     with_truth = record and bool(scenario.station.objects)
-    if with_truth:
-        truth = builder.AddNamedSystem("ground_truth", ContactFrameGroundTruth(MakeGroundTruth(scenario, station, feature)))
-        builder.Connect(station.GetOutputPort("query_object"), truth.GetInputPort("query_object"))
-        # Where the sensor really is (a simulated arm or sensor), not where the arm believes it is.
-        builder.Connect(EvaluationSensorPose(station), truth.GetInputPort("X_BS_measured"))
+    estimates, truths = [], []
+    for i, f in enumerate(features):
+        suffix = "" if i == 0 else f"_{f.name}"
+        truth = None
+        if with_truth:
+            truth = builder.AddNamedSystem(f"ground_truth{suffix}",
+                                           ContactFrameGroundTruth(MakeGroundTruth(scenario, station, f)))
+            builder.Connect(station.GetOutputPort("query_object"), truth.GetInputPort("query_object"))
+            # Where the sensor really is (a simulated arm or sensor), not where the arm believes it is.
+            builder.Connect(EvaluationSensorPose(station), truth.GetInputPort("X_BS_measured"))
+            truths.append(truth.GetOutputPort("X_FS_true_vector"))
+        estimator = _AddEstimator(builder, scenario, station, f, truth, suffix)
+        estimates.append(estimator.GetOutputPort("X_FS_estimated"))
 
-    if scenario.experiment.estimator == "posenet":
+    feature_switch = None
+    if switch is not None:
         sensor = scenario.station.sensor
-        estimator = builder.AddNamedSystem("pose_estimator", PoseEstimator(
-            ModelDir(scenario, feature), feature.name, sensor if scenario.station.simulated_sensor else None,
-            mirror_average=scenario.experiment.mirror_average,
-            threads=scenario.experiment.estimator_threads))
-        builder.Connect(station.GetOutputPort("tactip.tactile_image"), estimator.GetInputPort("tactile_image"))
-        builder.Connect(station.GetOutputPort("tactip.in_contact"), estimator.GetInputPort("in_contact"))
+        detector = builder.AddNamedSystem("edge_detector", EdgeDetector(
+            DetectorDir(scenario), sensor if scenario.station.simulated_sensor else None))
+        builder.Connect(station.GetOutputPort("tactip.tactile_image"), detector.GetInputPort("tactile_image"))
+        feature_switch = builder.AddNamedSystem("feature_switch", FeatureSwitch(
+            features, period, confidence=switch.confidence, frames=switch.frames))
+        builder.Connect(detector.GetOutputPort("edge_probability"), feature_switch.GetInputPort("edge_probability"))
+        for f, estimate in zip(features, estimates):
+            builder.Connect(estimate, feature_switch.GetInputPort(f"X_FS_estimated_{f.name}"))
+        for f, truth in zip(features, truths):
+            builder.Connect(truth, feature_switch.GetInputPort(f"X_FS_true_vector_{f.name}"))
+        estimate = feature_switch.GetOutputPort("X_FS_estimated")
+        truth_vector = feature_switch.GetOutputPort("X_FS_true_vector") if truths else None
     else:
-        # The ground truth sampled as the estimate would be: each control period, or each camera
-        # frame under velocity control.
-        estimate_period = scenario.experiment.control_period_sec
-        if velocity:
-            estimate_period = scenario.station.sensor.frame_period_sec
-        estimator = builder.AddNamedSystem("pose_estimator", OracleEstimator(feature, estimate_period))
-        builder.Connect(truth.GetOutputPort("X_FS_true"), estimator.GetInputPort("X_FS_true"))
+        estimate, truth_vector = estimates[0], (truths[0] if truths else None)
 
     if velocity:
         kinematics = MakeKinematics(scenario.station)
         controller = builder.AddNamedSystem("pbts_controller", PbtsVelocityController(
-            feature, scenario.station.driver.interpolation_period_sec, kinematics,
+            feature, CommandPeriod(scenario.station), kinematics,
             SolveStartConfiguration(kinematics, scenario.station),
             time_constant_sec=scenario.experiment.control_period_sec, speed_mm_s=scenario.experiment.speed_mm_s,
             joint_acceleration_limit_rad_s2=np.radians(scenario.experiment.joint_acceleration_limit_deg_s2)))
     else:
         controller = builder.AddNamedSystem("pbts_controller", PbtsController(
-            feature, scenario.experiment.control_period_sec, to_transform(scenario.station.start_pose)))
+            features, period, to_transform(scenario.station.start_pose)))
         builder.Connect(measured, controller.GetInputPort("X_BS_measured"))
-    builder.Connect(estimator.GetOutputPort("X_FS_estimated"), controller.GetInputPort("X_FS_estimated"))
+        if feature_switch is not None:
+            builder.Connect(feature_switch.GetOutputPort("feature_index"), controller.GetInputPort("feature_index"))
+    builder.Connect(estimate, controller.GetInputPort("X_FS_estimated"))
     builder.Connect(controller.GetOutputPort("X_BS_command"), station.GetInputPort("irb120.X_BS_command"))
 
     log = None
     if record:
         log = TrajectoryLog(max_rows=scenario.experiment.steps)
         recorder = builder.AddNamedSystem("trajectory_recorder", TrajectoryRecorder(
-            scenario.experiment.control_period_sec, log))
+            period, log, [f.name for f in features]))
         builder.Connect(measured, recorder.GetInputPort("X_BS_measured"))
-        builder.Connect(estimator.GetOutputPort("X_FS_estimated"), recorder.GetInputPort("X_FS_estimated"))
-        if with_truth:
-            builder.Connect(truth.GetOutputPort("X_FS_true_vector"), recorder.GetInputPort("X_FS_true_vector"))
+        builder.Connect(estimate, recorder.GetInputPort("X_FS_estimated"))
+        if truth_vector is not None:
+            builder.Connect(truth_vector, recorder.GetInputPort("X_FS_true_vector"))
+        if feature_switch is not None:
+            builder.Connect(feature_switch.GetOutputPort("feature_index"), recorder.GetInputPort("feature_index"))
         builder.Connect(controller.GetOutputPort("pose_error"), recorder.GetInputPort("pose_error"))
         builder.Connect(controller.GetOutputPort("control_correction"), recorder.GetInputPort("control_correction"))
         if scenario.experiment.record_contact_force and scenario.station.simulated_sensor:
             builder.Connect(station.GetOutputPort("tactip.contact_force"), recorder.GetInputPort("contact_force"))
 
-    period = scenario.experiment.control_period_sec
     lcm = None
     if scenario.experiment.lcm_url:
         # Each control step's image, estimate and command on LCM (lcm-logger records, lcm-spy shows).
@@ -177,7 +207,7 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None, rec
         lcm = DrakeLcm(scenario.experiment.lcm_url)
         AddTactipLcmPublishers(
             builder, lcm, publish_period_sec=period, tactile_image=station.GetOutputPort("tactip.tactile_image"),
-            X_FS_estimated=estimator.GetOutputPort("X_FS_estimated"),
+            X_FS_estimated=estimate,
             X_BS_command=controller.GetOutputPort("X_BS_command"))
         measured_publisher = builder.AddNamedSystem("X_BS_measured_lcm", PoseLcmPublisher(
             lcm, X_BS_MEASURED_CHANNEL, "X_BS_measured", publish_period_sec=period))
@@ -188,10 +218,32 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None, rec
         visualizer = builder.AddNamedSystem("servo_visualizer", ServoVisualizer(
             meshcat, period, draw_edge_normal=feature.name == "edge"))
         builder.Connect(measured, visualizer.GetInputPort("X_BS_measured"))
-        builder.Connect(estimator.GetOutputPort("X_FS_estimated"), visualizer.GetInputPort("X_FS_estimated"))
+        builder.Connect(estimate, visualizer.GetInputPort("X_FS_estimated"))
     diagram = builder.Build()
     diagram.set_name("pbts_servo")
-    return ServoDiagram(diagram, station, controller, feature, log, visualizer, lcm)
+    return ServoDiagram(diagram, station, controller, feature, log, visualizer, lcm, features, feature_switch)
+
+
+def _AddEstimator(builder: DiagramBuilder, scenario: Scenario, station: Diagram, feature: Feature, truth,
+                  suffix: str):
+    """The learned estimator of ``feature`` on the station's tactile image, or the oracle on ``truth``."""
+    if scenario.experiment.estimator == "posenet":
+        sensor = scenario.station.sensor
+        estimator = builder.AddNamedSystem(f"pose_estimator{suffix}", PoseEstimator(
+            ModelDir(scenario, feature), feature.name, sensor if scenario.station.simulated_sensor else None,
+            mirror_average=scenario.experiment.mirror_average,
+            threads=scenario.experiment.estimator_threads))
+        builder.Connect(station.GetOutputPort("tactip.tactile_image"), estimator.GetInputPort("tactile_image"))
+        builder.Connect(station.GetOutputPort("tactip.in_contact"), estimator.GetInputPort("in_contact"))
+        return estimator
+    # The ground truth sampled as the estimate would be: each control period, or each camera
+    # frame under velocity control.
+    estimate_period = scenario.experiment.control_period_sec
+    if scenario.experiment.control == "velocity":
+        estimate_period = scenario.station.sensor.frame_period_sec
+    estimator = builder.AddNamedSystem(f"pose_estimator{suffix}", OracleEstimator(feature, estimate_period))
+    builder.Connect(truth.GetOutputPort("X_FS_true"), estimator.GetInputPort("X_FS_true"))
+    return estimator
 
 
 def _stats(values: np.ndarray) -> dict[str, dict[str, Optional[float]]]:
@@ -217,9 +269,42 @@ def _contact_points(recorded: dict[str, np.ndarray]) -> np.ndarray:
     return np.array(points).reshape(-1, 3)
 
 
+def _rows(recorded: dict[str, np.ndarray], rows: slice) -> dict[str, np.ndarray]:
+    return {key: value[rows] for key, value in recorded.items()}
+
+
+def _switch_summary(scenario: Scenario, recorded: dict[str, np.ndarray]) -> tuple[dict, Optional[int]]:
+    """The ``switch`` part of a switched run's summary, and the step it switched at (None if not)."""
+    switch = scenario.experiment.switch
+    switched = np.flatnonzero(recorded["feature"] == switch.to.name) if len(recorded["t"]) else np.array([])
+    step = int(switched[0]) if len(switched) else None
+    explore = _rows(recorded, slice(0, step))
+    explore_depth = explore["true"][:, 2] - resolve_feature(scenario.experiment.feature).reference[2]
+    out = {"from": scenario.experiment.feature.name, "to": switch.to.name, "step": step,
+           "t_s": float(recorded["t"][step]) if step is not None else None,
+           "explore_path_length_mm": float(np.nansum(np.linalg.norm(np.diff(
+               _contact_points(explore), axis=0), axis=1)) * 1e3) if len(explore["t"]) > 1 else 0.0,
+           "explore_max_abs_depth_error_mm": (float(np.nanmax(np.abs(explore_depth)))
+                                               if np.isfinite(explore_depth).any() else None),
+           # The ground truth's edge x at the switch: how far inside (< 0) the edge the sensor was.
+           "edge_x_at_switch_mm": (float(recorded["true"][step, 0])
+                                   if step is not None and np.isfinite(recorded["true"][step, 0]) else None)}
+    return out, step
+
+
 def Summarize(scenario: Scenario, feature: Feature, recorded: dict[str, np.ndarray],
               error: Optional[str], ended_by: Optional[str] = None) -> dict:
-    """The summary.json content: deviation statistics and path figures."""
+    """The summary.json content: deviation statistics and path figures.
+
+    Under a feature switch the statistics are those of the feature switched to, over the steps
+    from the switch on (settling counted from it), and ``switch`` says when it switched and how
+    the exploration went; a run that never switched is summarised as the exploration."""
+    steps_recorded = int(len(recorded["t"]))
+    switch = None
+    if scenario.experiment.switch is not None and "feature" in recorded:
+        switch, step = _switch_summary(scenario, recorded)
+        if step is not None:
+            feature, recorded = resolve_feature(scenario.experiment.switch.to), _rows(recorded, slice(step, None))
     true = recorded["true"]
     points = _contact_points(recorded)
     steps = np.linalg.norm(np.diff(points, axis=0), axis=1) if len(points) > 1 else np.array([])
@@ -232,8 +317,8 @@ def Summarize(scenario: Scenario, feature: Feature, recorded: dict[str, np.ndarr
         "object": scenario.station.objects[0].file if scenario.station.objects else None,
         "reference": reference.tolist(),
         "steps_requested": scenario.experiment.steps,
-        "steps_recorded": int(len(recorded["t"])),
-        "completed": error is None and len(recorded["t"]) == scenario.experiment.steps,
+        "steps_recorded": steps_recorded,
+        "completed": error is None and steps_recorded == scenario.experiment.steps,
         "error": error,
         "ended_by": ended_by,
         "predicted_components": list(feature.predicted_components),
@@ -249,6 +334,8 @@ def Summarize(scenario: Scenario, feature: Feature, recorded: dict[str, np.ndarr
                     if "force" in recorded and len(recorded["force"]) else None),
     }
     summary.update(_loop_closure(points))
+    if switch is not None:
+        summary["switch"] = switch
     return summary
 
 

@@ -49,7 +49,7 @@ def _same(a: Any, b: Any) -> bool:
     return a == b
 
 
-def _sensor_mismatches(expected: Mapping, actual: Mapping, prefix: str = "") -> list[str]:
+def sensor_mismatches(expected: Mapping, actual: Mapping, prefix: str = "") -> list[str]:
     """Keys of ``actual`` whose values differ from (or are missing in) ``expected``."""
     out = []
     for key, value in actual.items():
@@ -57,7 +57,7 @@ def _sensor_mismatches(expected: Mapping, actual: Mapping, prefix: str = "") -> 
         if key not in expected:
             out.append(f"sensor.{name} = {value!r} (the model's training data did not record it)")
         elif isinstance(value, Mapping) and isinstance(expected[key], Mapping):
-            out += _sensor_mismatches(expected[key], value, name + ".")
+            out += sensor_mismatches(expected[key], value, name + ".")
         elif not _same(expected[key], value):
             out.append(f"sensor.{name} = {value!r}, the model was trained with {expected[key]!r}")
     return out
@@ -182,7 +182,7 @@ class PosePredictor:
         if image_size != self.image_size:
             problems.append(f"image size {image_size}, the model takes {self.image_size}x{self.image_size}")
         if sensor_params:
-            problems += _sensor_mismatches(self.sensor, sensor_params)
+            problems += sensor_mismatches(self.sensor, sensor_params)
         if problems:
             raise ValueError(f"PoseNet {self.model_dir} is not compatible: " + "; ".join(problems))
 

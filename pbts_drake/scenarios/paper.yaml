@@ -29,3 +29,16 @@ disk:
   experiment:
     feature: {name: edge, reference: [0, 1, -3, 0, 0, 0]}
     steps: 360
+
+# Beyond the paper: explore the disk's top from its centre until the edge detector sees the rim,
+# then trace the rim (a feature switch, the paper's Discussion).
+disk_explore:
+  station:
+    objects:
+    - file: package://pbts_drake/objects/disk.sdf
+      pose: [350, 0, 200, 0, 0, 0]
+    start_pose: [350, 0, 197, 0, 0, 0]  # the top face's centre, 3 mm deep
+  experiment:
+    feature: {name: surface, reference: [1, 0, -3, 0, 0, 0]}
+    switch: {to: {name: edge, reference: [0, 1, -3, 0, 0, 0]}}
+    steps: 420

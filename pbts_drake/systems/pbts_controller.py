@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform, RotationMatrix
@@ -93,39 +95,50 @@ class PbtsController(LeafSystem):
         input_ports:
         - X_FS_estimated
         - X_BS_measured
+        - feature_index (with several features)
         output_ports:
         - X_BS_command
         - pose_error
         - control_correction
         - integrated_error
 
-    State: discrete group 0 is the integrated error I (6), group 1 the held command pose. The
+    Given several features (a :class:`~pbts_drake.systems.feature_switch.FeatureSwitch` picks one
+    by ``feature_index``), it applies the active feature's law; the integral restarts from zero
+    when the feature changes.
+
+    State: discrete group 0 is the integrated error I (6), group 1 the held command pose, group 2
+    the index of the feature I belongs to. The
     ``pose_error`` and ``control_correction`` outputs are E and U computed from the present inputs,
     i.e. what the next update applies (a logger sampling at the control period records them).
     """
 
-    def __init__(self, feature: Feature, period_sec: float, X_BS_initial: RigidTransform):
+    def __init__(self, feature: "Feature | Sequence[Feature]", period_sec: float, X_BS_initial: RigidTransform):
         super().__init__()
+        features = (feature,) if isinstance(feature, Feature) else tuple(feature)
         if not period_sec > 0:
             raise ValueError(f"controller period must be positive, got {period_sec}")
-        if feature.vertical and tilt_from_vertical(X_BS_initial) > _VERTICAL_TOLERANCE_RAD:
+        if any(f.vertical for f in features) and tilt_from_vertical(X_BS_initial) > _VERTICAL_TOLERANCE_RAD:
             raise ValueError(
                 "the vertical mode needs a vertical start pose (the sensor pointing straight down, "
                 f"alpha = beta = 0), got one tilted {np.degrees(tilt_from_vertical(X_BS_initial)):.3g} deg")
-        self._feature = feature
+        self._features = features
+        self._feature = features[0]
         self._period_sec = float(period_sec)
-        self._pi_law = PiLaw(feature)
+        self._pi_laws = [PiLaw(f) for f in features]
 
         self._estimate_port = self.DeclareAbstractInputPort("X_FS_estimated", AbstractValue.Make(RigidTransform()))
         self._measured_port = self.DeclareAbstractInputPort("X_BS_measured", AbstractValue.Make(RigidTransform()))
+        self._feature_index_port = (self.DeclareVectorInputPort("feature_index", 1) if len(features) > 1 else None)
 
         self._integral_index = self.DeclareDiscreteState(6)
         self._command_index = self.DeclareDiscreteState(BasicVector(_pack(X_BS_initial)))
+        self._active_index = self.DeclareDiscreteState(1)  # the feature the integral belongs to
         # E, the clipped integral and U from the present inputs: what the next update applies.
         self._law = self.DeclareCacheEntry(
             "control law", ValueProducer(allocate=lambda: AbstractValue.Make(np.zeros((3, 6))),
                                          calc=self._calc_law),
-            {self.all_input_ports_ticket(), self.discrete_state_ticket(self._integral_index)})
+            {self.all_input_ports_ticket(), self.discrete_state_ticket(self._integral_index),
+             self.discrete_state_ticket(self._active_index)})
 
         self.DeclareAbstractOutputPort(
             "X_BS_command",
@@ -156,14 +169,29 @@ class PbtsController(LeafSystem):
         """Sets the held command pose (e.g. the start pose before the first update)."""
         context.SetDiscreteState(self._command_index, _pack(X_BS))
 
+    @property
+    def features(self) -> tuple[Feature, ...]:
+        """The features it servos on: one, or those a feature switch chooses among (``feature_index``)."""
+        return self._features
+
+    def active_feature_index(self, context: Context) -> int:
+        """The feature the present inputs select (0 without a switch)."""
+        if self._feature_index_port is None:
+            return 0
+        return int(round(self._feature_index_port.Eval(context)[0]))
+
     def _calc_law(self, context: Context, value: AbstractValue) -> None:
-        value.set_value(np.array(self._pi_law(self._estimate_port.Eval(context),
-                                              context.get_discrete_state(self._integral_index).get_value())))
+        index = self.active_feature_index(context)
+        integral = context.get_discrete_state(self._integral_index).get_value()
+        if index != int(context.get_discrete_state(self._active_index).get_value()[0]):
+            integral = np.zeros(6)  # a new feature: its integral starts from zero
+        value.set_value(np.array(self._pi_laws[index](self._estimate_port.Eval(context), integral)))
 
     def _update(self, context: Context, discrete_state: DiscreteValues) -> None:
         _, integral, correction = self._law.Eval(context)
         X_BS = self._measured_port.Eval(context)
-        if self._feature.vertical:
+        discrete_state.set_value(self._active_index, [self.active_feature_index(context)])
+        if self._features[self.active_feature_index(context)].vertical:
             X_BS = project_to_vertical(X_BS)
         X_BS_command = X_BS @ vector_to_transform(correction)
         discrete_state.set_value(self._integral_index, integral)
