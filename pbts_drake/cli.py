@@ -158,17 +158,20 @@ def scenario_from_args(args: argparse.Namespace):
 
 
 def _robot_driver(url: str, current):
-    """The driver config of ``rapid://HOST:PORT``."""
+    """The driver config of ``rapid://HOST:PORT`` (the RAPID server) or ``egm://HOST:PORT`` (the
+    address the EGM driver binds, where the controller's UCdevice sends)."""
     from urllib.parse import urlparse
 
-    from pbts_drake.scenario import Irb120RapidDriver
+    from pbts_drake.scenario import Irb120EgmDriver, Irb120RapidDriver
 
     parsed = urlparse(url)
-    if parsed.scheme != "rapid" or not parsed.hostname:
-        raise ValueError(f"--robot {url!r}: expected rapid://HOST:PORT")
-    driver = current if isinstance(current, Irb120RapidDriver) else Irb120RapidDriver()
+    kinds = {"rapid": (Irb120RapidDriver, 5000), "egm": (Irb120EgmDriver, 6510)}
+    if parsed.scheme not in kinds or not parsed.hostname:
+        raise ValueError(f"--robot {url!r}: expected rapid://HOST:PORT or egm://HOST:PORT")
+    kind, default_port = kinds[parsed.scheme]
+    driver = current if isinstance(current, kind) else kind()
     driver.host = parsed.hostname
-    driver.port = parsed.port or 5000
+    driver.port = parsed.port or default_port
     return driver
 
 
@@ -523,6 +526,11 @@ def build_parser() -> argparse.ArgumentParser:
     emulator = sub.add_parser("rapid-emulator", help="serve the RAPID socket protocol for dry runs (loopback)")
     rapid_cli.add_arguments(emulator)
     emulator.set_defaults(func=rapid_cli.run)
+    from pbts_drake.hardware import egm_cli
+
+    egm_emulator = sub.add_parser("egm-emulator", help="emulate the robot side of EGM joint streaming (loopback)")
+    egm_cli.add_arguments(egm_emulator)
+    egm_emulator.set_defaults(func=egm_cli.run)
     experiment = sub.add_parser("experiment", help="run one of the paper's experiments (--list), with its figures")
     experiment.add_argument("names", nargs="*", metavar="NAME", help="experiment(s) to run, or 'all'")
     experiment.add_argument("--list", action="store_true", help="list the experiments")

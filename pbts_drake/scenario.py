@@ -349,7 +349,48 @@ class Irb120LcmDriver:
         return self
 
 
-ArmDriver = Union[Irb120SimDriver, Irb120RapidDriver, Irb120LcmDriver]
+@dataclass
+class Irb120EgmDriver:
+    """A real (or emulated) IRB 120 streaming joints over ABB's Externally Guided Motion (EGM).
+
+    The driver is EGM's sensor: it binds UDP ``host:port`` (the controller's UCdevice sends there)
+    and answers each of the robot's messages, one EGM cycle (``period_sec``) per tick, with the IK
+    of the command. Safety limits as the RAPID driver's (workspace box, step per command from the
+    measured pose, reachability); the link faults where the robot is silent for
+    ``receive_timeout_sec``, loses more than ``max_lost_cycles`` messages in a row, or one arrives
+    ``max_delay_sec`` later than the fastest (see hardware/egm_driver.py).
+    """
+
+    host: str = "127.0.0.1"  # the address the driver binds (the PC's, on the robot's network)
+    port: int = 6510
+    period_sec: float = 0.004  # the EGM cycle
+    startup_timeout_sec: float = 10.0  # how long to wait for the robot's first message
+    receive_timeout_sec: float = 0.5
+    max_lost_cycles: int = 10
+    max_delay_sec: float = 0.05
+    workspace_min_mm: list[float] = field(default_factory=lambda: [150.0, -300.0, 80.0])
+    workspace_max_mm: list[float] = field(default_factory=lambda: [560.0, 300.0, 450.0])
+    max_step_mm: float = 5.0
+    max_step_deg: float = 5.0
+    initial_joint_guess_deg: list[float] = field(default_factory=lambda: list(DEFAULT_JOINT_GUESS_DEG))
+
+    def validate(self) -> "Irb120EgmDriver":
+        """Raises ValueError whose message starts with the bad field's name; returns self."""
+        _require(self.host != "" and not any(c.isspace() for c in self.host), "host", "a host name or address",
+                 self.host)
+        _require(0 <= self.port < 65536, "port", "a UDP port in [0, 65535] (0 picks a free one)", self.port)
+        _positive(self, "period_sec", "startup_timeout_sec", "receive_timeout_sec", "max_delay_sec", "max_step_mm",
+                  "max_step_deg")
+        _require(self.max_lost_cycles >= 0, "max_lost_cycles", "an integer >= 0", self.max_lost_cycles)
+        for name in ("workspace_min_mm", "workspace_max_mm"):
+            _require(len(getattr(self, name)) == 3, name, "3 values (x, y, z mm)", getattr(self, name))
+        _require(all(lo < hi for lo, hi in zip(self.workspace_min_mm, self.workspace_max_mm)), "workspace_min_mm",
+                 f"below workspace_max_mm {self.workspace_max_mm} on every axis", self.workspace_min_mm)
+        _joint_guess(self)
+        return self
+
+
+ArmDriver = Union[Irb120SimDriver, Irb120RapidDriver, Irb120LcmDriver, Irb120EgmDriver]
 TactipConfig = Union[SimTactip, TactipCamera]
 
 
@@ -523,10 +564,10 @@ class Scenario:
             raise ValueError("scenario: the oracle estimator reads the ground truth, which needs an object "
                              "(station.objects)")
         if self.experiment.control == "velocity":
-            if not self.station.simulated_arm:
+            if not isinstance(self.station.driver, (Irb120SimDriver, Irb120EgmDriver)):
                 raise ValueError("scenario: experiment.control: velocity control streams a command every tick of "
                                  "the arm interface; of the drivers, only the simulated arm (!Irb120SimDriver) "
-                                 "takes it")
+                                 "and EGM streaming (!Irb120EgmDriver) take it")
             if self.experiment.feature.vertical:
                 raise ValueError("scenario: experiment.feature.vertical: the vertical mode is for the discrete "
                                  "controller (experiment.control: discrete)")
@@ -568,6 +609,17 @@ def replace(scenario: Scenario, **changes) -> Scenario:
     return dataclasses.replace(scenario, **changes).validate()
 
 
+def CommandPeriod(station: StationConfig) -> float:
+    """The period (s) of the arm interface's ticks, at which velocity control commands: the
+    simulated arm's interpolation period, or the EGM cycle."""
+    driver = station.driver
+    if isinstance(driver, Irb120SimDriver):
+        return driver.interpolation_period_sec
+    if isinstance(driver, Irb120EgmDriver):
+        return driver.period_sec
+    raise ValueError(f"velocity control needs the simulated arm or EGM streaming, not {type(driver).__name__}")
+
+
 def WithVelocityControl(scenario: Scenario, speed_mm_s: Optional[float] = None, command_rate_hz: float = 250.0,
                         frame_rate_hz: float = 60.0) -> Scenario:
     """A copy of ``scenario`` under velocity control: a command every tick of the simulated arm at
@@ -582,6 +634,8 @@ def WithVelocityControl(scenario: Scenario, speed_mm_s: Optional[float] = None, 
     scenario.experiment.speed_mm_s = speed_mm_s
     if isinstance(scenario.station.driver, Irb120SimDriver):
         scenario.station.driver.interpolation_period_sec = 1.0 / command_rate_hz
+    elif isinstance(scenario.station.driver, Irb120EgmDriver):
+        scenario.station.driver.period_sec = 1.0 / command_rate_hz
     sensor = scenario.station.sensor
     sensor.frame_period_sec = 1.0 / frame_rate_hz
     sensor.frame_lead_sec = min(sensor.frame_lead_sec, 0.5 * sensor.frame_period_sec)

@@ -54,6 +54,7 @@ from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem, Outpu
 from pydrake.systems.primitives import Multiplexer
 from pydrake.systems.rendering import MultibodyPositionToGeometryPose
 
+from pbts_drake.hardware.egm_driver import Irb120EgmArm
 from pbts_drake.hardware.lcm_driver import Irb120LcmArm
 from pbts_drake.hardware.rapid_driver import Irb120RapidArm
 from pbts_drake.hardware.tactip_camera import TactipCameraSensor
@@ -61,7 +62,7 @@ from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
 from pbts_drake.paths import AddModelsFrom
 from pbts_drake.pose import format_pose6, to_transform
 from pbts_drake.scenario import (
-    Irb120LcmDriver, Irb120RapidDriver, Irb120SimDriver, SensorMount, StationConfig)
+    Irb120EgmDriver, Irb120LcmDriver, Irb120RapidDriver, Irb120SimDriver, SensorMount, StationConfig)
 from pbts_drake.sensor.config import SimTactip, TactipCamera
 from pbts_drake.sensor.contact import TACTIP_RENDERER, EnsureHydroelastic, MakeTactipRenderEngine, primitive_ids
 from pbts_drake.systems.arm_driver import ArmDriverSystem
@@ -245,7 +246,15 @@ def _ApplyLcmDriver(config: Irb120LcmDriver, station: StationConfig, builder: Di
         command_channel=config.command_channel, status_channel=config.status_channel))
 
 
-_DRIVERS = {Irb120SimDriver: _ApplySimDriver, Irb120RapidDriver: _ApplyRapidDriver, Irb120LcmDriver: _ApplyLcmDriver}
+def _ApplyEgmDriver(config: Irb120EgmDriver, station: StationConfig, builder: DiagramBuilder,
+                    plant: MultibodyPlant, arm: ModelInstanceIndex, kinematics: Irb120Kinematics,
+                    q_start: np.ndarray, control_period_sec: Optional[float]) -> ArmDriverSystem:
+    return builder.AddNamedSystem(DRIVER_NAME, Irb120EgmArm(
+        kinematics, to_transform(station.start_pose), q_start, config))
+
+
+_DRIVERS = {Irb120SimDriver: _ApplySimDriver, Irb120RapidDriver: _ApplyRapidDriver, Irb120LcmDriver: _ApplyLcmDriver,
+            Irb120EgmDriver: _ApplyEgmDriver}
 
 
 # -- the sensors ---------------------------------------------------------------------------------

@@ -44,6 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--host", default="127.0.0.1",
                         help="the robot's own address, which the driver replies to (default 127.0.0.1, loopback)")
     parser.add_argument("--port", type=int, default=0, help="the robot's own UDP port (default 0: a free one)")
+    parser.add_argument("--start", metavar="POSE",
+                        help="the arm's start: the sensor pose in B, 'x,y,z,alpha,beta,gamma' (mm, deg; default: "
+                             "the default station's start pose, as the sphere scenario's)")
     parser.add_argument("--period-ms", type=float, default=4.0, help="the EGM cycle (default 4 ms, 250 Hz)")
     parser.add_argument("--latency-ms", type=float, default=0.0, help="each message's delay after its cycle")
     parser.add_argument("--jitter-ms", type=float, default=0.0, help="a uniform jitter of +- this on the latency")
@@ -84,13 +87,23 @@ def run(args: argparse.Namespace, stop_event: Optional[threading.Event] = None) 
         return 2
 
     from pbts_drake.hardware.egm_emulator import EgmEmulator
+    from pbts_drake.hardware.rapid_emulator import Irb120Model
+    from pbts_drake.kinematics import UnreachablePoseError
+    from pbts_drake.pose import parse_pose6, to_transform
 
     logger.info("building the IRB 120 model ...")
+    model = Irb120Model.FromStation()
+    if args.start:
+        try:
+            model.q_start = model.kinematics.Solve(to_transform(parse_pose6(args.start)), model.q_start)
+        except (ValueError, UnreachablePoseError) as e:
+            logger.error("--start %s: %s", args.start, e)
+            return 2
     try:
         emulator = EgmEmulator(
             args.sensor, args.host, args.port, period_s=args.period_ms * 1e-3, latency_s=args.latency_ms * 1e-3,
             jitter_s=args.jitter_ms * 1e-3, loss=args.loss, late_every=args.late_every, late_s=args.late_ms * 1e-3,
-            silent_after_cycles=args.silent_after, silent_after_s=args.silent_after_s, seed=args.seed)
+            silent_after_cycles=args.silent_after, silent_after_s=args.silent_after_s, seed=args.seed, model=model)
     except ValueError as e:
         logger.error("%s", e)
         return 2
