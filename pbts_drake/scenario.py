@@ -209,13 +209,28 @@ class Turntable:
 
 
 @dataclass
+class ConstantTwist:
+    """An object's motion: its model frame's origin moving at ``linear_mm_s`` and the object
+    turning at ``angular_deg_s`` about that origin (both vectors in B), from its pose at t = 0."""
+
+    linear_mm_s: list[float] = field(default_factory=lambda: [0.0, 1.0, 0.0])
+    angular_deg_s: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+    def validate(self) -> "ConstantTwist":
+        for name in ("linear_mm_s", "angular_deg_s"):
+            _require(len(getattr(self, name)) == 3, name, "3 values (x, y, z in B)", getattr(self, name))
+        return self
+
+
+@dataclass
 class ObjectSpec:
     """An object to touch: an SDF file (path or package:// URI) holding one model, posed in B;
-    ``motion`` (optional, the kinematic sim arm only) moves it, e.g. on a :class:`Turntable`."""
+    ``motion`` (optional, the kinematic sim arm only) moves it: on a :class:`Turntable` (the
+    default of an untagged ``motion:``) or at a ``!ConstantTwist``."""
 
     file: str = "package://pbts_drake/objects/sphere.sdf"
     pose: list[float] = field(default_factory=lambda: [375.0, 0.0, 60.0, 0.0, 0.0, 0.0])
-    motion: Optional[Turntable] = None
+    motion: Optional[Union[Turntable, ConstantTwist]] = None
 
     def validate(self) -> "ObjectSpec":
         """Raises ValueError whose message starts with the bad field's name; returns self."""
@@ -450,6 +465,39 @@ class StationConfig:
 
 
 @dataclass
+class FeatureSwitchConfig:
+    """Explore with ``experiment.feature`` (the surface, along its reference's invariant x and y)
+    until the edge detector sees an edge, then servo on ``to`` (the edge).
+
+    The exploration must head within 45 deg of the sensor's x-axis (r_x > |r_y|): the edge model
+    reads the sensor's yaw to the edge within +-45 deg of meeting it head-on."""
+
+    to: FeatureConfig = field(default_factory=lambda: FeatureConfig(name="edge"))
+    model: Optional[str] = None  # the PoseNet of ``to`` (default: the shipped models/<to.name>)
+    detector: Optional[str] = None  # edge detector folder (default: the shipped models/edge_detector)
+    confidence: float = 0.5  # the edge probability that counts as an edge
+    frames: int = 2  # control steps in a row at that probability before switching
+
+    def validate(self) -> "FeatureSwitchConfig":
+        """Raises ValueError whose message starts with the bad field's name; returns self."""
+        with _within("to."):
+            self.to.validate()
+        _require(self.to.name == "edge", "to.name", "'edge' (the switch goes from a surface to its edge)",
+                 self.to.name)
+        _require(not self.to.vertical, "to.vertical", "false (the vertical mode is not switched to)", self.to.vertical)
+        for name in ("model", "detector"):
+            _require(getattr(self, name) is None or getattr(self, name).strip() != "", name, "a folder or null",
+                     getattr(self, name))
+        _require(0 < self.confidence < 1, "confidence", "a probability in (0, 1)", self.confidence)
+        _require(self.frames >= 1, "frames", "an integer >= 1", self.frames)
+        return self
+
+
+#: The surface reference of ``pbts servo --switch-to``: explore along the sensor's x-axis at the paper's depth.
+EXPLORE_REFERENCE = [1.0, 0.0, -3.0, 0.0, 0.0, 0.0]
+
+
+@dataclass
 class Experiment:
     """The experiment's part of a scenario: the servo task and what is recorded.
 
@@ -510,39 +558,6 @@ class Experiment:
                 with _within("lcm_url: "):
                     check_lcm_url(self.lcm_url)
         return self
-
-
-@dataclass
-class FeatureSwitchConfig:
-    """Explore with ``experiment.feature`` (the surface, along its reference's invariant x and y)
-    until the edge detector sees an edge, then servo on ``to`` (the edge).
-
-    The exploration must head within 45 deg of the sensor's x-axis (r_x > |r_y|): the edge model
-    reads the sensor's yaw to the edge within +-45 deg of meeting it head-on."""
-
-    to: FeatureConfig = field(default_factory=lambda: FeatureConfig(name="edge"))
-    model: Optional[str] = None  # the PoseNet of ``to`` (default: the shipped models/<to.name>)
-    detector: Optional[str] = None  # edge detector folder (default: the shipped models/edge_detector)
-    confidence: float = 0.5  # the edge probability that counts as an edge
-    frames: int = 2  # control steps in a row at that probability before switching
-
-    def validate(self) -> "FeatureSwitchConfig":
-        """Raises ValueError whose message starts with the bad field's name; returns self."""
-        with _within("to."):
-            self.to.validate()
-        _require(self.to.name == "edge", "to.name", "'edge' (the switch goes from a surface to its edge)",
-                 self.to.name)
-        _require(not self.to.vertical, "to.vertical", "false (the vertical mode is not switched to)", self.to.vertical)
-        for name in ("model", "detector"):
-            _require(getattr(self, name) is None or getattr(self, name).strip() != "", name, "a folder or null",
-                     getattr(self, name))
-        _require(0 < self.confidence < 1, "confidence", "a probability in (0, 1)", self.confidence)
-        _require(self.frames >= 1, "frames", "an integer >= 1", self.frames)
-        return self
-
-
-#: The surface reference of ``pbts servo --switch-to``: explore along the sensor's x-axis at the paper's depth.
-EXPLORE_REFERENCE = [1.0, 0.0, -3.0, 0.0, 0.0, 0.0]
 
 
 @dataclass

@@ -49,7 +49,8 @@ from pydrake.lcm import DrakeLcm
 from pydrake.math import RigidTransform
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant
-from pydrake.multibody.tree import FixedOffsetFrame, ModelInstanceIndex, PdControllerGains, RevoluteJoint
+from pydrake.multibody.tree import (
+    FixedOffsetFrame, ModelInstanceIndex, PdControllerGains, PrismaticJoint, RevoluteJoint, SpatialInertia)
 from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem, OutputPort
 from pydrake.systems.primitives import Multiplexer
 from pydrake.systems.rendering import MultibodyPositionToGeometryPose
@@ -62,7 +63,8 @@ from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
 from pbts_drake.paths import AddModelsFrom
 from pbts_drake.pose import format_pose6, to_transform
 from pbts_drake.scenario import (
-    Irb120EgmDriver, Irb120LcmDriver, Irb120RapidDriver, Irb120SimDriver, SensorMount, StationConfig)
+    ConstantTwist, Irb120EgmDriver, Irb120LcmDriver, Irb120RapidDriver, Irb120SimDriver, SensorMount, StationConfig,
+    Turntable)
 from pbts_drake.sensor.config import SimTactip, TactipCamera
 from pbts_drake.sensor.contact import TACTIP_RENDERER, EnsureHydroelastic, MakeTactipRenderEngine, primitive_ids
 from pbts_drake.systems.arm_driver import ArmDriverSystem
@@ -102,8 +104,10 @@ def _add_arm_and_mount(plant: MultibodyPlant, mount: SensorMount,
     return arm, tactip
 
 
-def _add_objects(plant: MultibodyPlant, config: StationConfig) -> list[ModelInstanceIndex]:
-    instances = []
+def _add_objects(plant: MultibodyPlant, config: StationConfig) -> tuple[list[ModelInstanceIndex], list]:
+    """Adds the scenario's objects; returns their instances and the moving ones' joints with their
+    rates (rad/s or m/s), which ``PlantPositions`` drives with time."""
+    instances, motion_joints = [], []
     for i, spec in enumerate(config.objects):
         models = AddModelsFrom(Parser(plant, f"{OBJECT_PREFIX}{i}"), spec.file, f"object {i}")
         if len(models) != 1:
@@ -113,14 +117,44 @@ def _add_objects(plant: MultibodyPlant, config: StationConfig) -> list[ModelInst
         model_frame = plant.GetFrameByName("__model__", instance)
         if spec.motion is None:
             plant.WeldFrames(plant.world_frame(), model_frame, X_BO)
-        else:  # a turntable: a revolute joint about B's z through the axis, at the object's pose at 0
+        elif isinstance(spec.motion, Turntable):  # a revolute joint about B's z through the axis
             X_BA = RigidTransform([spec.motion.axis_mm[0] * 1e-3, spec.motion.axis_mm[1] * 1e-3, X_BO.translation()[2]])
             axis_in_world = plant.AddFrame(FixedOffsetFrame(f"turntable_{i}_axis", plant.world_frame(), X_BA))
             axis_on_object = plant.AddFrame(FixedOffsetFrame(f"turntable_{i}_axis", model_frame,
                                                              X_BO.InvertAndCompose(X_BA), instance))
-            plant.AddJoint(RevoluteJoint(f"turntable_{i}", axis_in_world, axis_on_object, [0.0, 0.0, 1.0]))
+            joint = plant.AddJoint(RevoluteJoint(f"turntable_{i}", axis_in_world, axis_on_object, [0.0, 0.0, 1.0]))
+            motion_joints.append((joint, np.radians(spec.motion.speed_deg_s)))
+        else:
+            motion_joints += _add_twist(plant, instance, model_frame, X_BO, spec.motion, f"twist_{i}")
         instances.append(instance)
-    return instances
+    return instances, motion_joints
+
+
+def _add_twist(plant: MultibodyPlant, instance: ModelInstanceIndex, model_frame, X_BO: RigidTransform,
+               twist: ConstantTwist, name: str) -> list:
+    """A constant twist as joints: a prismatic joint along the linear velocity, then a revolute
+    joint about the angular velocity through the object's origin (frames of B's orientation at the
+    origin); a zero part has no joint. Returns the joints with their rates."""
+    v, w = np.array(twist.linear_mm_s) * 1e-3, np.radians(twist.angular_deg_s)
+    X_BF = RigidTransform(X_BO.translation())  # B's orientation, at the object's origin
+    parent = plant.AddFrame(FixedOffsetFrame(f"{name}_origin", plant.world_frame(), X_BF))
+    on_object = plant.AddFrame(FixedOffsetFrame(f"{name}_origin", model_frame, X_BO.InvertAndCompose(X_BF), instance))
+    moves = [(PrismaticJoint, v), (RevoluteJoint, w)]
+    moves = [(kind, rate) for kind, rate in moves if np.linalg.norm(rate) > 0]
+    if not moves:
+        plant.WeldFrames(parent, on_object)
+        return []
+    joints = []
+    for k, (kind, rate) in enumerate(moves):
+        if k + 1 < len(moves):  # a massless carriage between the two joints
+            carriage = plant.AddRigidBody(f"{name}_carriage", instance, SpatialInertia.Zero())
+            child = carriage.body_frame()
+        else:
+            child = on_object
+        joint = plant.AddJoint(kind(f"{name}_{kind.__name__}", parent, child, rate / np.linalg.norm(rate)))
+        joints.append((joint, float(np.linalg.norm(rate))))
+        parent = child
+    return joints
 
 
 def _collision_ids(plant: MultibodyPlant, instances: list[ModelInstanceIndex]) -> list[GeometryId]:
@@ -309,7 +343,7 @@ def MakeStation(config: StationConfig, meshcat: Optional[Meshcat] = None, *,
             frame_id = plant.GetBodyFrameIdOrThrow(body_index)
             for geometry_id in scene_graph.model_inspector().GetGeometries(frame_id, Role.kPerception):
                 scene_graph.RemoveRole(plant.get_source_id(), geometry_id, Role.kPerception)
-    objects = _add_objects(plant, config)
+    objects, motion_joints = _add_objects(plant, config)
     if dynamic:
         for joint_name in ARM_JOINTS:  # (GetJointActuatorIndices is empty before Finalize)
             actuator = plant.GetJointActuatorByName(joint_name, arm)
@@ -324,9 +358,11 @@ def MakeStation(config: StationConfig, meshcat: Optional[Meshcat] = None, *,
     if not dynamic:
         to_geometry = builder.AddNamedSystem("plant_geometry", MultibodyPositionToGeometryPose(plant))
         positions = driver.GetOutputPort("q_measured")
-        speeds = [np.radians(spec.motion.speed_deg_s) for spec in config.objects if spec.motion is not None]
-        if speeds:  # the turntables' joints come after the arm's
-            plant_positions = builder.AddNamedSystem("plant_positions", PlantPositions(len(ARM_JOINTS), speeds))
+        if motion_joints:  # the moving objects' joints, driven with time
+            arm_indices = [plant.GetJointByName(name, arm).position_start() for name in ARM_JOINTS]
+            plant_positions = builder.AddNamedSystem("plant_positions", PlantPositions(
+                plant.num_positions(), arm_indices, [joint.position_start() for joint, _ in motion_joints],
+                [rate for _, rate in motion_joints]))
             builder.Connect(positions, plant_positions.get_input_port())
             positions = plant_positions.get_output_port()
         builder.Connect(positions, to_geometry.get_input_port())

@@ -1,4 +1,4 @@
-"""Moving objects: a disk on a turntable, its geometry and ground truth turning with it (issue 22)."""
+"""Moving objects: a disk on a turntable or at a constant twist, its geometry and ground truth moving with it."""
 
 import numpy as np
 import pytest
@@ -6,7 +6,11 @@ import pytest
 from pbts_drake.experiments.plots import ReadTrajectory
 from pbts_drake.experiments.servo import RunServo
 from pbts_drake.paths import scenarios_file
-from pbts_drake.scenario import LoadScenario, Turntable
+from pbts_drake.scenario import ConstantTwist, LoadScenario, Turntable
+from pbts_drake.station import MakeStation, ObjectGeometryIds
+from pbts_drake.pose import to_transform
+from pydrake.common.eigen_geometry import AngleAxis
+from pydrake.math import RigidTransform, RotationMatrix
 
 YAML = """
 turning_disk:
@@ -64,4 +68,59 @@ def test_the_moving_disk_experiment_runs_a_static_and_a_turning_disk(tmp_path):
 
     assert EXPERIMENTS["moving-disk"].beyond_paper
     results = RunExperiments(["moving-disk"], Context(tmp_path, quick=True, estimator="oracle"))["moving-disk"]
-    assert [r["name"] for r in results["runs"]] == ["static", "turntable_2_deg_s"] and results["traced"] == "2/2"
+    assert [r["name"] for r in results["runs"]] == ["static", "turntable_2_deg_s", "sliding_1_mm_s"]
+    assert results["traced"] == "3/3"
+
+
+def _geometry_pose_at(scenario, t):
+    """X_BG of object 0's first geometry as the station's scene graph places it at time t."""
+    station = MakeStation(scenario.station)
+    context = station.CreateDefaultContext()
+    context.SetTime(t)
+    query = station.GetOutputPort("query_object").Eval(context)
+    return query.GetPoseInWorld(ObjectGeometryIds(station, 0)[0])
+
+
+@pytest.mark.parametrize("twist", [
+    ConstantTwist([2.0, -1.0, 0.5], [0.0, 0.0, 0.0]),
+    ConstantTwist([0.0, 0.0, 0.0], [0.0, 0.0, 3.0]),
+    ConstantTwist([1.0, 2.0, 0.0], [1.0, -2.0, 4.0]),
+])
+def test_a_constant_twist_moves_the_origin_and_turns_about_it(twist):
+    scenario = disk()
+    scenario.station.objects[0].motion = twist
+    scenario.validate()
+    t = 5.0
+    X_BO0 = to_transform(scenario.station.objects[0].pose)
+    X_OG = X_BO0.InvertAndCompose(_geometry_pose_at(scenario, 0.0))
+    w = np.radians(twist.angular_deg_s)
+    turn = RotationMatrix(AngleAxis(np.linalg.norm(w) * t, w / np.linalg.norm(w))) if np.any(w) else RotationMatrix()
+    X_BO = RigidTransform(turn @ X_BO0.rotation(), X_BO0.translation() + np.array(twist.linear_mm_s) * 1e-3 * t)
+    assert (X_BO @ X_OG).IsNearlyEqualTo(_geometry_pose_at(scenario, t), 1e-9)
+
+
+def test_the_servo_tracks_the_rim_of_a_sliding_disk(tmp_path):
+    """The disk slides along B's x at 1 mm/s under the oracle loop: the sensor holds its moving
+    rim, and its path is not the one round the disk at rest."""
+    scenario = disk()
+    scenario.station.objects[0].motion = ConstantTwist([1.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    sliding = RunServo(scenario.validate(), tmp_path / "sliding")
+    still = RunServo(disk(None), tmp_path / "still")
+    assert sliding["status"] == still["status"] == "completed"
+    moving, resting = ReadTrajectory(tmp_path / "sliding/trajectory.csv"), ReadTrajectory(tmp_path / "still/trajectory.csv")
+    settled = moving["step"] > 10
+    assert np.abs(moving["true_x_mm"][settled]).max() < 0.2
+    assert np.abs(moving["true_z_mm"][settled] + 3).max() < 0.01
+    centre_x = 350.0 + 1.0 * moving["t_s"]  # the disk's centre, moving at 1 mm/s
+    radius = np.hypot(moving["bs_x_mm"] - centre_x, moving["bs_y_mm"])
+    assert np.abs(radius[settled] - 55.0).max() < 0.2
+    assert abs(moving["bs_x_mm"][-1] - resting["bs_x_mm"][-1]) > 2.0
+
+
+def test_a_twist_is_read_from_yaml_by_its_tag():
+    text = YAML.replace("motion: {speed_deg_s: 2.0, axis_mm: [370, 0]}",
+                        "motion: !ConstantTwist {linear_mm_s: [0, 1, 0], angular_deg_s: [0, 0, 1]}")
+    assert LoadScenario(data=text, scenario_name="turning_disk").station.objects[0].motion == ConstantTwist(
+        [0.0, 1.0, 0.0], [0.0, 0.0, 1.0])
+    with pytest.raises(ValueError, match="linear_mm_s"):
+        LoadScenario(data=text.replace("[0, 1, 0]", "[0, 1]"), scenario_name="turning_disk")

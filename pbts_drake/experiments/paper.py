@@ -279,16 +279,24 @@ TURNTABLE_SPEED_DEG_S = 2.0
 TURNTABLE_OFFSET_MM = 20.0
 
 
+#: The constant twist of ``moving-disk``: the disk sliding along B's x (mm/s).
+SLIDE_SPEED_MM_S = 1.0
+
+
 def _moving_disk(ctx: Context) -> list[PaperRun]:
-    """The disk at rest, and turning on a turntable whose axis is off its centre (so its rim moves)."""
-    from pbts_drake.scenario import Turntable
+    """The disk at rest, turning on a turntable whose axis is off its centre (so its rim moves),
+    and sliding at a constant twist."""
+    from pbts_drake.scenario import ConstantTwist, Turntable
 
     runs = []
-    for name, speed in (("static", None), (f"turntable_{TURNTABLE_SPEED_DEG_S:g}_deg_s", TURNTABLE_SPEED_DEG_S)):
+    for name in ("static", f"turntable_{TURNTABLE_SPEED_DEG_S:g}_deg_s", f"sliding_{SLIDE_SPEED_MM_S:g}_mm_s"):
         scenario = _scenario("disk", steps=360, estimator=ctx.estimator, quick_steps=60, quick=ctx.quick)
-        if speed is not None:
-            pose = scenario.station.objects[0].pose
-            scenario.station.objects[0].motion = Turntable(speed, [pose[0] + TURNTABLE_OFFSET_MM, pose[1]])
+        pose = scenario.station.objects[0].pose
+        if name.startswith("turntable"):
+            scenario.station.objects[0].motion = Turntable(TURNTABLE_SPEED_DEG_S,
+                                                           [pose[0] + TURNTABLE_OFFSET_MM, pose[1]])
+        elif name.startswith("sliding"):
+            scenario.station.objects[0].motion = ConstantTwist([SLIDE_SPEED_MM_S, 0.0, 0.0], [0.0, 0.0, 0.0])
         runs.append(PaperRun(name, scenario.validate()))
     return runs
 
@@ -425,7 +433,7 @@ EXPERIMENTS: dict[str, PaperExperiment] = {e.name: e for e in [
     PaperExperiment("shear", "Shear insensitivity: trained with and without the displacement",
                     "training with the unlabelled displacement makes PoseNet insensitive to shear",
                     figure="ShearFigure", run=_shear),
-    PaperExperiment("moving-disk", "Tracking a disk turning on a turntable (beyond the paper)",
+    PaperExperiment("moving-disk", "Tracking a disk turning on a turntable, or sliding (beyond the paper)",
                     "future work: tracking moving objects", _moving_disk, "TrajectoriesFigure", beyond_paper=True),
     PaperExperiment("velocity-sphere", "Velocity control over the sphere (beyond the paper)",
                     "future work: velocity control through differential kinematics",
