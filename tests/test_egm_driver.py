@@ -15,6 +15,7 @@ import sys
 
 import numpy as np
 import pytest
+from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 
 from pbts_drake.cli import main
@@ -22,10 +23,11 @@ from pbts_drake.experiments.plots import ReadTrajectory
 from pbts_drake.experiments.servo import BuildServoDiagram, RunServo
 from pbts_drake.hardware.egm_driver import EgmDriverError
 from pbts_drake.paths import scenarios_file
+from pbts_drake.pose import from_transform, to_transform
 from pbts_drake.scenario import (
     CommandPeriod, Irb120EgmDriver, Irb120RapidDriver, LoadScenario, WithVelocityControl)
 from pbts_drake.station import MakeStation, StationDriver
-from pbts_drake.systems.arm_driver import ArmDriverError
+from pbts_drake.systems.arm_driver import ArmDriverError, ArmStatus
 
 from test_station import EXPORTED_INPUTS, EXPORTED_OUTPUTS, _ports
 
@@ -109,6 +111,42 @@ def test_bad_egm_settings_are_refused_by_name(field, value):
     setattr(scenario.station.driver, field, value)
     with pytest.raises(ValueError, match=f"station.driver.{field}"):
         scenario.validate()
+
+
+def test_the_egm_station_moves_measures_and_refuses_an_unreachable_command(tmp_path):
+    """The station contract's checks (tests/test_station_contract.py) on the EGM driver."""
+    port = free_udp_port()
+    config = egm_scenario(port, 5).station
+    with EmulatorProcess(port, tmp_path) as emulator:
+        station = MakeStation(config)
+        driver = StationDriver(station)
+        simulator = Simulator(station)
+        context = simulator.get_mutable_context()
+        command = station.GetInputPort("irb120.X_BS_command")
+        start = to_transform(config.start_pose)
+        command.FixValue(context, start)
+        try:
+            simulator.Initialize()
+            np.testing.assert_allclose(from_transform(station.GetOutputPort("irb120.X_BS_measured").Eval(context)),
+                                       config.start_pose, atol=1e-3)
+            target = start @ RigidTransform([0.002, -0.001, 0.0])
+            command.FixValue(context, target)
+            simulator.AdvanceTo(0.3)
+            X = station.GetOutputPort("irb120.X_BS_measured").Eval(context)
+            assert np.linalg.norm(X.translation() - target.translation()) < 1e-5
+            assert station.GetOutputPort("irb120.status").Eval(context) == ArmStatus()
+            sent = driver.counts["sent"]
+            command.FixValue(context, to_transform([900.0, 0.0, 200.0, 0.0, 0.0, 0.0]))  # beyond reach
+            with pytest.raises(EgmDriverError, match="outside the workspace box.*nothing was sent"):
+                simulator.AdvanceTo(0.4)
+            status = station.GetOutputPort("irb120.status").Eval(context)
+            assert status.faulted and driver.fault == status.message
+            assert driver.counts["sent"] == sent
+        finally:
+            driver.Close()
+        report = emulator.stop()
+    assert report["received"] == sent
+    assert driver.address is None  # the socket is released
 
 
 def test_velocity_control_over_a_degraded_egm_link_slides_over_the_sphere(tmp_path):

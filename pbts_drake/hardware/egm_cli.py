@@ -6,7 +6,7 @@
 ``--late-every``/``--late-ms``, ``--silent-after`` cycles or ``--silent-after-s``, ``--seed``)
 and one injected fault (``--inject FAULT --inject-after REPLIES``, with ``--burst-cycles`` for a
 loss burst and ``--delay-ms`` for a late message), starts an
-:class:`~pbts_drake.hardware.egm_emulator.EgmEmulator` and runs until interrupted; ``--report
+:class:`~pbts_drake.hardware.egm_emulator.EgmEmulator` and runs until interrupted (Ctrl-C or SIGTERM); ``--report
 FILE`` then writes its counts as JSON (cycles, messages sent and lost, EgmSensor messages
 received and the last one's seqno). It returns an exit status and never calls ``sys.exit``.
 
@@ -17,8 +17,9 @@ To hook it into the ``pbts`` command as a subcommand: ``add_arguments(subparser)
 from __future__ import annotations
 
 import argparse
-import logging
 import json
+import logging
+import signal
 import threading
 from pathlib import Path
 from typing import Optional, Sequence
@@ -118,12 +119,17 @@ def run(args: argparse.Namespace, stop_event: Optional[threading.Event] = None) 
     host, port = emulator.address
     logger.info("EGM emulator on %s:%d sending to %s:%d; press Ctrl-C to stop", host, port, *args.sensor)
     stop_event = stop_event if stop_event is not None else threading.Event()
+    previous = None
+    if threading.current_thread() is threading.main_thread():  # SIGTERM stops it as Ctrl-C does
+        previous = signal.signal(signal.SIGTERM, lambda signum, frame: stop_event.set())
     try:
         while not stop_event.wait(0.5):
             pass
     except KeyboardInterrupt:
         logger.info("interrupted")
     finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
         emulator.stop()
         if args.report is not None:
             received = emulator.received
