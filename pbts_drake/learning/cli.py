@@ -140,6 +140,8 @@ def _config_from_args(args: argparse.Namespace, feature: str, data=None, initial
         changes["seed"] = args.seed
     if getattr(args, "device", None):
         changes["device"] = args.device
+    elif initial is None and (getattr(args, "config", None) or "cpu") == "paper":
+        changes["device"] = "auto"  # the paper's network trains where the hardware is
     if getattr(args, "time_limit", None) is not None:
         if not (math.isfinite(args.time_limit) and args.time_limit >= 0):
             raise ValueError(f"--time-limit {args.time_limit}: expected seconds >= 0 (0: none)")
@@ -152,6 +154,8 @@ def _config_from_args(args: argparse.Namespace, feature: str, data=None, initial
         config = fine_tuning_config(initial, n_train, changes)
     else:
         config = config.replace(**changes)  # validated; the keys are the config's (see _parse_set, _read_params)
+        if (getattr(args, "config", None) or "cpu") == "paper" and "batch_size" not in changes:
+            config = paper_on_gpu(config, learning_rate_given="learning_rate" in changes)
     if data is not None and config.skin_aux_weight > 0 and not data.has_skin_targets:
         if "skin_aux_weight" in changes:
             raise ValueError(f"skin_aux_weight {config.skin_aux_weight}: {data.root} has no skin state to learn "
@@ -163,6 +167,25 @@ def _config_from_args(args: argparse.Namespace, feature: str, data=None, initial
     return config
 
 
+#: The paper preset's batch size on a GPU (where no --batch-size is given): the paper's 16 leaves
+#: most of a GPU idle.
+PAPER_GPU_BATCH_SIZE = 64
+
+
+def paper_on_gpu(config, learning_rate_given: bool = False):
+    """The paper preset's ``config`` as trained on a GPU: where its device resolves to CUDA, the
+    batch size :data:`PAPER_GPU_BATCH_SIZE` and (unless given) the learning rate scaled by the
+    square root of the batch's growth (a rule of thumb for Adam); else ``config`` as it is."""
+    from pbts_drake.learning.model import resolve_device
+
+    if resolve_device(config.device).type != "cuda" or config.batch_size >= PAPER_GPU_BATCH_SIZE:
+        return config
+    changes: dict[str, Any] = {"batch_size": PAPER_GPU_BATCH_SIZE}
+    if not learning_rate_given:
+        changes["learning_rate"] = config.learning_rate * math.sqrt(PAPER_GPU_BATCH_SIZE / config.batch_size)
+    return config.replace(**changes)
+
+
 def _add_data_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", type=Path, required=True, help="dataset folder (from `pbts collect`)")
     p.add_argument("--config", choices=["cpu", "paper"], default="cpu",
@@ -170,7 +193,11 @@ def _add_data_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, help="seed of the split and the training (default: the preset's, 0)")
     p.add_argument("--n-train", type=int, default=5000, help="training samples taken from --data (default 5000)")
     p.add_argument("--n-val", type=int, default=5000, help="validation samples taken from --data (default 5000)")
-    p.add_argument("--device", choices=["cpu", "cuda", "auto"], help="torch device (default cpu)")
+    p.add_argument("--device", choices=["cpu", "cuda", "auto"],
+                   help="torch device (default cpu; with --config paper auto: CUDA where there is a GPU, "
+                        f"then with batch size {PAPER_GPU_BATCH_SIZE} unless --batch-size is given)")
+    p.add_argument("--no-amp", action="store_true",
+                   help="on CUDA, train in float32 (default: mixed precision, float16 autocast with a GradScaler)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a PoseNetConfig field, e.g. --set filters=24 (repeatable)")
     p.add_argument("--params", type=Path, help="JSON of config overrides, e.g. a search's best_params.json")
@@ -257,7 +284,7 @@ def run_train(args: argparse.Namespace) -> int:
         print(f"fine-tuning {args.init} on {len(train_set)} samples (validation {len(val_set)}) "
               f"of {args.data}: {config}")
     metrics = train(train_set, val_set, config, args.out, progress=not args.quiet, init=initial,
-                    overwrite=args.overwrite)
+                    overwrite=args.overwrite, mixed_precision=False if args.no_amp else None)
     if initial is not None:
         print(f"validation loss of {args.init} on this data before fine-tuning: "
               f"{metrics['fine_tuned_from']['val_loss_before']:.4g}")
@@ -307,36 +334,73 @@ def run_evaluate_model(args: argparse.Namespace) -> int:
 
 
 def add_search_arguments(p: argparse.ArgumentParser) -> None:
-    """Arguments of ``pbts search`` (Optuna TPE over activation, dropout, L1, L2, learning rate)."""
+    """Arguments of ``pbts search`` (Optuna over activation, dropout, L1, L2, learning rate)."""
+    from pbts_drake.learning.search import DEFAULT_HEARTBEAT_S, PRUNERS, SAMPLERS
+
     _add_data_arguments(p)
-    p.add_argument("--trials", type=int, default=20, help="trials to add to the study (default 20)")
+    p.add_argument("--trials", type=int, default=20,
+                   help="trials to add to the study (default 20); every worker of the study, on this machine "
+                        "or another, runs them")
     p.add_argument("--study", default=None, help="study name (default posenet-<feature>-<config>)")
-    p.add_argument("--storage", help="Optuna storage URL (default sqlite:///runs/search/<study>.db)")
+    p.add_argument("--storage", help="Optuna storage: any database URL Optuna takes, e.g. "
+                                     "postgresql://user:password@host/db for many machines "
+                                     "(default sqlite:///runs/search/<study>.db, for one)")
     p.add_argument("--out", type=Path, help="folder for trial models and best_params.json (default runs/search/<study>)")
     p.add_argument("--epochs", type=int, help="maximum epochs per trial (default: the preset's)")
     p.add_argument("--time-limit", type=float, help="per-trial training time limit, s (0: none)")
-    p.add_argument("--no-prune", action="store_true", help="do not stop unpromising trials early")
+    p.add_argument("--workers", type=int, default=1,
+                   help="worker processes on this machine, each running the study's trials (default 1: this process)")
+    p.add_argument("--sampler", choices=SAMPLERS, default="tpe",
+                   help="tpe (seeded; reproducible with one worker) or random (the trials' parameters drawn up "
+                        "front from the seed: any number of workers evaluates the same trials)")
+    p.add_argument("--pruner", choices=PRUNERS, default="median",
+                   help="stop unpromising trials on their validation curve (default median)")
+    p.add_argument("--no-prune", action="store_true", help="the same as --pruner none")
+    p.add_argument("--heartbeat", type=int, default=DEFAULT_HEARTBEAT_S, metavar="S",
+                   help=f"seconds between a running trial's heartbeats; a trial silent for 3 of them (its "
+                        f"worker died) is run again by another worker (default {DEFAULT_HEARTBEAT_S})")
+    p.add_argument("--export-best", type=Path, metavar="DIR",
+                   help="then write the study's best trial as a model folder (as pbts train writes): its "
+                        "trial folder copied where it is on this machine, else trained again on --data")
+    p.add_argument("--overwrite", action="store_true", help="replace a model already in --export-best DIR")
 
 
 def run_search(args: argparse.Namespace) -> int:
-    """``pbts search``: adds trials to a resumable study and prints the best parameters."""
+    """``pbts search``: adds trials to a resumable study, prints the best parameters (and exports them)."""
     import optuna
 
-    from pbts_drake.learning.search import search
+    from pbts_drake.learning.search import export_best, search
 
     if args.quiet:
         optuna.logging.set_verbosity(optuna.logging.WARNING)
     try:
+        if args.export_best is not None and not args.overwrite:  # refused now, not after the search
+            from pbts_drake.learning.train import MODEL_OUTPUTS
+            from pbts_drake.outputs import RefuseEarlierRun
+
+            RefuseEarlierRun(args.export_best, MODEL_OUTPUTS)
         data, train_set, val_set = _load_split(args)
         config = _config_from_args(args, data.feature, data)
         study = args.study or f"posenet-{data.feature}-{args.config}"
         result = search(train_set, val_set, config, args.trials, storage=args.storage, study_name=study,
-                        out_dir=args.out, seed=config.seed, prune=not args.no_prune, progress=not args.quiet)
+                        out_dir=args.out, seed=config.seed, progress=not args.quiet, workers=args.workers,
+                        sampler=args.sampler, pruner="none" if args.no_prune else args.pruner,
+                        heartbeat_s=args.heartbeat, mixed_precision=False if args.no_amp else None)
+        print(f"study {result['study']} ({result['storage']}): {result['n_complete']} complete trials "
+              f"({result['n_pruned']} pruned, {result['n_failed']} failed); best validation loss "
+              f"{result['best_value']:.4g} (trial {result['best_trial']}) with {result['best_params']}")
+        if result["n_waiting"]:
+            print(f"note: {result['n_waiting']} trials still wait in the study (a worker that died left them): "
+                  "run pbts search again to run them")
+        if args.export_best is not None:
+            from pbts_drake.learning.search import default_storage
+
+            exported = export_best(args.storage or default_storage(study), study, args.export_best, train_set,
+                                   val_set, overwrite=args.overwrite)
+            print(f"wrote {args.export_best}: trial {exported['trial']}'s model, {exported['how']}")
     except ValueError as e:  # bad data, config or storage: one line
         print(f"pbts search: {e}", file=sys.stderr)
         return 2
-    print(f"study {result['study']} ({result['storage']}): {result['n_complete']} complete trials; best "
-          f"validation loss {result['best_value']:.4g} (trial {result['best_trial']}) with {result['best_params']}")
     return 0
 
 

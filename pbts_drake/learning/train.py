@@ -15,10 +15,16 @@ validation loss on the new data before fine-tuning).
 
 The run is seeded (Python, NumPy, torch; deterministic algorithms on CPU), so the same data,
 config and seed give the same weights on the same machine and torch build.
+
+On CUDA the training uses mixed precision by default (:func:`mixed_precision_dtype`: float16
+autocast with a GradScaler), cuDNN's autotuner, and keeps the data on the GPU where they fit
+(:func:`data_on_device`; else each batch is copied from pinned memory). The data are tensors in
+memory, so there is no DataLoader and no loader workers. The CPU path is the float32 one.
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import hashlib
@@ -152,6 +158,33 @@ def fine_tuning_config(initial: InitialModel, n_train: int, changes: Mapping[str
     return config
 
 
+def mixed_precision_dtype(config: PoseNetConfig, device: torch.device,
+                          mixed_precision: Optional[bool] = None) -> Optional[torch.dtype]:
+    """The autocast dtype of training steps: float16 (with a GradScaler) for a float32 config on
+    CUDA, unless ``mixed_precision`` is False; None (no autocast) elsewhere. ``mixed_precision``
+    None means on CUDA only; True on another device is refused (ValueError: there, ask for
+    precision bfloat16). A bfloat16 config keeps its own autocast of the conv layers."""
+    if mixed_precision is None:
+        mixed_precision = device.type == "cuda"
+    if not mixed_precision or config.precision != "float32":
+        return None
+    if device.type != "cuda":
+        raise ValueError(f"train: mixed precision (float16 with a GradScaler) is for CUDA, not {device}; "
+                         "use precision bfloat16 there")
+    return torch.float16
+
+
+def data_on_device(nbytes: int, device: torch.device, free_bytes: Optional[int] = None) -> bool:
+    """Whether training data of ``nbytes`` are moved to ``device`` whole: never for the CPU; on an
+    accelerator if they take at most half of its free memory (``free_bytes``, else asked of CUDA;
+    unknown: yes)."""
+    if device.type == "cpu":
+        return False
+    if free_bytes is None and device.type == "cuda":
+        free_bytes = torch.cuda.mem_get_info(device)[0]
+    return free_bytes is None or nbytes <= free_bytes // 2
+
+
 def seed_everything(seed: int) -> None:
     """Seeds Python's, NumPy's and torch's generators."""
     random.seed(seed)
@@ -216,10 +249,12 @@ MODEL_OUTPUTS = (MODEL_FILE, META_FILE, LOSS_FIGURE)
 
 def train(train_set: TactileDataset, val_set: TactileDataset, config: PoseNetConfig, out_dir: str | Path,
           progress: bool = True, epoch_callback: Optional[EpochCallback] = None,
-          init: Optional[InitialModel] = None, overwrite: bool = False) -> dict:
+          init: Optional[InitialModel] = None, overwrite: bool = False,
+          mixed_precision: Optional[bool] = None) -> dict:
     """Trains a PoseNet on ``train_set``, early-stopped on ``val_set``; writes ``out_dir``.
 
     A folder that holds a model is refused before training starts, unless ``overwrite``.
+    ``mixed_precision``: see :func:`mixed_precision_dtype` (default: on CUDA).
 
     ``init``: fine-tune this model (its weights the start, its label ranges the scaling; ``config``
     must keep its architecture, see :func:`fine_tuning_config`).
@@ -233,18 +268,23 @@ def train(train_set: TactileDataset, val_set: TactileDataset, config: PoseNetCon
         if changed:
             raise ValueError(f"train: the config changes the initial model's network in {changed}")
     _check_compatible_sets(train_set, val_set)
-    out_dir = PrepareRunFolder(out_dir, MODEL_OUTPUTS, overwrite)
     device = resolve_device(config.device)
+    amp_dtype = mixed_precision_dtype(config, device, mixed_precision)
+    out_dir = PrepareRunFolder(out_dir, MODEL_OUTPUTS, overwrite)
     seed_everything(config.seed)
     deterministic_before = torch.are_deterministic_algorithms_enabled()
+    benchmark_before = torch.backends.cudnn.benchmark
     if device.type == "cpu":
         torch.use_deterministic_algorithms(True)
+    elif device.type == "cuda":  # fixed image size: let cuDNN pick the fastest convolutions
+        torch.backends.cudnn.benchmark = True
     # Subnormal floats (tiny gradients and Adam moments late in training) are slow on x86 CPUs.
     flush_denormal_set = torch.set_flush_denormal(True)
     try:
-        return _train(train_set, val_set, config, out_dir, device, progress, epoch_callback, init)
+        return _train(train_set, val_set, config, out_dir, device, progress, epoch_callback, init, amp_dtype)
     finally:
         torch.use_deterministic_algorithms(deterministic_before)
+        torch.backends.cudnn.benchmark = benchmark_before
         if flush_denormal_set:
             torch.set_flush_denormal(False)
 
@@ -273,7 +313,8 @@ def _load_initial_weights(model: PoseNet, state: Mapping[str, torch.Tensor], n_o
     model.load_state_dict(merged, strict=True)
 
 
-def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback, init=None) -> dict:
+def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback, init=None,
+           amp_dtype: Optional[torch.dtype] = None) -> dict:
     scaler = train_set.scaler
     n_skin = len(SKIN_OUTPUTS) if config.skin_aux_weight > 0 else 0  # auxiliary outputs, trained only
     model = PoseNet(config, scaler.n_outputs + n_skin, train_set.image_size).to(device)
@@ -298,8 +339,12 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
     if n_skin:
         y_train = torch.cat([y_train, train_set.skin_targets()], dim=1)
         y_val = torch.cat([y_val, val_set.skin_targets()], dim=1)
-    if device.type != "cpu":  # small enough to live on the accelerator
+    pin = False
+    if data_on_device(x_train.nbytes + y_train.nbytes, device):  # small enough to live on the accelerator
         x_train, y_train = x_train.to(device), y_train.to(device)
+    else:  # on the host; on CUDA each batch is copied from pinned memory
+        pin = device.type == "cuda"
+    grad_scaler = torch.amp.GradScaler("cuda") if amp_dtype == torch.float16 else None
     generator = torch.Generator().manual_seed(config.seed)
     n = len(train_set)
     # The initial model's loss on this validation set (with untrained auxiliary outputs, if any).
@@ -323,14 +368,24 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
                     group["lr"] = max(config.min_learning_rate, plateau_lr * 0.5 * (1 + math.cos(math.pi * progress)))
             rows = order[i:i + config.batch_size]
             xb, yb = x_train[rows.to(x_train.device)], y_train[rows.to(y_train.device)]
+            if pin:
+                xb, yb = xb.pin_memory(), yb.pin_memory()
             xb, yb = xb.to(device, non_blocking=True), yb.to(device, non_blocking=True)
             if augment is not None:
                 xb, yb = augment(xb, yb, generator)
             optimizer.zero_grad(set_to_none=True)
-            fit = loss_fn(model(xb), yb)
+            with (torch.autocast(device.type, dtype=amp_dtype) if amp_dtype is not None
+                  else contextlib.nullcontext()):
+                predicted_b = model(xb)
+            fit = loss_fn(predicted_b.float(), yb)
             loss = fit + model.penalty() if (config.l1 > 0 or config.l2 > 0) else fit
-            loss.backward()
-            optimizer.step()
+            if grad_scaler is not None:  # float16 gradients scaled up, so that small ones do not vanish
+                grad_scaler.scale(loss).backward()
+                grad_scaler.step(optimizer)
+                grad_scaler.update()
+            else:
+                loss.backward()
+                optimizer.step()
             if averaged is not None:
                 averaged.update_parameters(model)
             total += float(fit.detach()) * len(rows)
@@ -402,6 +457,7 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
         "sensor": train_set.sensor,
         "config": config.to_dict(),
         "device": str(device),
+        "mixed_precision": str(amp_dtype).removeprefix("torch.") if amp_dtype is not None else None,
         **metrics,
         "dataset": {"path": str(train_set.root) if train_set.root else None,
                     "seed": dataset_meta.get("seed"), "version": dataset_meta.get("version")},
