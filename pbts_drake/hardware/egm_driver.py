@@ -15,7 +15,8 @@ EGM cycle), it
 2. checks the link: a seqno gap (lost messages) over ``max_lost_cycles``, or a message whose
    one-way delay exceeds the smallest seen so far by more than ``max_delay_sec`` (the robot's
    ``tm`` against the kernel's receive time stamp, so that a datagram read late is not taken for
-   one that arrived late), faults; smaller losses are tolerated and counted;
+   one that arrived late), faults; smaller losses are tolerated and counted (a message overtaken
+   by newer ones is discarded, and not counted lost once it comes);
 3. checks the robot's state (motors on, MCI running, RAPID running) and its feedback joints (the
    contract's check: finite, within the joint limits): ``q_measured``;
 4. checks a new ``X_BS_command`` as the RAPID driver does (inside the workspace box, within the
@@ -42,13 +43,17 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import Context, State
 
 from pbts_drake.hardware.egm_protocol import (
-    Datagram, EgmError, EgmSocket, RobotMessage, SensorMessage, decode_robot, encode_sensor, seq_diff, wall_ms)
+    UINT32, Datagram, EgmError, EgmSocket, RobotMessage, SensorMessage, decode_robot, encode_sensor, seq_diff,
+    wall_ms)
 from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
 from pbts_drake.pose import format_pose6, from_transform
 from pbts_drake.scenario import Irb120EgmDriver
 from pbts_drake.systems.arm_driver import ArmDriverError, ArmDriverSystem
 
 logger = logging.getLogger(__name__)
+
+#: How many skipped seqnos are remembered, so that one overtaken (arriving late) is not counted lost.
+MISSING_WINDOW = 256
 
 
 class EgmDriverError(ArmDriverError):
@@ -79,6 +84,7 @@ class _Stream:
     received: int = 0
     lost: int = 0
     stale: int = 0
+    missing: set = dataclasses.field(default_factory=set)  # seqnos skipped, in case they arrive late
     overflowed: int = 0
     sent: int = 0
     epoch_s: float = dataclasses.field(default_factory=time.time)
@@ -188,6 +194,9 @@ class Irb120EgmArm(ArmDriverSystem):
                 f"EgmRobot seqno {message.seqno} arrived {extra * 1e3:.1f} ms later than the fastest message so far, "
                 f"over max_delay_sec {cfg.max_delay_sec} s (a late packet)")
         if ahead <= 0:
+            if message.seqno in s.missing:  # counted lost, but only overtaken: it arrived after all
+                s.missing.discard(message.seqno)
+                s.lost -= 1
             s.stale += 1
             logger.debug("EGM: discarded stale EgmRobot seqno %d (newest %d)", message.seqno, s.newest.seqno)
             return False
@@ -198,6 +207,9 @@ class Irb120EgmArm(ArmDriverSystem):
         if ahead > 1:
             logger.debug("EGM: %d message(s) lost before seqno %d", ahead - 1, message.seqno)
         s.lost += ahead - 1
+        s.missing.update((s.newest.seqno + i) % UINT32 for i in range(1, ahead))
+        if len(s.missing) > MISSING_WINDOW:  # the oldest will not come now
+            s.missing = {n for n in s.missing if 0 < seq_diff(message.seqno, n) <= MISSING_WINDOW // 2}
         s.newest, s.newest_arrival_s, s.tm_unwrapped_ms = message, datagram.arrival_s, tm_ms
         s.robot = datagram.sender
         return True

@@ -15,7 +15,8 @@ IRC5. As the controller does under ``EGMRunJoint``:
   ``error`` and the arm stops where it is, as EGM stops with an error; the messages go on.
 
 Its sends can be degraded (a seeded RNG, ``seed``): each message leaves ``latency_s`` plus a
-uniform jitter in [-``jitter_s``, ``jitter_s``] (at least 0) after its cycle; with probability
+uniform jitter in [-``jitter_s``, ``jitter_s``] (at least 0) after its cycle, never before the
+message ahead of it (one network path keeps the order); with probability
 ``loss`` it is lost; every ``late_every``-th message is held back ``late_s`` more (the ones after
 it overtake it); after ``silent_after_cycles`` cycles or ``silent_after_s`` seconds it sends
 nothing more (a silent peer; the arm still follows its last target).
@@ -217,6 +218,7 @@ class EgmEmulator:
         outbox: list[tuple[float, int, bytes]] = []  # (send time, seqno, bytes)
         t0 = time.monotonic()
         next_cycle = t0
+        fifo_at = -math.inf  # the last in-order message's send time
         while not self._stop.is_set():
             now = time.monotonic()
             deadline = min(next_cycle, outbox[0][0] if outbox else math.inf)
@@ -242,7 +244,12 @@ class EgmEmulator:
                 next_cycle += behind * self.period_s
             message = self._cycle(now - t0)  # (time stamped when it runs, as the controller's tm)
             if message is not None:
-                heapq.heappush(outbox, (now + message[0], message[1], message[2]))
+                delay, seqno, data, late = message
+                send_at = now + delay
+                if not late:  # one network path: messages keep their order, unless held back on purpose
+                    send_at = max(send_at, fifo_at)
+                    fifo_at = send_at
+                heapq.heappush(outbox, (send_at, seqno, data))
             next_cycle += self.period_s
 
     def _take(self, datagram) -> None:
@@ -295,7 +302,8 @@ class EgmEmulator:
         return extra
 
     def _cycle(self, elapsed_s: float) -> Optional[tuple[float, int, bytes]]:
-        """One EGM cycle: move, then the message (delay after the cycle, seqno, bytes) or None."""
+        """One EGM cycle: move, then the message (delay after the cycle, seqno, bytes, held back on
+        purpose) or None."""
         with self._lock:
             seqno = self.cycles
             self.cycles += 1
@@ -326,14 +334,17 @@ class EgmEmulator:
             self.lost += 1
             return None
         delay = max(0.0, self.latency_s + (self._rng.uniform(-self.jitter_s, self.jitter_s) if self.jitter_s else 0.0))
+        late = False
         if self.late_every and seqno % self.late_every == self.late_every - 1:
             delay += self.late_s
+            late = self.late_s > 0
         if extra is not None:
             delay += extra
+            late = True
         quaternion = X_BS.rotation().ToQuaternion().wxyz()
         message = RobotMessage(
             seqno=seqno, tm_ms=int(round(elapsed_s * 1e3)), q_feedback=q, q_planned=q_target, motors=stop.motors,
             mci=stop.mci, rapid=stop.rapid,
             convergence_met=bool(np.max(np.abs(np.degrees(q_target - q))) < CONVERGENCE_DEG),
             pose_feedback=(X_BS.translation(), quaternion if quaternion[0] >= 0 else -quaternion))
-        return delay, seqno, encode_robot(message)
+        return delay, seqno, encode_robot(message), late
