@@ -298,7 +298,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
         _apply_rig_arguments(args, station, capture_on_demand=True)
         station.validate()
     meta = Collect(args.feature, args.samples, args.seed, args.out, displacement=not args.no_displacement,
-                   progress=sys.stderr.isatty(), curved=args.curved, station=station)
+                   progress=sys.stderr.isatty(), curved=args.curved, station=station, workers=args.workers,
+                   ray=args.ray, randomise=args.randomise)
     print(f"{args.out}: {meta['samples']} {args.feature} samples (seed {args.seed})")
     return 0
 
@@ -473,6 +474,16 @@ def build_parser() -> argparse.ArgumentParser:
                          help="surface: spread the samples over the flat disk and two spheres (radius 80, 250 mm)")
     collect.add_argument("--object", help="the stimulus: SDF file (or package:// URI) of one model (default: the disk)")
     collect.add_argument("--object-pose", help="the stimulus's pose in B: 'x,y,z,alpha,beta,gamma' (mm, deg)")
+    collect.add_argument("--workers", type=int, metavar="N",
+                         help="simulated station: take the samples in N local processes, a station each (the same "
+                              "data for any N; default 1, with --ray the cluster's CPUs)")
+    collect.add_argument("--ray", metavar="ADDRESS",
+                         help="take the samples on Ray actors, a station each: 'local' starts a local cluster of "
+                              "--workers CPUs; else a running cluster's address (e.g. 'auto'). Needs pbts-drake[ray]")
+    collect.add_argument("--randomise", metavar="SPEC",
+                         help="domain randomisation, drawn per sample: some of stiffness,pins,noise,mounting,curvature "
+                              "(default levels), or a YAML file mapping those names to their levels "
+                              "(see pbts_drake/experiments/randomisation.py)")
     _add_rig_arguments(collect)
     collect.set_defaults(func=cmd_collect)
     from pbts_drake.learning import cli as learning_cli

@@ -17,6 +17,12 @@ and an interrupted run resumes where it stopped. The folder holds ``images/{inde
 ``labels.csv`` (the label, the displacement, the simulated skin's shear and twist at capture, and
 the arm's measured pose in B at capture) and ``meta.json``.
 
+A simulated station starts every sample from its initial state, so a sample depends on (seed,
+index) alone: ``workers`` local processes or Ray actors (:mod:`~pbts_drake.experiments.collect_workers`)
+take shares of the samples and the folder holds the same bytes for any split. ``randomise`` draws
+sensor, mount and object parameters per sample (:mod:`~pbts_drake.experiments.randomisation`),
+recorded in extra ``dr_*`` columns.
+
 The same procedure runs on the real rig: the station's driver and sensor are whatever the config
 names (e.g. ``!Irb120RapidDriver`` and ``!TactipCamera``), moved and read through the station's
 ports alone. The label is the measured sensor pose at capture in the feature frame of the
@@ -37,11 +43,13 @@ from typing import Optional
 
 import cv2
 import numpy as np
+from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 
 import pbts_drake
 from pbts_drake.learning import MEASURED_COLUMNS, SKIN_COLUMNS
+from pbts_drake.experiments.randomisation import SPHERE_FILES, ParseRandomisation, Randomisation, SampleVariant
 from pbts_drake.experiments.stop_request import Interrupted, StopRequest
 from pbts_drake.outputs import OpenForAppend, ReplaceFile, WriteAtomically
 from pbts_drake.paths import scenarios_file
@@ -65,16 +73,21 @@ LIFT_MM = 8.0  # clearance above the touch pose between samples
 POSE_COLUMNS = ["index", "image"] + list(COLUMN_SUFFIXES) + [f"d{s}" for s in COLUMN_SUFFIXES]
 #: Bumped whenever the simulated sensor's images or the labels' columns change (2: the depth render
 #: aligned with the pins' rays, half a depth pixel; 3: the skin's state recorded; 4: labels from
-#: the measured pose, which is recorded). A collection resumes only into a folder of the same version.
-DATASET_VERSION = "4"
+#: the measured pose, which is recorded; 5: a simulated station starts every sample from its initial
+#: state, so a sample no longer depends on the arm's joints left by the one before, to the last
+#: printed digit, and any sharding over workers gives the same bytes). A collection resumes only into
+#: a folder of the same version.
+DATASET_VERSION = "5"
 #: The feature frame of a known stimulus's edge, in its model frame (mm, deg); another stimulus's
 #: edge feature frame is its model frame (origin on the edge, x the outward edge normal).
 EDGE_FEATURE_IN_MODEL = {"package://pbts_drake/objects/disk.sdf": [55.0, 0.0, 0.0, 0.0, 0.0, 0.0]}
 
 
-def LabelColumns(simulated_sensor: bool) -> list[str]:
-    """labels.csv's header: the skin's state is known of a simulated sensor only."""
-    return POSE_COLUMNS + (list(SKIN_COLUMNS) if simulated_sensor else []) + list(MEASURED_COLUMNS)
+def LabelColumns(simulated_sensor: bool, randomisation: Optional[Randomisation] = None) -> list[str]:
+    """labels.csv's header: the skin's state is known of a simulated sensor only; a randomised
+    collection's parameters come last."""
+    return (POSE_COLUMNS + (list(SKIN_COLUMNS) if simulated_sensor else []) + list(MEASURED_COLUMNS)
+            + (randomisation.columns() if randomisation is not None else []))
 
 
 def _draw(ranges: dict, rng: np.random.Generator) -> np.ndarray:
@@ -156,7 +169,30 @@ class _Station:
         # A real arm's driver refuses long steps (a safety limit): long moves go in shorter ones.
         self.max_step = None if self.simulated_arm else (
             0.9e-3 * driver.max_step_mm, np.radians(0.9 * driver.max_step_deg))
-        self.command.FixValue(self.context, to_transform(station.start_pose))
+        self._start = to_transform(station.start_pose)
+        self.command.FixValue(self.context, self._start)
+        self.simulator.Initialize()
+        # A fully simulated station can start every sample from the same state (see reset).
+        self._initial = self.context.Clone() if self.simulated_arm and self.simulated_sensor else None
+
+    def reset(self) -> None:
+        """Puts a simulated station back in its initial state (the arm at the start pose, time 0):
+        a sample then depends on its own draws only, not on the joints (IK's starting point) that
+        the previous sample left, so any split of the samples over stations gives the same data.
+        A real rig cannot be reset: nothing happens."""
+        if self._initial is None:
+            return
+        # The state alone: the parameters never change, and copying them would copy SceneGraph's
+        # geometry (its renderer included).
+        initial = self._initial
+        self.context.SetTime(initial.get_time())
+        if initial.num_continuous_states():
+            self.context.SetContinuousState(initial.get_continuous_state_vector().CopyToVector())
+        if initial.num_discrete_state_groups():
+            self.context.SetDiscreteState(initial.get_discrete_state())
+        for k in range(initial.num_abstract_states()):
+            self.context.get_mutable_abstract_state(k).SetFrom(initial.get_abstract_state(k))
+        self.command.FixValue(self.context, self._start)
         self.simulator.Initialize()
 
     def close(self) -> None:
@@ -276,69 +312,157 @@ def _completed(out_dir: Path, columns: list[str]) -> int:
     return done
 
 
-def _collect(rig: _Station, station: StationConfig, feature: str, indices: range, seed: int, displacement: bool,
-             out_dir: Path, columns: list[str], progress: bool, samples: int, stop: StopRequest) -> None:
-    """The touch-slide-capture procedure of every sample in ``indices``, appended to labels.csv;
-    a stop request ends it between samples."""
-    # The edge data are the disk's rim; surface data may be spread over several objects.
+@dataclasses.dataclass(frozen=True)
+class CollectJob:
+    """What every worker of one collection needs to take any of its samples (picklable: the
+    station as YAML)."""
+
+    feature: str
+    seed: int
+    displacement: bool
+    station_yaml: str
+    randomisation: Optional[Randomisation] = None
+
+    def station(self) -> StationConfig:
+        return yaml_load_typed(schema=StationConfig, data=self.station_yaml)
+
+    def variant(self, index: int) -> SampleVariant:
+        return self.randomisation.draw(self.seed, index) if self.randomisation is not None else SampleVariant()
+
+
+def TakeSample(rig: _Station, job: CollectJob, station: StationConfig, frames: list[RigidTransform], index: int,
+               variant: SampleVariant, mount_error: Optional[RigidTransform] = None) -> tuple[int, bytes, list[str]]:
+    """The touch-slide-capture procedure of sample ``index``: its PNG and its labels.csv row.
+
+    ``frames`` are the feature frames of the station's objects; ``mount_error`` (X_S_Strue, see
+    :func:`~pbts_drake.experiments.randomisation.MountError`) misplaces the sensor on the flange."""
+    feature, seed = job.feature, job.seed
+    label, shift = SamplePoses(feature, seed, index, job.displacement)
+    if variant.curvature is not None:
+        object_index = _object_of_radius(station, variant.curvature)
+    else:
+        object_index = SampleObject(seed, index, len(frames))
+    X_BF = frames[object_index]
+    up = X_BF.rotation().col(2)
+    X_SStrue = mount_error if mount_error is not None else RigidTransform()
+    rig.reset()  # a simulated station: from its initial state
+
+    def move(X_BS: RigidTransform) -> None:  # the arm at X_BS: the (nominally mounted) sensor where S really is
+        rig.move(X_BS @ X_SStrue)
+
+    X_BS_label = X_BF @ to_transform(label)
+    X_BS_touch = X_BS_label @ to_transform(shift)
+    move(RigidTransform(X_BS_touch.rotation(), X_BS_touch.translation() + LIFT_MM * 1e-3 * up))
+    rig.relax()  # out of contact: the skin at rest
+    move(X_BS_touch)
+    rig.frame(draw=False)  # touch down: contact, no shear yet
+    move(X_BS_label)  # slide in contact to the labelled pose
+    frame = rig.frame(draw=True, noise_key=10_000_000 + index)
+    X_BS_measured = rig.measured_pose() @ X_SStrue.inverse()  # what the arm measures
+    if not frame.in_contact:  # possible far off the edge: kept, as the robot would
+        logger.debug("sample %d: no contact at the labelled pose %s", index, label.round(2))
+    measured_label = from_transform(X_BF.inverse() @ X_BS_measured)
+    row = ([str(index), f"images/{index:06d}.png"] + [f"{v:.6f}" for v in measured_label] + [f"{v:.6f}" for v in shift]
+           + [f"{v:.6f}" for v in rig.skin_values()] + [f"{v:.6f}" for v in from_transform(X_BS_measured)]
+           + [f"{v:.6f}" for v in variant.values()])
+    move(RigidTransform(X_BS_label.rotation(), X_BS_label.translation() + LIFT_MM * 1e-3 * up))
+    return index, cv2.imencode(".png", frame.tactile_image)[1].tobytes(), row
+
+
+def _object_of_radius(station: StationConfig, radius: float) -> int:
+    """The station's object of a randomised curvature: the disk (radius 0) or a shipped sphere."""
+    file = "package://pbts_drake/objects/disk.sdf" if radius == 0 else SPHERE_FILES[radius]
+    for i, spec in enumerate(station.objects):
+        if spec.file == file:
+            return i
+    raise ValueError(f"the collection station has no object {file} for the curvature radius {radius:g} mm")
+
+
+def FeatureFrames(station: StationConfig, feature: str) -> list[RigidTransform]:
+    """The feature frames samples are taken on: every object's for the surface, the disk's rim for
+    the edge."""
     n_objects = len(station.objects) if feature == "surface" else 1
-    frames = [FeatureFrame(station, feature, i) for i in range(n_objects)]
+    return [FeatureFrame(station, feature, i) for i in range(n_objects)]
+
+
+def _write(results, out_dir: Path, columns: list[str], start: int, samples: int, feature: str, progress: bool,
+           stop: StopRequest) -> None:
+    """Appends the samples (in index order) to labels.csv, each image written before its row; a
+    stop request ends it between samples."""
     labels_path = out_dir / "labels.csv"
-    if not labels_path.exists() or indices.start == 0:
+    if not labels_path.exists() or start == 0:
         header = io.StringIO()
         csv.writer(header).writerow(columns)
         WriteAtomically(labels_path, header.getvalue())
-    with OpenForAppend(labels_path) as f:
-        writer = csv.writer(f)
-        if progress:
-            from tqdm import tqdm
-            indices = tqdm(indices, desc=f"collect {feature}", unit="sample", initial=indices.start, total=samples)
-        for index in indices:
-            if stop.signal is not None:
-                break
-            label, shift = SamplePoses(feature, seed, index, displacement)
-            X_BF = frames[SampleObject(seed, index, n_objects)]
-            up = X_BF.rotation().col(2)
-            X_BS_label = X_BF @ to_transform(label)
-            X_BS_touch = X_BS_label @ to_transform(shift)
-            above = RigidTransform(X_BS_touch.rotation(), X_BS_touch.translation() + LIFT_MM * 1e-3 * up)
-            rig.move(above)
-            rig.relax()  # out of contact: the skin at rest
-            rig.move(X_BS_touch)
-            rig.frame(draw=False)  # touch down: contact, no shear yet
-            rig.move(X_BS_label)  # slide in contact to the labelled pose
-            frame = rig.frame(draw=True, noise_key=10_000_000 + index)
-            X_BS_measured = rig.measured_pose()
-            if not frame.in_contact:  # possible far off the edge: kept, as the robot would
-                logger.debug("sample %d: no contact at the labelled pose %s", index, label.round(2))
-            name = f"images/{index:06d}.png"
-            ReplaceFile(out_dir / name, cv2.imencode(".png", frame.tactile_image)[1].tobytes())
-            measured_label = from_transform(X_BF.inverse() @ X_BS_measured)
-            writer.writerow([index, name] + [f"{v:.6f}" for v in measured_label] + [f"{v:.6f}" for v in shift]
-                            + [f"{v:.6f}" for v in rig.skin_values()]
-                            + [f"{v:.6f}" for v in from_transform(X_BS_measured)])
-            f.flush()
-            lift = RigidTransform(X_BS_label.rotation(), X_BS_label.translation() + LIFT_MM * 1e-3 * up)
-            rig.move(lift)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(desc=f"collect {feature}", unit="sample", initial=start, total=samples)
+    expected = start
+    try:
+        with OpenForAppend(labels_path) as f:
+            writer = csv.writer(f)
+            for index, png, row in results:
+                if index != expected:
+                    raise RuntimeError(f"collection: sample {index} arrived where {expected} was due")
+                ReplaceFile(out_dir / row[1], png)
+                writer.writerow(row)
+                f.flush()
+                expected += 1
+                if bar is not None:
+                    bar.update()
+                if stop.signal is not None:
+                    break
+    finally:
+        if bar is not None:
+            bar.close()
 
 
 def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacement: bool = True,
-            station: Optional[StationConfig] = None, progress: bool = True, curved: bool = False) -> dict:
+            station: Optional[StationConfig] = None, progress: bool = True, curved: bool = False,
+            workers: Optional[int] = None, ray: Optional[str] = None,
+            randomise: "Randomisation | str | None" = None) -> dict:
     """Collects (or resumes collecting) ``samples`` labelled tactile images into ``out_dir``.
 
     ``station`` is the bench (default :func:`CollectionStation`). Surface samples are spread at
     random over its objects (each touched at its model frame); ``curved`` uses
-    :func:`CollectionStation` with the curved objects."""
+    :func:`CollectionStation` with the curved objects. ``workers`` local processes (or, ``ray``, a
+    Ray cluster's actors: ``"local"`` starts one, else its address) each take a share of the
+    samples on a station of their own; the data are the same bytes for any split. ``randomise``
+    draws sensor, mount and object parameters per sample (see
+    :mod:`~pbts_drake.experiments.randomisation`)."""
     if feature not in LABEL_RANGES:
         raise ValueError(f"unknown feature {feature!r}; expected 'surface' or 'edge'")
     if samples < 1:
         raise ValueError(f"--samples must be positive, got {samples}")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"--workers must be a positive integer, got {workers!r}")
     if station is not None and curved:
         raise ValueError("Collect: give either a station or curved=True, not both")
+    randomisation = ParseRandomisation(randomise) if isinstance(randomise, str) else randomise
+    if randomisation is not None and not randomisation.enabled:
+        randomisation = None
+    if randomisation is not None and randomisation.curvature is not None:
+        if feature != "surface":
+            raise ValueError("curvature randomisation is for the surface feature (the edge data are the disk's rim)")
+        if station is not None:
+            raise ValueError("curvature randomisation uses the collection station's disk and spheres: "
+                             "give no station (--object) with it")
+        curved = True
     station = copy.deepcopy(station) if station is not None else CollectionStation(feature, curved)
+    simulated = station.simulated_sensor and isinstance(station.driver, Irb120SimDriver)
+    if not simulated and ((workers or 1) > 1 or ray is not None):
+        raise ValueError("--workers and --ray are for a simulated station: a real rig is one arm and one sensor")
+    if not simulated and randomisation is not None:
+        raise ValueError("--randomise is for a simulated station: a real sensor's parameters cannot be drawn")
+    if randomisation is not None and randomisation.mounting is not None and (
+            any(station.mount.mounting_offset) or any(station.mount.tcp_calibration)):
+        raise ValueError("mounting randomisation draws the sensor's mounting error: the station's mount must be "
+                         "nominal (mounting_offset and tcp_calibration zero)")
     out_dir = Path(out_dir)
     (out_dir / "images").mkdir(parents=True, exist_ok=True)
-    meta = _meta(feature, samples, seed, displacement, station)
+    meta = _meta(feature, samples, seed, displacement, station) | (
+        {"randomisation": randomisation.meta()} if randomisation is not None else {})
     meta_path = out_dir / "meta.json"
     if meta_path.exists():
         previous = json.loads(meta_path.read_text())
@@ -346,7 +470,7 @@ def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacemen
             raise ValueError(f"{out_dir} holds a different collection (feature, seed, ranges, sensor or dataset "
                              f"version {previous.get('dataset_version', '1')} against {DATASET_VERSION} differ); "
                              "use another --out")
-    columns = LabelColumns(station.simulated_sensor)
+    columns = LabelColumns(station.simulated_sensor, randomisation)
     start = _completed(out_dir, columns)
     WriteAtomically(meta_path, json.dumps(meta, indent=2))
     if start >= samples:
@@ -354,17 +478,19 @@ def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacemen
         return meta
     if start:
         logger.info("resuming %s at sample %d of %d", out_dir, start, samples)
+    from pbts_drake.experiments.collect_workers import TakeSamples
+
+    job = CollectJob(feature, seed, displacement, yaml_dump_typed(station), randomisation)
     with StopRequest() as stop:
-        rig = _Station(station)
+        results = TakeSamples(job, range(start, samples), workers=workers, ray=ray)
         try:
-            _collect(rig, station, feature, range(start, samples), seed, displacement, out_dir, columns,
-                     progress, samples, stop)
+            _write(results, out_dir, columns, start, samples, feature, progress, stop)
         except BaseException:
             logger.error("collection stopped with %d of %d samples in %s; the same command resumes it",
                          _completed(out_dir, columns), samples, out_dir)
             raise
         finally:
-            rig.close()
+            results.close()  # ends the workers
     if stop.signal is not None:
         raise Interrupted(stop.signal, f"the collection was interrupted ({stop.signal.name}) with "
                                        f"{_completed(out_dir, columns)} of {samples} samples in {out_dir}; "

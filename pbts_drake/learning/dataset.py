@@ -322,6 +322,11 @@ def _read_labels(root: Path) -> tuple[list[int], list[str], np.ndarray]:
     except (OSError, UnicodeDecodeError, csv.Error) as e:
         raise ValueError(f"dataset {root}: cannot read {path}: {e}") from e
     header = tuple(h.strip() for h in rows[0]) if rows else ()
+    # A randomised collection's per-sample parameters (dr_*) come last: recorded, not read.
+    randomised = next((i for i in range(len(header)) if all(h.startswith("dr_") for h in header[i:])), len(header))
+    if randomised < len(header):
+        header = header[:randomised]
+        rows = [rows[0]] + [row[:randomised] if row else row for row in rows[1:]]
     measured = header[-len(MEASURED_COLUMNS):] == MEASURED_COLUMNS  # where each image was taken: not read
     if measured:
         header = header[:-len(MEASURED_COLUMNS)]
