@@ -36,7 +36,7 @@ def _add_servo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frame-rate", type=float, default=60.0, metavar="HZ",
                    help="velocity control: the TacTip's frame rate, and so the estimate's (default 60)")
     p.add_argument("--command-rate", type=float, default=250.0, metavar="HZ",
-                   help="velocity control: the simulated arm's command rate (default 250)")
+                   help="velocity control: the command rate of the simulated arm or of EGM (default 250)")
     p.add_argument("--estimator", choices=["oracle", "posenet"], help="pose estimator (default: the scenario's)")
     p.add_argument("--model", type=Path, help="PoseNet model folder (default: the shipped one for the feature)")
     p.add_argument("--mode", choices=["kinematic", "dynamic"], help="simulated arm: kinematic or dynamic")
@@ -71,7 +71,8 @@ def _meshcat(args: argparse.Namespace):
 
 
 def _add_rig_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--robot", help="a real (or emulated) arm: rapid://HOST:PORT (its RAPID socket server)")
+    p.add_argument("--robot", help="a real (or emulated) arm: rapid://HOST:PORT (its RAPID socket server), or "
+                                   "egm://HOST:PORT (the address the EGM driver binds; velocity control)")
     p.add_argument("--camera", metavar="SOURCE",
                    help="a real TacTip: a camera device index (0), a device path or a video file; without "
                         "it the simulated TacTip senses the simulated object")

@@ -45,8 +45,7 @@ from pydrake.systems.framework import Context, State
 from pbts_drake.hardware.egm_protocol import (
     UINT32, Datagram, EgmError, EgmSocket, RobotMessage, SensorMessage, decode_robot, encode_sensor, seq_diff,
     wall_ms)
-from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
-from pbts_drake.pose import format_pose6, from_transform
+from pbts_drake.kinematics import Irb120Kinematics
 from pbts_drake.scenario import Irb120EgmDriver
 from pbts_drake.systems.arm_driver import ArmDriverError, ArmDriverSystem
 
@@ -112,8 +111,6 @@ class Irb120EgmArm(ArmDriverSystem):
         super().__init__(kinematics, X_BS_start)
         self._X_BS_start = X_BS_start
         self._config = config
-        self._box_lo = np.array(config.workspace_min_mm) * 1e-3
-        self._box_hi = np.array(config.workspace_max_mm) * 1e-3
         self._stream = _Stream()
         q_guess = np.asarray(q_guess, dtype=float)
         self._link_index = self.DeclareAbstractState(AbstractValue.Make(_Link(q_guess, q_guess, X_BS_start)))
@@ -152,24 +149,6 @@ class Irb120EgmArm(ArmDriverSystem):
                         s.overflowed, s.sent, s.worst_extra_delay_s * 1e3)
 
     # -- checks --------------------------------------------------------------------------------
-
-    def _check(self, X_BS: RigidTransform, X_from: RigidTransform, q_guess: np.ndarray) -> np.ndarray:
-        """The safety checks; returns the IK joint angles, or raises EgmDriverError."""
-        p = X_BS.translation()
-        cfg = self._config
-        if np.any(p < self._box_lo) or np.any(p > self._box_hi):
-            raise EgmDriverError(f"command {format_pose6(from_transform(X_BS), 1)} is outside the workspace box "
-                                 f"{list(cfg.workspace_min_mm)}..{list(cfg.workspace_max_mm)} mm; nothing was sent")
-        step = np.linalg.norm(p - X_from.translation()) * 1e3
-        turn = np.degrees((X_from.rotation().inverse() @ X_BS.rotation()).ToAngleAxis().angle())
-        if step > cfg.max_step_mm or turn > cfg.max_step_deg:
-            raise EgmDriverError(f"command {format_pose6(from_transform(X_BS), 1)} is {step:.1f} mm / {turn:.1f} deg "
-                                 f"from the measured pose, over the limit of {cfg.max_step_mm} mm / "
-                                 f"{cfg.max_step_deg} deg per command; nothing was sent")
-        try:
-            return self._kinematics.Solve(X_BS, q_guess)
-        except UnreachablePoseError as e:
-            raise EgmDriverError(f"{e}; nothing was sent") from None
 
     def _take(self, datagram: Datagram) -> bool:
         """Accounts for one datagram; True if it is the newest message from the robot."""
@@ -263,7 +242,7 @@ class Irb120EgmArm(ArmDriverSystem):
                                       "nothing more is sent"))
         q = self._CheckedJoints(message.q_feedback, f"at start-up: EgmRobot seqno {message.seqno} feedBack.joints")
         try:
-            q_target = self._check(self._X_BS_start, self._kinematics.CalcSensorPose(q), q)
+            q_target = self._CheckCommand(self._X_BS_start, self._kinematics.CalcSensorPose(q), q, self._config)
             self._send(q_target)
         except EgmDriverError as e:
             self._fail(EgmDriverError(f"at start-up: the scenario's start pose: {e}"))
@@ -288,7 +267,7 @@ class Irb120EgmArm(ArmDriverSystem):
         q_target, X_goal = link.q_target, link.X_goal
         try:
             if not X_command.IsNearlyEqualTo(link.X_goal, 1e-12):
-                q_target = self._check(X_command, self._kinematics.CalcSensorPose(q), link.q_target)
+                q_target = self._CheckCommand(X_command, self._kinematics.CalcSensorPose(q), link.q_target, self._config)
                 X_goal = X_command
             self._send(q_target)
         except EgmDriverError as e:

@@ -26,12 +26,11 @@ from typing import Optional
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.math import RigidTransform
 from pydrake.systems.framework import Context, State
 
 from pbts_drake.hardware.rapid_protocol import RapidClient, RapidError
-from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
-from pbts_drake.pose import format_pose6, from_transform
+from pbts_drake.kinematics import Irb120Kinematics
 from pbts_drake.scenario import Irb120RapidDriver
 from pbts_drake.systems.arm_driver import ArmDriverError, ArmDriverSystem
 
@@ -81,8 +80,6 @@ class Irb120RapidArm(ArmDriverSystem):
         self._config = config
         self._client = client or RapidClient(reply_timeout_s=config.reply_timeout_sec,
                                              move_timeout_s=config.move_timeout_sec)
-        self._box_lo = np.array(config.workspace_min_mm) * 1e-3
-        self._box_hi = np.array(config.workspace_max_mm) * 1e-3
         q_guess = np.asarray(q_guess, dtype=float)
         self._link_index = self.DeclareAbstractState(AbstractValue.Make(_Link(q_guess, X_BS_start)))
         link_ticket = {self.abstract_state_ticket(self._link_index)}
@@ -103,25 +100,6 @@ class Irb120RapidArm(ArmDriverSystem):
         """Closes the connection (the server goes back to listening)."""
         self._client.close()
 
-    def _check(self, X_BS: RigidTransform, X_from: Optional[RigidTransform], q_guess: np.ndarray) -> np.ndarray:
-        """The safety checks; returns the IK joint angles, or raises RapidDriverError."""
-        p = X_BS.translation()
-        if np.any(p < self._box_lo) or np.any(p > self._box_hi):
-            raise RapidDriverError(f"command {format_pose6(from_transform(X_BS), 1)} is outside the workspace box "
-                                   f"{list(self._config.workspace_min_mm)}..{list(self._config.workspace_max_mm)} mm; "
-                                   "nothing was sent")
-        if X_from is not None:
-            step = np.linalg.norm(p - X_from.translation()) * 1e3
-            turn = np.degrees((X_from.rotation().inverse() @ X_BS.rotation()).ToAngleAxis().angle())
-            if step > self._config.max_step_mm or turn > self._config.max_step_deg:
-                raise RapidDriverError(f"command {format_pose6(from_transform(X_BS), 1)} is a step of {step:.1f} mm / "
-                                       f"{turn:.1f} deg, over the limit of {self._config.max_step_mm} mm / "
-                                       f"{self._config.max_step_deg} deg per command; nothing was sent")
-        try:
-            return self._kinematics.Solve(X_BS, q_guess)
-        except UnreachablePoseError as e:
-            raise RapidDriverError(f"{e}; nothing was sent") from None
-
     def _move(self, X_BS: RigidTransform) -> np.ndarray:
         """MoveL to X_BS, then the joints the server reports (rad, not yet checked)."""
         self._client.move_linear(pose7(X_BS))
@@ -132,7 +110,7 @@ class Irb120RapidArm(ArmDriverSystem):
         cfg = self._config
         self._check_not_faulted()
         try:
-            self._check(self._X_BS_start, None, link.q_measured)
+            self._CheckCommand(self._X_BS_start, None, link.q_measured, cfg)
             self._client.connect(cfg.host, cfg.port, cfg.connect_timeout_sec)
             logger.info("RAPID server: %s", self._client.get_info().strip())
             self._client.set_tcp(pose7(self._X_tool0_S))
@@ -155,7 +133,7 @@ class Irb120RapidArm(ArmDriverSystem):
             return
         X_now = self._kinematics.CalcSensorPose(link.q_measured)
         try:
-            self._check(X_command, X_now, link.q_measured)
+            self._CheckCommand(X_command, X_now, link.q_measured, self._config)
             q = self._move(X_command)
         except RapidDriverError as e:
             self._fail(e)

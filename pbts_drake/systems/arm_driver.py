@@ -28,7 +28,8 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import Context, LeafSystem
 
-from pbts_drake.kinematics import Irb120Kinematics
+from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
+from pbts_drake.pose import format_pose6, from_transform
 
 logger = logging.getLogger(__name__)
 
@@ -125,6 +126,32 @@ class ArmDriverSystem(LeafSystem):
                 f"{np.degrees(limit):.1f} deg by more than the {np.degrees(MEASURED_LIMIT_TOLERANCE_RAD):.1f} deg "
                 "allowed for encoder noise; nothing more is sent"))
         return q
+
+    def _CheckCommand(self, X_BS: RigidTransform, X_from: Optional[RigidTransform], q_guess: np.ndarray,
+                      limits) -> np.ndarray:
+        """The safety checks of a real arm's command, before anything is sent: inside ``limits``'
+        workspace box (``workspace_min_mm``/``workspace_max_mm``, in B), at most ``max_step_mm`` /
+        ``max_step_deg`` from ``X_from`` (if given) and reachable within the joint limits. Returns
+        the IK joints (warm-started from ``q_guess``), or raises :attr:`fault_error` (not yet
+        recorded) naming the check."""
+        p = X_BS.translation()
+        lo, hi = np.array(limits.workspace_min_mm) * 1e-3, np.array(limits.workspace_max_mm) * 1e-3
+        if np.any(p < lo) or np.any(p > hi):
+            raise self.fault_error(f"command {format_pose6(from_transform(X_BS), 1)} is outside the workspace box "
+                                   f"{list(limits.workspace_min_mm)}..{list(limits.workspace_max_mm)} mm; "
+                                   "nothing was sent")
+        if X_from is not None:
+            step = np.linalg.norm(p - X_from.translation()) * 1e3
+            turn = np.degrees((X_from.rotation().inverse() @ X_BS.rotation()).ToAngleAxis().angle())
+            if step > limits.max_step_mm or turn > limits.max_step_deg:
+                raise self.fault_error(
+                    f"command {format_pose6(from_transform(X_BS), 1)} is a step of {step:.1f} mm / {turn:.1f} deg "
+                    f"from the measured pose, over the limit of {limits.max_step_mm} mm / {limits.max_step_deg} deg "
+                    "per command; nothing was sent")
+        try:
+            return self._kinematics.Solve(X_BS, q_guess)
+        except UnreachablePoseError as e:
+            raise self.fault_error(f"{e}; nothing was sent") from None
 
     def _check_not_faulted(self) -> None:
         if self._fault:
