@@ -71,7 +71,7 @@ def test_two_workers_find_the_best_of_one_worker(postgres, sets, tmp_path):  # n
 
 
 def test_a_killed_worker_loses_no_trial(postgres, sets, tmp_path):  # noqa: F811
-    from pbts_drake.learning.search import open_storage, search
+    from pbts_drake.learning.search import SEARCH_SPACE, draw_params, open_storage, search
 
     train_set, val_set = sets
     url = postgres.new_database("killed")
@@ -102,7 +102,10 @@ def test_a_killed_worker_loses_no_trial(postgres, sets, tmp_path):  # noqa: F811
     assert len({_params_key(t.params) for t in complete}) == 4  # none ran twice to the end
     assert [t.number for t in failed] == [killed.number]  # the killed trial is failed, as stale
     (retry,) = [t for t in complete if t.system_attrs.get("failed_trial") == killed.number]
-    assert retry.params == killed.params  # ... and run again with its parameters
+    # ... and run again with its parameters (those it had suggested when killed, and the rest queued)
+    assert retry.user_attrs["slot"] == failed[0].user_attrs["slot"]
+    assert retry.params == draw_params(SEARCH_SPACE, 4, 1)[retry.user_attrs["slot"]]
+    assert failed[0].params.items() <= retry.params.items()
     assert sorted(t.user_attrs["slot"] for t in complete) == list(range(4))  # every slot of the budget, once
 
 
@@ -185,6 +188,24 @@ def test_train_refuses_mixed_precision_on_the_cpu(sets, tmp_path):
     assert not (tmp_path / "m").exists()
 
 
+def test_the_mixed_precision_steps_run(sets, tmp_path):
+    """The float16 autocast and GradScaler steps, run on the CPU (where the scaler passes the loss
+    through): the loop a GPU runs, without the GPU."""
+    import math
+    import warnings
+
+    from pbts_drake.learning import train as training
+    from pbts_drake.learning.model_folder import load_model
+
+    out = training.PrepareRunFolder(tmp_path / "m", training.MODEL_OUTPUTS)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*GradScaler is enabled, but CUDA is not available")
+        metrics = training._train(*sets, TINY.replace(l2=1e-4), out, torch.device("cpu"), False, None,
+                                  amp_dtype=torch.float16)
+    assert metrics["epochs_run"] == 2 and math.isfinite(metrics["best_val_loss"])
+    assert load_model(out).meta["mixed_precision"] == "float16"
+
+
 @pytest.mark.parametrize("cuda, argv, expected", [
     (False, ["--config", "paper"], ("auto", 16, 1e-4)),
     (True, ["--config", "paper"], ("auto", 64, 2e-4)),  # sized for a GPU
@@ -206,3 +227,15 @@ def test_the_paper_preset_trains_where_the_hardware_is(cuda, argv, expected, dat
     assert (config.device, config.batch_size) == expected[:2]
     assert config.learning_rate == pytest.approx(expected[2])
     assert preset("cpu", "surface").device == "cpu"
+
+
+def test_a_database_that_is_not_there_is_named(postgres, data_dir, tmp_path, capsys):  # noqa: F811
+    from pbts_drake.cli import main
+
+    url = postgres.url("no_such_db")
+    status = main(["search", "--data", str(data_dir), "--n-train", "20", "--n-val", "10", "--quiet",
+                   "--storage", url, "--trials", "1", "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert status == 2 and len(err.strip().splitlines()) == 1, err
+    assert err.startswith("pbts search: Optuna storage postgresql+psycopg2://pbts@/no_such_db") and "does not exist" in err
+    assert not (tmp_path / "out").exists()

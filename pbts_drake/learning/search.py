@@ -239,6 +239,7 @@ def _objective(job: _Job):
         config = job.base_config.replace(**params)
         folder = (job.out_dir / f"trial_{trial.number:04d}").resolve()
         trial.set_user_attr("model_dir", str(folder))
+        trial.set_user_attr("config", config.to_dict())  # (machines may search one study with different bases)
 
         def report(epoch: int, train_loss: float, val_loss: float) -> None:
             trial.report(val_loss, epoch)
@@ -285,6 +286,8 @@ def _work(job: _Job, index: int) -> None:
         # Trials still run elsewhere: stay long enough for one whose worker died to go stale and be queued again.
         if idle_until is None:
             idle_until = time.monotonic() + grace + 2 * job.heartbeat_s
+            logger.info("worker %d: nothing waits; staying %d s while %d trials run elsewhere", index,
+                        grace + 2 * job.heartbeat_s, len(open_trials))
         elif time.monotonic() > idle_until:
             logger.info("worker %d: leaving %d running trials to their workers", index, len(open_trials))
             return
@@ -421,9 +424,9 @@ def export_best(storage: str, study_name: str, out: str | Path, train_set: Optio
     """Writes the study's best trial as a model folder at ``out`` (the layout of ``pbts train``).
 
     The trial's own model folder is copied where it is on this machine with the weights it
-    recorded (SHA-256); else, given the data, the trial is trained again with its parameters and
-    the study's base config (the same weights only on the same data, seed, machine and torch
-    build). meta.json gains ``search`` (study, trial, value, how it was made). Returns that record
+    recorded (SHA-256); else, given the data, the trial is trained again with the config it
+    recorded (its parameters on its search's base config; the same weights only on the same data,
+    seed, machine and torch build). meta.json gains ``search`` (study, trial, value, how it was made). Returns that record
     with the folder; ValueError naming what is missing."""
     import optuna
 
@@ -455,10 +458,14 @@ def export_best(storage: str, study_name: str, out: str | Path, train_set: Optio
         if train_set is None or val_set is None:
             raise ValueError(f"export: trial {best.number}'s model folder {source} is not on this machine "
                              "(or not as it was trained): give the data to train it again")
+        recorded = best.user_attrs.get("config")
         base = study.user_attrs.get("base_config")
-        if not isinstance(base, dict):
-            raise ValueError(f"export: study {study_name!r} records no base config to train trial {best.number} with")
-        config = PoseNetConfig.from_dict(base).replace(**best.params)
+        if isinstance(recorded, dict):
+            config = PoseNetConfig.from_dict(recorded)
+        elif isinstance(base, dict):
+            config = PoseNetConfig.from_dict(base).replace(**best.params)
+        else:
+            raise ValueError(f"export: study {study_name!r} records no config to train trial {best.number} with")
         train(train_set, val_set, config, out, progress=False, overwrite=True)
         record["how"] = "retrained"
     meta = json.loads((out / META_FILE).read_text())
