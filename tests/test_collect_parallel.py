@@ -70,10 +70,10 @@ def test_a_randomised_collection_records_its_parameters_per_sample(tmp_path):
     spec = tmp_path / "spec.yaml"
     spec.write_text("pins: [127, 331]\nnoise: [0.0, 6.0]\nstiffness: [1.5, 3.5]\nmounting: [1.0, 2.0]\n")
     randomisation = ParseRandomisation(str(spec))
-    for out in (tmp_path / "a", tmp_path / "b"):
-        Collect("edge", 6, seed=2, out_dir=out, progress=False, randomise=str(spec), workers=1)
+    for out, workers in ((tmp_path / "a", 1), (tmp_path / "b", 2)):
+        Collect("edge", 6, seed=2, out_dir=out, progress=False, randomise=str(spec), workers=workers)
+    _same_files(tmp_path / "a", tmp_path / "b")  # the same seed: the same parameters and data, for any split
     rows = _rows(tmp_path / "a")
-    assert rows == _rows(tmp_path / "b")  # the same seed, the same parameters (and data)
     import json
 
     assert json.loads((tmp_path / "a" / "meta.json").read_text())["randomisation"] == randomisation.meta()
@@ -106,8 +106,8 @@ def test_the_mounting_error_is_that_of_a_misplaced_sensor():
         _, png_a, row_a = TakeSample(_Station(station), job, station, frames, index, SampleVariant(), X_SStrue)
         _, png_b, row_b = TakeSample(_Station(misplaced), job, misplaced, frames, index, SampleVariant())
         a, b = (cv2.imdecode(np.frombuffer(p, np.uint8), cv2.IMREAD_GRAYSCALE) for p in (png_a, png_b))
-        assert np.mean(a != b) < 0.002
-        assert [float(v) for v in row_a[2:]] == pytest.approx([float(v) for v in row_b[2:]], abs=2e-3)
+        assert np.mean(a != b) < 0.002  # (identical where checked; the arms' joints differ within IK's tolerance)
+        assert [float(v) for v in row_a[2:]] == pytest.approx([float(v) for v in row_b[2:]], abs=1e-5)
 
 
 def test_bad_options_are_refused_clearly(tmp_path):
