@@ -47,9 +47,11 @@ import warnings
 from pathlib import Path
 from typing import Any, Optional
 
-from pbts_drake.learning.dataset import TactileDataset
-from pbts_drake.learning.model import PoseNetConfig
-from pbts_drake.learning.train import train
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # torch is imported where a trial trains, so that the command line starts fast
+    from pbts_drake.learning.dataset import TactileDataset
+    from pbts_drake.learning.model import PoseNetConfig
 
 logger = logging.getLogger(__name__)
 
@@ -245,6 +247,8 @@ def _objective(job: _Job):
             trial.report(val_loss, epoch)
             if epoch < config.max_epochs and trial.should_prune():  # (a trial that has run its epochs is kept)
                 raise optuna.TrialPruned(f"pruned at epoch {epoch} (val loss {val_loss:.3g})")
+
+        from pbts_drake.learning.train import train
 
         metrics = train(job.train_set, job.val_set, config, folder, progress=job.progress, epoch_callback=report,
                         mixed_precision=job.mixed_precision)
@@ -458,6 +462,9 @@ def export_best(storage: str, study_name: str, out: str | Path, train_set: Optio
         if train_set is None or val_set is None:
             raise ValueError(f"export: trial {best.number}'s model folder {source} is not on this machine "
                              "(or not as it was trained): give the data to train it again")
+        from pbts_drake.learning.model import PoseNetConfig
+        from pbts_drake.learning.train import train
+
         recorded = best.user_attrs.get("config")
         base = study.user_attrs.get("base_config")
         if isinstance(recorded, dict):
