@@ -86,6 +86,11 @@ def test_counters_wrap():
 
 def test_the_socket_stamps_arrival_not_the_read():
     with EgmSocket() as a, EgmSocket() as b:
+        # Linux turns receive stamps on a moment after the first socket of the boot asks for them
+        # (deferred work); until then a datagram is stamped when it is read.
+        b.send(b"warm-up", a.address)
+        time.sleep(0.1)
+        assert a.receive(1.0).data == b"warm-up"
         b.send(b"hello", a.address)
         time.sleep(0.1)
         datagram = a.receive(1.0)
