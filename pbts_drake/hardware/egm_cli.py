@@ -19,10 +19,11 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import threading
 from pathlib import Path
 from typing import Optional, Sequence
+
+from pbts_drake.hardware import emulator_cli
 
 logger = logging.getLogger("pbts.egm_emulator")
 
@@ -118,18 +119,9 @@ def run(args: argparse.Namespace, stop_event: Optional[threading.Event] = None) 
         return 2
     host, port = emulator.address
     logger.info("EGM emulator on %s:%d sending to %s:%d; press Ctrl-C to stop", host, port, *args.sensor)
-    stop_event = stop_event if stop_event is not None else threading.Event()
-    previous = None
-    if threading.current_thread() is threading.main_thread():  # SIGTERM stops it as Ctrl-C does
-        previous = signal.signal(signal.SIGTERM, lambda signum, frame: stop_event.set())
     try:
-        while not stop_event.wait(0.5):
-            pass
-    except KeyboardInterrupt:
-        logger.info("interrupted")
+        emulator_cli.wait_for_stop(stop_event)
     finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
         emulator.stop()
         if args.report is not None:
             received = emulator.received
@@ -141,11 +133,7 @@ def run(args: argparse.Namespace, stop_event: Optional[threading.Event] = None) 
 
 def main(argv: Optional[Sequence[str]] = None, stop_event: Optional[threading.Event] = None) -> int:
     """``pbts egm-emulator [--sensor HOST:PORT] [--period-ms MS] [--latency-ms MS] ...``; returns the exit status."""
-    args = build_parser().parse_args(argv)
-    if not logging.getLogger().handlers:
-        logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                            format="%(levelname)s %(name)s: %(message)s")
-    return run(args, stop_event)
+    return emulator_cli.main(build_parser, run, argv, stop_event)
 
 
 if __name__ == "__main__":

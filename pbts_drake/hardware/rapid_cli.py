@@ -3,7 +3,7 @@
 ``main(argv)`` parses ``--host`` (default 127.0.0.1, loopback only), ``--port`` (default 5000; 0
 picks a free port) and ``--time-scale`` (default 1.0: moves take real time), starts a
 :class:`~pbts_drake.hardware.rapid_emulator.RapidEmulator`, logs its address and serves until
-interrupted. It returns an exit status and never calls ``sys.exit``.
+interrupted (Ctrl-C or SIGTERM). It returns an exit status and never calls ``sys.exit``.
 
 To hook it into the ``pbts`` command as a subcommand: ``add_arguments(subparser)``, then
 ``run(args)`` with the parsed namespace (the caller configures logging).
@@ -15,6 +15,8 @@ import argparse
 import logging
 import threading
 from typing import Optional, Sequence
+
+from pbts_drake.hardware import emulator_cli
 
 logger = logging.getLogger("pbts.rapid_emulator")
 
@@ -58,12 +60,8 @@ def run(args: argparse.Namespace, stop_event: Optional[threading.Event] = None) 
         return 2
     host, port = emulator.address
     logger.info("RAPID emulator serving on %s:%d; press Ctrl-C to stop", host, port)
-    stop_event = stop_event if stop_event is not None else threading.Event()
     try:
-        while not stop_event.wait(0.5):
-            pass
-    except KeyboardInterrupt:
-        logger.info("interrupted")
+        emulator_cli.wait_for_stop(stop_event)
     finally:
         emulator.stop()
     return 0
@@ -71,8 +69,4 @@ def run(args: argparse.Namespace, stop_event: Optional[threading.Event] = None) 
 
 def main(argv: Optional[Sequence[str]] = None, stop_event: Optional[threading.Event] = None) -> int:
     """``pbts rapid-emulator [--host H] [--port P] [--time-scale S] [-v]``; returns the exit status."""
-    args = build_parser().parse_args(argv)
-    if not logging.getLogger().handlers:
-        logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                            format="%(levelname)s %(name)s: %(message)s")
-    return run(args, stop_event)
+    return emulator_cli.main(build_parser, run, argv, stop_event)
