@@ -84,6 +84,19 @@ def _joint_guess(config) -> None:
     _require(len(guess) == 6, "initial_joint_guess_deg", "6 joint angles (deg)", guess)
 
 
+def _host(config) -> None:
+    _require(config.host != "" and not any(c.isspace() for c in config.host), "host", "a host name or address",
+             config.host)
+
+
+def _workspace(config) -> None:
+    """The workspace box of a real driver: 3 values each, min below max on every axis (mm, in B)."""
+    for name in ("workspace_min_mm", "workspace_max_mm"):
+        _require(len(getattr(config, name)) == 3, name, "3 values (x, y, z mm)", getattr(config, name))
+    _require(all(lo < hi for lo, hi in zip(config.workspace_min_mm, config.workspace_max_mm)), "workspace_min_mm",
+             f"below workspace_max_mm {config.workspace_max_mm} on every axis", config.workspace_min_mm)
+
+
 def _model_file(file: str) -> None:
     """Refuses a model path or URI that names no file (see paths.resolve_model_file)."""
     path = resolve_model_file(file)
@@ -324,15 +337,11 @@ class Irb120RapidDriver:
 
     def validate(self) -> "Irb120RapidDriver":
         """Raises ValueError whose message starts with the bad field's name; returns self."""
-        _require(self.host != "" and not any(c.isspace() for c in self.host), "host", "a host name or address",
-                 self.host)
+        _host(self)
         _require(0 < self.port < 65536, "port", "a TCP port in [1, 65535]", self.port)
         _positive(self, "period_sec", "tcp_speed_mm_s", "angular_speed_deg_s", "max_step_mm", "max_step_deg",
                   "connect_timeout_sec", "reply_timeout_sec", "move_timeout_sec")
-        for name in ("workspace_min_mm", "workspace_max_mm"):
-            _require(len(getattr(self, name)) == 3, name, "3 values (x, y, z mm)", getattr(self, name))
-        _require(all(lo < hi for lo, hi in zip(self.workspace_min_mm, self.workspace_max_mm)), "workspace_min_mm",
-                 f"below workspace_max_mm {self.workspace_max_mm} on every axis", self.workspace_min_mm)
+        _workspace(self)
         _joint_guess(self)
         return self
 
@@ -391,16 +400,12 @@ class Irb120EgmDriver:
 
     def validate(self) -> "Irb120EgmDriver":
         """Raises ValueError whose message starts with the bad field's name; returns self."""
-        _require(self.host != "" and not any(c.isspace() for c in self.host), "host", "a host name or address",
-                 self.host)
+        _host(self)
         _require(0 <= self.port < 65536, "port", "a UDP port in [0, 65535] (0 picks a free one)", self.port)
         _positive(self, "period_sec", "startup_timeout_sec", "receive_timeout_sec", "max_delay_sec", "max_step_mm",
                   "max_step_deg")
         _require(self.max_lost_cycles >= 0, "max_lost_cycles", "an integer >= 0", self.max_lost_cycles)
-        for name in ("workspace_min_mm", "workspace_max_mm"):
-            _require(len(getattr(self, name)) == 3, name, "3 values (x, y, z mm)", getattr(self, name))
-        _require(all(lo < hi for lo, hi in zip(self.workspace_min_mm, self.workspace_max_mm)), "workspace_min_mm",
-                 f"below workspace_max_mm {self.workspace_max_mm} on every axis", self.workspace_min_mm)
+        _workspace(self)
         _joint_guess(self)
         return self
 

@@ -36,6 +36,23 @@ def disk(speed=None, steps=60, estimator="oracle"):
     return scenario.validate()
 
 
+@pytest.fixture(scope="module")
+def resting(tmp_path_factory):
+    """The trajectory of the oracle loop round the disk at rest."""
+    out = tmp_path_factory.mktemp("still")
+    assert RunServo(disk(None), out)["status"] == "completed"
+    return ReadTrajectory(out / "trajectory.csv")
+
+
+def _run_moving(scenario, out):
+    """The trajectory of the oracle loop round ``scenario``'s moving disk, and the rows past settling."""
+    assert RunServo(scenario, out)["status"] == "completed"
+    moving = ReadTrajectory(out / "trajectory.csv")
+    settled = moving["step"] > 10
+    assert np.abs(moving["true_z_mm"][settled] + 3).max() < 0.01
+    return moving, settled
+
+
 def test_a_turntable_is_read_from_yaml_and_checked():
     scenario = LoadScenario(data=YAML, scenario_name="turning_disk")
     assert scenario.station.objects[0].motion == Turntable(2.0, [370.0, 0.0])
@@ -49,16 +66,11 @@ def test_a_turntable_is_read_from_yaml_and_checked():
         dynamic.validate()
 
 
-def test_the_servo_follows_the_rim_of_a_turning_disk(tmp_path):
+def test_the_servo_follows_the_rim_of_a_turning_disk(tmp_path, resting):
     """The oracle loop holds the edge while the disk turns 12 deg about an axis 20 mm off its
     centre, and its path differs from the one round the disk at rest by the disk's motion."""
-    turning = RunServo(disk(2.0), tmp_path / "turning")
-    still = RunServo(disk(None), tmp_path / "still")
-    assert turning["status"] == still["status"] == "completed"
-    moving, resting = ReadTrajectory(tmp_path / "turning/trajectory.csv"), ReadTrajectory(tmp_path / "still/trajectory.csv")
-    settled = moving["step"] > 10
+    moving, settled = _run_moving(disk(2.0), tmp_path)
     assert np.abs(moving["true_x_mm"][settled]).max() < 0.05
-    assert np.abs(moving["true_z_mm"][settled] + 3).max() < 0.01
     end = np.array([moving["bs_x_mm"][-1] - resting["bs_x_mm"][-1], moving["bs_y_mm"][-1] - resting["bs_y_mm"][-1]])
     assert np.linalg.norm(end) > 2.0  # 5.9 s at 2 deg/s about an axis 20-60 mm away
 
@@ -99,18 +111,13 @@ def test_a_constant_twist_moves_the_origin_and_turns_about_it(twist):
     assert (X_BO @ X_OG).IsNearlyEqualTo(_geometry_pose_at(scenario, t), 1e-9)
 
 
-def test_the_servo_tracks_the_rim_of_a_sliding_disk(tmp_path):
+def test_the_servo_tracks_the_rim_of_a_sliding_disk(tmp_path, resting):
     """The disk slides along B's x at 1 mm/s under the oracle loop: the sensor holds its moving
     rim, and its path is not the one round the disk at rest."""
     scenario = disk()
     scenario.station.objects[0].motion = ConstantTwist([1.0, 0.0, 0.0], [0.0, 0.0, 0.0])
-    sliding = RunServo(scenario.validate(), tmp_path / "sliding")
-    still = RunServo(disk(None), tmp_path / "still")
-    assert sliding["status"] == still["status"] == "completed"
-    moving, resting = ReadTrajectory(tmp_path / "sliding/trajectory.csv"), ReadTrajectory(tmp_path / "still/trajectory.csv")
-    settled = moving["step"] > 10
+    moving, settled = _run_moving(scenario.validate(), tmp_path)
     assert np.abs(moving["true_x_mm"][settled]).max() < 0.2
-    assert np.abs(moving["true_z_mm"][settled] + 3).max() < 0.01
     centre_x = 350.0 + 1.0 * moving["t_s"]  # the disk's centre, moving at 1 mm/s
     radius = np.hypot(moving["bs_x_mm"] - centre_x, moving["bs_y_mm"])
     assert np.abs(radius[settled] - 55.0).max() < 0.2

@@ -179,13 +179,18 @@ def _code(names: dict, name: str, what: str) -> int:
     raise ValueError(f"{what} must be one of {sorted(names.values())}, got {name!r}")
 
 
+def _parse(message, data: bytes):
+    """``message`` parsed from ``data``; EgmProtocolError if the bytes are not one."""
+    try:
+        message.ParseFromString(data)
+    except DecodeError as e:
+        raise EgmProtocolError(f"{len(data)} bytes that are not an {message.DESCRIPTOR.name} message ({e})") from None
+    return message
+
+
 def decode_robot(data: bytes) -> RobotMessage:
     """The :class:`RobotMessage` of an ``EgmRobot`` datagram; EgmProtocolError naming what is wrong."""
-    robot = egm_pb2.EgmRobot()
-    try:
-        robot.ParseFromString(data)
-    except DecodeError as e:
-        raise EgmProtocolError(f"{len(data)} bytes that are not an EgmRobot message ({e})") from None
+    robot = _parse(egm_pb2.EgmRobot(), data)
     if not (robot.HasField("header") and robot.header.HasField("seqno") and robot.header.HasField("tm")):
         raise EgmProtocolError("an EgmRobot message without header seqno and tm")
     seqno = robot.header.seqno
@@ -224,11 +229,7 @@ def encode_sensor(message: SensorMessage) -> bytes:
 
 def decode_sensor(data: bytes) -> SensorMessage:
     """The :class:`SensorMessage` of an ``EgmSensor`` datagram; EgmProtocolError naming what is wrong."""
-    sensor = egm_pb2.EgmSensor()
-    try:
-        sensor.ParseFromString(data)
-    except DecodeError as e:
-        raise EgmProtocolError(f"{len(data)} bytes that are not an EgmSensor message ({e})") from None
+    sensor = _parse(egm_pb2.EgmSensor(), data)
     if not (sensor.HasField("header") and sensor.header.HasField("seqno")):
         raise EgmProtocolError("an EgmSensor message without header seqno")
     seqno, tm = sensor.header.seqno, sensor.header.tm
