@@ -92,7 +92,7 @@ def test_trajectory_header_is_exact(default_run):
     _, header, _, _ = default_run
     assert header == EXPECTED_HEADER
     assert TRAJECTORY_COLUMNS == EXPECTED_HEADER
-    assert len(EXPECTED_HEADER) == 2 + 5 * 6 + 1
+    assert len(EXPECTED_HEADER) == 2 + 5 * 6 + 2  # force_n, feature
 
 
 def test_trajectory_has_one_row_per_step_at_the_control_period(default_run):
