@@ -140,8 +140,8 @@ def TakeSamples(job: CollectJob, indices: range, *, workers: Optional[int] = Non
     elif (workers or 1) == 1:
         taker = SampleTaker(job)
         try:
-            for chunk in Chunks(indices, 1):
-                yield from taker.take(chunk)
+            for index in indices:  # one at a time: a sample taken is kept if a later one fails
+                yield from taker.take([index])
         finally:
             taker.close()
     else:
