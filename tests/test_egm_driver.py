@@ -53,9 +53,10 @@ class EmulatorProcess:
              "--report", str(self.report_path), *flags], stdout=self._log, stderr=subprocess.STDOUT)
 
     def stop(self) -> dict:
-        """Stops it (Ctrl-C) and returns its report: cycles, sent, lost, received (EgmSensor messages)."""
+        """Stops it (SIGTERM: SIGINT is ignored where the test run was started in the background)
+        and returns its report: cycles, sent, lost, received (EgmSensor messages)."""
         if self.process.poll() is None:
-            self.process.send_signal(signal.SIGINT)
+            self.process.send_signal(signal.SIGTERM)
         try:
             self.process.wait(timeout=30)
         finally:

@@ -5,7 +5,10 @@ duration is the point (with generous bounds: behaviour, not a benchmark).
 """
 
 import math
+import signal
 import socket
+import subprocess
+import sys
 import struct
 import threading
 import time
@@ -387,6 +390,21 @@ def test_cli_serves_until_interrupted(caplog):
         busy.bind(("127.0.0.1", 0))
         busy.listen(1)
         assert rapid_cli.main(["--port", str(busy.getsockname()[1])]) == 2
+
+
+def test_the_command_stops_on_sigterm():
+    """``pbts rapid-emulator`` in its own process ends cleanly (status 0) on SIGTERM, as on Ctrl-C."""
+    process = subprocess.Popen([sys.executable, "-m", "pbts_drake.cli", "rapid-emulator", "--port", "0"],
+                               stderr=subprocess.PIPE, text=True)
+    try:
+        for line in process.stderr:
+            if "serving on" in line:
+                break
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=30) == 0
+    finally:
+        process.kill()
+        process.stderr.close()
 
 
 def test_cli_serves_a_client():
