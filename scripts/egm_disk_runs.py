@@ -16,30 +16,22 @@ import re
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
-import numpy as np
-
-from pbts_drake.experiments.plots import ReadTrajectory
+from pbts_drake.experiments.paper import MaxAbsDeviation
 
 DISK_START = "405,0,197,0,0,0"
-SETTLING_STEPS = 10
 
 
 def _pbts() -> list[str]:
     return [sys.executable, "-m", "pbts_drake.cli"]
 
 
-def _wait_for_line(process: subprocess.Popen, pattern: str, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        line = process.stderr.readline()
-        if not line:
-            raise RuntimeError(f"the emulator ended before it logged {pattern!r}")
+def _wait_for_line(process: subprocess.Popen, pattern: str) -> None:
+    for line in process.stderr:
         if pattern in line:
             return
-    raise RuntimeError(f"the emulator did not log {pattern!r} within {timeout_s} s")
+    raise RuntimeError(f"the emulator ended before it logged {pattern!r}")
 
 
 def run_once(args: argparse.Namespace, seed: int, out: Path) -> str:
@@ -49,7 +41,7 @@ def run_once(args: argparse.Namespace, seed: int, out: Path) -> str:
                    "--start", DISK_START, "--report", str(out / "emulator.json")],
         stderr=subprocess.PIPE, text=True)
     try:
-        _wait_for_line(emulator, "press Ctrl-C to stop", 60.0)
+        _wait_for_line(emulator, "press Ctrl-C to stop")
         servo = subprocess.run(
             _pbts() + ["servo", "--robot", f"egm://127.0.0.1:{args.port}", "--feature", "edge", "--estimator",
                        "posenet", "--control", "velocity", "--speed", str(args.speed), "--steps", str(args.steps),
@@ -60,14 +52,11 @@ def run_once(args: argparse.Namespace, seed: int, out: Path) -> str:
         emulator.communicate(timeout=30)
     (out / "servo.log").write_text(servo.stderr)
     summary = json.loads((out / "summary.json").read_text())
-    trajectory = ReadTrajectory(out / "trajectory.csv")
-    settled = trajectory["step"] > SETTLING_STEPS
-    worst = [np.abs(trajectory["true_x_mm"][settled]).max(), np.abs(trajectory["true_z_mm"][settled] + 3.0).max(),
-             np.abs(trajectory["true_gamma_deg"][settled]).max()]
+    worst = MaxAbsDeviation(out, summary["reference"], summary["predicted_components"])
     link = re.search(r"lost \(([0-9.]+) %\).*worst extra delay ([0-9.]+) ms", servo.stderr)
     loss, delay = link.groups() if link else ("?", "?")
-    return (f"| {seed} | {summary['status']} | {summary['loop_closed_at_step']} | {worst[0]:.3f} | {worst[1]:.3f} | "
-            f"{worst[2]:.2f} | {loss} | {delay} |")
+    return (f"| {seed} | {summary['status']} | {summary['loop_closed_at_step']} | {worst['x_mm']:.3f} | "
+            f"{worst['z_mm']:.3f} | {worst['gamma_deg']:.2f} | {loss} | {delay} |")
 
 
 def main() -> int:

@@ -100,7 +100,7 @@ def _map(function: Callable, jobs: list, ctx: Context, what: str) -> list:
         return list(results)
 
 
-def _max_abs_deviation(folder: Path, reference: list[float], predicted,
+def MaxAbsDeviation(folder: Path, reference: list[float], predicted,
                        first_step: int = 0) -> dict[str, Optional[float]]:
     """Per predicted component, the largest |true - reference| from ``first_step`` on, after the settling steps."""
     from pbts_drake.experiments.plots import ReadTrajectory
@@ -146,7 +146,7 @@ def _run_result(run: PaperRun, summary: dict, folder: Path) -> dict:
         "deviation_after_settling": {k: v for k, v in deviation.items() if k.split("_")[0] in predicted},
         "true_after_settling": {k: v for k, v in (summary.get("ground_truth_after_settling") or {}).items()
                                 if k.split("_")[0] in predicted},
-        "max_abs_deviation_after_settling": _max_abs_deviation(folder, reference, predicted, first_step),
+        "max_abs_deviation_after_settling": MaxAbsDeviation(folder, reference, predicted, first_step),
         "contact_path_length_mm": summary.get("contact_path_length_mm"),
         "loop_closed_at_step": summary.get("loop_closed_at_step"),
         "loop_closure_mm": summary.get("loop_closure_mm"),
