@@ -4,7 +4,10 @@ The top-level ``sdf/`` and ``models/`` folders are installed as the sub-packages
 ``pbts_drake.sdf`` and ``pbts_drake.models`` (see pyproject.toml).
 
 A model file is named by a plain path or a URI: ``package://PACKAGE/...`` (resolved with a Drake
-``PackageMap``; ``pbts_drake`` is :func:`sdf_dir`) or ``file:///ABSOLUTE/PATH``.
+``PackageMap``; ``pbts_drake`` is :func:`sdf_dir`) or ``file:///ABSOLUTE/PATH``. A trained network's
+folder (:func:`ResolveNetworkFolder`) is a path, a shipped network's name (``edge``) or
+``package://pbts_drake/models/NAME``. Drake is imported only where a package map is needed, so the
+command line can check paths before it loads it.
 """
 
 from __future__ import annotations
@@ -13,10 +16,12 @@ import functools
 import os
 from importlib.resources import files
 from pathlib import Path
+from typing import TYPE_CHECKING, Union
 from urllib.parse import urlsplit
 
-from pydrake.multibody.parsing import PackageMap, Parser
-from pydrake.multibody.tree import ModelInstanceIndex
+if TYPE_CHECKING:
+    from pydrake.multibody.parsing import PackageMap, Parser
+    from pydrake.multibody.tree import ModelInstanceIndex
 
 PACKAGE_SCHEME = "package://"
 FILE_SCHEME = "file://"
@@ -32,7 +37,7 @@ def models_dir() -> Path:
     return Path(str(files("pbts_drake.models")))
 
 
-def add_package(package_map: PackageMap) -> None:
+def add_package(package_map: "PackageMap") -> None:
     """Registers ``package://pbts_drake/...`` with a parser's package map (idempotent)."""
     if not package_map.Contains("pbts_drake"):
         package_map.Add("pbts_drake", str(sdf_dir()))
@@ -43,14 +48,53 @@ def scenarios_file() -> Path:
     return Path(str(files("pbts_drake.scenarios") / "paper.yaml"))
 
 
+#: The URI prefix of the shipped networks (``models/``), beside the ``pbts_drake`` model package.
+SHIPPED_NETWORKS_URI = "package://pbts_drake/models/"
+
+
+def shipped_networks() -> list[str]:
+    """The names of the shipped trained networks (the folders of :func:`models_dir` with a meta.json)."""
+    return sorted(p.name for p in models_dir().iterdir() if (p / "meta.json").is_file())
+
+
+def ResolveNetworkFolder(name: Union[str, Path], base: Union[str, Path, None] = None) -> Path:
+    """The folder of a trained network named by ``name``: ``package://pbts_drake/models/NAME`` or a
+    shipped network's bare name (``edge``; a folder of that name in ``base`` comes first), else a
+    path, relative to ``base`` (default: the current folder). Raises ValueError naming ``name``
+    and what exists when it names no folder."""
+    text = str(name).strip()
+    if not text:
+        raise ValueError("a network folder is a path or a shipped network's name, got ''")
+    if text.startswith(SHIPPED_NETWORKS_URI):
+        inside = text[len(SHIPPED_NETWORKS_URI):].strip("/")
+        path = models_dir() / inside
+        if not inside or "/" in inside or inside in (".", "..") or not path.is_dir():
+            raise ValueError(f"{text!r} names no shipped network; they are {shipped_networks()}")
+        return path
+    if "://" in text:
+        raise ValueError(f"{text!r}: a network folder is a path, a shipped network's name ({', '.join(shipped_networks())}) "
+                         f"or {SHIPPED_NETWORKS_URI}NAME")
+    path = Path(text).expanduser()
+    if not path.is_absolute() and base is not None:
+        path = Path(base) / path
+    if path.is_dir():
+        return path
+    if "/" not in text and (models_dir() / text).is_dir():
+        return models_dir() / text
+    raise ValueError(f"no network folder {text!r} ({path.absolute()} is not a folder); give a trained model's "
+                     f"folder or a shipped network's name ({', '.join(shipped_networks())})")
+
+
 @functools.cache
-def _default_package_map() -> PackageMap:
+def _default_package_map() -> "PackageMap":
+    from pydrake.multibody.parsing import PackageMap
+
     package_map = PackageMap()
     add_package(package_map)
     return package_map
 
 
-def resolve_model_file(file: str, package_map: PackageMap | None = None) -> Path:
+def resolve_model_file(file: str, package_map: "PackageMap | None" = None) -> Path:
     """The file that a model path or URI names (it need not exist).
 
     A ``package://`` URI must name a package of ``package_map`` (default: Drake's packages and
@@ -83,7 +127,7 @@ def resolve_model_file(file: str, package_map: PackageMap | None = None) -> Path
     return Path(file)
 
 
-def AddModelsFrom(parser: Parser, file: str, what: str) -> list[ModelInstanceIndex]:
+def AddModelsFrom(parser: "Parser", file: str, what: str) -> "list[ModelInstanceIndex]":
     """Loads the models of an SDF file or URI; a failure names ``what`` and the file.
 
     The file is resolved with the parser's package map by :func:`resolve_model_file` before

@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Optional, Union
 from urllib.parse import parse_qsl, urlsplit
 
+import numpy as np
 import yaml
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 from pydrake.lcm import DrakeLcmParams
@@ -40,7 +41,7 @@ from pydrake.multibody.plant import MultibodyPlantConfig
 
 from pbts_drake.features import FeatureConfig, resolve_feature
 from pbts_drake.learning import as_mirror_average
-from pbts_drake.paths import resolve_model_file
+from pbts_drake.paths import ResolveNetworkFolder, resolve_model_file
 from pbts_drake.pose import as_pose6
 from pbts_drake.sensor.config import SimTactip, TactipCamera
 
@@ -597,9 +598,48 @@ class Scenario:
         return self
 
 
+def _InFolder(folder: Path, path: str) -> str:
+    """A file's relative ``path`` as written in a YAML file in ``folder``: relative to that folder
+    (URIs and absolute paths as they are)."""
+    if not isinstance(path, str) or not path.strip() or "://" in path or Path(path).expanduser().is_absolute():
+        return path
+    return str(folder / path)
+
+
+def _NetworkInFolder(folder: Path, name: Optional[str]) -> Optional[str]:
+    """A network named in a YAML file in ``folder``: a folder relative to it, or a shipped network's name."""
+    if name is None:
+        return None
+    try:
+        return str(ResolveNetworkFolder(name, base=folder))
+    except ValueError:  # named when the scenario is run
+        return _InFolder(folder, name)
+
+
+def ResolvePathsAgainst(scenario: Scenario, folder: Path) -> Scenario:
+    """Takes the scenario's relative file paths (objects, sensor, camera video, networks) as relative
+    to ``folder``, the folder of the YAML file that holds them; returns the scenario."""
+    folder = Path(folder).absolute()
+    station = scenario.station
+    for spec in station.objects:
+        spec.file = _InFolder(folder, spec.file)
+    station.mount.file = _InFolder(folder, station.mount.file)
+    sensor = station.sensor
+    if isinstance(sensor, TactipCamera) and isinstance(sensor.source, str) and not sensor.source.strip().isdigit():
+        sensor.source = _InFolder(folder, sensor.source)
+    experiment = scenario.experiment
+    experiment.model = _NetworkInFolder(folder, experiment.model)
+    if experiment.switch is not None:
+        experiment.switch.model = _NetworkInFolder(folder, experiment.switch.model)
+        experiment.switch.detector = _NetworkInFolder(folder, experiment.switch.detector)
+    return scenario
+
+
 def LoadScenario(*, filename: "str | Path | None" = None, data: "str | None" = None,
                  scenario_name: "str | None" = None) -> Scenario:
-    """Loads a :class:`Scenario` from a YAML file or string, optionally a named child of it."""
+    """Loads a :class:`Scenario` from a YAML file or string, optionally a named child of it. A
+    file's relative paths are relative to its folder (:func:`ResolvePathsAgainst`); a string's, to
+    the current folder."""
     if (filename is None) == (data is None):
         raise ValueError("LoadScenario needs exactly one of filename= or data=")
     source = f"file {filename}" if filename is not None else "YAML text"
@@ -621,6 +661,8 @@ def LoadScenario(*, filename: "str | Path | None" = None, data: "str | None" = N
         elif isinstance(e, AttributeError):  # Drake's reader meets a key that is not text
             detail = "every key must be a name"
         raise ValueError(f"malformed scenario in {source}{where}: {detail}") from None
+    if filename is not None:
+        ResolvePathsAgainst(scenario, Path(filename).parent)
     return scenario.validate()
 
 
@@ -640,16 +682,29 @@ def CommandPeriod(station: StationConfig) -> float:
     raise ValueError(f"velocity control needs the simulated arm or EGM streaming, not {type(driver).__name__}")
 
 
+def DiscreteSlideSpeed(experiment: Experiment) -> float:
+    """The speed (mm/s) at which the discrete law slides along the feature: K_P r of the reference's
+    invariant translation per control period."""
+    feature = resolve_feature(experiment.feature)
+    slide = np.where(feature.invariant, feature.kp * feature.reference, 0.0)[:3]
+    return float(np.linalg.norm(slide)) / experiment.control_period_sec
+
+
 def WithVelocityControl(scenario: Scenario, speed_mm_s: Optional[float] = None, command_rate_hz: float = 250.0,
-                        frame_rate_hz: float = 60.0) -> Scenario:
+                        frame_rate_hz: float = 60.0, same_path: bool = False) -> Scenario:
     """A copy of ``scenario`` under velocity control: a command every tick of the simulated arm at
     ``command_rate_hz`` (its interpolation period), the TacTip (and so the estimate) at
     ``frame_rate_hz``, the slide at ``speed_mm_s`` (default: the discrete law's, K_P r per control
-    period)."""
+    period). ``same_path`` scales the steps so that the run slides as far as the discrete run of
+    ``scenario`` would (a faster slide in fewer steps: a sphere's arc stays within the arm's reach)."""
     if not command_rate_hz > 0 or not frame_rate_hz > 0:
         raise ValueError(f"velocity control: the command rate ({command_rate_hz} Hz) and the frame rate "
                          f"({frame_rate_hz} Hz) must be positive")
     scenario = copy.deepcopy(scenario)
+    if same_path and speed_mm_s is not None and scenario.experiment.control == "discrete":
+        discrete_speed = DiscreteSlideSpeed(scenario.experiment)
+        if discrete_speed > 0:
+            scenario.experiment.steps = math.ceil(scenario.experiment.steps * discrete_speed / speed_mm_s)
     scenario.experiment.control = "velocity"
     scenario.experiment.speed_mm_s = speed_mm_s
     if isinstance(scenario.station.driver, Irb120SimDriver):

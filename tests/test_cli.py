@@ -297,16 +297,25 @@ def assert_clean_error(rc, out, err, *needles):
         assert needle.lower() in err.lower(), (needle, err)
 
 
+def assert_argument_error(rc, err, option, *needles):
+    """argparse's refusal of one option's value: the usage, then the option and what is wrong."""
+    assert rc == 2, err
+    assert "Traceback" not in err
+    assert f"error: argument {option}: " in err, err
+    for needle in needles:
+        assert needle.lower() in err.lower(), (needle, err)
+
+
 @pytest.mark.parametrize("flag", ["--start", "--reference", "--object-pose"])
 def test_malformed_pose_string(tmp_path, capsys, flag):
     rc, out, err = run_cli(capsys, "servo", "--out", tmp_path, "--steps", "3", flag, "1,2,3")
-    assert_clean_error(rc, out, err, "'1,2,3'", "6 numbers")
+    assert_argument_error(rc, err, flag, "'1,2,3'", "6 numbers")
     assert not (tmp_path / "trajectory.csv").exists()
 
 
 def test_non_numeric_pose_string(tmp_path, capsys):
     rc, out, err = run_cli(capsys, "servo", "--out", tmp_path, "--steps", "3", "--start", "350,0,abc,0,0,0")
-    assert_clean_error(rc, out, err, "cannot read pose", "abc")
+    assert_argument_error(rc, err, "--start", "cannot read pose", "abc")
 
 
 def test_missing_object_file(tmp_path, capsys):

@@ -260,12 +260,9 @@ def _velocity(name: str, ctx: Context) -> list[PaperRun]:
     discrete = _scenario(name, steps=int(path) + SETTLING_STEPS, estimator=ctx.estimator, quick_steps=30,
                          quick=ctx.quick)
     runs = [PaperRun("discrete", discrete)]
-    # The discrete loop slides 1 mm a step (K_P r per period): each speed covers the same path in time.
-    discrete_speed = 1.0 / discrete.experiment.control_period_sec
-    for speed in VELOCITY_SPEEDS[1:2] if ctx.quick else VELOCITY_SPEEDS:
-        steps = math.ceil(discrete.experiment.steps * discrete_speed / speed)
-        scenario = _scenario(name, steps=steps, estimator=ctx.estimator, quick_steps=30, quick=ctx.quick)
-        runs.append(PaperRun(f"speed_{speed:g}", WithVelocityControl(scenario, speed_mm_s=speed), ("speed", speed)))
+    for speed in VELOCITY_SPEEDS[1:2] if ctx.quick else VELOCITY_SPEEDS:  # each speed over the same path
+        runs.append(PaperRun(f"speed_{speed:g}", WithVelocityControl(discrete, speed_mm_s=speed, same_path=True),
+                             ("speed", speed)))
     return runs
 
 

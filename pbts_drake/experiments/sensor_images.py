@@ -10,15 +10,13 @@ from typing import Optional, Sequence
 import cv2
 import numpy as np
 
+from pbts_drake.experiments import RENDER_FILES
 from pbts_drake.outputs import PrepareRunFolder, WriteAtomically
 from pbts_drake.pose import to_transform
 from pbts_drake.scenario import ObjectSpec
 from pbts_drake.sensor.config import SimTactip
 from pbts_drake.sensor.rig import TactipRig
 from pbts_drake.systems.tactip_sensor import TactipFrame
-
-
-RENDER_FILES = ("raw.png", "tactile.png", "markers.csv")
 
 
 def _png(image: np.ndarray) -> bytes:

@@ -47,8 +47,9 @@ from pbts_drake.station import (
 from pbts_drake.systems.contact_frame_ground_truth import ContactFrameGroundTruth
 from pbts_drake.systems.edge_detector import EdgeDetector
 from pbts_drake.systems.feature_switch import FeatureSwitch
+from pbts_drake.experiments import RUN_FILES
 from pbts_drake.outputs import CheckOutputPath, OpenNew, PrepareRunFolder, WriteAtomically
-from pbts_drake.paths import models_dir
+from pbts_drake.paths import ResolveNetworkFolder, models_dir
 from pbts_drake.experiments.stop_request import StopRequest
 from pbts_drake.systems.oracle_estimator import OracleEstimator
 from pbts_drake.systems.pose_estimator import PoseEstimator
@@ -59,8 +60,6 @@ from pbts_drake.systems.servo_visualizer import ServoVisualizer
 
 logger = logging.getLogger(__name__)
 
-#: The files of a run folder; a folder holding any of them holds an earlier run.
-RUN_FILES = ("trajectory.csv", "summary.json", "deviations.png")
 SETTLING_STEPS = 10
 
 
@@ -96,7 +95,7 @@ def ModelDir(scenario: Scenario, feature: Feature) -> Path:
     switch = scenario.experiment.switch
     model = switch.model if switch is not None and feature.name == switch.to.name else scenario.experiment.model
     if model:
-        return Path(model)
+        return ResolveNetworkFolder(model)
     shipped = models_dir() / feature.name
     if not (shipped / "model.pt").is_file():
         raise ValueError(f"no shipped PoseNet for the {feature.name} feature in {shipped}; give --model DIR")
@@ -106,7 +105,7 @@ def ModelDir(scenario: Scenario, feature: Feature) -> Path:
 def DetectorDir(scenario: Scenario) -> Path:
     """The edge detector folder of a feature switch: its ``detector``, else the shipped one."""
     switch = scenario.experiment.switch
-    return Path(switch.detector) if switch.detector else models_dir() / "edge_detector"
+    return ResolveNetworkFolder(switch.detector) if switch.detector else models_dir() / "edge_detector"
 
 
 def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None, record: bool = True) -> ServoDiagram:
@@ -385,11 +384,12 @@ def _status(error: Optional[str], ended_by: Optional[str], signal_name: Optional
 
 def RunServo(scenario: Scenario, out_dir: Path, *, meshcat: Optional[Meshcat] = None,
              html_path: Optional[Path] = None, diagram_path: Optional[Path] = None,
-             progress: bool = False, overwrite: bool = False) -> dict:
+             progress: bool = False, overwrite: bool = False, realtime: bool = False) -> dict:
     """Runs ``scenario.experiment.steps`` control steps, recording into ``out_dir`` (module docstring).
 
     The folder is checked (and an earlier run in it refused unless ``overwrite``) before the arm
-    moves. Returns the summary; ``summary["signal"]`` names a SIGINT/SIGTERM that stopped the run."""
+    moves; ``realtime`` paces the simulation to the wall clock (to watch it in Meshcat). Returns the
+    summary; ``summary["signal"]`` names a SIGINT/SIGTERM that stopped the run."""
     out_dir = PrepareRunFolder(out_dir, RUN_FILES, overwrite)
     for path in (html_path, diagram_path):
         if path is not None:
@@ -408,6 +408,8 @@ def RunServo(scenario: Scenario, out_dir: Path, *, meshcat: Optional[Meshcat] = 
         if diagram_path is not None:
             WriteDiagram(servo.diagram, diagram_path, overwrite)
         simulator = Simulator(servo.diagram)
+        if realtime:
+            simulator.set_target_realtime_rate(1.0)
         context = simulator.get_mutable_context()
         visualizer = None
         if meshcat is not None and html_path is not None:
@@ -415,17 +417,21 @@ def RunServo(scenario: Scenario, out_dir: Path, *, meshcat: Optional[Meshcat] = 
             visualizer.StartRecording(True)
         error = ended_by = None
         period = scenario.experiment.control_period_sec
+        bar = None
+        if progress:
+            from tqdm import tqdm
+            bar = tqdm(total=scenario.experiment.steps, desc="servo", unit="step")
         with StopRequest() as stop:
             try:
-                simulator.Initialize()
-                steps = range(1, scenario.experiment.steps)
-                if progress:
-                    from tqdm import tqdm
-                    steps = tqdm(steps, desc="servo", unit="step")
-                for k in steps:
+                simulator.Initialize()  # step 0, at t = 0
+                if bar is not None:
+                    bar.update()
+                for k in range(1, scenario.experiment.steps):
                     if stop.signal is not None:
                         break
                     simulator.AdvanceTo(k * period)
+                    if bar is not None:
+                        bar.update()
             except CameraStreamEnded as e:  # a recorded video has no more frames: the run is over
                 ended_by = str(e)
                 logger.info("servo run ended at t = %.3f s: %s", context.get_time(), ended_by)
@@ -436,6 +442,8 @@ def RunServo(scenario: Scenario, out_dir: Path, *, meshcat: Optional[Meshcat] = 
                 error = f"{type(e).__name__}: {e}"
                 logger.error("servo run stopped at t = %.3f s: %s", context.get_time(), error)
             finally:
+                if bar is not None:
+                    bar.close()
                 driver = StationDriver(servo.station)
                 arm_status = driver.status
                 driver.Close()  # a hardware link: the server goes back to listening

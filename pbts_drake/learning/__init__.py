@@ -22,18 +22,16 @@ Modules (imported lazily so that ``import pbts_drake.learning`` stays cheap):
 
 import numpy as np
 
-#: Names of the six pose components, in order (as :data:`pbts_drake.pose.COMPONENTS`; re-declared
-#: here so that this package does not import Drake).
-COMPONENTS: tuple[str, ...] = ("x", "y", "z", "alpha", "beta", "gamma")
-#: Units of the six components (as :data:`pbts_drake.pose.UNITS`).
-UNITS: tuple[str, ...] = ("mm", "mm", "mm", "deg", "deg", "deg")
+from pbts_drake.pose_vector import COMPONENTS, PREDICTED_COMPONENTS, UNITS  # noqa: F401  (no Drake there)
+
 #: ``{component: "component_unit"}``, e.g. ``{"z": "z_mm", "alpha": "alpha_deg"}``.
 COLUMN_NAMES: dict[str, str] = {c: f"{c}_{u}" for c, u in zip(COMPONENTS, UNITS)}
-#: The components PoseNet predicts for each feature (as :data:`pbts_drake.pose.PREDICTED_COMPONENTS`).
-PREDICTED_COMPONENTS: dict[str, tuple[str, ...]] = {
-    "surface": ("z", "alpha", "beta"),
-    "edge": ("x", "z", "alpha", "beta", "gamma"),
-}
+
+#: A trained model folder's files: the weights, their description and the loss curves.
+MODEL_FILE = "model.pt"
+META_FILE = "meta.json"
+LOSS_FIGURE = "loss.png"
+MODEL_OUTPUTS: tuple[str, ...] = (MODEL_FILE, META_FILE, LOSS_FIGURE)
 
 #: The optional labels.csv columns after the displacement: the skin's shear (mm, in S) and twist
 #: (deg) at capture, which the simulated collection records.

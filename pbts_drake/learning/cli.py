@@ -186,13 +186,22 @@ def paper_on_gpu(config, learning_rate_given: bool = False):
     return config.replace(**changes)
 
 
+#: Training and validation samples each, by default, of a dataset of at least twice as many (the
+#: paper-sized collection); a smaller one is split 80/20 whole.
+DEFAULT_SPLIT = 5000
+
+
 def _add_data_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", type=Path, required=True, help="dataset folder (from `pbts collect`)")
     p.add_argument("--config", choices=["cpu", "paper"], default="cpu",
                    help="PoseNet preset: cpu (small, trains on a CPU in minutes; default) or paper (the paper's)")
     p.add_argument("--seed", type=int, help="seed of the split and the training (default: the preset's, 0)")
-    p.add_argument("--n-train", type=int, default=5000, help="training samples taken from --data (default 5000)")
-    p.add_argument("--n-val", type=int, default=5000, help="validation samples taken from --data (default 5000)")
+    p.add_argument("--n-train", type=int,
+                   help=f"training samples taken from --data (default {DEFAULT_SPLIT}; on fewer than "
+                        f"{2 * DEFAULT_SPLIT} samples, 80%% of them)")
+    p.add_argument("--n-val", type=int,
+                   help=f"validation samples taken from --data (default {DEFAULT_SPLIT}; on fewer than "
+                        f"{2 * DEFAULT_SPLIT} samples, the other 20%%)")
     p.add_argument("--device", choices=["cpu", "cuda", "auto"],
                    help="torch device (default cpu; with --config paper auto: CUDA where there is a GPU, "
                         f"then with batch size {PAPER_GPU_BATCH_SIZE} unless --batch-size is given)")
@@ -214,16 +223,17 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--learning-rate", type=float, help="Adam's initial learning rate (default: the preset's)")
     p.add_argument("--batch-size", type=int, help="training batch size (default: the preset's)")
     p.add_argument("--test", type=Path, help="also evaluate the trained model on this test dataset folder")
-    p.add_argument("--init", type=Path, metavar="MODEL_DIR",
-                   help="fine-tune this trained model folder (e.g. models/surface) on --data: its network, "
+    p.add_argument("--init", metavar="MODEL",
+                   help="fine-tune this trained model (a folder, a shipped network's name such as edge, or "
+                        "package://pbts_drake/models/NAME) on --data: its network, "
                         "weights, label ranges and training config, with the options given here changed "
                         "(not the network's). Defaults differ from its own: the learning rate a tenth of "
                         "its (full steps would undo much of what it learnt, and overfit a small data set), "
                         "the moving average of the weights (ema_decay) spanning as many epochs as in its "
                         "training, precision float32, device cpu, and --n-val 20%% of "
                         "--data, --n-train the rest")
-    # Unset: "cpu" and 5000 each unless --init (a --config with --init is refused).
-    p.set_defaults(config=None, n_train=None, n_val=None)
+    # Unset: "cpu" unless --init (a --config with --init is refused).
+    p.set_defaults(config=None)
 
 
 def _load_split(args, fine_tuning: bool = False):
@@ -232,11 +242,11 @@ def _load_split(args, fine_tuning: bool = False):
     data = load_dataset(args.data)
     seed = args.seed if args.seed is not None else 0
     n_train, n_val = getattr(args, "n_train", None), getattr(args, "n_val", None)
-    if fine_tuning:  # small data: a split of all of it by default
+    if fine_tuning or len(data) < 2 * DEFAULT_SPLIT:  # small data: a split of all of it by default
         n_val = n_val if n_val is not None else max(1, round(0.2 * len(data)))
         n_train = n_train if n_train is not None else len(data) - n_val
-    train_set, val_set = split(data, 5000 if n_train is None else n_train, 5000 if n_val is None else n_val,
-                               seed=seed)
+    train_set, val_set = split(data, DEFAULT_SPLIT if n_train is None else n_train,
+                               DEFAULT_SPLIT if n_val is None else n_val, seed=seed)
     return data, train_set, val_set
 
 
@@ -256,15 +266,21 @@ def _outside_ranges(data, label_ranges: dict) -> list[str]:
 
 def run_train(args: argparse.Namespace) -> int:
     """``pbts train``: trains a PoseNet, prints validation (and test) MAE; returns the exit status."""
-    from pbts_drake.learning.train import MODEL_OUTPUTS, load_initial_model, train
+    from pbts_drake.learning import MODEL_OUTPUTS
     from pbts_drake.outputs import RefuseEarlierRun
+    from pbts_drake.paths import ResolveNetworkFolder
 
     initial = None
-    try:
+    try:  # the arguments first, before torch is imported
         if not args.overwrite:  # refused now, not after the training
             RefuseEarlierRun(args.out, MODEL_OUTPUTS)
-        if getattr(args, "init", None) is not None:
-            initial = load_initial_model(args.init)
+        if not args.data.is_dir():
+            raise ValueError(f"--data {args.data}: no such dataset folder")
+        init = ResolveNetworkFolder(args.init) if getattr(args, "init", None) is not None else None
+        from pbts_drake.learning.train import load_initial_model, train
+
+        if init is not None:
+            initial = load_initial_model(init)
         data, train_set, val_set = _load_split(args, fine_tuning=initial is not None)
         if initial is not None:
             initial.check_data(data)
@@ -375,7 +391,7 @@ def run_search(args: argparse.Namespace) -> int:
         optuna.logging.set_verbosity(optuna.logging.WARNING)
     try:
         if args.export_best is not None and not args.overwrite:  # refused now, not after the search
-            from pbts_drake.learning.train import MODEL_OUTPUTS
+            from pbts_drake.learning import MODEL_OUTPUTS
             from pbts_drake.outputs import RefuseEarlierRun
 
             RefuseEarlierRun(args.export_best, MODEL_OUTPUTS)

@@ -16,11 +16,10 @@ from pathlib import Path
 
 import torch
 
+from pbts_drake.learning import META_FILE, MODEL_FILE  # noqa: F401  (re-exported)
 from pbts_drake.learning.dataset import REQUIRED_META_KEYS, LabelScaler, check_meta, read_json_object
 from pbts_drake.learning.model import PoseNet, PoseNetConfig
 
-MODEL_FILE = "model.pt"
-META_FILE = "meta.json"
 #: Version of the model folder format (meta.json "format").
 MODEL_FORMAT = 1
 #: The keys a model's meta.json must have.

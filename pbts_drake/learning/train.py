@@ -42,7 +42,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from pbts_drake.learning import COLUMN_NAMES
+from pbts_drake.learning import COLUMN_NAMES, LOSS_FIGURE, MODEL_OUTPUTS  # noqa: F401  (MODEL_OUTPUTS re-exported)
 from pbts_drake.learning.augment import MirrorAugmentation
 from pbts_drake.learning.dataset import SKIN_OUTPUTS, TactileDataset
 from pbts_drake.learning.model import PoseNet, PoseNetConfig, WeightedLoss, resolve_device
@@ -50,8 +50,6 @@ from pbts_drake.learning.model_folder import META_FILE, MODEL_FILE, MODEL_FORMAT
 from pbts_drake.outputs import PrepareRunFolder, WriteAtomically
 
 logger = logging.getLogger(__name__)
-
-LOSS_FIGURE = "loss.png"
 
 #: Called after every epoch with (epoch (1-based), train loss, val loss); may raise to stop
 #: (e.g. ``optuna.TrialPruned``).
@@ -243,10 +241,6 @@ def _plot_losses(history: list[dict], best_epoch: int, path: Path, title: str, l
     WriteAtomically(path, png.getvalue())
 
 
-#: The files of a trained model's folder.
-MODEL_OUTPUTS = (MODEL_FILE, META_FILE, LOSS_FIGURE)
-
-
 def train(train_set: TactileDataset, val_set: TactileDataset, config: PoseNetConfig, out_dir: str | Path,
           progress: bool = True, epoch_callback: Optional[EpochCallback] = None,
           init: Optional[InitialModel] = None, overwrite: bool = False,
@@ -354,18 +348,21 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
     best_val, best_epoch, best_state = math.inf, 0, copy.deepcopy(evaluated.state_dict())
     stop_reason = "max_epochs"
     start, cpu_start = time.perf_counter(), time.process_time()
-    bar = tqdm(range(1, config.max_epochs + 1), desc=f"train {train_set.feature} PoseNet", unit="epoch",
+    # One tick a batch, so that a long epoch shows progress; the total is cut to what ran if training stops early.
+    batches = math.ceil(n / config.batch_size)
+    bar = tqdm(total=config.max_epochs * batches, desc=f"train {train_set.feature} PoseNet", unit="batch",
                disable=not progress, leave=True)
     plateau_lr = config.learning_rate  # the learning rate as the plateau rule sets it
-    for epoch in bar:
+    for epoch in range(1, config.max_epochs + 1):
+        bar.set_description(f"train {train_set.feature} PoseNet, epoch {epoch}/{config.max_epochs}")
         model.train()
         order = torch.randperm(n, generator=generator)
         total, count = 0.0, 0
         for i in range(0, n, config.batch_size):
             if config.cosine_anneal:
-                progress = _progress(config, epoch - 1 + i / n, time.perf_counter() - start)
+                fraction = _progress(config, epoch - 1 + i / n, time.perf_counter() - start)
                 for group in optimizer.param_groups:
-                    group["lr"] = max(config.min_learning_rate, plateau_lr * 0.5 * (1 + math.cos(math.pi * progress)))
+                    group["lr"] = max(config.min_learning_rate, plateau_lr * 0.5 * (1 + math.cos(math.pi * fraction)))
             rows = order[i:i + config.batch_size]
             xb, yb = x_train[rows.to(x_train.device)], y_train[rows.to(y_train.device)]
             if pin:
@@ -390,6 +387,7 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
                 averaged.update_parameters(model)
             total += float(fit.detach()) * len(rows)
             count += len(rows)
+            bar.update()
         train_loss = total / count
         if not math.isfinite(train_loss):
             stop_reason = "diverged"
@@ -420,6 +418,9 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
         if config.max_train_time_s is not None and elapsed >= config.max_train_time_s:
             stop_reason = "time_limit"
             break
+    if not bar.disable and bar.n < bar.total:  # stopped early: the bar ends full at what ran, and says why
+        bar.total = bar.n
+        bar.set_postfix_str(f"{bar.postfix}, stopped: {stop_reason}" if bar.postfix else f"stopped: {stop_reason}")
     bar.close()
     wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
     model.load_state_dict(best_state)
