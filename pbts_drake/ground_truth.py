@@ -42,6 +42,12 @@ Where it is undefined
     wall: ``CalcContactFrame`` returns ``None``. Nothing here raises for a sensor pose;
     :class:`NoGroundTruth` is a configuration error (no geometry, a half space for an edge, a probe
     deeper than the object).
+
+Locating a feature (``pbts collect``)
+    :func:`FirstSurfaceAlong` casts a ray against the object (sphere tracing the signed distance),
+    :func:`ExtentAlong` bounds it along a direction and :func:`NearestSurface` is the signed
+    distance to it: collection finds where a stimulus's surface or rim is from them and the
+    contact frames above, before its arm moves.
 """
 
 from __future__ import annotations
@@ -71,6 +77,13 @@ def _nearest(query_object: QueryObject, p_BQ: np.ndarray, geometry_ids: frozense
     return nearest
 
 
+def NearestSurface(query_object: QueryObject, p_BQ: np.ndarray, geometry_ids):
+    """The signed distance from ``p_BQ`` (in B) to the nearest of ``geometry_ids``, as
+    ``ComputeSignedDistanceToPoint`` gives it (``distance``, ``grad_W``, ...), or None where
+    none of them answers."""
+    return _nearest(query_object, np.asarray(p_BQ, dtype=float), frozenset(geometry_ids))
+
+
 def _averaged_gradient(query_object: QueryObject, p_BQ: np.ndarray, geometry_ids: frozenset,
                        directions: np.ndarray) -> Optional[np.ndarray]:
     """The signed distance's gradient at ``p_BQ`` as a central difference over the symmetric set
@@ -95,6 +108,53 @@ def _frame(origin: np.ndarray, x_axis: np.ndarray, z_axis: np.ndarray) -> RigidT
 
 
 _CROSS = np.vstack([np.eye(3), -np.eye(3)])
+
+
+def ExtentAlong(query_object: QueryObject, geometry_ids, direction: np.ndarray) -> tuple[float, float]:
+    """(lowest, highest) projection onto ``direction`` (unit, in B) of the geometries' oriented
+    bounding boxes (m): where the object lies along it. A geometry without a box (a half space)
+    raises :class:`NoGroundTruth`."""
+    heights = []
+    for geometry_id in geometry_ids:
+        obb = query_object.ComputeObbInWorld(geometry_id)
+        if obb is None:
+            raise NoGroundTruth(f"geometry {geometry_id} has no bounding box (a half space is unbounded)")
+        X_WB, half = obb.pose(), obb.half_width()
+        for sx in (-1, 1):
+            for sy in (-1, 1):
+                for sz in (-1, 1):
+                    corner = X_WB @ (half * np.array([sx, sy, sz]))
+                    heights.append(float(corner.dot(direction)))
+    if not heights:
+        raise NoGroundTruth("there is no geometry to bound")
+    return min(heights), max(heights)
+
+
+#: Sphere tracing stops this near the surface (m).
+_ON_RAY_SURFACE = 1e-7
+
+
+def FirstSurfaceAlong(query_object: QueryObject, geometry_ids, origin: np.ndarray, direction: np.ndarray,
+                      max_distance: float, max_steps: int = 500) -> Optional[np.ndarray]:
+    """The first point of the geometries' surface on the ray from ``origin`` along the unit
+    ``direction`` (in B), within ``max_distance`` (m): where the ray enters the object from
+    outside, or leaves it from inside. A ray cast by sphere tracing the signed distance (each
+    step as long as the distance to the nearest surface, so none is stepped over); None where
+    the ray meets no surface."""
+    ids = frozenset(geometry_ids)
+    origin, direction = np.asarray(origin, dtype=float), np.asarray(direction, dtype=float)
+    t = 0.0
+    for _ in range(max_steps):
+        point = origin + t * direction
+        hit = _nearest(query_object, point, ids)
+        if hit is None:
+            return None
+        if abs(hit.distance) < _ON_RAY_SURFACE:
+            return point
+        t += abs(hit.distance)
+        if t > max_distance:
+            return None
+    return None
 
 
 class SurfaceGroundTruth:
@@ -148,18 +208,7 @@ class EdgeGroundTruth:
         self._ring = np.outer(np.cos(angles), e1) + np.outer(np.sin(angles), e2)  # in the plane normal to n
 
     def _calc_slab(self, query_object: QueryObject) -> tuple[float, float, float]:
-        heights = []
-        for geometry_id in self._ids:
-            obb = query_object.ComputeObbInWorld(geometry_id)
-            if obb is None:
-                raise NoGroundTruth(f"geometry {geometry_id} has no bounding box (a half space has no edge)")
-            X_WB, half = obb.pose(), obb.half_width()
-            for sx in (-1, 1):
-                for sy in (-1, 1):
-                    for sz in (-1, 1):
-                        corner = X_WB @ (half * np.array([sx, sy, sz]))
-                        heights.append(float(corner.dot(self._n)))
-        top, bottom = max(heights), min(heights)
+        bottom, top = ExtentAlong(query_object, self._ids, self._n)
         depth = self._probe_depth if self._probe_depth is not None else min(0.01, 0.5 * (top - bottom))
         if not 0 < depth < top - bottom:
             raise NoGroundTruth(f"edge probe depth {depth * 1e3:.1f} mm is outside the object's "
@@ -193,6 +242,13 @@ class EdgeGroundTruth:
         if self._slab is None:
             self._slab = self._calc_slab(query_object)
         return self._slab[0]
+
+    def probe_height(self, query_object: QueryObject) -> float:
+        """The height along the up direction (m, in B) at which a sensor at or above the top
+        probes for the side wall: the probe depth (at most half the thickness) below the top."""
+        top = self.top_height(query_object)
+        _, bottom, depth = self._slab
+        return top - min(depth, 0.5 * (top - bottom))
 
     def _wall_normal(self, query_object: QueryObject, point: np.ndarray) -> Optional[np.ndarray]:
         """The averaged outward wall normal at ``point`` in the plane normal to n (module docstring)."""

@@ -1,7 +1,7 @@
 """``pbts collect``: shear-insensitive PoseNet training data, collected as on the real robot.
 
 For each sample the labelled pose F_P_S is drawn uniformly over the paper's ranges and an
-unlabelled displacement D over its ranges (``reference/paper_results.md``). The arm, driven
+unlabelled displacement D over its ranges (:data:`LABEL_RANGES`, :data:`DISPLACEMENT_RANGES`). The arm, driven
 through the station's ports exactly as the real IRB 120 would be, then
 
 1. moves above the touch pose and takes a frame out of contact (the skin relaxes);
@@ -23,11 +23,19 @@ take shares of the samples and the folder holds the same bytes for any split. ``
 sensor, mount and object parameters per sample (:mod:`~pbts_drake.experiments.randomisation`),
 recorded in extra ``dr_*`` columns.
 
+The drawn pose is pressed, and the label (the measured pose at capture) expressed, in a feature
+frame F located once per object, before anything starts, on the stimulus's collision geometry at
+its pose by the run-time ground truth's queries (:func:`FeatureFrames`), so that a label's z is
+the sensor's real depth below the real surface wherever the model frame is: for a surface where
+the model's +z axis meets it from above; for an edge (a prism, walls parallel to +z) on the rim
+above where the model's x-axis, the probe depth below the top, leaves the side wall. A stimulus
+where that finds nothing is refused with a ValueError naming it (docs/posenet.md lists the rules).
+
 The same procedure runs on the real rig: the station's driver and sensor are whatever the config
 names (e.g. ``!Irb120RapidDriver`` and ``!TactipCamera``), moved and read through the station's
-ports alone. The label is the measured sensor pose at capture in the feature frame of the
-stimulus (its model and pose, :func:`FeatureFrame`), so a real arm's positioning error does not
-enter the labels. A camera takes one frame per sample, at capture (a video file: the next frame).
+ports alone, and F is located on the stimulus's model (its SDF at its pose) as in simulation. The
+label is the measured pose, so a real arm's positioning error does not enter the labels. A camera
+takes one frame per sample, at capture (a video file: the next frame).
 """
 
 from __future__ import annotations
@@ -39,21 +47,28 @@ import io
 import json
 import logging
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Sequence
 
 import cv2
 import numpy as np
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+from pydrake.geometry import ProximityProperties, RoleAssign
 from pydrake.math import RigidTransform
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
 from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
 
 import pbts_drake
 from pbts_drake.learning import MEASURED_COLUMNS, SKIN_COLUMNS
 from pbts_drake.experiments.randomisation import SPHERE_FILES, ParseRandomisation, Randomisation, SampleVariant
 from pbts_drake.experiments.stop_request import Interrupted, StopRequest
+from pbts_drake.ground_truth import (EdgeGroundTruth, ExtentAlong, FirstSurfaceAlong, NearestSurface, NoGroundTruth,
+                                     SurfaceGroundTruth)
 from pbts_drake.outputs import OpenForAppend, ReplaceFile, WriteAtomically
-from pbts_drake.paths import scenarios_file
-from pbts_drake.pose import COLUMN_SUFFIXES, COMPONENTS, PREDICTED_COMPONENTS, from_transform, to_transform
+from pbts_drake.paths import AddModelsFrom, scenarios_file
+from pbts_drake.pose import (COLUMN_SUFFIXES, COMPONENTS, PREDICTED_COMPONENTS, format_pose6, from_transform,
+                             to_transform)
 from pbts_drake.scenario import Irb120SimDriver, LoadScenario, ObjectSpec, StationConfig
 from pbts_drake.sensor.config import SimTactip
 from pbts_drake.station import MakeStation, StationDriver, StationSensor
@@ -78,9 +93,6 @@ POSE_COLUMNS = ["index", "image"] + list(COLUMN_SUFFIXES) + [f"d{s}" for s in CO
 #: printed digit, and any sharding over workers gives the same bytes). A collection resumes only into
 #: a folder of the same version.
 DATASET_VERSION = "5"
-#: The feature frame of a known stimulus's edge, in its model frame (mm, deg); another stimulus's
-#: edge feature frame is its model frame (origin on the edge, x the outward edge normal).
-EDGE_FEATURE_IN_MODEL = {"package://pbts_drake/objects/disk.sdf": [55.0, 0.0, 0.0, 0.0, 0.0, 0.0]}
 
 
 def LabelColumns(simulated_sensor: bool, randomisation: Optional[Randomisation] = None) -> list[str]:
@@ -132,14 +144,152 @@ def CollectionStation(feature: str, curved: bool = False) -> StationConfig:
     return station.validate()
 
 
-def FeatureFrame(station: StationConfig, feature: str, object_index: int = 0) -> RigidTransform:
-    """X_BF of the feature the data are taken on: an object's model frame (the disk's top-face
-    centre, a sphere's apex) for the surface, or the disk's rim at +x for the edge."""
-    spec = station.objects[object_index]
+#: The surface probe starts this far above the object's highest point (m).
+PROBE_CLEARANCE_M = 0.01
+#: The surface frame is the ground truth's for a point this far above where the probe meets the
+#: surface (m): off the surface, where the signed distance's gradient is the nearest point's normal.
+SURFACE_STANDOFF_M = 1e-4
+#: A surface frame tilted further than this from the model's +z (deg) is refused: the probe grazed
+#: a side of the object.
+MAX_SURFACE_TILT_DEG = 60.0
+#: The edge's side wall must be parallel to the model's +z to this (|grad . n|, the ground truth's
+#: own limit), from this far outside the wall (m).
+WALL_PARALLEL_TOLERANCE = 1e-3
+WALL_CHECK_OFFSET_M = 5e-4
+#: An edge stimulus's model origin may lie this far outside its rim (m): traced back along -x.
+EDGE_TRACE_BACK_M = 0.005
+#: Feature frames recorded in meta.json agree on resume to this (mm, deg).
+FRAME_RESUME_TOLERANCE = 1e-3
+
+
+class StimulusGeometry:
+    """The station's objects alone, welded at their poses in a SceneGraph of their own: their
+    collision geometry, queried to locate the feature frames before a station (and so a robot)
+    is started. The same files and poses as the station's objects; their proximity properties
+    are dropped (signed distances need none), so that no hydroelastic mesh is kept or copied."""
+
+    def __init__(self, objects: Sequence[ObjectSpec]):
+        builder = DiagramBuilder()
+        plant, scene_graph = AddMultibodyPlantSceneGraph(builder, 0.0)
+        self.ids = []
+        for i, spec in enumerate(objects):
+            models = AddModelsFrom(Parser(plant, f"object_{i}"), spec.file, f"object {i}")
+            if len(models) != 1:
+                raise ValueError(f"object file {spec.file!r} must hold exactly one model, it holds {len(models)}")
+            plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("__model__", models[0]), to_transform(spec.pose))
+            bodies = [plant.get_body(b) for b in plant.GetBodyIndices(models[0])]
+            ids = [g for body in bodies for g in plant.GetCollisionGeometriesForBody(body)]
+            for geometry_id in ids:
+                scene_graph.AssignRole(plant.get_source_id(), geometry_id, ProximityProperties(), RoleAssign.kReplace)
+            self.ids.append(ids)
+        plant.Finalize()
+        self._diagram = builder.Build()
+        self._context = self._diagram.CreateDefaultContext()  # the query object lives as long as this
+        self.query = scene_graph.get_query_output_port().Eval(scene_graph.GetMyContextFromRoot(self._context))
+
+
+def _name(spec: ObjectSpec, index: int) -> str:
+    return f"object {index} ({spec.file} at {format_pose6(spec.pose, 1)})"
+
+
+def LocateFeatureFrame(geometry: StimulusGeometry, spec: ObjectSpec, index: int, feature: str) -> RigidTransform:
+    """X_BF of the feature samples are taken on, found on object ``index``'s collision geometry
+    (see :func:`FeatureFrames`); a ValueError naming the object where it cannot be found."""
+    name = _name(spec, index)
+    if spec.motion is not None:
+        raise ValueError(f"{name} moves: a collection's stimulus must stand still (its labels are in a frame "
+                         "located on it once)")
+    query, ids = geometry.query, geometry.ids[index]
     X_BO = to_transform(spec.pose)
-    if feature == "surface":
-        return X_BO
-    return X_BO @ to_transform(EDGE_FEATURE_IN_MODEL.get(spec.file, [0.0] * 6))
+    try:
+        if feature == "surface":
+            return _locate_surface(query, ids, X_BO, name)
+        return _locate_edge(query, ids, X_BO, name)
+    except NoGroundTruth as e:
+        raise ValueError(f"{name}: no {feature} frame can be located on it: {e}") from None
+
+
+def _locate_surface(query, ids, X_BO: RigidTransform, name: str) -> RigidTransform:
+    R_BO, o = X_BO.rotation(), X_BO.translation()
+    up = R_BO.col(2)
+    truth = SurfaceGroundTruth(ids)
+    low, high = ExtentAlong(query, ids, up)
+    start = o + (high + PROBE_CLEARANCE_M - o.dot(up)) * up
+    hit = FirstSurfaceAlong(query, ids, start, -up, high - low + 2 * PROBE_CLEARANCE_M)
+    if hit is None:
+        raise ValueError(f"{name}: no surface to collect on: its model's +z axis through its origin meets none of "
+                         "its geometry (a surface stimulus is pressed where that axis meets it from above)")
+    X_BF = truth.CalcContactFrame(query, RigidTransform(R_BO, hit + SURFACE_STANDOFF_M * up))
+    if X_BF is None:
+        raise ValueError(f"{name}: the surface ground truth gives no normal at {np.round(hit * 1e3, 2)} mm, where "
+                         "its model's +z axis meets it")
+    tilt = np.degrees(np.arccos(np.clip(X_BF.rotation().col(2).dot(up), -1.0, 1.0)))
+    if tilt > MAX_SURFACE_TILT_DEG:
+        raise ValueError(f"{name}: the surface its model's +z axis meets at {np.round(hit * 1e3, 2)} mm is tilted "
+                         f"{tilt:.0f} deg from that axis (at most {MAX_SURFACE_TILT_DEG:g}): the axis grazes a side")
+    return X_BF
+
+
+def _locate_edge(query, ids, X_BO: RigidTransform, name: str) -> RigidTransform:
+    R_BO, o = X_BO.rotation(), X_BO.translation()
+    n, x = R_BO.col(2), R_BO.col(0)
+    truth = EdgeGroundTruth(ids, n)
+    top, probe = truth.top_height(query), truth.probe_height(query)
+    start = o + (probe - o.dot(n)) * n  # the model's origin, at the probe depth below the top
+    nearest = NearestSurface(query, start, ids)
+    if nearest is None:
+        raise ValueError(f"{name}: it has no geometry to find its edge on")
+    depth_mm = (top - probe) * 1e3
+    if nearest.distance > EDGE_TRACE_BACK_M:
+        raise ValueError(f"{name}: no edge to collect on: {depth_mm:.1f} mm below its top its model's origin is "
+                         f"{nearest.distance * 1e3:.1f} mm outside it (an edge stimulus's model origin is over its top "
+                         f"face, or on its rim or at most {EDGE_TRACE_BACK_M * 1e3:g} mm outside, +x the outward edge "
+                         "normal)")
+    if nearest.distance <= 0:  # inside (or on the wall): the wall is where +x leaves the object
+        lows, highs = zip(*(ExtentAlong(query, ids, R_BO.col(k)) for k in range(3)))
+        wall = FirstSurfaceAlong(query, ids, start, x, float(np.linalg.norm(np.subtract(highs, lows))))
+    else:  # just outside: where -x enters it
+        wall = FirstSurfaceAlong(query, ids, start, -x, EDGE_TRACE_BACK_M)
+    if wall is None:
+        raise ValueError(f"{name}: no edge to collect on: its model's x-axis {depth_mm:.1f} mm below its top meets "
+                         "no side wall (an edge stimulus's model origin is over its top face, or on or just outside "
+                         "its rim, +x the outward edge normal)")
+    X_BF = truth.CalcContactFrame(query, RigidTransform(R_BO, wall + (top - wall.dot(n)) * n))
+    if X_BF is None:
+        raise ValueError(f"{name}: the edge ground truth finds no rim above {np.round(wall * 1e3, 2)} mm, where "
+                         "its model's x-axis leaves the side wall")
+    outside = NearestSurface(query, wall + WALL_CHECK_OFFSET_M * X_BF.rotation().col(0), ids)
+    slope = abs(np.asarray(outside.grad_W).reshape(3).dot(n))
+    if slope > WALL_PARALLEL_TOLERANCE:
+        raise ValueError(f"{name}: where its model's x-axis, {depth_mm:.1f} mm below its top, leaves it (at "
+                         f"{np.round(wall * 1e3, 2)} mm) there is no side wall parallel to its model's +z (the surface "
+                         f"is tilted {np.degrees(np.arcsin(min(1.0, slope))):.1f} deg towards it): an edge stimulus "
+                         "is a prism, side walls parallel to +z")
+    return X_BF
+
+
+def FeatureFrames(station: StationConfig, feature: str) -> list[RigidTransform]:
+    """X_BF of the features samples are taken on, located on the station's objects' geometry:
+    every object's surface (the surface ground truth's frame where the model's +z axis through its
+    origin, cast down from above, meets it) or the first object's edge (the edge ground truth's
+    frame on the rim above where the model's x-axis, the probe depth below the top, leaves the
+    side wall; the origin over the top, on the rim or up to 5 mm outside it). A stimulus on which
+    they cannot be found is refused with a ValueError naming it."""
+    if feature not in LABEL_RANGES:
+        raise ValueError(f"unknown feature {feature!r}; expected 'surface' or 'edge'")
+    if not station.objects:
+        raise ValueError("the collection station has no object to collect on")
+    objects = station.objects if feature == "surface" else station.objects[:1]
+    geometry = StimulusGeometry(objects)
+    return [LocateFeatureFrame(geometry, spec, i, feature) for i, spec in enumerate(objects)]
+
+
+def FeatureFrame(station: StationConfig, feature: str, object_index: int = 0) -> RigidTransform:
+    """X_BF of the feature of object ``object_index`` (see :func:`FeatureFrames`): the disk's
+    top-face centre or a sphere's apex for the surface, the disk's rim at +x for the edge."""
+    if feature == "edge" and object_index != 0:
+        raise ValueError(f"the edge is the first object's: there is no edge frame of object {object_index}")
+    return FeatureFrames(station, feature)[object_index]
 
 
 #: How near the measured pose must come to a command for a move to be done: the simulated arm
@@ -288,7 +438,42 @@ def _sensor_meta(station: StationConfig) -> dict:
 
 
 def _comparable(meta: dict) -> dict:
-    return {k: v for k, v in meta.items() if k not in ("samples", "version")}
+    return {k: v for k, v in meta.items() if k not in ("samples", "version", "feature_frames")}
+
+
+def _frame_record(X_BF: RigidTransform) -> list[float]:
+    """A feature frame as meta.json records it: X_BF as a paper 6-vector (mm, deg)."""
+    return [round(float(v), 6) + 0.0 for v in from_transform(X_BF)]
+
+
+def _check_resumed_frames(previous: dict, frames: list[RigidTransform], out_dir: Path, columns: list[str],
+                          job: CollectJob, station: StationConfig) -> None:
+    """A collection resumes only into a folder whose labels are in the same feature frames: those
+    its meta.json records or, in a folder written before frames were located on the geometry
+    (none recorded), those in which its rows' measured poses give their labels."""
+    recorded = previous.get("feature_frames")
+    located = [_frame_record(X) for X in frames]
+    if recorded is not None:
+        if len(recorded) != len(located) or not np.allclose(recorded, located, atol=FRAME_RESUME_TOLERANCE):
+            raise ValueError(f"{out_dir} holds labels in other feature frames ({recorded} against {located} "
+                             "located on the stimulus now, mm and deg in B); use another --out")
+        return
+    labels = out_dir / "labels.csv"
+    if not labels.exists():
+        return
+    with open(labels, newline="") as f:
+        rows = [row for row in list(csv.reader(f))[1:] if len(row) == len(columns)]
+    measured = [columns.index(c) for c in MEASURED_COLUMNS]
+    for row in rows:
+        index = int(row[0])
+        X_BF = frames[_sample_object(job, station, index, job.variant(index), len(frames))]
+        label = np.array([float(v) for v in row[2:8]])
+        expected = from_transform(X_BF.inverse() @ to_transform([float(row[k]) for k in measured]))
+        if not np.allclose(label, expected, atol=FRAME_RESUME_TOLERANCE):
+            raise ValueError(f"{out_dir} was collected with its labels in another feature frame than the one "
+                             f"located on the stimulus's geometry (sample {index}: {np.round(label, 3).tolist()} "
+                             f"against {np.round(expected, 3).tolist()}): an earlier version labelled in the "
+                             "model frame; use another --out")
 
 
 def _completed(out_dir: Path, columns: list[str]) -> int:
@@ -322,9 +507,18 @@ class CollectJob:
     displacement: bool
     station_yaml: str
     randomisation: Optional[Randomisation] = None
+    #: The located feature frames X_BF (each its 3x4 matrix, row by row), so that workers need not
+    #: locate them again; empty: each worker locates them (:func:`FeatureFrames`).
+    frames: tuple[tuple[float, ...], ...] = ()
 
     def station(self) -> StationConfig:
         return yaml_load_typed(schema=StationConfig, data=self.station_yaml)
+
+    def feature_frames(self, station: StationConfig) -> list[RigidTransform]:
+        """X_BF of the features samples are taken on (those located when the job was made)."""
+        if not self.frames:
+            return FeatureFrames(station, self.feature)
+        return [RigidTransform(np.reshape(X, (3, 4))) for X in self.frames]
 
     def variant(self, index: int) -> SampleVariant:
         return self.randomisation.draw(self.seed, index) if self.randomisation is not None else SampleVariant()
@@ -338,11 +532,7 @@ def TakeSample(rig: _Station, job: CollectJob, station: StationConfig, frames: l
     :func:`~pbts_drake.experiments.randomisation.MountError`) misplaces the sensor on the flange."""
     feature, seed = job.feature, job.seed
     label, shift = SamplePoses(feature, seed, index, job.displacement)
-    if variant.curvature is not None:
-        object_index = _object_of_radius(station, variant.curvature)
-    else:
-        object_index = SampleObject(seed, index, len(frames))
-    X_BF = frames[object_index]
+    X_BF = frames[_sample_object(job, station, index, variant, len(frames))]
     up = X_BF.rotation().col(2)
     X_SStrue = mount_error if mount_error is not None else RigidTransform()
     rig.reset()  # a simulated station: from its initial state
@@ -369,6 +559,13 @@ def TakeSample(rig: _Station, job: CollectJob, station: StationConfig, frames: l
     return index, cv2.imencode(".png", frame.tactile_image)[1].tobytes(), row
 
 
+def _sample_object(job: CollectJob, station: StationConfig, index: int, variant: SampleVariant, n_frames: int) -> int:
+    """Which of the station's objects (feature frames) sample ``index`` is taken on."""
+    if variant.curvature is not None:
+        return _object_of_radius(station, variant.curvature)
+    return SampleObject(job.seed, index, n_frames)
+
+
 def _object_of_radius(station: StationConfig, radius: float) -> int:
     """The station's object of a randomised curvature: the disk (radius 0) or a shipped sphere."""
     file = "package://pbts_drake/objects/disk.sdf" if radius == 0 else SPHERE_FILES[radius]
@@ -376,13 +573,6 @@ def _object_of_radius(station: StationConfig, radius: float) -> int:
         if spec.file == file:
             return i
     raise ValueError(f"the collection station has no object {file} for the curvature radius {radius:g} mm")
-
-
-def FeatureFrames(station: StationConfig, feature: str) -> list[RigidTransform]:
-    """The feature frames samples are taken on: every object's for the surface, the disk's rim for
-    the edge."""
-    n_objects = len(station.objects) if feature == "surface" else 1
-    return [FeatureFrame(station, feature, i) for i in range(n_objects)]
 
 
 def _write(results, out_dir: Path, columns: list[str], start: int, samples: int, feature: str, progress: bool,
@@ -425,7 +615,8 @@ def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacemen
     """Collects (or resumes collecting) ``samples`` labelled tactile images into ``out_dir``.
 
     ``station`` is the bench (default :func:`CollectionStation`). Surface samples are spread at
-    random over its objects (each touched at its model frame); ``curved`` uses
+    random over its objects (each in the frame located on its geometry, :func:`FeatureFrames`,
+    which refuses a stimulus it cannot locate before anything starts); ``curved`` uses
     :func:`CollectionStation` with the curved objects. ``workers`` local processes (or, ``ray``, a
     Ray cluster's actors: ``"local"`` starts one, else its address) each take a share of the
     samples on a station of their own; the data are the same bytes for any split. ``randomise``
@@ -459,10 +650,15 @@ def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacemen
             any(station.mount.mounting_offset) or any(station.mount.tcp_calibration)):
         raise ValueError("mounting randomisation draws the sensor's mounting error: the station's mount must be "
                          "nominal (mounting_offset and tcp_calibration zero)")
+    frames = FeatureFrames(station, feature)  # a stimulus it cannot locate is refused before anything starts
     out_dir = Path(out_dir)
     (out_dir / "images").mkdir(parents=True, exist_ok=True)
     meta = _meta(feature, samples, seed, displacement, station) | (
-        {"randomisation": randomisation.meta()} if randomisation is not None else {})
+        {"randomisation": randomisation.meta()} if randomisation is not None else {}) | {
+        "feature_frames": [_frame_record(X) for X in frames]}
+    columns = LabelColumns(station.simulated_sensor, randomisation)
+    job = CollectJob(feature, seed, displacement, yaml_dump_typed(station), randomisation,
+                     tuple(tuple(float(v) for v in X.GetAsMatrix34().ravel()) for X in frames))
     meta_path = out_dir / "meta.json"
     if meta_path.exists():
         previous = json.loads(meta_path.read_text())
@@ -470,7 +666,7 @@ def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacemen
             raise ValueError(f"{out_dir} holds a different collection (feature, seed, ranges, sensor or dataset "
                              f"version {previous.get('dataset_version', '1')} against {DATASET_VERSION} differ); "
                              "use another --out")
-    columns = LabelColumns(station.simulated_sensor, randomisation)
+        _check_resumed_frames(previous, frames, out_dir, columns, job, station)
     start = _completed(out_dir, columns)
     WriteAtomically(meta_path, json.dumps(meta, indent=2))
     if start >= samples:
@@ -480,7 +676,6 @@ def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacemen
         logger.info("resuming %s at sample %d of %d", out_dir, start, samples)
     from pbts_drake.experiments.collect_workers import TakeSamples
 
-    job = CollectJob(feature, seed, displacement, yaml_dump_typed(station), randomisation)
     with StopRequest() as stop:
         results = TakeSamples(job, range(start, samples), workers=workers, ray=ray)
         try:

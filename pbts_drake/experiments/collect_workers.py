@@ -21,7 +21,7 @@ from typing import Iterator, Optional, Sequence
 
 from pydrake.math import RigidTransform
 
-from pbts_drake.experiments.collect import CollectJob, FeatureFrames, TakeSample, _Station
+from pbts_drake.experiments.collect import CollectJob, TakeSample, _Station
 from pbts_drake.experiments.randomisation import MountError, SampleVariant
 
 logger = logging.getLogger(__name__)
@@ -41,7 +41,7 @@ class SampleTaker:
     def __init__(self, job: CollectJob):
         self.job = job
         self.station = job.station()
-        self.frames = FeatureFrames(self.station, job.feature)
+        self.frames = job.feature_frames(self.station)
         self._rigs: "collections.OrderedDict[tuple, _Station]" = collections.OrderedDict()
         self._X_tool0_S: Optional[RigidTransform] = None
 
