@@ -81,8 +81,8 @@ def ResolveNetworkFolder(name: Union[str, Path], base: Union[str, Path, None] = 
         return path
     if "/" not in text and (models_dir() / text).is_dir():
         return models_dir() / text
-    raise ValueError(f"no network folder {text!r} ({path.absolute()} is not a folder); give a trained model's "
-                     f"folder or a shipped network's name ({', '.join(shipped_networks())})")
+    raise ValueError(f"no network folder {text!r}: {path.absolute()} does not exist or is not a folder; give a "
+                     f"trained model's folder or a shipped network's name ({', '.join(shipped_networks())})")
 
 
 @functools.cache

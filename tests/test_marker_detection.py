@@ -3,6 +3,7 @@ pixels, a real 331-pin frame, and bad input."""
 
 import dataclasses
 import math
+import os
 from pathlib import Path
 
 import cv2
@@ -15,7 +16,8 @@ from pbts_drake.sensor.markers import MarkerDetectionConfig, detect_markers
 from pbts_drake.sensor.rig import TactipRig, poses
 
 DISK = ObjectSpec("package://pbts_drake/objects/disk.sdf", [0, 0, 0, 0, 0, 0])  # top face at z = 0, radius 55 mm
-REAL_FRAME = Path("/work/shared/reference/real_tactip/raw_tactile_image.png")
+#: A real TacTip camera frame (640x480 grey) to check the detection on, if the environment names one.
+REAL_FRAME = os.environ.get("PBTS_REAL_TACTIP_FRAME", "")
 REST, PRESS, TILT, EDGE = [0, 0, 10, 0, 0, 0], [0, 0, -3, 0, 0, 0], [0, 0, -3, 10, 0, 0], [55, 0, -3, 0, 0, 0]
 
 
@@ -80,8 +82,8 @@ def test_sub_pixel_centroids_in_the_simulators_pixel_convention():
 
 @pytest.fixture(scope="module")
 def real_frame():
-    if not REAL_FRAME.exists():
-        pytest.skip(f"reference frame {REAL_FRAME} is absent")
+    if not REAL_FRAME or not Path(REAL_FRAME).is_file():
+        pytest.skip("no real TacTip frame: set PBTS_REAL_TACTIP_FRAME to one (640x480 grey PNG)")
     image = cv2.imread(str(REAL_FRAME), cv2.IMREAD_GRAYSCALE)
     assert image is not None and image.shape == (480, 640)
     return image

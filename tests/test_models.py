@@ -14,7 +14,7 @@ from pydrake.systems.framework import DiagramBuilder
 
 SDF_DIR = Path(str(files("pbts_drake.sdf")))
 
-# reference/irb120.md: (axis, lower deg, upper deg, max speed deg/s).
+# ABB's published IRB 120 data: (axis, lower deg, upper deg, max speed deg/s).
 IRB120_JOINTS = {
     "joint_1": ([0, 0, 1], -165, 165, 250),
     "joint_2": ([0, 1, 0], -110, 110, 250),

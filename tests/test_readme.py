@@ -117,6 +117,25 @@ def test_relative_links_resolve(doc: Path):
     targets = relative_file_targets(doc.read_text())
     missing = [t for t in targets if not (doc.parent / t).exists()]
     assert not missing, f"{doc.relative_to(REPO)} links to files that do not exist: {missing}"
+    outside = [t for t in targets if not (doc.parent / t).resolve().is_relative_to(REPO)]
+    assert not outside, f"{doc.relative_to(REPO)} links outside the repository (dead in a clone): {outside}"
+
+
+def test_no_file_refers_to_the_folder_beside_the_repository():
+    """A clone has nothing beside it: no tracked file names the developers' shared folder."""
+    import subprocess
+
+    names = ("..", "/shared/"), ("/work", "/shared")
+    needles = ["".join(parts) for parts in names]
+    files = subprocess.run(["git", "ls-files"], cwd=REPO, capture_output=True, text=True, check=True).stdout.split()
+    hits = []
+    for name in files:
+        path = REPO / name
+        if path.suffix in (".png", ".pt", ".obj", ".avi", ".safetensors") or not path.is_file():
+            continue
+        text = path.read_text(errors="replace")
+        hits += [f"{name}: {needle}" for needle in needles if needle in text]
+    assert not hits, hits
 
 
 def test_docs_are_linked():

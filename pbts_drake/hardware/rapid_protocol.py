@@ -2,8 +2,8 @@
 
 This module has no Drake import (stdlib and numpy only), so it can be used, and tested, on its own.
 
-The wire format (``reference/abb_rapid_protocol.md``)
------------------------------------------------------
+The wire format
+---------------
 - TCP, server port 5000 by default.
 - A request is a big-endian ``uint16`` command code followed by big-endian ``float32`` parameters
   (``set_zone`` alone has a ``uint16`` flag before its three floats).
