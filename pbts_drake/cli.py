@@ -381,7 +381,7 @@ def _serve_until_enter(meshcat) -> None:
     print(f"Meshcat is still serving {meshcat.web_url()}: press Enter to close it", flush=True)
     try:
         input()
-    except (EOFError, KeyboardInterrupt):
+    except (EOFError, KeyboardInterrupt, OSError):  # no input to wait for (e.g. < /dev/null)
         pass
 
 

@@ -371,6 +371,7 @@ def search(train_set: TactileDataset, val_set: TactileDataset, base_config: Pose
     rdb = open_storage(storage, heartbeat_s)
     out_dir = Path(out_dir) if out_dir is not None else DEFAULT_FOLDER / study_name
     out_dir.mkdir(parents=True, exist_ok=True)
+    _claim_trial_folder(out_dir, storage, study_name)
 
     study = optuna.create_study(study_name=study_name, storage=rdb, load_if_exists=True, direction="minimize")
     study.set_user_attr("feature", train_set.feature)
@@ -392,6 +393,30 @@ def search(train_set: TactileDataset, val_set: TactileDataset, base_config: Pose
     else:
         _run_workers(job, workers)
     return _summary(study_name, storage, rdb, base_config, train_set.feature, out_dir)
+
+
+#: The file of a search's folder that names the study whose trials it holds.
+STUDY_FILE = "study.json"
+
+
+def _claim_trial_folder(out_dir: Path, storage: str, study_name: str) -> None:
+    """Trial folders are numbered by their study: a folder holds one study's. A folder that holds
+    another study's (the same name in another storage, say) is refused before a trial runs."""
+    from pbts_drake.outputs import WriteAtomically
+
+    claim = {"study": study_name, "storage": _database_url(storage).render_as_string(hide_password=True)}
+    path = out_dir / STUDY_FILE
+    if path.exists():
+        try:
+            held = json.loads(path.read_text())
+        except (OSError, ValueError) as e:
+            raise ValueError(f"search: cannot read {path}: {e}") from None
+        if held != claim:
+            raise ValueError(f"search: {out_dir} holds the trials of study {held.get('study')!r} in "
+                             f"{held.get('storage')}, not of {study_name!r} in {claim['storage']}: give this "
+                             "search another --out (or --study)")
+        return
+    WriteAtomically(path, json.dumps(claim, indent=2) + "\n")
 
 
 def _summary(study_name, storage, rdb, base_config, feature, out_dir) -> dict:
