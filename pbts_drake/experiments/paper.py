@@ -28,7 +28,7 @@ from typing import Callable, Optional
 import numpy as np
 from pydrake.common.yaml import yaml_dump_typed
 
-from pbts_drake.outputs import PrepareRunFolder, WriteAtomically
+from pbts_drake.outputs import PrepareRunFolder, RefuseEarlierRun, WriteAtomically
 from pbts_drake.paths import scenarios_file
 from pbts_drake.pose import COMPONENTS, PREDICTED_COMPONENTS, UNITS
 from pbts_drake.scenario import LoadScenario, Scenario
@@ -474,4 +474,7 @@ def RunExperiment(name: str, ctx: Context) -> dict:
 def RunExperiments(names: list[str], ctx: Context) -> dict[str, dict]:
     """Runs each of ``names`` (``all``: every one of the paper's) in turn."""
     names = [n for n, e in EXPERIMENTS.items() if not e.beyond_paper] if names == ["all"] else names
+    if not ctx.overwrite:  # an earlier result is refused before any experiment runs, not after some
+        for name in names:
+            RefuseEarlierRun(ctx.out_dir / name, ["results.json"])
     return {name: RunExperiment(name, ctx) for name in names}

@@ -319,7 +319,8 @@ def run_train(args: argparse.Namespace) -> int:
 
 def add_evaluate_model_arguments(p: argparse.ArgumentParser) -> None:
     """Arguments of ``pbts evaluate-model`` (a trained PoseNet on a test dataset)."""
-    p.add_argument("--model", type=Path, required=True, help="trained model folder")
+    p.add_argument("--model", required=True,
+                   help="trained model: a folder, a shipped network's name or package://pbts_drake/models/NAME")
     p.add_argument("--data", type=Path, required=True, help="test dataset folder")
     p.add_argument("--out", type=Path, help="folder for metrics.json and predictions.png (default MODEL/test)")
     p.add_argument("--device", choices=["cpu", "cuda", "auto"], default="cpu", help="torch device (default cpu)")
@@ -346,7 +347,14 @@ def _evaluate(model_dir: Path, data_dir: Path, out_dir: Path, device: str, overw
 
 def run_evaluate_model(args: argparse.Namespace) -> int:
     """``pbts evaluate-model``: test MAE beside the paper's; returns the exit status."""
-    return _evaluate(args.model, args.data, args.out or args.model / "test", args.device, args.overwrite)
+    from pbts_drake.paths import ResolveNetworkFolder
+
+    try:
+        model = ResolveNetworkFolder(args.model)
+    except ValueError as e:
+        print(f"pbts evaluate-model: {e}", file=sys.stderr)
+        return 2
+    return _evaluate(model, args.data, args.out or model / "test", args.device, args.overwrite)
 
 
 def add_search_arguments(p: argparse.ArgumentParser) -> None:
