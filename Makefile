@@ -1,34 +1,59 @@
-# Set-up and the two entry points. Both create .venv if missing and install the project into it.
+# Set-up and the two entry points. Both create .venv if missing and install into it what they need:
+# `make demo` the package and its run-time dependencies; `make test` also the dev extra (pytest and
+# the tests' own needs) and the scale extra (Ray, PostgreSQL's driver: docs/scaling.md), so that
+# the scale-out's tests run too.
 PYTHON ?= python3.11
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.pbts-installed
+TEST_STAMP := $(VENV)/.pbts-test-installed
 
-.PHONY: demo test bench experiments sysdeps install clean egm-proto
+# PyTorch's CPU build, asked for by name (+cpu) from PyTorch's CPU index: PyPI's torch is the CUDA
+# build, some GB more. It is installed first, alone (--no-deps: its dependencies come with the
+# project's, from the usual index), so that only "torch" is looked up on TORCH_INDEX. One retry
+# rather than pip's five: where that index cannot be reached (offline, the wheel in pip's
+# find-links) pip moves on after a second and one warning, not ten seconds of them.
+TORCH_VERSION ?= 2.13.0
+TORCH_INDEX ?= https://download.pytorch.org/whl/cpu
+TORCH_PIP_OPTIONS ?= --retries 1 --timeout 30
+# pytest's workers: the suite on every core (pytest-xdist, in the dev extra); -n 0 runs it in one process.
+PYTEST_WORKERS ?= auto
+
+.PHONY: demo test bench experiments sysdeps sysdeps-demo install install-test clean egm-proto
 
 $(PY):
 	$(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
 
-# torch is pinned first so that pip takes the CPU wheel, not a CUDA build.
 $(STAMP): pyproject.toml | $(PY)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q "torch==2.13.0"
-	$(PY) -m pip install -q -e ".[dev]"
+	$(PY) -m pip install -q $(TORCH_PIP_OPTIONS) --no-deps --extra-index-url $(TORCH_INDEX) "torch==$(TORCH_VERSION)+cpu"
+	$(PY) -m pip install -q -e .
 	touch $(STAMP)
+
+$(TEST_STAMP): $(STAMP)
+	$(PY) -m pip install -q -e ".[dev,scale]"
+	touch $(TEST_STAMP)
 
 install: $(STAMP)
 
-# Optional system packages: Graphviz (diagram SVG), Chromium (Meshcat screenshot test), EGL (rendering).
-sysdeps:
-	-bash scripts/install-system-deps.sh
+install-test: $(TEST_STAMP)
 
-demo: $(STAMP) sysdeps
+# Optional system packages: Graphviz (diagram SVG) and EGL (rendering) for the demo; for the tests
+# also Chromium (Meshcat screenshot test) and PostgreSQL (distributed search tests).
+sysdeps-demo:
+	-bash scripts/install-system-deps.sh demo
+
+sysdeps:
+	-bash scripts/install-system-deps.sh test
+
+demo: $(STAMP) sysdeps-demo
 	$(VENV)/bin/pbts demo --out runs/demo --overwrite
 
-test: $(STAMP) sysdeps
-	$(PY) -m pytest -q
+test: $(TEST_STAMP) sysdeps
+	$(PY) -m pytest -q -n $(PYTEST_WORKERS)
 
-# The paper's experiments, and docs/results.md from them (about 15 minutes on 2 cores).
+# The paper's experiments, and docs/results.md from them (about 10 minutes: docs/results.md gives
+# the last run's time, 9.6 min).
 experiments: $(STAMP)
 	$(VENV)/bin/pbts experiment all --out runs/experiments --overwrite --report docs/results.md
 

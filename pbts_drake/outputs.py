@@ -7,14 +7,21 @@ files are removed first (a symlink is removed, never its target). New files are 
 (:func:`OpenForAppend`), so a link planted at an output path is refused or removed, never
 followed; a file written whole (:func:`WriteAtomically`) goes to a temporary file that is
 renamed over its name, so a reader never sees half of it.
+
+Every file is created with mode 0666 less the user's umask (or the folder's default ACL), as a
+plain ``open(path, "w")`` would: the temporary file of :func:`WriteAtomically` too (not the 0600 of
+``tempfile.mkstemp``), since it becomes the output.
 """
 
 from __future__ import annotations
 
 import os
-import tempfile
+import secrets
 from pathlib import Path
 from typing import IO, Iterable, Union
+
+#: The mode files are created with, before the umask: a plain open()'s.
+FILE_MODE = 0o666
 
 
 class OutputExistsError(ValueError):
@@ -71,7 +78,7 @@ def OpenNew(path: Union[str, Path], binary: bool = False) -> IO:
     """Opens a new file for writing; refuses an existing file or link (never follows it)."""
     path = Path(path)
     try:
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, FILE_MODE)
     except FileExistsError:
         raise OutputExistsError(f"{path} already exists; nothing was written through it") from None
     except OSError as e:
@@ -83,7 +90,7 @@ def OpenForAppend(path: Union[str, Path]) -> IO:
     """Opens a text file to append to (created if missing); refuses a link (never follows it)."""
     path = Path(path)
     try:
-        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW, FILE_MODE)
     except OSError as e:
         raise ValueError(f"cannot append to {path}: {e.strerror}") from None
     return os.fdopen(fd, "a", newline="")
@@ -99,12 +106,24 @@ def ReplaceFile(path: Union[str, Path], data: bytes) -> Path:
     return path
 
 
+def _CreateTemporary(path: Path) -> tuple[int, Path]:
+    """A new hidden file next to ``path`` (``.NAME.RANDOM.tmp``), created as :func:`OpenNew`
+    creates files (mode 0666 less the umask); its descriptor and path."""
+    for _ in range(100):
+        temporary = path.parent / f".{path.name}.{secrets.token_hex(4)}.tmp"
+        try:
+            return os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, FILE_MODE), temporary
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"no free temporary name next to {path}")
+
+
 def WriteAtomically(path: Union[str, Path], data: Union[str, bytes]) -> Path:
     """Writes ``data`` to ``path`` whole: a temporary file in the same folder, renamed over ``path``
-    (a link at ``path`` is replaced, not followed)."""
+    (a link at ``path`` is replaced, not followed). The file's mode follows the umask, as open()'s."""
     path = Path(path)
     binary = isinstance(data, bytes)
-    fd, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, temporary = _CreateTemporary(path)
     try:
         with os.fdopen(fd, "wb" if binary else "w") as f:
             f.write(data)

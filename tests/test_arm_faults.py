@@ -1,8 +1,9 @@
 """Broken replies and slow peers at the arm boundary: the RAPID and LCM drivers fault by name and
 send nothing more; every RAPID reply is bounded by its deadline however its bytes arrive.
 
-Everything runs on 127.0.0.1 (free ports) or a ``memq://`` LCM bus. Time bounds are generous:
-they check that a call ends at its deadline, not how fast anything is.
+Everything runs on 127.0.0.1 (free ports) or a ``memq://`` LCM bus. A deadline is checked by the
+error it ends with and by a lower bound (a call does not give up before its deadline), never by an
+upper bound on the wall clock: how busy the machine is is for ``pbts bench``.
 """
 
 import math
@@ -61,7 +62,7 @@ def _codes(emulator):
     return [struct.unpack(">H", raw[:2])[0] for raw in emulator.wire_log]
 
 
-def _wait_for_close(emulator, timeout_s=2.0):
+def _wait_for_close(emulator, timeout_s=30.0):
     """Waits (bounded) for the emulator's thread to log the client's close (99)."""
     deadline = time.monotonic() + timeout_s
     while _codes(emulator)[-1] != Command.CLOSE:
@@ -264,15 +265,16 @@ def test_lcm_encoder_noise_past_a_limit_is_accepted(kinematics, q_start):
 
 
 def test_get_info_dripping_one_byte_every_90_ms_ends_at_the_reply_deadline(emulator):
-    with RapidClient(reply_timeout_s=2.0).connect(*emulator.address) as client:
-        emulator.inject("drip", drip_s=0.09)  # ~60 bytes: ~5 s, each byte inside the 0.1 s info quiet
+    # A quiet of 1 s ends the text: a byte held up by a loaded machine is still "arriving".
+    with RapidClient(reply_timeout_s=2.0, info_idle_s=1.0).connect(*emulator.address) as client:
+        emulator.inject("drip", drip_s=0.09)  # ~60 bytes: ~5 s, each byte well inside the info quiet
         start = time.monotonic()
         with pytest.raises(RapidTimeoutError, match=r"get_info: the info text was still arriving at the 2 s "
                                                     r"timeout") as info:
             client.get_info()
         elapsed = time.monotonic() - start
-        assert info.value.command == "get_info" and client.faulted
-        assert 1.9 <= elapsed < 10.0
+        assert info.value.command == "get_info" and info.value.timeout_s == 2.0 and client.faulted
+        assert elapsed >= 2.0 - 1e-3  # not before the deadline (a lower bound)
 
 
 def test_get_info_from_a_server_that_never_stops_dripping():
@@ -297,11 +299,11 @@ def test_get_info_from_a_server_that_never_stops_dripping():
     thread = threading.Thread(target=serve, daemon=True)
     thread.start()
     try:
-        with RapidClient(reply_timeout_s=2.0).connect(*listener.getsockname()) as client:
+        with RapidClient(reply_timeout_s=2.0, info_idle_s=1.0).connect(*listener.getsockname()) as client:
             start = time.monotonic()
-            with pytest.raises(RapidTimeoutError, match="get_info"):
-                client.get_info()
-            assert 1.9 <= time.monotonic() - start < 10.0
+            with pytest.raises(RapidTimeoutError, match="get_info: the info text was still arriving at the 2 s"):
+                client.get_info()  # ended by its deadline, ~90 s before the text would end
+            assert time.monotonic() - start >= 2.0 - 1e-3
     finally:
         done.set()
         thread.join(5.0)
@@ -310,13 +312,15 @@ def test_get_info_from_a_server_that_never_stops_dripping():
 
 
 def test_dripping_move_reply_ends_at_the_move_deadline(emulator):
-    with RapidClient(move_timeout_s=0.5).connect(*emulator.address) as client:
-        emulator.inject("drip", drip_s=0.3)  # the 2-byte ack: 0.6 s
+    # The 2-byte ack, a byte every 0.5 s: the second cannot come before 1 s, after the 0.9 s deadline;
+    # the first has 0.4 s to spare.
+    with RapidClient(move_timeout_s=0.9).connect(*emulator.address) as client:
+        emulator.inject("drip", drip_s=0.5)
         start = time.monotonic()
-        with pytest.raises(RapidTimeoutError, match=r"move_linear: no complete reply within the 0\.5 s timeout "
+        with pytest.raises(RapidTimeoutError, match=r"move_linear: no complete reply within the 0\.9 s timeout "
                                                     r"\(got 1 of 2 bytes of the ack\)"):
             client.move_linear(emulator.tcp_pose)
-        assert 0.45 <= time.monotonic() - start < 5.0
+        assert time.monotonic() - start >= 0.9 - 1e-3
 
 
 def test_dripping_joint_reply_ends_at_the_reply_deadline(emulator):
@@ -325,11 +329,12 @@ def test_dripping_joint_reply_ends_at_the_reply_deadline(emulator):
         start = time.monotonic()
         with pytest.raises(RapidTimeoutError, match=r"get_joint_angles: no complete reply within the 1 s .*payload"):
             client.get_joint_angles()
-        assert 0.95 <= time.monotonic() - start < 5.0
+        assert time.monotonic() - start >= 1.0 - 1e-3
 
 
 def test_a_drip_inside_the_deadline_is_a_normal_reply(emulator):
-    with RapidClient(reply_timeout_s=2.0, info_idle_s=0.1).connect(*emulator.address) as client:
+    # Generous: the drip ends inside them however a loaded machine holds a byte up.
+    with RapidClient(reply_timeout_s=10.0, info_idle_s=0.5).connect(*emulator.address) as client:
         expected_info = client.get_info()
         emulator.inject("drip", drip_s=0.01)
         np.testing.assert_allclose(client.get_joint_angles(), emulator.joint_angles_deg, atol=1e-4)

@@ -103,3 +103,145 @@ def test_installed_wheel_finds_its_models(wheel, tmp_path):
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr[-3000:]
     assert result.stdout.startswith("OK ")
+
+
+# ----------------------------------------------------------------------------------------------
+# Dependencies: what pyproject.toml declares against what the package and the tests import
+# ----------------------------------------------------------------------------------------------
+
+import ast  # noqa: E402
+import re  # noqa: E402
+import tomllib  # noqa: E402
+
+PYPROJECT = tomllib.loads((REPO / "pyproject.toml").read_text())
+
+#: The distribution of each third-party module the package imports (a new import must be added
+#: here, and declared).
+DISTRIBUTION = {
+    "pydrake": "drake", "drake": "drake", "torch": "torch", "cv2": "opencv-python-headless", "numpy": "numpy",
+    "tqdm": "tqdm", "matplotlib": "matplotlib", "yaml": "pyyaml", "optuna": "optuna", "sqlalchemy": "sqlalchemy",
+    "google": "protobuf", "lcm": "lcm",
+    # The tests'.
+    "pytest": "pytest", "hypothesis": "hypothesis", "scipy": "scipy", "nbformat": "nbformat", "nbclient": "nbclient",
+    "psycopg2": "psycopg2-binary", "ray": "ray",
+}
+#: Imports of the package that need no run-time dependency: each in a function only, where it is
+#: used (the extra that brings it, or why none does).
+OPTIONAL_IMPORTS = {
+    "ray": "the scale extra (pbts collect --ray)",
+    "gym": "tactile_gym's environment, timed beside ours by pbts bench where it is installed (not on PyPI)",
+    "tactile_gym": "as gym",
+}
+#: The scale-out's distributions: in the scale extra only (nothing else needs them).
+SCALE = {"ray", "psycopg2-binary"}
+
+
+def _name(requirement: str) -> str:
+    """A requirement's distribution name, normalised (PEP 503)."""
+    return re.sub(r"[-_.]+", "-", re.match(r"[A-Za-z0-9._-]+", requirement).group(0)).lower()
+
+
+def _declared(group: str | None = None) -> set[str]:
+    """The names in ``dependencies`` (group None) or in the extra ``group``."""
+    project = PYPROJECT["project"]
+    requirements = project["dependencies"] if group is None else project["optional-dependencies"][group]
+    return {_name(r) for r in requirements}
+
+
+def _imports(folder: Path) -> dict[str, list[tuple[Path, bool]]]:
+    """The top-level modules imported under ``folder`` (absolute imports, third-party only), each
+    with where and whether at a module's top level; ``pytest.importorskip("X")`` counts as an import."""
+    local = {p.stem for p in folder.glob("*.py")}
+    found: dict[str, list[tuple[Path, bool]]] = {}
+    for path in sorted(folder.rglob("*.py")):
+        tree = ast.parse(path.read_text(), str(path))
+        top_level = {id(node) for node in tree.body}
+        for node in ast.walk(tree):
+            modules = []
+            if isinstance(node, ast.Import):
+                modules = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                modules = [node.module]
+            elif (isinstance(node, ast.Call) and getattr(node.func, "attr", None) == "importorskip" and node.args
+                  and isinstance(node.args[0], ast.Constant)):
+                modules = [node.args[0].value]
+            for module in modules:
+                name = module.split(".")[0]
+                if name in sys.stdlib_module_names or name in local or name in ("pbts_drake", "__future__"):
+                    continue
+                found.setdefault(name, []).append((path.relative_to(REPO), id(node) in top_level))
+    return found
+
+
+def test_the_package_imports_only_what_it_declares():
+    declared = _declared()
+    for module, places in _imports(REPO / "pbts_drake").items():
+        if module in OPTIONAL_IMPORTS:
+            at_top = [str(path) for path, top in places if top]
+            assert not at_top, f"{module} ({OPTIONAL_IMPORTS[module]}) is imported at the top of {at_top}"
+            continue
+        assert module in DISTRIBUTION, f"{module}, imported by {places[0][0]}: add its distribution to DISTRIBUTION"
+        assert DISTRIBUTION[module] in declared, (
+            f"{module} (imported by {places[0][0]}) needs {DISTRIBUTION[module]} in pyproject's dependencies")
+
+
+def test_every_run_time_dependency_is_imported_by_the_package():
+    imported = {DISTRIBUTION[m] for m in _imports(REPO / "pbts_drake") if m in DISTRIBUTION}
+    unused = _declared() - imported
+    assert not unused, f"run-time dependencies the package never imports (an extra's, if the tests need them): {unused}"
+
+
+def test_the_distribution_table_names_what_is_installed():
+    """Where a module of DISTRIBUTION is installed, it comes from the distribution named (a typo
+    or a renamed package shows here)."""
+    import importlib.metadata
+
+    installed = importlib.metadata.packages_distributions()
+    for module, distribution in DISTRIBUTION.items():
+        if module in installed:
+            assert distribution in {_name(d) for d in installed[module]}, (module, installed[module])
+
+
+def test_the_extras_split():
+    extras = PYPROJECT["project"]["optional-dependencies"]
+    assert _declared("scale") == SCALE
+    assert _declared("ray") | _declared("search") == SCALE  # the earlier names: each half of scale
+    assert not SCALE & (_declared() | _declared("dev")), "Ray and psycopg2 are for the scale-out only"
+    assert "scipy" in _declared("dev") and "scipy" not in _declared()  # only the tests use it
+    assert {"pytest", "pytest-timeout", "hypothesis", "nbformat", "nbclient", "ipykernel"} <= _declared("dev")
+    assert set(extras) == {"dev", "scale", "ray", "search"}
+
+
+def test_the_tests_import_what_make_test_installs():
+    installed_for_tests = _declared() | _declared("dev") | _declared("scale")
+    for module, places in _imports(REPO / "tests").items():
+        assert module in DISTRIBUTION, f"{module}, imported by {places[0][0]}: add its distribution to DISTRIBUTION"
+        assert DISTRIBUTION[module] in installed_for_tests, (
+            f"{module} (imported by {places[0][0]}) needs {DISTRIBUTION[module]} in the dev extra")
+
+
+def _recipe(makefile: str, target: str) -> tuple[str, str]:
+    """A Makefile rule's prerequisites and recipe (its tab-indented lines)."""
+    match = re.search(rf"^{re.escape(target)}:([^\n]*)\n((?:\t[^\n]*\n)*)", makefile, re.MULTILINE)
+    assert match, f"no rule for {target}"
+    return match.group(1), match.group(2)
+
+
+def test_the_makefile_installs_for_the_demo_and_for_the_tests():
+    makefile = (REPO / "Makefile").read_text()
+    variables = dict(re.findall(r"^([A-Z_]+) [?:]?= *(.*)$", makefile, re.MULTILINE))
+    demo_needs, _ = _recipe(makefile, "demo")
+    test_needs, test_recipe = _recipe(makefile, "test")
+    assert "$(STAMP)" in demo_needs.split() and "$(TEST_STAMP)" in test_needs.split()
+    _, base = _recipe(makefile, "$(STAMP)")
+    _, tests = _recipe(makefile, "$(TEST_STAMP)")
+    assert re.search(r"pip install .*-e \.$", base, re.MULTILINE), base  # the package alone: no extra
+    assert '-e ".[dev,scale]"' in tests, tests
+    # PyTorch's CPU build by name, from PyTorch's CPU index given on the command line.
+    assert variables["TORCH_INDEX"] == "https://download.pytorch.org/whl/cpu"
+    torch_line = next(line for line in base.splitlines() if "torch==" in line)
+    assert '"torch==$(TORCH_VERSION)+cpu"' in torch_line and "--extra-index-url $(TORCH_INDEX)" in torch_line
+    assert _name("torch") in _declared()
+    assert re.fullmatch(r"\d+\.\d+\.\d+", variables["TORCH_VERSION"])
+    if re.search(r"pytest .*-n ", test_recipe):  # pytest-xdist's workers
+        assert "pytest-xdist" in _declared("dev")

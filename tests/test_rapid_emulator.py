@@ -1,7 +1,9 @@
 """The RAPID client against the RAPID server emulator (IRB 120 model), including injected faults.
 
 Everything runs on 127.0.0.1 with free ports; moves use a small ``time_scale`` except where their
-duration is the point (with generous bounds: behaviour, not a benchmark).
+duration is the point. Durations are checked on the emulator's own clock (its record of each move,
+``RapidEmulator.moves``); the wall clock only gives lower bounds that the emulator's waits
+guarantee, never an upper bound (how busy the machine is is for ``pbts bench``).
 """
 
 import math
@@ -47,7 +49,7 @@ def client(emulator):
     c.close()
 
 
-def wait_until(condition, timeout_s=2.0):
+def wait_until(condition, timeout_s=30.0):
     """Waits (bounded) for something the emulator's thread does after the client has moved on."""
     deadline = time.monotonic() + timeout_s
     while not condition():
@@ -134,65 +136,59 @@ def test_move_joints_then_get_joint_angles(emulator, client):
     assert emulator.wire_log[0] == struct.pack(">H6f", 1, *q)
 
 
+def timed(call, *args):
+    """Runs ``call(*args)``; the wall-clock seconds it took (for lower bounds only)."""
+    start = time.monotonic()
+    call(*args)
+    return time.monotonic() - start
+
+
 def test_move_circular_follows_the_arc(model):
     with RapidEmulator(model=model, time_scale=1.0) as em:
-        with RapidClient(move_timeout_s=5.0).connect(*em.address) as c:
+        with RapidClient(move_timeout_s=30.0).connect(*em.address) as c:
             c.set_tcp(TCP)
             c.set_speed(200, 100)
             x0, y0, z0 = START_APEX
             via, end = (x0 + 10, y0 + 10, z0, *DOWN), (x0 + 20, y0, z0, *DOWN)  # half circle, r = 10
-            samples, done = [], threading.Event()
-
-            def sample():
-                while not done.is_set():
-                    samples.append(em.tcp_pose[:3])
-                    time.sleep(0.005)
-
-            sampler = threading.Thread(target=sample, daemon=True)
-            sampler.start()
-            start = time.monotonic()
-            c.move_circular(via, end)
-            elapsed = time.monotonic() - start
-            done.set()
-            sampler.join(2)
+            elapsed = timed(c.move_circular, via, end)
             assert_pose_close(c.get_pose(), end)
-    assert 0.10 < elapsed < 1.0  # pi * 10 mm at 200 mm/s = 0.157 s
+    (move,) = em.moves
+    assert move.name == "move_circular" and move.completed
+    # pi * 10 mm at 200 mm/s = 0.157 s (along 5 mm chords of the arc: 1 % shorter).
+    assert move.duration_s == pytest.approx(math.pi * 10 / 200, rel=0.02)
+    assert elapsed >= move.duration_s - 1e-3  # the reply waits for the move (a lower bound, whatever the load)
     centre = np.array([x0 + 10, y0, z0])
-    radii = [np.linalg.norm(p - centre) for p in samples]
-    assert len(samples) > 5 and np.allclose(radii, 10.0, atol=0.05)
-    assert max(p[1] for p in samples) > 9.0  # it went round through y = +10 (the via side)
+    radii = np.linalg.norm(move.tcp_path_mm - centre, axis=1)
+    assert len(radii) > 5 and np.allclose(radii, 10.0, atol=0.05)
+    assert move.tcp_path_mm[:, 1].max() > 9.0  # it went round through y = +10 (the via side)
+    assert_pose_close(em.tcp_pose, end)  # the last waypoint is where the arm is
 
 
 def test_moves_take_distance_over_speed(model):
     with RapidEmulator(model=model, time_scale=1.0) as em:
-        with RapidClient(move_timeout_s=5.0).connect(*em.address) as c:
+        with RapidClient(move_timeout_s=30.0).connect(*em.address) as c:
             c.set_tcp(TCP)
             c.set_speed(200, 50)
             x0, y0, z0 = START_APEX
-            start = time.monotonic()
-            c.move_linear((x0 + 30, y0, z0, *DOWN))  # 30 mm at 200 mm/s: 0.15 s
-            linear = time.monotonic() - start
+            elapsed = [timed(c.move_linear, (x0 + 30, y0, z0, *DOWN))]  # 30 mm at 200 mm/s: 0.15 s
             # A pure reorientation: 20 deg about x at 50 deg/s: 0.4 s.
             c20, s20 = math.cos(math.radians(10)), math.sin(math.radians(10))
             tilted = matrix_to_pose7(pose7_to_matrix((0, 0, 0, c20, s20, 0, 0)) @ pose7_to_matrix((0, 0, 0, *DOWN)))
-            start = time.monotonic()
-            c.move_linear((x0 + 30, y0, z0, *tilted[3:]))
-            angular = time.monotonic() - start
+            elapsed.append(timed(c.move_linear, (x0 + 30, y0, z0, *tilted[3:])))
             # Joint-speed limited: joint 1 by 50 deg at 250 deg/s: 0.2 s (TCP speeds set high).
             c.set_speed(5000, 5000)
             q = c.get_joint_angles()
-            start = time.monotonic()
-            c.move_joints(q + np.array([50.0, 0, 0, 0, 0, 0]))
-            joints = time.monotonic() - start
+            elapsed.append(timed(c.move_joints, q + np.array([50.0, 0, 0, 0, 0, 0])))
             em.time_scale = 0.25
             c.set_speed(200, 50)
-            start = time.monotonic()
-            c.move_linear((x0, y0, z0, *DOWN))  # 0.4 s * 0.25 + 0.15 s * 0.25
-            scaled = time.monotonic() - start
-    assert 0.12 < linear < 0.6, linear
-    assert 0.32 < angular < 1.0, angular
-    assert 0.16 < joints < 0.8, joints
-    assert 0.08 < scaled < 0.5, scaled
+            here = c.get_pose()
+            elapsed.append(timed(c.move_linear, (here[0] - 30, *here[1:])))  # 30 mm again: 0.15 s * 0.25
+    assert [m.name for m in em.moves] == ["move_linear", "move_linear", "move_joints", "move_linear"]
+    assert all(m.completed for m in em.moves)
+    durations = [m.duration_s for m in em.moves]
+    assert durations == pytest.approx([0.15, 0.4, 0.2, 0.0375], rel=1e-3), durations
+    # Each reply came once its move's time had passed (a lower bound, whatever the load).
+    assert all(e >= d - 1e-3 for e, d in zip(elapsed, durations)), (elapsed, durations)
 
 
 def test_reply_comes_only_when_the_move_is_done(model):
@@ -304,12 +300,17 @@ def test_fault_close_mid_move(model):
             t0 = time.monotonic()
             with pytest.raises(RapidConnectionError, match="move_linear: connection closed after 0 of 2 bytes"):
                 c.move_linear(target)
-            assert 0.12 < time.monotonic() - t0 < 1.0
+            elapsed = time.monotonic() - t0
             c.reset()
             stopped = c.get_pose()
-    # The arm stopped part way along the line.
+    (move,) = em.moves
+    assert not move.completed and move.duration_s == pytest.approx(0.4, rel=1e-3)
+    assert move.stopped_at_s == pytest.approx(0.2)  # half way, on the emulator's clock
+    assert elapsed >= move.stopped_at_s - 1e-3  # the close came after it (a lower bound)
+    # The arm stopped part way along the line, where its record ends.
     assert 5.0 < stopped[1] - start_pose[1] < 35.0, stopped
     assert np.allclose(stopped[[0, 2]], start_pose[[0, 2]], atol=1e-3)
+    np.testing.assert_allclose(move.tcp_path_mm[-1], stopped[:3], atol=1e-3)
 
 
 def test_fault_stall_past_the_timeout(emulator):
@@ -318,7 +319,7 @@ def test_fault_stall_past_the_timeout(emulator):
         t0 = time.monotonic()
         with pytest.raises(RapidTimeoutError, match=r"get_joint_angles: no complete reply within the 0\.3 s"):
             c.get_joint_angles()
-        assert 0.25 < time.monotonic() - t0 < 1.5
+        assert time.monotonic() - t0 >= 0.3 - 1e-3  # not before its deadline (a lower bound)
         with pytest.raises(RapidFaultedError):
             c.get_pose()
         c.reset()  # the hung connection is dropped; the server serves the new one

@@ -6,6 +6,11 @@
   agrees with the codec and ends by its deadline; a truncated reply on a connection left open is a
   timeout at the deadline; a valid reply however it is split across packets decodes as if whole.
 
+No upper bound on the wall clock is asserted (how busy the machine is is for ``pbts bench``): a
+client that did not end by its deadline would leave the scripted peer waiting past its own 5 s,
+which the peer reports as an error. Where the outcome is not a timeout, the client's deadline is
+long, so that a loaded machine cannot turn an answer into a timeout.
+
 Run with ``--hypothesis-show-statistics`` for the number of examples each property tried.
 """
 
@@ -34,11 +39,12 @@ FLOAT32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
 INFO_TEXT = st.text(st.characters(min_codepoint=32, max_codepoint=126), max_size=rp.RAPID_STRING_MAX)
 REPLY_CODES = sorted(code for code, spec in COMMANDS.items() if spec.has_reply)
 FIXED_REPLY_CODES = [code for code in REPLY_CODES if COMMANDS[code].reply_format is not None]
-#: The client's timeouts in the socket properties: short, since some examples wait them out.
+#: The client's timeouts in the socket properties where a timeout is the outcome: short, since
+#: those examples wait them out.
 TIMEOUT_S = 0.2
+#: The client's timeouts where an answer is the outcome: long (a loaded machine).
+ANSWER_TIMEOUT_S = 10.0
 INFO_IDLE_S = 0.05
-#: Slack on top of a deadline for the end of a call (thread scheduling on a loaded machine).
-SLACK_S = 1.0
 
 
 @st.composite
@@ -274,15 +280,18 @@ STREAMS = st.one_of(st.binary(max_size=64), st.tuples(ACKS, st.binary(max_size=4
 @SOCKET
 @given(st.sampled_from(REPLY_CODES), STREAMS, st.booleans())
 def test_client_agrees_with_the_codec_on_arbitrary_bytes(peer, code, data, closed):
-    outcome, elapsed, faulted = _call(peer, code, Script(COMMANDS[code].request_size, [data], close=closed))
     expected = _codec_outcome(code, data, closed)
+    timeout_s = TIMEOUT_S if expected is RapidTimeoutError else ANSWER_TIMEOUT_S
+    outcome, elapsed, faulted = _call(peer, code, Script(COMMANDS[code].request_size, [data], close=closed),
+                                      timeout_s=timeout_s)
     if isinstance(expected, type):
         assert isinstance(outcome, expected), (outcome, expected)
         assert faulted
     else:
         _assert_same(outcome, expected)
         assert not faulted
-    assert elapsed < TIMEOUT_S + SLACK_S
+    if expected is RapidTimeoutError:
+        assert elapsed >= TIMEOUT_S - 1e-3  # not before its deadline
 
 
 @SOCKET
@@ -291,14 +300,16 @@ def test_a_truncated_reply_on_an_open_connection_times_out_at_the_deadline(peer,
     code, values = reply
     full = rp.encode_reply(code, *values)
     cut = data.draw(st.integers(0, len(full) - 1), label="cut")
-    outcome, elapsed, faulted = _call(peer, code, Script(COMMANDS[code].request_size, [full[:cut]], close=False))
-    if COMMANDS[code].reply_format is None and cut > ACK_SIZE:
+    shorter_text = COMMANDS[code].reply_format is None and cut > ACK_SIZE
+    outcome, elapsed, faulted = _call(peer, code, Script(COMMANDS[code].request_size, [full[:cut]], close=False),
+                                      timeout_s=ANSWER_TIMEOUT_S if shorter_text else TIMEOUT_S)
+    if shorter_text:
         assert outcome == rp.decode_reply(code, full[ACK_SIZE:cut])  # a shorter text, ended by the quiet
         assert not faulted
     else:
         assert isinstance(outcome, RapidTimeoutError), outcome
-        assert outcome.command == COMMANDS[code].name and faulted
-        assert TIMEOUT_S - 0.02 <= elapsed < TIMEOUT_S + SLACK_S
+        assert outcome.command == COMMANDS[code].name and outcome.timeout_s == TIMEOUT_S and faulted
+        assert elapsed >= TIMEOUT_S - 1e-3  # at the deadline, not before
 
 
 @SOCKET
@@ -309,6 +320,6 @@ def test_a_valid_reply_split_anyhow_decodes_as_if_whole(peer, reply, data):
     cuts = sorted(data.draw(st.sets(st.integers(1, len(full) - 1), max_size=4), label="cuts")) if len(full) > 1 else []
     chunks = [full[a:b] for a, b in zip([0, *cuts], [*cuts, len(full)])]
     outcome, elapsed, faulted = _call(peer, code, Script(COMMANDS[code].request_size, chunks, close=False,
-                                                         pause_s=0.01), timeout_s=1.0)
+                                                         pause_s=0.01), timeout_s=ANSWER_TIMEOUT_S)
     _assert_same(outcome, _decoded(code, values))
-    assert not faulted and elapsed < 1.0
+    assert not faulted

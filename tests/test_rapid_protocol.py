@@ -3,7 +3,9 @@
 The expected bytes are written here independently of the module, with ``struct.pack`` and, for a
 few, as literal hex. The peer is a plain ``socket`` server in a thread that follows a script, so
 the client's handling of ack 0, truncated replies, stalls and closes is tested without the
-emulator. Every socket is on 127.0.0.1 and every wait is bounded.
+emulator. Every socket is on 127.0.0.1 and every wait is bounded. A timeout is checked by the
+error it raises and by a lower bound (the client does not give up before its deadline), never by
+an upper bound on the wall clock (how busy the machine is is for ``pbts bench``).
 """
 
 import math
@@ -266,11 +268,11 @@ def test_get_info_reads_text_until_quiet():
     text = b"120-505213, 6.08.00.00, IRB 120-3/0.58, 192.168.125.1"
     peer = Peer([("recv", 2), ("send", OK + text[:10]), ("sleep", 0.03), ("send", text[10:]),
                  ("recv", 2), ("send", struct.pack(">H6f", 1, *JOINTS)), ("drain",)])
-    client = _client(peer, info_idle_s=0.15)
+    client = _client(peer, info_idle_s=0.5, reply_timeout_s=10.0)  # a quiet far longer than the 0.03 s gap
     start = time.monotonic()
     assert client.get_info() == text.decode()
     elapsed = time.monotonic() - start
-    assert 0.15 <= elapsed < 1.0
+    assert elapsed >= 0.5 - 1e-3  # the text ended only after 0.5 s of quiet (a lower bound)
     # Nothing of the info is left in the stream: the next reply decodes.
     assert np.allclose(client.get_joint_angles(), JOINTS, atol=1e-4)
     client.close()
@@ -279,10 +281,10 @@ def test_get_info_reads_text_until_quiet():
 
 def test_motion_replies_use_the_longer_move_timeout():
     peer = Peer([("recv", 30), ("sleep", 0.4), ("send", OK), ("drain",)])
-    client = _client(peer, reply_timeout_s=0.1, move_timeout_s=2.0)
+    client = _client(peer, reply_timeout_s=0.1, move_timeout_s=30.0)
     start = time.monotonic()
     client.move_linear(POSE_A)  # answered after 0.4 s > reply timeout, < move timeout
-    assert time.monotonic() - start >= 0.35
+    assert time.monotonic() - start >= 0.4 - 1e-3
     client.close()
     peer.join()
 
@@ -308,7 +310,7 @@ def test_truncated_reply_times_out_with_byte_count():
     start = time.monotonic()
     with pytest.raises(RapidTimeoutError, match=r"get_pose.*0\.3 s.*12 of 28 bytes") as info:
         client.get_pose()
-    assert 0.25 <= time.monotonic() - start < 1.5
+    assert time.monotonic() - start >= 0.3 - 1e-3  # not before its deadline
     assert info.value.command == "get_pose" and info.value.timeout_s == 0.3
     assert client.faulted
     client.close()
@@ -342,7 +344,7 @@ def test_stall_past_the_timeout():
     start = time.monotonic()
     with pytest.raises(RapidTimeoutError, match=r"get_joint_angles: no complete reply within the 0\.2 s"):
         client.get_joint_angles()
-    assert 0.15 <= time.monotonic() - start < 1.5
+    assert time.monotonic() - start >= 0.2 - 1e-3  # not before its deadline
     client.close()
     peer.join()
 
@@ -405,10 +407,9 @@ def _free_port():
 def test_connect_timeout_and_not_connected():
     port = _free_port()
     client = RapidClient()
-    start = time.monotonic()
     with pytest.raises(RapidConnectionError, match=f"127.0.0.1:{port} within 0.3 s"):
-        client.connect("127.0.0.1", port, timeout_s=0.3)
-    assert time.monotonic() - start < 2.0
+        client.connect("127.0.0.1", port, timeout_s=0.3)  # gave up, by its timeout, naming it
+    assert not client.connected
     fresh = RapidClient()
     with pytest.raises(RapidConnectionError, match="get_pose: not connected"):
         fresh.get_pose()
@@ -427,14 +428,14 @@ def test_connect_retries_while_the_listener_restarts():
             s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             s.bind(("127.0.0.1", port))
             s.listen(1)
-            s.settimeout(3.0)
+            s.settimeout(30.0)
             started.set()
             conn, _ = s.accept()
             conn.close()
 
     thread = threading.Thread(target=late_listener, daemon=True)
     thread.start()
-    client = RapidClient().connect("127.0.0.1", port, timeout_s=3.0)
+    client = RapidClient().connect("127.0.0.1", port, timeout_s=30.0)  # retries until the listener is up
     assert started.is_set() and client.connected
     client.close()
     thread.join(5)

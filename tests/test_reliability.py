@@ -59,20 +59,28 @@ def test_the_command_line_meshcat_is_loopback_unless_asked(caplog):
     assert "anyone who can reach it" in caplog.text
 
 
-def test_a_far_slide_is_refused_within_seconds(tmp_path, capsys):
-    start = time.monotonic()
+def test_a_far_slide_is_refused_before_it_renders(tmp_path, capsys, monkeypatch):
+    from pbts_drake.sensor.rig import TactipRig
+
+    frames = []
+    render_frame = TactipRig.frame
+    monkeypatch.setattr(TactipRig, "frame", lambda self, X_BS: frames.append(X_BS) or render_frame(self, X_BS))
     code = main(["render", "--pose", "0,0,-2,0,0,0", "--slide-from", "1000000,0,-2,0,0,0", "--out", str(tmp_path)])
-    assert code == 2 and time.monotonic() - start < 30
+    assert code == 2
     assert "longer than the limit of 100 mm" in capsys.readouterr().err
+    assert frames == [] and not (tmp_path / "raw.png").exists()  # refused before the first frame
 
 
 def test_a_far_collection_move_is_refused_before_it_starts(tmp_path):
     station = CollectionStation("surface")
     station.objects[0].pose = [375.0, 0.0, -1.0e6, 0.0, 0.0, 0.0]  # a kilometre below the base
-    start = time.monotonic()
+    data = tmp_path / "data"
     with pytest.raises(ValueError, match="longer than the limit of 1000 mm"):
-        Collect("surface", 2, 0, tmp_path / "data", station=station, progress=False)
-    assert time.monotonic() - start < 60
+        Collect("surface", 2, 0, data, station=station, progress=False)
+    # Refused before the first sample: no image, no labelled row.
+    assert not (data / "images").exists() or not any((data / "images").iterdir())
+    if (data / "labels.csv").exists():
+        assert len((data / "labels.csv").read_text().splitlines()) <= 1
 
 
 def test_replay_of_a_missing_log_names_the_file(tmp_path, capsys):

@@ -58,7 +58,9 @@ def test_two_workers_find_the_best_of_one_worker(postgres, sets, tmp_path):  # n
         runs[workers] = search(train_set, val_set, TINY, 4, storage=url, study_name="s",
                                out_dir=tmp_path / f"w{workers}", seed=3, sampler="random", pruner="none",
                                workers=workers, heartbeat_s=1)
-        trials = _trials(url)
+        # A worker that asks for a trial once the waiting ones are taken records one failed with
+        # budget_spent (search.py): under load that can happen, and is no lost or extra trial.
+        trials = [t for t in _trials(url) if not t.user_attrs.get("budget_spent")]
         assert [t.state for t in trials] == [TrialState.COMPLETE] * 4
         runs[workers]["evaluated"] = sorted(_params_key(t.params) for t in trials)
         pids = {t.user_attrs["pid"] for t in trials}

@@ -88,46 +88,48 @@ def run(args: argparse.Namespace, stop_event: Optional[threading.Event] = None) 
         logger.error("--inject-after must be >= 0, --burst-cycles >= 1 and --delay-ms > 0")
         return 2
 
-    from pbts_drake.hardware.egm_emulator import EgmEmulator
-    from pbts_drake.hardware.rapid_emulator import Irb120Model
-    from pbts_drake.kinematics import UnreachablePoseError
-    from pbts_drake.pose import parse_pose6, to_transform
+    # The stop signals are handled from here on: a SIGTERM even before the ready line ends it cleanly.
+    with emulator_cli.stop_signals(stop_event) as stop:
+        from pbts_drake.hardware.egm_emulator import EgmEmulator
+        from pbts_drake.hardware.rapid_emulator import Irb120Model
+        from pbts_drake.kinematics import UnreachablePoseError
+        from pbts_drake.pose import parse_pose6, to_transform
 
-    logger.info("building the IRB 120 model ...")
-    model = Irb120Model.FromStation()
-    if args.start:
+        logger.info("building the IRB 120 model ...")
+        model = Irb120Model.FromStation()
+        if args.start:
+            try:
+                model.q_start = model.kinematics.Solve(to_transform(parse_pose6(args.start)), model.q_start)
+            except (ValueError, UnreachablePoseError) as e:
+                logger.error("--start %s: %s", args.start, e)
+                return 2
         try:
-            model.q_start = model.kinematics.Solve(to_transform(parse_pose6(args.start)), model.q_start)
-        except (ValueError, UnreachablePoseError) as e:
-            logger.error("--start %s: %s", args.start, e)
+            emulator = EgmEmulator(
+                args.sensor, args.host, args.port, period_s=args.period_ms * 1e-3, latency_s=args.latency_ms * 1e-3,
+                jitter_s=args.jitter_ms * 1e-3, loss=args.loss, late_every=args.late_every, late_s=args.late_ms * 1e-3,
+                silent_after_cycles=args.silent_after, silent_after_s=args.silent_after_s, seed=args.seed, model=model)
+        except ValueError as e:
+            logger.error("%s", e)
             return 2
-    try:
-        emulator = EgmEmulator(
-            args.sensor, args.host, args.port, period_s=args.period_ms * 1e-3, latency_s=args.latency_ms * 1e-3,
-            jitter_s=args.jitter_ms * 1e-3, loss=args.loss, late_every=args.late_every, late_s=args.late_ms * 1e-3,
-            silent_after_cycles=args.silent_after, silent_after_s=args.silent_after_s, seed=args.seed, model=model)
-    except ValueError as e:
-        logger.error("%s", e)
-        return 2
-    if args.inject is not None:
-        emulator.inject(args.inject, cycles=args.burst_cycles, delay_s=args.delay_ms * 1e-3,
-                        after_replies=args.inject_after)
-    try:
-        emulator.start()
-    except OSError as e:
-        logger.error("cannot bind %s:%d: %s", args.host, args.port, e)
-        return 2
-    host, port = emulator.address
-    logger.info("EGM emulator on %s:%d sending to %s:%d; press Ctrl-C to stop", host, port, *args.sensor)
-    try:
-        emulator_cli.wait_for_stop(stop_event)
-    finally:
-        emulator.stop()
-        if args.report is not None:
-            received = emulator.received
-            args.report.write_text(json.dumps({
-                "cycles": emulator.cycles, "sent": emulator.sent, "lost": emulator.lost, "received": len(received),
-                "last_received_seqno": received[-1].seqno if received else None}, indent=2))
+        if args.inject is not None:
+            emulator.inject(args.inject, cycles=args.burst_cycles, delay_s=args.delay_ms * 1e-3,
+                            after_replies=args.inject_after)
+        try:
+            emulator.start()
+        except OSError as e:
+            logger.error("cannot bind %s:%d: %s", args.host, args.port, e)
+            return 2
+        try:
+            host, port = emulator.address
+            logger.info("EGM emulator on %s:%d sending to %s:%d; press Ctrl-C to stop", host, port, *args.sensor)
+            emulator_cli.wait(stop)
+        finally:
+            emulator.stop()
+            if args.report is not None:
+                received = emulator.received
+                args.report.write_text(json.dumps({
+                    "cycles": emulator.cycles, "sent": emulator.sent, "lost": emulator.lost, "received": len(received),
+                    "last_received_seqno": received[-1].seqno if received else None}, indent=2))
     return 0
 
 

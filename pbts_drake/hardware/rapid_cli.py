@@ -49,21 +49,23 @@ def run(args: argparse.Namespace, stop_event: Optional[threading.Event] = None) 
         logger.error("--port must be in 0..65535, got %d", args.port)
         return 2
 
-    from pbts_drake.hardware.rapid_emulator import RapidEmulator
+    # The stop signals are handled from here on: a SIGTERM even before the ready line ends it cleanly.
+    with emulator_cli.stop_signals(stop_event) as stop:
+        from pbts_drake.hardware.rapid_emulator import RapidEmulator
 
-    logger.info("building the IRB 120 model ...")
-    emulator = RapidEmulator(args.host, args.port, time_scale=args.time_scale)
-    try:
-        emulator.start()
-    except OSError as e:
-        logger.error("cannot listen on %s:%d: %s", args.host, args.port, e)
-        return 2
-    host, port = emulator.address
-    logger.info("RAPID emulator serving on %s:%d; press Ctrl-C to stop", host, port)
-    try:
-        emulator_cli.wait_for_stop(stop_event)
-    finally:
-        emulator.stop()
+        logger.info("building the IRB 120 model ...")
+        emulator = RapidEmulator(args.host, args.port, time_scale=args.time_scale)
+        try:
+            emulator.start()
+        except OSError as e:
+            logger.error("cannot listen on %s:%d: %s", args.host, args.port, e)
+            return 2
+        try:
+            host, port = emulator.address
+            logger.info("RAPID emulator serving on %s:%d; press Ctrl-C to stop", host, port)
+            emulator_cli.wait(stop)
+        finally:
+            emulator.stop()
     return 0
 
 

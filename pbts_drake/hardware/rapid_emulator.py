@@ -1,8 +1,7 @@
 """An emulator of the RAPID socket server, backed by the IRB 120 model, for dry runs and tests.
 
 ``RapidEmulator`` speaks the server side of the protocol in
-:mod:`pbts_drake.hardware.rapid_protocol` (the binary protocol of
-``reference/abb_rapid_protocol.md``) over TCP on the loopback interface by default, so that the
+:mod:`pbts_drake.hardware.rapid_protocol` (the lab's binary RAPID protocol) over TCP on the loopback interface by default, so that the
 client, the RAPID driver and whole experiments can be run without an IRC5.
 
 Behaviour (as the RAPID server):
@@ -25,8 +24,8 @@ Frames (the TCP convention)
 ---------------------------
 - ``B``: the robot base frame (the model's world frame).
 - ``tool0``: ABB's flange frame ``tool0``: the model's ``link_6`` flange frame rotated +90 deg
-  about y, so its z-axis points out of the flange (``reference/irb120.md``; frame ``tool0`` of
-  ``sdf/irb120/irb120.sdf``).
+  about y, so its z-axis points out of the flange (ABB's published IRB 120 frames; frame ``tool0``
+  of ``sdf/irb120/irb120.sdf``).
 - ``T``: the tool centre point. ``set_tcp(x, y, z, qw, qx, qy, qz)`` sets ``X_tool0_T`` (the tool
   frame in tool0, mm), as RAPID's ``tooldata.tframe``; the default is the identity (TCP = tool0).
   The lab's TacTip TCP is ``(0, 0, 89.1, 1, 0, 0, 0)``: the dome apex, z out of the flange.
@@ -72,7 +71,10 @@ joint faults wait for the next ``get_joint_angles``, serving other commands norm
   (default 0.1; each byte is preceded by the wait).
 
 A close (99) consumes an armed fault without effect. Every received request is appended, as its
-raw bytes, to ``wire_log``, and every reply sent (in full or truncated) to ``reply_log``.
+raw bytes, to ``wire_log``, and every reply sent (in full or truncated) to ``reply_log``. Every
+move the arm made (or began) is appended to ``moves`` (the last ``MOVE_LOG_LENGTH``), as a
+:class:`MoveRecord`: its duration on the emulator's own clock (the speeds' times ``time_scale``,
+not how long the machine took to serve it), the TCP's waypoints and whether it was completed.
 """
 
 from __future__ import annotations
@@ -84,6 +86,7 @@ import socket
 import struct
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Callable, Optional, Sequence
 
@@ -111,7 +114,28 @@ MAX_SEGMENT_MM = 5.0
 MAX_SEGMENT_DEG = 2.0
 MAX_SEGMENTS = 2000
 QUATERNION_NORM_TOLERANCE = 1e-3
+#: How many moves ``RapidEmulator.moves`` keeps (the newest).
+MOVE_LOG_LENGTH = 10000
 _POLL_S = 0.05
+
+
+@dataclass(frozen=True)
+class MoveRecord:
+    """One move of the emulated arm (``RapidEmulator.moves``).
+
+    ``duration_s`` is the move's planned duration, on the emulator's clock: each segment's time at
+    the set speeds and joint speed limits, times ``time_scale`` (the reply waits for it in real
+    time, so a move's exchange takes at least this long however loaded the machine is).
+    ``tcp_path_mm`` holds the TCP position in the work object after each segment the arm reached
+    (k x 3, mm; every segment when completed), ``completed`` is False for a move stopped part way
+    (``close_mid_move``, ``stop()``), and then ``stopped_at_s`` says when, on the same clock
+    (``duration_s`` when completed)."""
+
+    name: str
+    duration_s: float
+    tcp_path_mm: np.ndarray
+    completed: bool
+    stopped_at_s: float
 
 
 @dataclass
@@ -214,6 +238,8 @@ class RapidEmulator:
         self.wire_log: list[bytes] = []
         #: Raw bytes of every reply sent (truncated ones as sent), in order.
         self.reply_log: list[bytes] = []
+        #: The arm's moves, in order (see MoveRecord; the newest MOVE_LOG_LENGTH).
+        self.moves: deque[MoveRecord] = deque(maxlen=MOVE_LOG_LENGTH)
         self.connections = 0
 
         self._stop = threading.Event()
@@ -683,16 +709,27 @@ class RapidEmulator:
         total = float(sum(durations))
         abort_at = None if abort_fraction is None else abort_fraction * total
         logger.debug("RAPID emulator: %s takes %.3f s in %d segments", name, total, len(qs))
+        with self._lock:  # the kinematics' context is shared with the state properties
+            path_mm = np.array([self._X_WT(q).translation() * 1e3 for q in qs]).reshape(-1, 3)
+
+        def record(segments_done: int, stopped_at_s: float) -> None:
+            self.moves.append(MoveRecord(name, total, path_mm[:segments_done], segments_done == len(qs),
+                                         stopped_at_s))
+
         t0 = time.monotonic()
         elapsed = 0.0
-        for q, dt in zip(qs, durations):
+        for i, (q, dt) in enumerate(zip(qs, durations)):
+            before = elapsed
             elapsed += dt
             if abort_at is not None and elapsed > abort_at:
                 self._stop.wait(max(0.0, t0 + abort_at - time.monotonic()))
                 logger.info("RAPID emulator: %s stopped after %.3f of %.3f s", name, abort_at, total)
+                record(i, abort_at)
                 return
             if self._stop.wait(max(0.0, t0 + elapsed - time.monotonic())):
                 logger.info("RAPID emulator: %s aborted by stop()", name)
+                record(i, before)
                 return
             with self._lock:
                 self._q = q
+        record(len(qs), total)
