@@ -203,6 +203,7 @@ def _refuse_earlier_output(args: argparse.Namespace, folder: Optional[Path], nam
 
 
 def _check_rig_arguments(args: argparse.Namespace) -> None:
+    """``--robot`` must be a rig URL, and ``--camera`` a device index or an existing device or video."""
     if args.robot:
         _robot_address(args.robot)
     camera = args.camera
