@@ -230,3 +230,32 @@ def test_pbts_servo_over_egm_from_the_command_line(tmp_path, capsys):
     assert 5 <= len(ReadTrajectory(tmp_path / "stopped" / "trajectory.csv")["step"]) < 30
     assert main(["servo", "--robot", "egm:/nowhere", "--steps", "3", "--out", str(tmp_path / "bad")]) == 2
     assert "egm://HOST:PORT" in capsys.readouterr().err
+
+
+def test_a_second_sender_is_neither_read_nor_answered(tmp_path):
+    """Once the robot has spoken, datagrams from any other address (valid EgmRobot messages with
+    the robot's joints, or garbage) are dropped unread: the run goes on, and the intruder gets nothing."""
+    from pbts_drake.hardware.egm_protocol import RobotMessage, encode_robot
+
+    port = free_udp_port()
+    scenario = egm_scenario(port, 12)
+    with EmulatorProcess(port, tmp_path), socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as intruder:
+        intruder.bind(("127.0.0.1", 0))
+        intruder.settimeout(0.0)
+        servo = BuildServoDiagram(scenario)
+        simulator = Simulator(servo.diagram)
+        driver = StationDriver(servo.station)
+        q = np.zeros(6)
+        try:
+            simulator.Initialize()
+            for k in range(1, scenario.experiment.steps):
+                for seqno in range(3):  # a peer's stream, the robot's joints, and a malformed datagram
+                    intruder.sendto(encode_robot(RobotMessage(10_000 * k + seqno, 4 * seqno, q)), ("127.0.0.1", port))
+                intruder.sendto(b"\x00garbage", ("127.0.0.1", port))
+                simulator.AdvanceTo(k * scenario.experiment.control_period_sec)
+            with pytest.raises(BlockingIOError):
+                intruder.recv(4096)  # no joint target came back to it
+            assert not driver.status.faulted
+            assert driver.counts["foreign"] >= 4 * (scenario.experiment.steps - 1) - 4
+        finally:
+            driver.Close()

@@ -75,6 +75,7 @@ class _Stream:
 
     socket: Optional[EgmSocket] = None
     robot: Optional[tuple[str, int]] = None  # where the robot's messages come from, and replies go
+    foreign: int = 0  # datagrams from any other sender, dropped unread
     newest: Optional[RobotMessage] = None
     newest_arrival_s: float = 0.0
     tm_unwrapped_ms: int = 0
@@ -133,10 +134,11 @@ class Irb120EgmArm(ArmDriverSystem):
     @property
     def counts(self) -> dict:
         """The link's counts: messages received, lost, stale (discarded), dropped by a full buffer,
-        targets sent, and the worst extra one-way delay (s)."""
+        datagrams from another sender than the robot (dropped), targets sent, and the worst extra
+        one-way delay (s)."""
         s = self._stream
         return {"received": s.received, "lost": s.lost, "stale": s.stale, "overflowed": s.overflowed,
-                "sent": s.sent, "worst_extra_delay_s": s.worst_extra_delay_s}
+                "foreign": s.foreign, "sent": s.sent, "worst_extra_delay_s": s.worst_extra_delay_s}
 
     def Close(self) -> None:
         """Releases the socket; logs the link's counts."""
@@ -151,8 +153,14 @@ class Irb120EgmArm(ArmDriverSystem):
     # -- checks --------------------------------------------------------------------------------
 
     def _take(self, datagram: Datagram) -> bool:
-        """Accounts for one datagram; True if it is the newest message from the robot."""
+        """Accounts for one datagram; True if it is the newest message from the robot. The first
+        sender is the robot: a datagram from any other is dropped unread, and never answered."""
         s, cfg = self._stream, self._config
+        if s.robot is not None and datagram.sender != s.robot:
+            if not s.foreign:
+                logger.warning("EGM: dropping datagrams from %s:%d: the robot is %s:%d", *datagram.sender, *s.robot)
+            s.foreign += 1
+            return False
         try:
             message = decode_robot(datagram.data)
         except EgmError as e:
