@@ -598,6 +598,39 @@ class Scenario:
         return self
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """PyYAML's safe loader that refuses a mapping giving a key twice, and takes any ``!Tag``."""
+
+
+def _unique_mapping(loader: yaml.SafeLoader, node: yaml.MappingNode) -> dict:
+    seen = set()
+    for key_node, _ in node.value:
+        if key_node.tag == "tag:yaml.org,2002:merge" or not isinstance(key_node, yaml.ScalarNode):
+            continue  # "<<: *anchor" merges a mapping, whose keys its own entries may override
+        key = key_node.value
+        if key in seen:
+            raise ValueError(f"line {key_node.start_mark.line + 1}: the key {key!r} is given twice (one would "
+                             "silently replace the other)")
+        seen.add(key)
+    return loader.construct_mapping(node, deep=True)
+
+
+def _tagged(loader: yaml.SafeLoader, suffix: str, node: yaml.Node):
+    if isinstance(node, yaml.MappingNode):
+        return _unique_mapping(loader, node)
+    return loader.construct_sequence(node) if isinstance(node, yaml.SequenceNode) else loader.construct_scalar(node)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_mapping)
+_UniqueKeyLoader.add_multi_constructor("!", _tagged)
+
+
+def RefuseDuplicateKeys(text: str) -> None:
+    """Raises ValueError naming the line of a key that a YAML mapping gives twice: Drake's reader
+    keeps the last, so a typo'd copy would change a scenario unseen."""
+    yaml.load(text, Loader=_UniqueKeyLoader)  # a SafeLoader: it constructs plain data only
+
+
 def _InFolder(folder: Path, path: str) -> str:
     """A file's relative ``path`` as written in a YAML file in ``folder``: relative to that folder
     (URIs and absolute paths as they are)."""
@@ -648,6 +681,7 @@ def LoadScenario(*, filename: "str | Path | None" = None, data: "str | None" = N
     if data is not None and not data.strip():
         raise ValueError("scenario: the YAML text is empty")
     try:
+        RefuseDuplicateKeys(Path(filename).read_text() if filename is not None else data)
         kwargs = dict(schema=Scenario, child_name=scenario_name, defaults=Scenario())
         if filename is not None:
             scenario = yaml_load_typed(filename=str(filename), **kwargs)

@@ -259,3 +259,23 @@ def test_a_mapping_with_keys_that_are_not_names_is_refused(text):
     """Found by the property test: Drake's loader fails on non-string keys with AttributeError."""
     with pytest.raises(ValueError, match="malformed scenario"):
         LoadScenario(data=text)
+
+
+@pytest.mark.parametrize("text, key, line", [
+    ("experiment:\n  steps: 3\n  steps: 4\n", "steps", 3),
+    ("a:\n  station:\n    start_pose: [1, 2, 3, 4, 5, 6]\n    start_pose: [1, 2, 3, 4, 5, 7]\n", "start_pose", 4),
+    ("station:\n  driver: !Irb120SimDriver {mode: kinematic, mode: dynamic}\n", "mode", 2),
+])
+def test_a_key_given_twice_is_refused_by_line(text, key, line):
+    from pbts_drake.scenario import LoadScenario
+
+    with pytest.raises(ValueError, match=rf"line {line}: the key '{key}' is given twice"):
+        LoadScenario(data=text)
+
+
+def test_anchors_and_merge_keys_are_not_duplicates():
+    from pbts_drake.scenario import LoadScenario
+
+    text = ("base: &base\n  experiment: {steps: 3, seed: 1}\n"
+            "run:\n  <<: *base\n  station: {start_pose: [350, 0, 197, 0, 0, 0]}\n")
+    assert LoadScenario(data=text, scenario_name="run").experiment.steps == 3
