@@ -23,3 +23,13 @@ def tiny_model(tmp_path_factory):
     config = preset("cpu", "edge").replace(max_epochs=1, batch_size=8)
     train(train_set, val_set, config, root / "model", progress=False)
     return root / "model", load_dataset(root / "data")
+
+
+@pytest.fixture
+def emulator():
+    """A RAPID emulator on loopback whose moves take no time (the real rig's tests)."""
+    from pbts_drake.hardware.rapid_emulator import RapidEmulator
+
+    server = RapidEmulator("127.0.0.1", 0, time_scale=0.0).start()
+    yield server
+    server.stop()

@@ -11,7 +11,6 @@ import pytest
 
 from pbts_drake.cli import main
 from pbts_drake.experiments.collect import Collect, CollectionStation, FeatureFrames, SamplePoses
-from pbts_drake.hardware.rapid_emulator import RapidEmulator
 from pbts_drake.pose import from_transform, to_transform
 from pbts_drake.scenario import ObjectSpec, Turntable
 
@@ -74,13 +73,6 @@ def _video(path, frames):
         writer.write(image)
     writer.release()
     return str(path)
-
-
-@pytest.fixture
-def emulator():
-    server = RapidEmulator("127.0.0.1", 0, time_scale=0.0).start()
-    yield server
-    server.stop()
 
 
 def _collect(tmp_path, argv, rig, samples):

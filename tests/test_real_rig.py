@@ -47,13 +47,6 @@ def edge_video(rig, tmp_path_factory):
     return write_video(tmp_path_factory.mktemp("video") / "edge.avi", frames)
 
 
-@pytest.fixture
-def emulator():
-    server = RapidEmulator("127.0.0.1", 0, time_scale=0.0).start()
-    yield server
-    server.stop()
-
-
 def test_servo_on_the_real_rig_reads_the_video_frame_by_frame(emulator, edge_video, tmp_path, capsys):
     host, port = emulator.address
     out = tmp_path / "run"

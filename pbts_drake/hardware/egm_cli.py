@@ -114,23 +114,18 @@ def run(args: argparse.Namespace, stop_event: Optional[threading.Event] = None) 
         if args.inject is not None:
             emulator.inject(args.inject, cycles=args.burst_cycles, delay_s=args.delay_ms * 1e-3,
                             after_replies=args.inject_after)
-        try:
-            emulator.start()
-        except OSError as e:
-            logger.error("cannot bind %s:%d: %s", args.host, args.port, e)
-            return 2
-        try:
-            host, port = emulator.address
-            logger.info("EGM emulator on %s:%d sending to %s:%d; press Ctrl-C to stop", host, port, *args.sensor)
-            emulator_cli.wait(stop)
-        finally:
-            emulator.stop()
+
+        def write_report() -> None:
             if args.report is not None:
                 received = emulator.received
                 args.report.write_text(json.dumps({
                     "cycles": emulator.cycles, "sent": emulator.sent, "lost": emulator.lost, "received": len(received),
                     "last_received_seqno": received[-1].seqno if received else None}, indent=2))
-    return 0
+
+        sensor = "%s:%d" % args.sensor
+        return emulator_cli.serve(emulator, (args.host, args.port), stop,
+                                  f"EGM emulator on %s:%d sending to {sensor}; press Ctrl-C to stop", logger,
+                                  write_report)
 
 
 def main(argv: Optional[Sequence[str]] = None, stop_event: Optional[threading.Event] = None) -> int:

@@ -63,6 +63,26 @@ def wait(stop_event) -> None:
         logger.info("interrupted")
 
 
+def serve(emulator, bind: tuple[str, int], stop_event, ready: str, logger: logging.Logger = logger,
+          after_stop: Optional[Callable[[], None]] = None) -> int:
+    """Starts ``emulator`` (which binds ``bind``), logs ``ready`` (formatted with the host and port
+    it serves on) once it serves, and serves until ``stop_event``; then stops it and calls
+    ``after_stop``. Returns the exit status (2 if it cannot bind)."""
+    try:
+        emulator.start()
+    except OSError as e:
+        logger.error("cannot bind %s:%d: %s", *bind, e)
+        return 2
+    try:
+        logger.info(ready, *emulator.address)
+        wait(stop_event)
+    finally:
+        emulator.stop()
+        if after_stop is not None:
+            after_stop()
+    return 0
+
+
 def wait_for_stop(stop_event: Optional[threading.Event] = None) -> None:
     """Blocks until Ctrl-C, SIGTERM (when called from the main thread) or ``stop_event`` is set.
 

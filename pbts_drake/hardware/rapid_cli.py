@@ -55,18 +55,8 @@ def run(args: argparse.Namespace, stop_event: Optional[threading.Event] = None) 
 
         logger.info("building the IRB 120 model ...")
         emulator = RapidEmulator(args.host, args.port, time_scale=args.time_scale)
-        try:
-            emulator.start()
-        except OSError as e:
-            logger.error("cannot listen on %s:%d: %s", args.host, args.port, e)
-            return 2
-        try:
-            host, port = emulator.address
-            logger.info("RAPID emulator serving on %s:%d; press Ctrl-C to stop", host, port)
-            emulator_cli.wait(stop)
-        finally:
-            emulator.stop()
-    return 0
+        return emulator_cli.serve(emulator, (args.host, args.port), stop,
+                                  "RAPID emulator serving on %s:%d; press Ctrl-C to stop", logger)
 
 
 def main(argv: Optional[Sequence[str]] = None, stop_event: Optional[threading.Event] = None) -> int:
