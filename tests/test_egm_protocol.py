@@ -220,6 +220,19 @@ def test_loss_lateness_and_silence_are_as_set(model):
     assert np.min(offsets[late]) - np.min(offsets) > 0.09  # held back 0.1 s after its cycle (tm to the ms)
 
 
+def test_an_injected_late_message_comes_even_on_a_lossy_link(model):
+    with EgmSocket() as sensor, EgmEmulator(sensor.address, model=model, loss=0.9, seed=5) as robot:
+        robot.inject("late", delay_s=0.1)
+        datagrams = []
+        deadline = time.monotonic() + LISTEN_DEADLINE_S
+        while robot.cycles < 200 or robot.sent < 10:  # 9 in 10 lost: ~20 messages come
+            assert time.monotonic() < deadline, f"timed out: {robot.cycles} cycles, {robot.sent} sent"
+            if (datagram := sensor.receive(0.05)) is not None:
+                datagrams.append(datagram)
+    offsets = np.array([d.arrival_s - decode_robot(d.data).tm_ms * 1e-3 for d in datagrams])
+    assert np.max(offsets) - np.min(offsets) > 0.09  # the late one held back 0.1 s after its cycle (tm to the ms)
+
+
 def test_injected_stops_say_so(model):
     with EgmSocket() as sensor, EgmEmulator(sensor.address, model=model) as robot:
         _listen(sensor, count=12)

@@ -22,7 +22,7 @@ it overtake it); after ``silent_after_cycles`` cycles or ``silent_after_s`` seco
 nothing more (a silent peer; the arm still follows its last target).
 
 ``inject(fault)`` arms one more, from the next cycle on (or once the sensor has replied so many times): ``"loss_burst"`` (the next ``cycles``
-messages are lost), ``"late"`` (the next message is held back ``delay_s``), ``"silent"`` (nothing
+messages are lost), ``"late"`` (the next message is held back ``delay_s``, and never lost), ``"silent"`` (nothing
 more is sent), ``"motors_off"``, ``"mci_error"``, ``"mci_stopped"``, ``"rapid_stopped"`` (the
 robot stops: its state says so and the arm holds still).
 
@@ -329,7 +329,8 @@ class EgmEmulator:
                 logger.info("EGM emulator: silent from cycle %d (t = %.3f s)", seqno, elapsed_s)
                 self._silent = True
             return None
-        if self._lose_next > 0 or (self.loss > 0 and self._rng.random() < self.loss):
+        lost_by_chance = self.loss > 0 and self._rng.random() < self.loss
+        if self._lose_next > 0 or (lost_by_chance and extra is None):  # an injected late message always comes
             self._lose_next = max(0, self._lose_next - 1)
             self.lost += 1
             return None
