@@ -90,6 +90,14 @@ def _host(config) -> None:
              config.host)
 
 
+def _is_ip_address(text: str) -> bool:
+    try:
+        ipaddress.ip_address(text)
+    except ValueError:
+        return False
+    return True
+
+
 def _workspace(config) -> None:
     """The workspace box of a real driver: 3 values each, min below max on every axis (mm, in B)."""
     for name in ("workspace_min_mm", "workspace_max_mm"):
@@ -388,6 +396,7 @@ class Irb120EgmDriver:
 
     host: str = "127.0.0.1"  # the address the driver binds (the PC's, on the robot's network)
     port: int = 6510
+    robot_host: str = ""  # the controller's IP address; empty: the first sender is the robot
     period_sec: float = 0.004  # the EGM cycle
     startup_timeout_sec: float = 10.0  # how long to wait for the robot's first message
     receive_timeout_sec: float = 0.5
@@ -403,6 +412,8 @@ class Irb120EgmDriver:
         """Raises ValueError whose message starts with the bad field's name; returns self."""
         _host(self)
         _require(0 <= self.port < 65536, "port", "a UDP port in [0, 65535] (0 picks a free one)", self.port)
+        _require(self.robot_host == "" or _is_ip_address(self.robot_host), "robot_host",
+                 "an IP address, or empty (the first sender is the robot)", self.robot_host)
         _positive(self, "period_sec", "startup_timeout_sec", "receive_timeout_sec", "max_delay_sec", "max_step_mm",
                   "max_step_deg")
         _require(self.max_lost_cycles >= 0, "max_lost_cycles", "an integer >= 0", self.max_lost_cycles)

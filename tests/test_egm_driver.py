@@ -232,30 +232,53 @@ def test_pbts_servo_over_egm_from_the_command_line(tmp_path, capsys):
     assert "egm://HOST:PORT" in capsys.readouterr().err
 
 
-def test_a_second_sender_is_neither_read_nor_answered(tmp_path):
-    """Once the robot has spoken, datagrams from any other address (valid EgmRobot messages with
-    the robot's joints, or garbage) are dropped unread: the run goes on, and the intruder gets nothing."""
+@pytest.mark.parametrize("datagram", [b"robot", b"\x00garbage"], ids=["robot_message", "garbage"])
+def test_a_second_sender_faults_the_run_unanswered(tmp_path, datagram):
+    """Once the robot has spoken, a datagram from any other address (an EgmRobot message with the
+    robot's joints, or garbage) faults the link: nothing more goes to the robot, nothing to the intruder."""
     from pbts_drake.hardware.egm_protocol import RobotMessage, encode_robot
 
     port = free_udp_port()
     scenario = egm_scenario(port, 12)
-    with EmulatorProcess(port, tmp_path), socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as intruder:
+    payload = encode_robot(RobotMessage(10_000, 4, np.zeros(6))) if datagram == b"robot" else datagram
+    with EmulatorProcess(port, tmp_path) as emulator, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as intruder:
         intruder.bind(("127.0.0.1", 0))
         intruder.settimeout(0.0)
         servo = BuildServoDiagram(scenario)
         simulator = Simulator(servo.diagram)
         driver = StationDriver(servo.station)
-        q = np.zeros(6)
         try:
             simulator.Initialize()
-            for k in range(1, scenario.experiment.steps):
-                for seqno in range(3):  # a peer's stream, the robot's joints, and a malformed datagram
-                    intruder.sendto(encode_robot(RobotMessage(10_000 * k + seqno, 4 * seqno, q)), ("127.0.0.1", port))
-                intruder.sendto(b"\x00garbage", ("127.0.0.1", port))
-                simulator.AdvanceTo(k * scenario.experiment.control_period_sec)
+            simulator.AdvanceTo(2 * scenario.experiment.control_period_sec)
+            intruder.sendto(payload, ("127.0.0.1", port))
+            with pytest.raises(EgmDriverError, match=rf"a datagram from 127.0.0.1:{intruder.getsockname()[1]}, "
+                                                     r"not the robot at 127.0.0.1:\d+: another sender"):
+                for k in range(3, scenario.experiment.steps):
+                    simulator.AdvanceTo(k * scenario.experiment.control_period_sec)
+            assert driver.status.faulted
+            sent = driver.counts["sent"]
             with pytest.raises(BlockingIOError):
                 intruder.recv(4096)  # no joint target came back to it
-            assert not driver.status.faulted
-            assert driver.counts["foreign"] >= 4 * (scenario.experiment.steps - 1) - 4
         finally:
             driver.Close()
+        report = emulator.stop()
+    assert report["received"] == sent  # the robot got every target sent, and none after the fault
+
+
+def test_a_pinned_robot_host_refuses_any_other_first_sender(tmp_path):
+    port = free_udp_port()
+    scenario = egm_scenario(port, 5, robot_host="127.0.0.2")
+    with EmulatorProcess(port, tmp_path) as emulator:
+        servo = BuildServoDiagram(scenario)
+        driver = StationDriver(servo.station)
+        try:
+            with pytest.raises(EgmDriverError, match=r"at start-up: a datagram from 127.0.0.1:\d+, not from "
+                                                     r"robot_host 127.0.0.2: another sender.*nothing more is sent"):
+                Simulator(servo.diagram).Initialize()
+            assert driver.counts["sent"] == 0
+        finally:
+            driver.Close()
+        assert emulator.stop()["received"] == 0
+    with pytest.raises(ValueError, match="robot_host"):
+        Irb120EgmDriver(robot_host="robot.local").validate()

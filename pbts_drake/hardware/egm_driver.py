@@ -24,8 +24,11 @@ EGM cycle), it
    from the last target) and replies with an ``EgmSensor`` whose planned joints are its IK (the
    last target again while the command is unchanged).
 
+The robot is the first sender (or the configured ``robot_host``); a datagram from any other
+address faults the link unread, and nothing is ever sent to it.
+
 Any fault (no message in time, a loss burst, a late message, the robot stopped, a refused command,
-a broken datagram) is recorded in ``status``; the driver sends nothing more and raises
+a broken datagram, another sender) is recorded in ``status``; the driver sends nothing more and raises
 :class:`EgmDriverError` naming it, so the run stops and keeps what it recorded. All network I/O
 happens in events. :meth:`Close` releases the socket and logs the link's counts.
 """
@@ -75,7 +78,6 @@ class _Stream:
 
     socket: Optional[EgmSocket] = None
     robot: Optional[tuple[str, int]] = None  # where the robot's messages come from, and replies go
-    foreign: int = 0  # datagrams from any other sender, dropped unread
     newest: Optional[RobotMessage] = None
     newest_arrival_s: float = 0.0
     tm_unwrapped_ms: int = 0
@@ -134,11 +136,10 @@ class Irb120EgmArm(ArmDriverSystem):
     @property
     def counts(self) -> dict:
         """The link's counts: messages received, lost, stale (discarded), dropped by a full buffer,
-        datagrams from another sender than the robot (dropped), targets sent, and the worst extra
-        one-way delay (s)."""
+        targets sent, and the worst extra one-way delay (s)."""
         s = self._stream
         return {"received": s.received, "lost": s.lost, "stale": s.stale, "overflowed": s.overflowed,
-                "foreign": s.foreign, "sent": s.sent, "worst_extra_delay_s": s.worst_extra_delay_s}
+                "sent": s.sent, "worst_extra_delay_s": s.worst_extra_delay_s}
 
     def Close(self) -> None:
         """Releases the socket; logs the link's counts."""
@@ -153,14 +154,16 @@ class Irb120EgmArm(ArmDriverSystem):
     # -- checks --------------------------------------------------------------------------------
 
     def _take(self, datagram: Datagram) -> bool:
-        """Accounts for one datagram; True if it is the newest message from the robot. The first
-        sender is the robot: a datagram from any other is dropped unread, and never answered."""
+        """Accounts for one datagram; True if it is the newest message from the robot. The robot is
+        the first sender (from ``robot_host``, if set): a datagram from any other faults the link
+        unread, and is never answered."""
         s, cfg = self._stream, self._config
         if s.robot is not None and datagram.sender != s.robot:
-            if not s.foreign:
-                logger.warning("EGM: dropping datagrams from %s:%d: the robot is %s:%d", *datagram.sender, *s.robot)
-            s.foreign += 1
-            return False
+            raise EgmDriverError(f"a datagram from {datagram.sender[0]}:{datagram.sender[1]}, not the robot at "
+                                 f"{s.robot[0]}:{s.robot[1]}: another sender on the EGM link")
+        if s.robot is None and cfg.robot_host and datagram.sender[0] != cfg.robot_host:
+            raise EgmDriverError(f"a datagram from {datagram.sender[0]}:{datagram.sender[1]}, not from robot_host "
+                                 f"{cfg.robot_host}: another sender on the EGM link")
         try:
             message = decode_robot(datagram.data)
         except EgmError as e:
