@@ -16,6 +16,8 @@ from pathlib import Path
 from typing import Callable, Optional, Sequence
 from urllib.parse import urlparse
 
+from pbts_drake.outputs import CheckResultFile, WriteResultFile
+
 logger = logging.getLogger("pbts")
 
 
@@ -584,11 +586,12 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from pbts_drake.experiments.bench import RunBench, Soak
 
+    out = CheckResultFile(args.out or Path("runs/soak.json" if args.soak else "runs/bench.json"), args.overwrite)
+    if args.report is not None:
+        CheckResultFile(args.report, args.overwrite)
     if args.soak:
         soak = Soak(args.soak, progress=sys.stderr.isatty())
-        out = args.out or Path("runs/soak.json")
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(soak, indent=2))
+        WriteResultFile(out, json.dumps(soak, indent=2), args.overwrite)
         rss = soak["rss_mib"]
         print(f"soak: {soak['steps']} learned-loop steps ({soak['scenario']}) in {soak['wall_s']:.0f} s, "
               f"{soak['ms_per_step']:.2f} ms/step; RSS {rss['start']:.0f} MiB at start, {rss['after_warm_up']:.0f} "
@@ -602,9 +605,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         except (OSError, ValueError) as error:
             raise ValueError(f"--speed-paths {args.speed_paths}: {error}") from error
     results = RunBench(repeats=args.repeats)
-    out = args.out or Path("runs/bench.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(results, indent=2))
+    WriteResultFile(out, json.dumps(results, indent=2), args.overwrite)
     width = max(len(r["name"]) for r in results["figures"])
     print(f"{'figure':<{width}}  {'value':>12}  {'first steps':>12}  unit          target")
     for r in results["figures"]:
@@ -620,7 +621,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.report:
         from pbts_drake.experiments.bench import WritePerformanceReport
 
-        print(f"wrote {WritePerformanceReport(results, args.report, speed_paths)}")
+        print(f"wrote {WritePerformanceReport(results, args.report, speed_paths, args.overwrite)}")
     return 0
 
 
@@ -764,6 +765,8 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.set_defaults(func=cmd_experiment)
     bench = sub.add_parser("bench", help="time the controller, driver, servo loop and sensor")
     bench.add_argument("--out", type=Path, help="results file (default runs/bench.json, or runs/soak.json)")
+    bench.add_argument("--overwrite", action="store_true",
+                       help="replace a symbolic link at --out or --report (never written through)")
     bench.add_argument("--repeats", type=_positive_count, default=5, help="runs per figure; each figure is their median")
     bench.add_argument("--report", type=Path, metavar="MD", help="also write this markdown report (docs/performance.md)")
     bench.add_argument("--speed-paths", type=Path, metavar="JSON",

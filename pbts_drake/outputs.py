@@ -6,7 +6,13 @@ files are removed first (a symlink is removed, never its target). New files are 
 ``O_EXCL | O_NOFOLLOW`` (:func:`OpenNew`, :func:`ReplaceFile`) and appended to with ``O_NOFOLLOW``
 (:func:`OpenForAppend`), so a link planted at an output path is refused or removed, never
 followed; a file written whole (:func:`WriteAtomically`) goes to a temporary file that is
-renamed over its name, so a reader never sees half of it.
+renamed over its name, so a reader never sees half of it. A folder made inside a run's folder
+(:func:`MakeSubfolder`) is refused where a link stands in its place. A results file rewritten by
+each run (:func:`WriteResultFile`) replaces an earlier file, never a link.
+
+A full disk cuts nothing in half: :class:`LineWriter` appends whole lines only (a line that does
+not fit is cut off again), and :func:`RewriteInPlace` ends a file whose new version finds no room
+in the blocks the file already holds. Each error names the file (:class:`DiskWriteError`).
 
 Every file is created with mode 0666 less the user's umask (or the folder's default ACL), as a
 plain ``open(path, "w")`` would: the temporary file of :func:`WriteAtomically` too (not the 0600 of
@@ -26,6 +32,11 @@ FILE_MODE = 0o666
 
 class OutputExistsError(ValueError):
     """An output path already holds something, and ``overwrite`` was not given."""
+
+
+class DiskWriteError(OSError):
+    """An output file could not be written (a full disk, a size limit); the message names the file
+    and what it kept."""
 
 
 def CheckOutputPath(path: Union[str, Path], overwrite: bool = False) -> Path:
@@ -123,14 +134,104 @@ def WriteAtomically(path: Union[str, Path], data: Union[str, bytes]) -> Path:
     (a link at ``path`` is replaced, not followed). The file's mode follows the umask, as open()'s."""
     path = Path(path)
     binary = isinstance(data, bytes)
-    fd, temporary = _CreateTemporary(path)
+    try:
+        fd, temporary = _CreateTemporary(path)
+    except OSError as e:
+        raise DiskWriteError(f"cannot write {path}: {e.strerror or e}") from e
     try:
         with os.fdopen(fd, "wb" if binary else "w") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(temporary, path)
+    except OSError as e:
+        Path(temporary).unlink(missing_ok=True)
+        raise DiskWriteError(f"cannot write {path}: {e.strerror or e}") from e
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
         raise
     return path
+
+
+def MakeSubfolder(folder: Union[str, Path], name: str) -> Path:
+    """The folder ``name`` inside ``folder``, created if missing; refuses a link (or a file) in its
+    place, so that what a run writes there never lands in the link's target."""
+    path = Path(folder) / name
+    if path.is_symlink():
+        raise ValueError(f"{path} is a symbolic link: a run writes its own files there, never through a link; "
+                         "remove it, or use another output folder")
+    try:
+        path.mkdir(exist_ok=True)
+    except FileExistsError:
+        raise ValueError(f"{path} is a file, not a folder") from None
+    return path
+
+
+def CheckResultFile(path: Union[str, Path], overwrite: bool = False) -> Path:
+    """Checks, before a run, that :func:`WriteResultFile` may write ``path``: not a folder, not a
+    link unless ``overwrite``; creates its folder."""
+    path = Path(path)
+    if path.is_symlink() and not overwrite:
+        raise OutputExistsError(f"{path} is a symbolic link; nothing is written through it: remove the link (or "
+                                "give --overwrite, where the command has it, to replace it), or write elsewhere")
+    if path.is_dir() and not path.is_symlink():
+        raise ValueError(f"{path} is a folder, not a file: cannot write the output there")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"cannot create the folder of {path}: {e.strerror}") from None
+    return path
+
+
+def WriteResultFile(path: Union[str, Path], data: Union[str, bytes], overwrite: bool = False) -> Path:
+    """Writes a results file that each run rewrites (a benchmark's, an emulator's report): an
+    earlier plain file is replaced whole (:func:`WriteAtomically`); a link there is refused unless
+    ``overwrite`` (which replaces the link, never its target)."""
+    return WriteAtomically(CheckResultFile(path, overwrite), data)
+
+
+class LineWriter:
+    """Appends whole lines to a file made by :func:`OpenNew`: each line goes out in one unbuffered
+    write, and a line the disk refuses (in part or whole) is cut off again, so the file holds the
+    complete lines written before; :class:`DiskWriteError` then names the file."""
+
+    def __init__(self, file: IO, path: Union[str, Path]):
+        self._fd, self.path = file.fileno(), Path(path)
+        self._size = os.lseek(self._fd, 0, os.SEEK_END)
+        self.lines = 0
+
+    def WriteLine(self, line: str) -> None:
+        data = line.encode()
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(self._fd, view):]
+        except OSError as e:
+            os.ftruncate(self._fd, self._size)
+            raise DiskWriteError(f"cannot write {self.path}: {e.strerror}; the {self.lines} whole "
+                                 "lines before are kept") from None
+        self._size += len(data)
+        self.lines += 1
+
+
+def RewriteInPlace(path: Union[str, Path], data: str, fallback: str) -> Path:
+    """Rewrites a small file ``path`` where :func:`WriteAtomically` found no room: in the blocks the
+    file already holds (no new ones), padded with spaces to its length; ``data`` if it fits, else
+    ``fallback`` (a shorter version), else :class:`DiskWriteError`. A last resort: a reader may see
+    it half-written."""
+    path = Path(path)
+    fd = os.open(path, os.O_WRONLY | os.O_NOFOLLOW)
+    try:
+        room = max(os.fstat(fd).st_size, os.fstat(fd).st_blocks * 512)
+        for text in (data, fallback):
+            encoded = text.encode()
+            if len(encoded) <= room:
+                padded = encoded + b" " * (os.fstat(fd).st_size - len(encoded))
+                os.pwrite(fd, padded, 0)
+                os.ftruncate(fd, len(padded))
+                return path
+    except OSError as e:
+        raise DiskWriteError(f"cannot write {path}: {e.strerror}") from None
+    finally:
+        os.close(fd)
+    raise DiskWriteError(f"cannot write {path}: no room left for its {len(fallback.encode())} bytes")

@@ -16,6 +16,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 
 from pbts_drake.features import resolve_feature
+from pbts_drake.outputs import WriteResultFile
 from pbts_drake.paths import scenarios_file
 from pbts_drake.pose import from_transform, to_transform
 from pbts_drake.scenario import LoadScenario, Scenario
@@ -372,7 +373,8 @@ def _speed_path_rows(speed_paths: list[dict]) -> list[str]:
     return rows
 
 
-def WritePerformanceReport(results: dict, path: Path, speed_paths: Optional[dict] = None) -> Path:
+def WritePerformanceReport(results: dict, path: Path, speed_paths: Optional[dict] = None,
+                           overwrite: bool = False) -> Path:
     """docs/performance.md from a :func:`RunBench` result, with the table of the speed paths
     judged by alternating runs (``speed_paths``: their JSON, see scripts/compare_step.py)."""
     machine = results["machine"]
@@ -405,6 +407,4 @@ def WritePerformanceReport(results: dict, path: Path, speed_paths: Optional[dict
                   *_speed_path_rows(speed_paths["paths"])]
         for note in speed_paths.get("notes", []):
             lines += ["", note]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines) + "\n")
-    return path
+    return WriteResultFile(path, "\n".join(lines) + "\n", overwrite)

@@ -48,7 +48,7 @@ from pbts_drake.systems.contact_frame_ground_truth import ContactFrameGroundTrut
 from pbts_drake.systems.edge_detector import EdgeDetector
 from pbts_drake.systems.feature_switch import FeatureSwitch
 from pbts_drake.experiments import RUN_FILES
-from pbts_drake.outputs import CheckOutputPath, OpenNew, PrepareRunFolder, WriteAtomically
+from pbts_drake.outputs import CheckOutputPath, LineWriter, OpenNew, PrepareRunFolder, RewriteInPlace, WriteAtomically
 from pbts_drake.paths import ResolveNetworkFolder, models_dir
 from pbts_drake.experiments.stop_request import StopRequest
 from pbts_drake.systems.oracle_estimator import OracleEstimator
@@ -382,6 +382,20 @@ def _status(error: Optional[str], ended_by: Optional[str], signal_name: Optional
     return "completed" if completed else "ended"
 
 
+def _WriteFinalSummary(path: Path, summary: dict) -> None:
+    """The run's summary, in place of its ``running`` one. On a full disk it goes into the blocks
+    the running summary holds (its essentials if the whole does not fit), so the file never stays
+    ``running``; the error is then the run's too."""
+    try:
+        WriteAtomically(path, json.dumps(summary, indent=2))
+    except OSError as e:
+        summary["status"] = "failed"
+        summary["error"] = summary.get("error") or str(e)
+        essentials = {key: summary.get(key) for key in ("status", "error", "steps_requested", "steps_recorded")}
+        RewriteInPlace(path, json.dumps(summary, indent=2), json.dumps(essentials))
+        logger.error("%s; wrote the summary in place", e)
+
+
 def RunServo(scenario: Scenario, out_dir: Path, *, meshcat: Optional[Meshcat] = None,
              html_path: Optional[Path] = None, diagram_path: Optional[Path] = None,
              progress: bool = False, overwrite: bool = False, realtime: bool = False) -> dict:
@@ -399,7 +413,7 @@ def RunServo(scenario: Scenario, out_dir: Path, *, meshcat: Optional[Meshcat] = 
     summary_path = out_dir / "summary.json"
     servo = BuildServoDiagram(scenario, meshcat)  # moves nothing yet
     with OpenNew(out_dir / "trajectory.csv") as trajectory_csv:
-        servo.log.WriteTo(trajectory_csv)
+        servo.log.WriteTo(LineWriter(trajectory_csv, out_dir / "trajectory.csv"))
         WriteAtomically(summary_path, json.dumps(
             Summarize(scenario, servo.feature, servo.log.Recorded(), None) | {"status": "running"}, indent=2))
         if meshcat is not None:
@@ -458,7 +472,7 @@ def RunServo(scenario: Scenario, out_dir: Path, *, meshcat: Optional[Meshcat] = 
     summary["signal"] = signal_name
     summary["station"] = {"arm": type(driver).__name__, "sensor": type(sensor).__name__,
                           "arm_status": {"faulted": arm_status.faulted, "message": arm_status.message}}
-    WriteAtomically(summary_path, json.dumps(summary, indent=2))
+    _WriteFinalSummary(summary_path, summary)
     if visualizer is not None:
         visualizer.StopRecording()
         visualizer.PublishRecording()

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 from pbts_drake.hardware import emulator_cli
+from pbts_drake.outputs import CheckResultFile, WriteResultFile
 
 logger = logging.getLogger("pbts.egm_emulator")
 
@@ -87,6 +88,12 @@ def run(args: argparse.Namespace, stop_event: Optional[threading.Event] = None) 
     if args.inject_after < 0 or args.burst_cycles < 1 or not args.delay_ms > 0:
         logger.error("--inject-after must be >= 0, --burst-cycles >= 1 and --delay-ms > 0")
         return 2
+    if args.report is not None:
+        try:
+            CheckResultFile(args.report)
+        except ValueError as e:
+            logger.error("--report: %s", e)
+            return 2
 
     # The stop signals are handled from here on: a SIGTERM even before the ready line ends it cleanly.
     with emulator_cli.stop_signals(stop_event) as stop:
@@ -118,7 +125,7 @@ def run(args: argparse.Namespace, stop_event: Optional[threading.Event] = None) 
         def write_report() -> None:
             if args.report is not None:
                 received = emulator.received
-                args.report.write_text(json.dumps({
+                WriteResultFile(args.report, json.dumps({
                     "cycles": emulator.cycles, "sent": emulator.sent, "lost": emulator.lost, "received": len(received),
                     "last_received_seqno": received[-1].seqno if received else None}, indent=2))
 

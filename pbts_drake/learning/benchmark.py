@@ -26,6 +26,7 @@ import torch
 
 from pbts_drake.learning import PREDICTED_COMPONENTS
 from pbts_drake.learning.model import CPU_DEFAULT, PAPER, PoseNet, PoseNetConfig
+from pbts_drake.outputs import WriteResultFile
 
 
 def _median_time(fn, repeats: int, warmup: int = 2) -> float:
@@ -118,8 +119,7 @@ def main(argv=None) -> int:
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + "\n")
+        WriteResultFile(args.out, text + "\n")
     return 0
 
 

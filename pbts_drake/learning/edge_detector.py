@@ -13,6 +13,7 @@ training data, the threshold and the validation accuracy).
 
 from __future__ import annotations
 
+import io
 import json
 import logging
 import time
@@ -27,6 +28,7 @@ from tqdm import tqdm
 
 from pbts_drake.learning.dataset import TactileDataset, load_dataset, read_json_object
 from pbts_drake.learning.model_folder import META_FILE, MODEL_FILE, load_state_dict
+from pbts_drake.outputs import PrepareRunFolder, WriteAtomically
 
 logger = logging.getLogger(__name__)
 
@@ -151,10 +153,11 @@ def train_edge_detector(surface_dirs: Sequence[Path], edge_dirs: Sequence[Path],
             "validation": {"surface": [str(d) for d in val_surface_dirs], "edge": [str(d) for d in val_edge_dirs],
                            "accuracy": accuracy, "samples": len(val_labels)},
             "train_time_s": time.monotonic() - start}
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    torch.save(network.state_dict(), out_dir / MODEL_FILE)
-    (out_dir / META_FILE).write_text(json.dumps(meta, indent=2))
+    out_dir = PrepareRunFolder(out_dir, (MODEL_FILE, META_FILE), overwrite=True)  # (links removed, never followed)
+    weights = io.BytesIO()
+    torch.save(network.state_dict(), weights)
+    WriteAtomically(out_dir / MODEL_FILE, weights.getvalue())
+    WriteAtomically(out_dir / META_FILE, json.dumps(meta, indent=2))
     return meta
 
 

@@ -40,12 +40,13 @@ import json
 import logging
 import multiprocessing
 import os
-import shutil
 import socket
 import time
 import warnings
 from pathlib import Path
 from typing import Any, Optional
+
+from pbts_drake.outputs import CheckResultFile, WriteResultFile
 
 from typing import TYPE_CHECKING
 
@@ -371,6 +372,7 @@ def search(train_set: TactileDataset, val_set: TactileDataset, base_config: Pose
     rdb = open_storage(storage, heartbeat_s)
     out_dir = Path(out_dir) if out_dir is not None else DEFAULT_FOLDER / study_name
     out_dir.mkdir(parents=True, exist_ok=True)
+    CheckResultFile(out_dir / BEST_PARAMS_FILE)  # a link planted there is refused before any trial
     _claim_trial_folder(out_dir, storage, study_name)
 
     study = optuna.create_study(study_name=study_name, storage=rdb, load_if_exists=True, direction="minimize")
@@ -444,7 +446,7 @@ def _summary(study_name, storage, rdb, base_config, feature, out_dir) -> dict:
         "n_waiting": sum(t.state == TrialState.WAITING for t in trials),
         "n_trials_total": len(trials),
     }
-    (out_dir / BEST_PARAMS_FILE).write_text(json.dumps(result, indent=2) + "\n")
+    WriteResultFile(out_dir / BEST_PARAMS_FILE, json.dumps(result, indent=2) + "\n")
     return result
 
 
@@ -461,7 +463,7 @@ def export_best(storage: str, study_name: str, out: str | Path, train_set: Optio
 
     from pbts_drake.learning.model_folder import META_FILE, MODEL_FILE, load_model
     from pbts_drake.learning.train import MODEL_OUTPUTS
-    from pbts_drake.outputs import PrepareRunFolder, WriteAtomically
+    from pbts_drake.outputs import PrepareRunFolder, ReplaceFile, WriteAtomically
 
     rdb = open_storage(storage)
     try:
@@ -481,7 +483,7 @@ def export_best(storage: str, study_name: str, out: str | Path, train_set: Optio
     if source is not None and (source / MODEL_FILE).is_file() and sha == _sha256(source / MODEL_FILE):
         for name in MODEL_OUTPUTS:
             if (source / name).is_file():
-                shutil.copyfile(source / name, out / name)
+                ReplaceFile(out / name, (source / name).read_bytes())
         record["how"] = "copied"
     else:
         if train_set is None or val_set is None:

@@ -1,21 +1,24 @@
 """Records a servo run once per control step, and appends each row to its CSV as it is made.
 
-A run on a real arm may end at any step (a fault, Ctrl-C, a kill): a row that is written and
-flushed the moment it is sampled is never lost. The recorder samples at the control period (and
+A run on a real arm may end at any step (a fault, Ctrl-C, a kill): a row that is written the
+moment it is sampled is never lost, and one a full disk refuses is cut off whole (a
+:class:`~pbts_drake.outputs.LineWriter`). The recorder samples at the control period (and
 at initialisation), after the step's updates, as Drake's vector loggers do.
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import math
-from typing import IO, Optional, Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import Context, EventStatus, LeafSystem
 
+from pbts_drake.outputs import LineWriter
 from pbts_drake.pose import COLUMN_SUFFIXES, from_transform, si_to_pose6
 
 #: The recorded 6-vectors (mm, deg), in column order: measured pose, estimate, truth, error, correction.
@@ -24,27 +27,32 @@ TRAJECTORY_COLUMNS = ["step", "t_s"] + [f"{p}_{s}" for p in PREFIXES for s in CO
                                                                                                    "feature"]
 
 
+def _csv_line(values: Sequence) -> str:
+    """One CSV row, as csv.writer writes it (with its line end)."""
+    text = io.StringIO()
+    csv.writer(text).writerow(values)
+    return text.getvalue()
+
+
 class TrajectoryLog:
-    """The rows of a run: kept in memory and, once given a file, written and flushed one by one.
+    """The rows of a run: kept in memory and, once given a file, written one by one.
 
     At most ``max_rows`` are kept (the steps a run asked for). ``feature`` is the name of the
     feature each step servoed on."""
 
     def __init__(self, max_rows: Optional[int] = None):
-        self._file: Optional[IO] = None
-        self._writer = None
+        self._lines: Optional[LineWriter] = None
         self._max_rows = max_rows
         self._t: list[float] = []
         self._values: dict[str, list] = {name: [] for name in PREFIXES + ("force", "feature")}
 
-    def WriteTo(self, csv_file: IO) -> None:
-        """Writes the header (and any rows so far) to ``csv_file``, and each later row as it comes."""
-        self._file, self._writer = csv_file, csv.writer(csv_file)
-        self._writer.writerow(TRAJECTORY_COLUMNS)
+    def WriteTo(self, lines: LineWriter) -> None:
+        """Writes the header (and any rows so far) to ``lines``, and each later row as it comes."""
+        self._lines = lines
+        lines.WriteLine(_csv_line(TRAJECTORY_COLUMNS))
         for k, t in enumerate(self._t):
             self._write(k, t, {p: self._values[p][k] for p in PREFIXES}, self._values["force"][k],
                         self._values["feature"][k])
-        self._file.flush()
 
     def __len__(self) -> int:
         return len(self._t)
@@ -53,15 +61,13 @@ class TrajectoryLog:
         """Adds one step (6-vectors in mm/deg by prefix; NaN where unknown) and writes it out."""
         if self._max_rows is not None and len(self._t) >= self._max_rows:
             return
-        step = len(self._t)
+        if self._lines is not None:  # first: a row the disk refuses is not kept in memory either
+            self._write(len(self._t), t, sample, force, feature)
         self._t.append(t)
         for prefix in PREFIXES:
             self._values[prefix].append(sample[prefix])
         self._values["force"].append(math.nan if force is None else force)
         self._values["feature"].append(feature)
-        if self._writer is not None:
-            self._write(step, t, sample, force, feature)
-            self._file.flush()
 
     def _write(self, step: int, t: float, sample: dict[str, np.ndarray], force: Optional[float],
                feature: str) -> None:
@@ -70,7 +76,7 @@ class TrajectoryLog:
             row += ["" if math.isnan(v) else f"{v:.6f}" for v in sample[prefix]]
         row.append("" if force is None or math.isnan(force) else f"{force:.4f}")
         row.append(feature)
-        self._writer.writerow(row)
+        self._lines.WriteLine(_csv_line(row))
 
     def Recorded(self) -> dict[str, np.ndarray]:
         """The rows as arrays: ``t`` (n,), each prefix (n, 6), ``feature`` (n,) names, and ``force``
