@@ -19,6 +19,11 @@ import numpy as np
 
 from pbts_drake.pose import COMPONENTS, PREDICTED_COMPONENTS, as_pose6, predicted_mask
 
+#: How far the TacTip's skin may be pressed in (mm): a reference deeper than this is refused, and a
+#: run whose sensor goes deeper into the object fails. 40 % of the 20 mm dome's radius: past it
+#: the real skin bottoms out on the inner lens, and PoseNet is trained on 1 to 5 mm.
+SKIN_TRAVEL_MM = 8.0
+
 #: The components the sensor moves in when it is kept vertical: all but roll and pitch.
 VERTICAL_COMPONENTS: tuple[str, ...] = ("x", "y", "z", "gamma")
 
@@ -115,6 +120,11 @@ class FeatureConfig:
                     as_pose6(value)
                 except ValueError as e:
                     raise ValueError(f"{name}: {e}") from None
+        if self.reference is not None:
+            depth = -as_pose6(self.reference)[2]
+            if not 0 < depth <= SKIN_TRAVEL_MM:
+                raise ValueError(f"reference: its z ({-depth:g} mm) must press into the surface by at most the "
+                                 f"skin's travel, in [-{SKIN_TRAVEL_MM:g}, 0) mm, got {list(self.reference)}")
         for name in ("kp", "ki", "integral_bounds"):  # a negative gain or bound drives the error up
             value = getattr(self, name)
             if value is not None and np.any(as_pose6(value) < 0):

@@ -43,7 +43,7 @@ from pbts_drake.features import FeatureConfig, resolve_feature
 from pbts_drake.learning import as_mirror_average
 from pbts_drake.paths import ResolveNetworkFolder, resolve_model_file
 from pbts_drake.pose import as_pose6
-from pbts_drake.sensor.config import SimTactip, TactipCamera
+from pbts_drake.sensor.config import PERIOD_RANGE_SEC, SimTactip, TactipCamera
 
 DEFAULT_JOINT_GUESS_DEG = [0.0, 10.0, 20.0, 0.0, 60.0, 0.0]
 DEFAULT_LCM_URL = "udpm://239.255.76.67:7667?ttl=0"
@@ -73,6 +73,14 @@ def _positive(config, *names: str) -> None:
     for name in names:
         value = getattr(config, name)
         _require(value > 0, name, "a finite positive number", value)  # (finite: checked by _check_typed)
+
+
+def _period(config, *names: str) -> None:
+    """Refuses a period outside :data:`PERIOD_RANGE_SEC` (a tick of 1e-300 s would never end a step)."""
+    lo, hi = PERIOD_RANGE_SEC
+    for name in names:
+        value = getattr(config, name)
+        _require(lo <= value <= hi, name, f"a period in [{lo:g}, {hi:g}] s (at most {1 / lo:g} Hz)", value)
 
 
 def _pose(name: str, pose) -> None:
@@ -315,7 +323,8 @@ class Irb120SimDriver:
     def validate(self) -> "Irb120SimDriver":
         """Raises ValueError whose message starts with the bad field's name; returns self."""
         _require(self.mode in ("kinematic", "dynamic"), "mode", "'kinematic' or 'dynamic'", self.mode)
-        _positive(self, "tcp_speed_mm_s", "angular_speed_deg_s", "interpolation_period_sec", "joint_stiffness",
+        _period(self, "interpolation_period_sec")
+        _positive(self, "tcp_speed_mm_s", "angular_speed_deg_s", "joint_stiffness",
                   "joint_damping")
         _joint_guess(self)
         return self
@@ -373,7 +382,8 @@ class Irb120LcmDriver:
     def validate(self) -> "Irb120LcmDriver":
         """Raises ValueError whose message starts with the bad field's name; returns self."""
         _require(self.lcm_bus != "", "lcm_bus", "the name of one of station.lcm_buses", self.lcm_bus)
-        _positive(self, "period_sec", "max_step_mm", "max_step_deg", "max_joint_step_deg")
+        _period(self, "period_sec")
+        _positive(self, "max_step_mm", "max_step_deg", "max_joint_step_deg")
         for name in ("command_channel", "status_channel"):
             _require(getattr(self, name).strip() != "", name, "an LCM channel name", getattr(self, name))
         _require(self.status_channel != self.command_channel, "status_channel",
@@ -414,7 +424,8 @@ class Irb120EgmDriver:
         _require(0 <= self.port < 65536, "port", "a UDP port in [0, 65535] (0 picks a free one)", self.port)
         _require(self.robot_host == "" or _is_ip_address(self.robot_host), "robot_host",
                  "an IP address, or empty (the first sender is the robot)", self.robot_host)
-        _positive(self, "period_sec", "startup_timeout_sec", "receive_timeout_sec", "max_delay_sec", "max_step_mm",
+        _period(self, "period_sec")
+        _positive(self, "startup_timeout_sec", "receive_timeout_sec", "max_delay_sec", "max_step_mm",
                   "max_step_deg")
         _require(self.max_lost_cycles >= 0, "max_lost_cycles", "an integer >= 0", self.max_lost_cycles)
         _workspace(self)
@@ -547,7 +558,7 @@ class Experiment:
             _check_typed(self, Experiment)
             with _within("feature."):
                 self.feature.validate()
-            _positive(self, "control_period_sec")
+            _period(self, "control_period_sec")
             if self.edge_probe_depth_mm is not None:
                 _positive(self, "edge_probe_depth_mm")
             _require(self.steps >= 0, "steps", "an integer >= 0", self.steps)
@@ -742,9 +753,10 @@ def WithVelocityControl(scenario: Scenario, speed_mm_s: Optional[float] = None, 
     ``frame_rate_hz``, the slide at ``speed_mm_s`` (default: the discrete law's, K_P r per control
     period). ``same_path`` scales the steps so that the run slides as far as the discrete run of
     ``scenario`` would (a faster slide in fewer steps: a sphere's arc stays within the arm's reach)."""
-    if not command_rate_hz > 0 or not frame_rate_hz > 0:
-        raise ValueError(f"velocity control: the command rate ({command_rate_hz} Hz) and the frame rate "
-                         f"({frame_rate_hz} Hz) must be positive")
+    lo, hi = 1.0 / PERIOD_RANGE_SEC[1], 1.0 / PERIOD_RANGE_SEC[0]
+    if not (lo <= command_rate_hz <= hi and lo <= frame_rate_hz <= hi):
+        raise ValueError(f"velocity control: the command rate ({command_rate_hz:g} Hz) and the frame rate "
+                         f"({frame_rate_hz:g} Hz) must be in [{lo:g}, {hi:g}] Hz")
     scenario = copy.deepcopy(scenario)
     if same_path and speed_mm_s is not None and scenario.experiment.control == "discrete":
         discrete_speed = DiscreteSlideSpeed(scenario.experiment)

@@ -174,6 +174,7 @@ def test_random_yaml_loads_or_is_refused_with_a_value_error(tree):
 finite = st.floats(-1e4, 1e4, allow_nan=False, allow_infinity=False)
 positive = st.floats(1e-3, 1e4, allow_nan=False, allow_infinity=False)
 pose6 = st.lists(finite, min_size=6, max_size=6)
+references = st.tuples(finite, finite, st.floats(-8, -1e-3), finite, finite, finite).map(list)  # within the skin
 names = st.text(st.characters(codec="utf-8", categories=["L", "N", "P", "S", "Zs"]), min_size=1, max_size=16)
 objects = st.builds(ObjectSpec, file=st.sampled_from(OBJECTS).map(lambda n: f"package://pbts_drake/objects/{n}.sdf"),
                     pose=pose6)
@@ -181,7 +182,7 @@ sim_drivers = st.builds(Irb120SimDriver, mode=st.sampled_from(["kinematic", "dyn
                         joint_damping=positive, initial_joint_guess_deg=pose6)
 rapid_drivers = st.builds(Irb120RapidDriver, host=names.filter(lambda h: h.strip() and not any(c.isspace() for c in h)),
                           port=st.integers(1, 65535), max_step_mm=positive, move_timeout_sec=positive)
-lcm_drivers = st.builds(Irb120LcmDriver, period_sec=positive, command_channel=names.filter(str.strip),
+lcm_drivers = st.builds(Irb120LcmDriver, period_sec=st.floats(1e-3, 10), command_channel=names.filter(str.strip),
                         status_channel=st.just("STATUS"))
 sim_sensors = st.builds(SimTactip, noise_std=st.floats(0, 50), seed=st.integers(0, 2**31),
                         simulate_images=st.booleans())
@@ -189,7 +190,7 @@ sim_sensors = st.builds(SimTactip, noise_std=st.floats(0, 50), seed=st.integers(
 cameras = st.builds(TactipCamera, source=st.integers(0, 9) | names.filter(str.strip),
                     exposure=st.none() | finite, frame_width=st.integers(1, 4096))
 lcm_urls = st.sampled_from(["memq://", "udpm://239.255.76.67:7667?ttl=0", "udpm://224.0.0.251:1"])
-features = st.builds(FeatureConfig, name=st.sampled_from(["surface", "edge"]), reference=st.none() | pose6,
+features = st.builds(FeatureConfig, name=st.sampled_from(["surface", "edge"]), reference=st.none() | references,
                      kp=st.none() | st.lists(st.floats(0, 10), min_size=6, max_size=6))
 
 
@@ -205,7 +206,7 @@ def valid_scenarios(draw) -> Scenario:
                                           discrete_contact_approximation=draw(st.sampled_from(["sap", "lagged"]))),
         lcm_buses={"default": DrakeLcmParams(lcm_url=draw(lcm_urls))})
     experiment = Experiment(
-        feature=draw(features), control_period_sec=draw(positive), steps=draw(st.integers(0, 10**6)),
+        feature=draw(features), control_period_sec=draw(st.floats(1e-3, 10)), steps=draw(st.integers(0, 10**6)),
         estimator="posenet" if real or not station.objects else draw(st.sampled_from(["oracle", "posenet"])),
         model=draw(st.none() | names.filter(str.strip)),
         mirror_average=draw(st.sampled_from([None, False, True, "pair"])),

@@ -36,7 +36,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Diagram, DiagramBuilder
 
-from pbts_drake.features import Feature, resolve_feature
+from pbts_drake.features import SKIN_TRAVEL_MM, Feature, resolve_feature
 from pbts_drake.ground_truth import EdgeGroundTruth, SurfaceGroundTruth
 from pbts_drake.pose import COLUMN_SUFFIXES, COMPONENTS, UNITS, from_transform, si_to_pose6, to_transform, vector_to_transform
 from pbts_drake.scenario import CommandPeriod, Scenario
@@ -382,6 +382,19 @@ def _status(error: Optional[str], ended_by: Optional[str], signal_name: Optional
     return "completed" if completed else "ended"
 
 
+class SkinTravelError(RuntimeError):
+    """The sensor went deeper into the object than its skin can be pressed (SKIN_TRAVEL_MM)."""
+
+
+def _check_indentation(log) -> None:
+    """Ends the run where the newest step's true depth is past the skin's travel: the arm is
+    crushing the sensor (or the object), whatever the estimate says."""
+    true = log.Last("true")
+    if true is not None and true[2] < -SKIN_TRAVEL_MM:
+        raise SkinTravelError(f"step {len(log) - 1}: the sensor is {-true[2]:.1f} mm into the object, past the "
+                               f"skin's travel of {SKIN_TRAVEL_MM:g} mm")
+
+
 def _WriteFinalSummary(path: Path, summary: dict) -> None:
     """The run's summary, in place of its ``running`` one. On a full disk it goes into the blocks
     the running summary holds (its essentials if the whole does not fit), so the file never stays
@@ -438,12 +451,14 @@ def RunServo(scenario: Scenario, out_dir: Path, *, meshcat: Optional[Meshcat] = 
         with StopRequest() as stop:
             try:
                 simulator.Initialize()  # step 0, at t = 0
+                _check_indentation(servo.log)
                 if bar is not None:
                     bar.update()
                 for k in range(1, scenario.experiment.steps):
                     if stop.signal is not None:
                         break
                     simulator.AdvanceTo(k * period)
+                    _check_indentation(servo.log)
                     if bar is not None:
                         bar.update()
             except CameraStreamEnded as e:  # a recorded video has no more frames: the run is over

@@ -37,6 +37,17 @@ def _number(config, name: str, requirement: str, test) -> None:
     _require(_is_finite(value) and test(value), name, requirement, value)
 
 
+#: Every period of the diagram (frames, commands, control, arm ticks) lies in this range (s): at
+#: most 10 kHz (a faster tick only stalls the simulation), at least one tick every 10 s.
+PERIOD_RANGE_SEC = (1e-4, 10.0)
+
+
+def _period(config, *names: str) -> None:
+    lo, hi = PERIOD_RANGE_SEC
+    for name in names:
+        _number(config, name, f"a period in [{lo:g}, {hi:g}] s (at most {1 / lo:g} Hz)", lambda v: lo <= v <= hi)
+
+
 def _positive(config, *names: str) -> None:
     for name in names:
         _number(config, name, "a finite positive number", lambda v: v > 0)
@@ -122,7 +133,8 @@ class SimTactip:
 
     def validate(self) -> "SimTactip":
         """Raises ValueError whose message starts with the bad field's name; returns self."""
-        _positive(self, "frame_period_sec", "dome_radius_mm", "pin_length_mm", "marker_radius_mm", "falloff_mm",
+        _period(self, "frame_period_sec")
+        _positive(self, "dome_radius_mm", "pin_length_mm", "marker_radius_mm", "falloff_mm",
                   "focal_length_px", "camera_behind_centre_mm")
         _non_negative(self, "noise_std", "brightness_variation", "gravity_sag_mm", "shear_limit_per_depth",
                       "stretch_gain", "torsion_limit_deg_per_depth", "shear_relax_time_sec", "contact_threshold_mm")

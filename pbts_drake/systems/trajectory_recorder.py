@@ -78,6 +78,10 @@ class TrajectoryLog:
         row.append(feature)
         self._lines.WriteLine(_csv_line(row))
 
+    def Last(self, prefix: str) -> Optional[np.ndarray]:
+        """The newest row's 6-vector of ``prefix`` (mm, deg; NaN where unknown), or None before the first."""
+        return np.asarray(self._values[prefix][-1], dtype=float) if self._t else None
+
     def Recorded(self) -> dict[str, np.ndarray]:
         """The rows as arrays: ``t`` (n,), each prefix (n, 6), ``feature`` (n,) names, and ``force``
         (n,) if it was sensed."""
