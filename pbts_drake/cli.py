@@ -816,6 +816,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except RuntimeError as e:  # e.g. an unreachable start pose
         print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C while loading, before a run took charge of the signal
+        print("pbts: interrupted (Ctrl-C)", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -690,6 +690,10 @@ def ResolvePathsAgainst(scenario: Scenario, folder: Path) -> Scenario:
     return scenario
 
 
+#: The largest scenario YAML read: the paper's whole file is 3 KB; a larger one is not a scenario.
+MAX_SCENARIO_BYTES = 2**20
+
+
 def LoadScenario(*, filename: "str | Path | None" = None, data: "str | None" = None,
                  scenario_name: "str | None" = None) -> Scenario:
     """Loads a :class:`Scenario` from a YAML file or string, optionally a named child of it. A
@@ -702,6 +706,10 @@ def LoadScenario(*, filename: "str | Path | None" = None, data: "str | None" = N
         raise ValueError(f"scenario: file {filename} does not exist")
     if data is not None and not data.strip():
         raise ValueError("scenario: the YAML text is empty")
+    size = Path(filename).stat().st_size if filename is not None else len(data.encode())
+    if size > MAX_SCENARIO_BYTES:
+        raise ValueError(f"scenario: {source} is {size / 2**20:.1f} MiB, over the {MAX_SCENARIO_BYTES // 2**20} MiB "
+                         "a scenario may have (a scenario names its objects' files; it does not hold them)")
     try:
         RefuseDuplicateKeys(Path(filename).read_text() if filename is not None else data)
         kwargs = dict(schema=Scenario, child_name=scenario_name, defaults=Scenario())

@@ -34,14 +34,14 @@ import yaml
 from pydrake.math import RigidTransform
 
 from pbts_drake.pose import COMPONENTS, to_transform
-from pbts_drake.sensor.config import SimTactip
+from pbts_drake.sensor.config import MAX_PIN_RINGS, SimTactip
 
 #: The parameters that can be randomised, in the order of their labels.csv columns.
 NAMES = ("stiffness", "pins", "noise", "mounting", "curvature")
 #: Shipped sphere models by radius (mm); radius 0 is the flat disk.
 SPHERE_FILES = {80.0: "package://pbts_drake/objects/ball_r80.sdf", 250.0: "package://pbts_drake/objects/ball_r250.sdf"}
 #: Pin counts of the hexagonal layout: 1 + 3 r (r + 1) pins for r rings.
-PIN_RINGS = {1 + 3 * r * (r + 1): r for r in range(1, 16)}
+PIN_RINGS = {1 + 3 * r * (r + 1): r for r in range(1, MAX_PIN_RINGS + 1)}
 DEFAULTS = {
     "stiffness": [1.5, 2.5, 3.5],  # falloff_mm levels
     "pins": [127, 331],
@@ -186,7 +186,14 @@ def ParseRandomisation(spec: Optional[str]) -> Optional[Randomisation]:
     if spec.endswith((".yaml", ".yml")) or path.is_file():
         if not path.is_file():
             raise ValueError(f"--randomise: no such file {spec}")
-        data = yaml.safe_load(path.read_text())
+        try:
+            data = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as e:
+            mark = getattr(e, "problem_mark", None)
+            where = f" line {mark.line + 1}" if mark is not None else ""
+            raise ValueError(f"--randomise {spec}:{where}: not valid YAML ({getattr(e, 'problem', None) or e})") from None
+        except (OSError, UnicodeDecodeError) as e:
+            raise ValueError(f"--randomise {spec}: cannot read it ({e})") from None
         if not isinstance(data, dict) or not data:
             raise ValueError(f"--randomise {spec}: expected a mapping of {', '.join(NAMES)} to lists of values")
     else:

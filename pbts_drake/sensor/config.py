@@ -26,9 +26,12 @@ def _is_finite(value) -> bool:
     return isinstance(value, Real) and not isinstance(value, bool) and math.isfinite(value)
 
 
-def _integer(config, name: str, minimum: int) -> None:
+def _integer(config, name: str, minimum: int, maximum: Optional[int] = None) -> None:
     value = getattr(config, name)
-    _require(_is_int(value) and value >= minimum, name, f"an integer >= {minimum}", value)
+    if maximum is None:
+        _require(_is_int(value) and value >= minimum, name, f"an integer >= {minimum}", value)
+    else:
+        _require(_is_int(value) and minimum <= value <= maximum, name, f"an integer in [{minimum}, {maximum}]", value)
 
 
 def _number(config, name: str, requirement: str, test) -> None:
@@ -36,6 +39,13 @@ def _number(config, name: str, requirement: str, test) -> None:
     value = getattr(config, name)
     _require(_is_finite(value) and test(value), name, requirement, value)
 
+
+#: The largest sensor images and layouts taken (a larger one would only exhaust memory): camera
+#: frames and processed images up to 4096 px a side, the contact probe's depth image up to 512,
+#: up to 15 rings of pins (721; the TacTip has 127 or 331).
+MAX_IMAGE_PX = 4096
+MAX_DEPTH_IMAGE_PX = 512
+MAX_PIN_RINGS = 15
 
 #: Every period of the diagram (frames, commands, control, arm ticks) lies in this range (s): at
 #: most 10 kHz (a faster tick only stalls the simulation), at least one tick every 10 s.
@@ -86,7 +96,7 @@ class ImageProcessingConfig:
         _require(isinstance(crop, list) and len(crop) == 4 and all(_is_int(c) for c in crop), "crop",
                  "4 integers [x, y, width, height]", crop)
         _require(min(crop[:2]) >= 0 and min(crop[2:]) > 0, "crop", "[x >= 0, y >= 0, width > 0, height > 0]", crop)
-        _integer(self, "size", 8)
+        _integer(self, "size", 8, MAX_IMAGE_PX)
         _integer(self, "threshold_block_size", 3)
         _require(self.threshold_block_size % 2 == 1, "threshold_block_size", "odd", self.threshold_block_size)
         _number(self, "threshold_offset", "a finite number", lambda v: True)
@@ -142,10 +152,10 @@ class SimTactip:
         _number(self, "max_pin_polar_angle_deg", "in (0, 90)", lambda v: 0 < v < 90)
         _number(self, "depth_fov_deg", "in (0, 170)", lambda v: 0 < v < 170)
         _boolean(self, "simulate_images")
-        _integer(self, "pin_rings", 1)
-        _integer(self, "depth_image_size", 8)
-        _integer(self, "image_width", 1)
-        _integer(self, "image_height", 1)
+        _integer(self, "pin_rings", 1, MAX_PIN_RINGS)
+        _integer(self, "depth_image_size", 8, MAX_DEPTH_IMAGE_PX)
+        _integer(self, "image_width", 1, MAX_IMAGE_PX)
+        _integer(self, "image_height", 1, MAX_IMAGE_PX)
         _integer(self, "seed", 0)
         _nested("image_processing", self.image_processing)
         x, y, w, h = self.image_processing.crop
@@ -184,11 +194,12 @@ class TactipCamera:
         source = self.source
         _require((_is_int(source) and source >= 0) or (isinstance(source, str) and source.strip() != ""), "source",
                  "a device index >= 0, a device path, a video file or a stream URL", source)
-        _positive(self, "frame_period_sec", "contact_displacement_px")
+        _period(self, "frame_period_sec")
+        _positive(self, "contact_displacement_px")
         _number(self, "frame_lead_sec", "in [0, frame_period_sec)", lambda v: 0 <= v < self.frame_period_sec)
         for name in ("frame_width", "frame_height"):
             if getattr(self, name) is not None:
-                _integer(self, name, 1)
+                _integer(self, name, 1, MAX_IMAGE_PX)
         for name in ("exposure", "auto_exposure"):
             if getattr(self, name) is not None:
                 _number(self, name, "a finite number or null", lambda v: True)
