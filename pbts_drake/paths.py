@@ -25,6 +25,9 @@ if TYPE_CHECKING:
 
 PACKAGE_SCHEME = "package://"
 FILE_SCHEME = "file://"
+#: Packages of Drake's default package map that Drake downloads on first use: refused, so that
+#: checking or loading a model never reaches the internet.
+REMOTE_PACKAGES = frozenset({"drake_models"})
 
 
 def sdf_dir() -> Path:
@@ -98,13 +101,17 @@ def resolve_model_file(file: str, package_map: "PackageMap | None" = None) -> Pa
     """The file that a model path or URI names (it need not exist).
 
     A ``package://`` URI must name a package of ``package_map`` (default: Drake's packages and
-    ``pbts_drake``) and resolve, symbolic links followed, inside that package's folder, so that
-    ``..`` cannot reach files outside it. Raises ValueError naming ``file`` otherwise.
+    ``pbts_drake``) other than a remote one (``REMOTE_PACKAGES``: Drake would download it) and
+    resolve, symbolic links followed, inside that package's folder, so that ``..`` cannot reach
+    files outside it. Raises ValueError naming ``file`` otherwise.
     """
     if not isinstance(file, str) or not file:
         raise ValueError(f"a model file is a path or a package:// URI, got {file!r}")
     if file.startswith(PACKAGE_SCHEME):
         package, _, inside = file[len(PACKAGE_SCHEME):].partition("/")
+        if package in REMOTE_PACKAGES:
+            raise ValueError(f"{file!r} names Drake's remote package {package!r}, which Drake would download from "
+                             "the internet; copy the model into a folder of yours and name it by its path")
         package_map = _default_package_map() if package_map is None else package_map
         if not package or not package_map.Contains(package):
             raise ValueError(f"{file!r} names the package {package!r}, which is not one of "
@@ -131,8 +138,12 @@ def AddModelsFrom(parser: "Parser", file: str, what: str) -> "list[ModelInstance
     """Loads the models of an SDF file or URI; a failure names ``what`` and the file.
 
     The file is resolved with the parser's package map by :func:`resolve_model_file` before
-    Drake reads it, so a ``package://`` URI that leaves its package is refused.
+    Drake reads it, so a ``package://`` URI that leaves its package is refused; then it and the
+    files it names are checked by ``object_files.CheckModelFile`` (an object's, ``what`` starting
+    with ``object``, with the object rules too), raising ``ObjectFileError`` before Drake reads it.
     """
+    from pbts_drake.object_files import CheckModelFile, ObjectFileError
+
     add_package(parser.package_map())
     try:
         path = resolve_model_file(file, parser.package_map())
@@ -140,6 +151,10 @@ def AddModelsFrom(parser: "Parser", file: str, what: str) -> "list[ModelInstance
         raise ValueError(f"cannot load the {what} model: {e}") from None
     if not path.is_file():
         raise ValueError(f"cannot load the {what} model {file!r}: no such file {path}")
+    try:
+        CheckModelFile(file, parser.package_map(), is_object=what.startswith("object"))
+    except ObjectFileError as e:
+        raise ObjectFileError(f"cannot load the {what} model {file!r}: {e}") from None
     try:
         if "://" in file:
             return parser.AddModels(url=file)

@@ -41,7 +41,8 @@ from pydrake.multibody.plant import MultibodyPlantConfig
 
 from pbts_drake.features import FeatureConfig, resolve_feature
 from pbts_drake.learning import as_mirror_average
-from pbts_drake.paths import ResolveNetworkFolder, resolve_model_file
+from pbts_drake.object_files import CheckModelFile
+from pbts_drake.paths import ResolveNetworkFolder
 from pbts_drake.pose import as_pose6
 from pbts_drake.sensor.config import PERIOD_RANGE_SEC, SimTactip, TactipCamera
 
@@ -114,11 +115,12 @@ def _workspace(config) -> None:
              f"below workspace_max_mm {config.workspace_max_mm} on every axis", config.workspace_min_mm)
 
 
-def _model_file(file: str) -> None:
-    """Refuses a model path or URI that names no file (see paths.resolve_model_file)."""
-    path = resolve_model_file(file)
-    if not path.is_file():
-        raise ValueError(f"cannot load {file!r}: no such file {path}")
+def _model_file(file: str, is_object: bool = True) -> None:
+    """Refuses a model path or URI that names no file, or a broken one (object_files.CheckModelFile)."""
+    try:
+        CheckModelFile(file, is_object=is_object)
+    except ValueError as e:
+        raise ValueError(f"cannot load {file!r}: {e}") from None
 
 
 @functools.cache
@@ -298,7 +300,7 @@ class SensorMount:
     def validate(self) -> "SensorMount":
         """Raises ValueError whose message starts with the bad field's name; returns self."""
         with _within("file: "):
-            _model_file(self.file)
+            _model_file(self.file, is_object=False)
         _pose("mounting_offset", self.mounting_offset)
         _pose("tcp_calibration", self.tcp_calibration)
         return self

@@ -176,7 +176,7 @@ def test_add_models_from_refuses_an_escape_before_drake_parses_it():
     (lambda s: setattr(s.station.objects[0], "pose", [0, 0, "a", 0, 0, 0]),
      "scenario: station.objects[0].pose[2] must be a number, got 'a'"),
     (lambda s: setattr(s.station, "driver", None), "scenario: station.driver must be !Irb120SimDriver or"),
-    (lambda s: setattr(s.station.sensor, "pin_rings", 0), "scenario: station.sensor.pin_rings must be an integer >= 1"),
+    (lambda s: setattr(s.station.sensor, "pin_rings", 0), "scenario: station.sensor.pin_rings must be an integer in [1, 15]"),
     (lambda s: setattr(s.station.sensor.image_processing, "crop", [0, 0, 700, 100]),
      "scenario: station.sensor.image_processing.crop must be inside the 640x480 camera frame"),
     (lambda s: setattr(s.station.sensor.image_processing, "threshold_block_size", 12),
@@ -230,7 +230,7 @@ def test_a_valid_station_validates_to_itself():
     (TactipCamera(source=-1), "source must be a device index >= 0"),
     (TactipCamera(source=""), "source must be a device index >= 0"),
     (TactipCamera(exposure=float("nan")), "exposure must be a finite number or null, got nan"),
-    (TactipCamera(frame_width=0), "frame_width must be an integer >= 1, got 0"),
+    (TactipCamera(frame_width=0), "frame_width must be an integer in [1, 4096], got 0"),
     (TactipCamera(contact_min_markers=200), "contact_min_markers must be at most num_markers (127), got 200"),
     (TactipCamera(capture_on_demand="yes"), "capture_on_demand must be true or false, got 'yes'"),
 ])
