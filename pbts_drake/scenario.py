@@ -337,8 +337,12 @@ class Irb120RapidDriver:
     """A real (or emulated) IRB 120 behind its RAPID socket server.
 
     Safety limits are checked before anything is sent: the commanded sensor pose must lie in the
-    workspace box (mm, in B), move at most ``max_step_mm`` / ``max_step_deg`` per command, and be
-    reachable within the joint limits.
+    workspace box (mm, in B), move at most ``max_step_mm`` / ``max_step_deg`` per command (from
+    the measured and from the last commanded pose), and be reachable within the joint limits.
+    After each acknowledged move the joints read back must put the sensor within
+    ``repeatability_mm`` / ``repeatability_deg`` of the move's target, or the driver faults
+    (default 0.1 mm / 0.05 deg: ten times the IRB 120's 0.01 mm pose repeatability, and the
+    collection's arrival tolerance).
     """
 
     host: str = "127.0.0.1"
@@ -353,14 +357,18 @@ class Irb120RapidDriver:
     connect_timeout_sec: float = 3.0
     reply_timeout_sec: float = 2.0
     move_timeout_sec: float = 10.0
+    repeatability_mm: float = 0.1  # how far a read-back pose may lie from an acknowledged move's target
+    repeatability_deg: float = 0.05
     initial_joint_guess_deg: list[float] = field(default_factory=lambda: list(DEFAULT_JOINT_GUESS_DEG))
 
     def validate(self) -> "Irb120RapidDriver":
         """Raises ValueError whose message starts with the bad field's name; returns self."""
         _host(self)
         _require(0 < self.port < 65536, "port", "a TCP port in [1, 65535]", self.port)
-        _positive(self, "period_sec", "tcp_speed_mm_s", "angular_speed_deg_s", "max_step_mm", "max_step_deg",
-                  "connect_timeout_sec", "reply_timeout_sec", "move_timeout_sec")
+        _period(self, "period_sec")
+        _positive(self, "tcp_speed_mm_s", "angular_speed_deg_s", "max_step_mm", "max_step_deg",
+                  "connect_timeout_sec", "reply_timeout_sec", "move_timeout_sec", "repeatability_mm",
+                  "repeatability_deg")
         _workspace(self)
         _joint_guess(self)
         return self

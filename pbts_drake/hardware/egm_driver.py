@@ -20,9 +20,9 @@ EGM cycle), it
 3. checks the robot's state (motors on, MCI running, RAPID running) and its feedback joints (the
    contract's check: finite, within the joint limits): ``q_measured``;
 4. checks a new ``X_BS_command`` as the RAPID driver does (inside the workspace box, within the
-   maximum translation and rotation from the measured pose, reachable: the model's IK warm-started
-   from the last target) and replies with an ``EgmSensor`` whose planned joints are its IK (the
-   last target again while the command is unchanged).
+   maximum translation and rotation from the measured pose and from the last accepted command,
+   reachable: the model's IK warm-started from the last target) and replies with an ``EgmSensor``
+   whose planned joints are its IK (the last target again while the command is unchanged).
 
 The robot is the first sender (or the configured ``robot_host``); a datagram from any other
 address faults the link unread, and nothing is ever sent to it.
@@ -278,7 +278,8 @@ class Irb120EgmArm(ArmDriverSystem):
         q_target, X_goal = link.q_target, link.X_goal
         try:
             if not X_command.IsNearlyEqualTo(link.X_goal, 1e-12):
-                q_target = self._CheckCommand(X_command, self._kinematics.CalcSensorPose(q), link.q_target, self._config)
+                q_target = self._CheckCommand(X_command, self._kinematics.CalcSensorPose(q), link.q_target,
+                                              self._config, X_commanded=link.X_goal)
                 X_goal = X_command
             self._send(q_target)
         except EgmDriverError as e:

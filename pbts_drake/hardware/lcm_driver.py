@@ -58,7 +58,10 @@ Design of the driver
 - A new ``X_BS_command`` (any change) is solved by IK warm-started from the last command, then
   checked: joint limits (:meth:`Irb120Kinematics.CheckLimits`), the largest joint step from the
   measured joints (``max_joint_step_rad``) and the Cartesian step from the measured sensor pose
-  (``max_step_m`` / ``max_step_rad``, as the RAPID driver's ``max_step_mm`` / ``max_step_deg``).
+  and from the last accepted command (``max_step_m`` / ``max_step_rad``, as the RAPID driver's
+  ``max_step_mm`` / ``max_step_deg``: the contract's :func:`~pbts_drake.systems.arm_driver.StepProblem`).
+  There is no acknowledged move to check the reading against (the arm streams towards its
+  target), so the RAPID driver's read-back plausibility check does not apply.
   A refused command is never published. ``on_refusal="raise"`` (the default, as the sim driver)
   faults the driver and raises :class:`~pbts_drake.kinematics.UnreachablePoseError`
   (unreachable) or :class:`CommandRefusedError` (too large a step) out of the simulator; ``"hold"``
@@ -89,7 +92,7 @@ from pydrake.systems.sensors import ImageGrey8U
 
 from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
 from pbts_drake.pose import COLUMN_SUFFIXES, format_pose6, from_transform, to_transform
-from pbts_drake.systems.arm_driver import ArmDriverError, ArmDriverSystem
+from pbts_drake.systems.arm_driver import ArmDriverError, ArmDriverSystem, StepProblem
 
 logger = logging.getLogger(__name__)
 
@@ -279,7 +282,8 @@ class Irb120LcmArm(ArmDriverSystem):
             self._fail(error)
         logger.warning("%s; holding the last accepted command", error)
 
-    def _check(self, X_command: RigidTransform, q_goal: np.ndarray, q_measured: np.ndarray) -> Optional[str]:
+    def _check(self, X_command: RigidTransform, q_goal: np.ndarray, q_measured: np.ndarray,
+               X_goal: Optional[RigidTransform]) -> Optional[str]:
         problem = self._kinematics.CheckLimits(q_goal)
         if problem:
             return problem
@@ -288,15 +292,9 @@ class Irb120LcmArm(ArmDriverSystem):
         if steps[j] > self._max_joint_step:
             return (f"{self._kinematics.joint_names[j]} would step {np.degrees(steps[j]):.1f} deg, more than "
                     f"the {np.degrees(self._max_joint_step):.1f} deg allowed")
-        X_now = self._kinematics.CalcSensorPose(q_measured)
-        distance = np.linalg.norm(X_command.translation() - X_now.translation())
-        if distance > self._max_step_m:
-            return f"the sensor would move {distance * 1e3:.1f} mm, more than the {self._max_step_m * 1e3:.1f} mm allowed"
-        angle = (X_now.rotation().inverse() @ X_command.rotation()).ToAngleAxis().angle()
-        if angle > self._max_step_rad:
-            return (f"the sensor would turn {np.degrees(angle):.1f} deg, more than the "
-                    f"{np.degrees(self._max_step_rad):.1f} deg allowed")
-        return None
+        # The contract's step limit: from the measured pose and from the last accepted command.
+        return StepProblem(X_command, self._kinematics.CalcSensorPose(q_measured), X_goal,
+                           self._max_step_m * 1e3, float(np.degrees(self._max_step_rad)))
 
     def _tick(self, context: Context, state: State) -> None:
         self._check_not_faulted()
@@ -329,7 +327,7 @@ class Irb120LcmArm(ArmDriverSystem):
         except UnreachablePoseError as e:
             self._refuse(e)
             return
-        problem = self._check(X_command, q_goal, q_measured)
+        problem = self._check(X_command, q_goal, q_measured, book.X_goal)
         if problem:
             self._refuse(CommandRefusedError(
                 f"refused X_BS_command {format_pose6(from_transform(X_command), 1)} (mm, deg, in B): {problem}"))

@@ -7,15 +7,18 @@ the work object to the base frame B, the speed and a fine-point zone, and moves 
 to the scenario's start pose. Then, at each tick, a new ``X_BS_command`` is
 
 1. checked before a byte is sent: inside the workspace box, within the maximum translation and
-   rotation per command, and reachable within the joint limits (the model's IK);
+   rotation per command from the measured pose and from the last commanded one, and reachable
+   within the joint limits (the model's IK);
 2. sent as a MoveL (``move_linear``), whose reply comes when the move is done;
 3. followed by ``get_joint_angles``: the measured joints the station reports, once they pass the
-   contract's check (finite, within the joint limits).
+   contract's check (finite, within the joint limits) and are plausible: their FK lies within
+   ``repeatability_mm`` / ``repeatability_deg`` of the move's target (a fine-point MoveL that was
+   acknowledged has arrived), which also catches joints that froze.
 
-Any error (a refused check, ack 0, a timeout, a dropped socket, a truncated reply, a non-finite or
-out-of-limit reply) faults the driver (its ``status`` output says why): it sends nothing more and raises
-:class:`RapidDriverError` naming the fault, so the run stops and its recorded trajectory is
-written. All network I/O happens in events, never in output calculations.
+Any error (a refused check, ack 0, a timeout, a dropped socket, a truncated reply, a non-finite,
+out-of-limit or implausible reply) faults the driver (its ``status`` output says why): it sends
+nothing more and raises :class:`RapidDriverError` naming the fault, so the run stops and its
+recorded trajectory is written. All network I/O happens in events, never in output calculations.
 """
 
 from __future__ import annotations
@@ -123,6 +126,8 @@ class Irb120RapidArm(ArmDriverSystem):
         except RapidError as e:
             self._fail(RapidDriverError(f"at start-up: {type(e).__name__}: {e}; nothing more is sent"))
         q = self._CheckedJoints(q, "at start-up: the get_joint_angles reply")
+        self._CheckReadBack(self._X_BS_start, q, None, cfg.repeatability_mm, cfg.repeatability_deg,
+                            "at start-up: the get_joint_angles reply after the MoveL to the start pose")
         state.get_mutable_abstract_state(self._link_index).set_value(_Link(q, RigidTransform(self._X_BS_start)))
 
     def _tick(self, context: Context, state: State) -> None:
@@ -132,12 +137,15 @@ class Irb120RapidArm(ArmDriverSystem):
         if X_command.IsNearlyEqualTo(link.X_goal, 1e-12):
             return
         X_now = self._kinematics.CalcSensorPose(link.q_measured)
+        cfg = self._config
         try:
-            self._CheckCommand(X_command, X_now, link.q_measured, self._config)
+            self._CheckCommand(X_command, X_now, link.q_measured, cfg, X_commanded=link.X_goal)
             q = self._move(X_command)
         except RapidDriverError as e:
             self._fail(e)
         except RapidError as e:
             self._fail(RapidDriverError(f"{type(e).__name__}: {e}; nothing more is sent"))
         q = self._CheckedJoints(q, "the get_joint_angles reply")
+        self._CheckReadBack(X_command, q, link.q_measured, cfg.repeatability_mm, cfg.repeatability_deg,
+                            "the get_joint_angles reply after the MoveL")
         state.get_mutable_abstract_state(self._link_index).set_value(_Link(q, X_command))

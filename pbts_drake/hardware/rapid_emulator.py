@@ -70,6 +70,19 @@ joint faults wait for the next ``get_joint_angles``, serving other commands norm
 - ``"drip"``: the command is executed, then its reply is sent one byte every ``drip_s`` seconds
   (default 0.1; each byte is preceded by the wait).
 
+The reading faults are a lying encoder rather than a broken reply: well-formed, finite joints
+within the limits that contradict where the arm is. They are not one-shot: armed with
+``inject(fault, after_moves=N)``, they hold from the end of the Nth move after the inject (0: at
+once) until :meth:`RapidEmulator.clear_reading_fault` or another reading fault, beside any one-shot
+fault; ``get_joint_angles`` and ``get_pose`` report them, while the arm moves as commanded (its
+true joints are :attr:`RapidEmulator.joint_angles_deg`):
+
+- ``"offset_pose"``: the joints reported are the IK of the true sensor pose shifted by
+  ``offset_mm`` (x, y, z in B; default ``(0, 30, 0)``: 30 mm to the side);
+- ``"offset_joints"``: joint ``joint`` (1..6, default 1) reported ``offset_deg`` (default 1.2) off;
+- ``"freeze_joints"``: the joints reported stay those at the end of the Nth move, however the arm
+  moves after it.
+
 A close (99) consumes an armed fault without effect. Every received request is appended, as its
 raw bytes, to ``wire_log``, and every reply sent (in full or truncated) to ``reply_log``. Every
 move the arm made (or began) is appended to ``moves`` (the last ``MOVE_LOG_LENGTH``), as a
@@ -100,10 +113,17 @@ from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
 
 logger = logging.getLogger(__name__)
 
+#: The one-shot faults (the next command, or the next get_joint_angles).
 FAULTS = ("close_mid_move", "ack0_next", "truncate_next_reply", "stall_next", "nan_joints",
           "out_of_limits_joints", "drip")
+#: The faults that persist from the Nth move on: the joints read back contradict the arm.
+READING_FAULTS = ("offset_pose", "offset_joints", "freeze_joints")
 #: The faults that corrupt the next get_joint_angles reply, however many commands come before it.
 JOINT_FAULTS = ("nan_joints", "out_of_limits_joints")
+#: The defaults of the reading faults: where ``offset_pose`` puts the sensor (mm, in B), how far
+#: ``offset_joints`` turns its joint (deg).
+DEFAULT_OFFSET_MM = (0.0, 30.0, 0.0)
+DEFAULT_OFFSET_DEG = 1.2
 #: How far past its upper limit ``out_of_limits_joints`` reports the joint.
 OUT_OF_LIMITS_DEG = 5.0
 DEFAULT_DRIP_S = 0.1
@@ -176,6 +196,19 @@ class _Fault:
     joint: int = 1
 
 
+@dataclass
+class _ReadingFault:
+    """An armed reading fault (see the module docstring): active once ``moves_done >= start``."""
+
+    name: str
+    start: int  # the emulator's move count from which the readings are false
+    joint: int = 1
+    offset_deg: float = DEFAULT_OFFSET_DEG
+    offset_mm: tuple[float, float, float] = DEFAULT_OFFSET_MM
+    frozen_q: Optional[np.ndarray] = None  # freeze_joints: the joints reported once active (rad)
+    logged: bool = False
+
+
 def _pose_from_wire(values: Sequence[float], what: str) -> RigidTransform:
     """(x, y, z mm, qw, qx, qy, qz) -> RigidTransform (m); _CommandRejected on a non-unit quaternion."""
     v = np.asarray(values, dtype=float)
@@ -233,6 +266,8 @@ class RapidEmulator:
         self._speed = (DEFAULT_LINEAR_SPEED_MM_S, DEFAULT_ANGULAR_SPEED_DEG_S)
         self._zone = (True, 0.0, 0.0, 0.0)
         self._fault: Optional[_Fault] = None
+        self._reading_fault: Optional[_ReadingFault] = None
+        self._moves_done = 0
 
         #: Raw bytes of every request received, in order.
         self.wire_log: list[bytes] = []
@@ -304,12 +339,20 @@ class RapidEmulator:
         return host, port
 
     def inject(self, fault: str, *, stall_s: Optional[float] = None, drip_s: Optional[float] = None,
-               joint: Optional[int] = None) -> None:
-        """Arms ``fault`` (one of FAULTS) for the next command only (the joint faults: for the next
-        get_joint_angles). ``stall_s`` is for stall_next, ``drip_s`` for drip, ``joint`` (1..6)
-        for the joint faults."""
-        if fault not in FAULTS:
-            raise ValueError(f"unknown fault {fault!r}; expected one of {FAULTS}")
+               joint: Optional[int] = None, after_moves: Optional[int] = None,
+               offset_mm: Optional[Sequence[float]] = None, offset_deg: Optional[float] = None) -> None:
+        """Arms ``fault``: one of FAULTS for the next command only (the joint faults: for the next
+        get_joint_angles), or one of READING_FAULTS from the end of the ``after_moves``-th move on
+        (see the module docstring). ``stall_s`` is for stall_next, ``drip_s`` for drip, ``joint``
+        (1..6) for the joint faults and offset_joints, ``offset_mm`` for offset_pose,
+        ``offset_deg`` for offset_joints."""
+        if fault not in FAULTS + READING_FAULTS:
+            raise ValueError(f"unknown fault {fault!r}; expected one of {FAULTS + READING_FAULTS}")
+        if fault in READING_FAULTS:
+            self._inject_reading(fault, joint, after_moves, offset_mm, offset_deg)
+            return
+        if after_moves is not None or offset_mm is not None or offset_deg is not None:
+            raise ValueError(f"after_moves, offset_mm and offset_deg are for {', '.join(READING_FAULTS)} only")
         if stall_s is not None and (fault != "stall_next" or not stall_s >= 0):
             raise ValueError("stall_s is a non-negative duration, for stall_next only")
         if drip_s is not None and (fault != "drip" or not 0 < drip_s < math.inf):
@@ -322,6 +365,62 @@ class RapidEmulator:
             if self._fault is not None:
                 logger.warning("fault %s replaces the armed fault %s", fault, self._fault.name)
             self._fault = armed
+
+    def _inject_reading(self, fault: str, joint: Optional[int], after_moves: Optional[int],
+                        offset_mm: Optional[Sequence[float]], offset_deg: Optional[float]) -> None:
+        """Arms a reading fault (see :meth:`inject`), checking its options."""
+        after_moves = 0 if after_moves is None else after_moves
+        if isinstance(after_moves, bool) or not isinstance(after_moves, (int, np.integer)) or after_moves < 0:
+            raise ValueError(f"after_moves is a move count >= 0, got {after_moves!r}")
+        if joint is not None and (fault != "offset_joints" or joint not in range(1, 7)):
+            raise ValueError(f"joint is 1..6, for {' and '.join(JOINT_FAULTS)} and offset_joints only")
+        if offset_deg is not None and (fault != "offset_joints" or not math.isfinite(offset_deg)):
+            raise ValueError("offset_deg is a finite angle (deg), for offset_joints only")
+        if offset_mm is not None:
+            offset_mm = tuple(float(v) for v in offset_mm)
+            if fault != "offset_pose" or len(offset_mm) != 3 or not all(map(math.isfinite, offset_mm)):
+                raise ValueError("offset_mm is 3 finite values (x, y, z mm in B), for offset_pose only")
+        with self._lock:
+            if self._reading_fault is not None:
+                logger.warning("reading fault %s replaces %s", fault, self._reading_fault.name)
+            armed = _ReadingFault(fault, self._moves_done + int(after_moves), 1 if joint is None else int(joint),
+                                  DEFAULT_OFFSET_DEG if offset_deg is None else float(offset_deg),
+                                  DEFAULT_OFFSET_MM if offset_mm is None else offset_mm)
+            if fault == "freeze_joints" and after_moves == 0:
+                armed.frozen_q = self._q.copy()
+            self._reading_fault = armed
+        logger.info("RAPID emulator: reading fault %s armed from move %d on", fault, armed.start)
+
+    def clear_reading_fault(self) -> None:
+        """Disarms the reading fault, if any: the joints read back are the arm's again."""
+        with self._lock:
+            self._reading_fault = None
+
+    @property
+    def moves_done(self) -> int:
+        """How many moves the arm has made (or begun), all told (``moves`` keeps the newest only)."""
+        return self._moves_done
+
+    def _reported_q(self) -> np.ndarray:
+        """The joints (rad) get_joint_angles and get_pose report: the arm's, or a reading fault's."""
+        with self._lock:
+            fault = self._reading_fault
+            if fault is None or self._moves_done < fault.start:
+                return self._q.copy()
+            if fault.name == "freeze_joints":
+                q = fault.frozen_q.copy()
+            elif fault.name == "offset_joints":
+                q = self._q.copy()
+                q[fault.joint - 1] += math.radians(fault.offset_deg)
+            else:
+                X = self._kin.CalcSensorPose(self._q)
+                X_offset = RigidTransform(X.rotation(), X.translation() + np.array(fault.offset_mm) * 1e-3)
+                q = self._kin.Solve(X_offset, self._q)
+            if not fault.logged:
+                fault.logged = True
+                logger.info("RAPID emulator: injected %s: the arm is at %s deg, the joints read %s deg", fault.name,
+                            np.round(np.degrees(self._q), 3).tolist(), np.round(np.degrees(q), 3).tolist())
+            return q
 
     # -- state (for tests and users) ---------------------------------------------------------
 
@@ -547,9 +646,11 @@ class RapidEmulator:
             info = f"{self._serial}, {self._software_version}, IRB 120-3/0.58, {self._local_ip}"
             return (info.encode("ascii", "replace")[:RAPID_STRING_MAX].decode("ascii"),)
         if code == Command.GET_JOINT_ANGLES:
-            return tuple(self.joint_angles_deg)
+            return tuple(np.degrees(self._reported_q()))
         if code == Command.GET_POSE:
-            return tuple(self.tcp_pose)
+            q = self._reported_q()
+            with self._lock:
+                return tuple(_pose_to_wire(self._X_WT(q)))
         if code == Command.SET_TCP:
             X = _pose_from_wire(p, "set_tcp")
             with self._lock:
@@ -715,6 +816,12 @@ class RapidEmulator:
         def record(segments_done: int, stopped_at_s: float) -> None:
             self.moves.append(MoveRecord(name, total, path_mm[:segments_done], segments_done == len(qs),
                                          stopped_at_s))
+            with self._lock:
+                self._moves_done += 1
+                fault = self._reading_fault
+                if fault is not None and fault.name == "freeze_joints" and fault.frozen_q is None \
+                        and self._moves_done >= fault.start:
+                    fault.frozen_q = self._q.copy()  # freeze_joints: the joints at the end of the Nth move
 
         t0 = time.monotonic()
         elapsed = 0.0

@@ -9,7 +9,12 @@ Every driver (the simulated IRC5, RAPID, LCM) derives from :class:`ArmDriverSyst
 
 Every joint reading a driver takes from the arm passes :meth:`ArmDriverSystem._CheckedJoints`
 before it reaches the state or the kinematics: non-finite joints, or joints past the model's limits
-by more than encoder noise, fault the driver.
+by more than encoder noise, fault the driver. A driver whose arm acknowledges a finished move (the
+RAPID driver) also passes the reading back through :meth:`ArmDriverSystem._CheckReadBack`: the FK of
+the joints read after the move must lie within the arm's repeatability of the move's target, so
+a reading that contradicts the move (offset or frozen encoders, a confused server) faults the
+driver instead of steering the next command. :meth:`ArmDriverSystem._CheckCommand` limits a
+command's step from the measured pose and from the last commanded one.
 
 A driver that refuses a command, loses the arm or reads a broken measurement records the fault
 (``status``, :attr:`fault`), sends nothing more and raises out of the simulator, so the run stops where it is and keeps what it
@@ -128,31 +133,75 @@ class ArmDriverSystem(LeafSystem):
         return q
 
     def _CheckCommand(self, X_BS: RigidTransform, X_from: Optional[RigidTransform], q_guess: np.ndarray,
-                      limits) -> np.ndarray:
+                      limits, X_commanded: Optional[RigidTransform] = None) -> np.ndarray:
         """The safety checks of a real arm's command, before anything is sent: inside ``limits``'
         workspace box (``workspace_min_mm``/``workspace_max_mm``, in B), at most ``max_step_mm`` /
-        ``max_step_deg`` from ``X_from`` (if given) and reachable within the joint limits. Returns
-        the IK joints (warm-started from ``q_guess``), or raises :attr:`fault_error` (not yet
-        recorded) naming the check."""
+        ``max_step_deg`` from the measured pose ``X_from`` and from the last commanded pose
+        ``X_commanded`` (each if given: a reading that lags or lies cannot stretch a step) and
+        reachable within the joint limits. Returns the IK joints (warm-started from ``q_guess``),
+        or raises :attr:`fault_error` (not yet recorded) naming the check."""
         p = X_BS.translation()
         lo, hi = np.array(limits.workspace_min_mm) * 1e-3, np.array(limits.workspace_max_mm) * 1e-3
         if np.any(p < lo) or np.any(p > hi):
             raise self.fault_error(f"command {format_pose6(from_transform(X_BS), 1)} is outside the workspace box "
                                    f"{list(limits.workspace_min_mm)}..{list(limits.workspace_max_mm)} mm; "
                                    "nothing was sent")
-        if X_from is not None:
-            step = np.linalg.norm(p - X_from.translation()) * 1e3
-            turn = np.degrees((X_from.rotation().inverse() @ X_BS.rotation()).ToAngleAxis().angle())
-            if step > limits.max_step_mm or turn > limits.max_step_deg:
-                raise self.fault_error(
-                    f"command {format_pose6(from_transform(X_BS), 1)} is a step of {step:.1f} mm / {turn:.1f} deg "
-                    f"from the measured pose, over the limit of {limits.max_step_mm} mm / {limits.max_step_deg} deg "
-                    "per command; nothing was sent")
+        problem = StepProblem(X_BS, X_from, X_commanded, limits.max_step_mm, limits.max_step_deg)
+        if problem:
+            raise self.fault_error(f"command {format_pose6(from_transform(X_BS), 1)} is {problem}; nothing was sent")
         try:
             return self._kinematics.Solve(X_BS, q_guess)
         except UnreachablePoseError as e:
             raise self.fault_error(f"{e}; nothing was sent") from None
 
+    def _CheckReadBack(self, X_target: RigidTransform, q_read: np.ndarray, q_before: Optional[np.ndarray],
+                       tolerance_mm: float, tolerance_deg: float, what: str) -> None:
+        """Faults the driver (records and raises :attr:`fault_error`) unless the sensor pose of the
+        joints read back after an acknowledged move, ``q_read`` (already through
+        :meth:`_CheckedJoints`), lies within ``tolerance_mm`` / ``tolerance_deg`` (the arm's
+        repeatability) of the move's target ``X_target``. ``q_before`` (the joints measured before
+        the move, if any) lets the message say when the reading did not change at all: frozen
+        joints. ``what`` names the move and the reading, e.g. "the get_joint_angles reply after
+        the MoveL"."""
+        X_read = self._kinematics.CalcSensorPose(q_read)
+        distance_mm, angle_deg = _Distance(X_target, X_read)
+        if distance_mm <= tolerance_mm and angle_deg <= tolerance_deg:
+            return
+        target, read = format_pose6(from_transform(X_target), 2), format_pose6(from_transform(X_read), 2)
+        tolerance = f"the repeatability of {tolerance_mm:g} mm / {tolerance_deg:g} deg"
+        if q_before is not None and np.array_equal(q_read, q_before):
+            due_mm, due_deg = _Distance(X_target, self._kinematics.CalcSensorPose(q_before))
+            problem = (f"the joint readings are frozen: the joints read back are identical to those before the "
+                       f"move, which should have moved the sensor {due_mm:.2f} mm / {due_deg:.2f} deg, more than "
+                       f"{tolerance}; the move's target was {target} (mm, deg, in B), the stale joints put the "
+                       f"sensor at {read}")
+        else:
+            problem = (f"the move's target was {target} (mm, deg, in B), the joints read back put the sensor at "
+                       f"{read}, {distance_mm:.2f} mm / {angle_deg:.2f} deg away, more than {tolerance}")
+        self._fail(self.fault_error(f"{what} is implausible: {problem}; nothing more is sent"))
+
     def _check_not_faulted(self) -> None:
         if self._fault:
             raise ArmDriverError(f"the arm driver is faulted ({self._fault}); nothing more is sent")
+
+
+def _Distance(X_a: RigidTransform, X_b: RigidTransform) -> tuple[float, float]:
+    """(mm, deg) between two poses: the distance of their origins and the angle of the rotation between them."""
+    distance_mm = float(np.linalg.norm(X_b.translation() - X_a.translation()) * 1e3)
+    angle_deg = float(np.degrees((X_a.rotation().inverse() @ X_b.rotation()).ToAngleAxis().angle()))
+    return distance_mm, angle_deg
+
+
+def StepProblem(X_BS: RigidTransform, X_measured: Optional[RigidTransform], X_commanded: Optional[RigidTransform],
+                max_step_mm: float, max_step_deg: float) -> Optional[str]:
+    """Why a command ``X_BS`` steps too far, or None: more than ``max_step_mm`` / ``max_step_deg``
+    from the measured pose or from the last commanded pose (each skipped where None). Both count:
+    a reading that lags the arm, or lies, must not stretch a step the arm will really take."""
+    for name, X_from in (("the measured pose", X_measured), ("the last commanded pose", X_commanded)):
+        if X_from is None:
+            continue
+        step, turn = _Distance(X_from, X_BS)
+        if step > max_step_mm or turn > max_step_deg:
+            return (f"a step of {step:.1f} mm / {turn:.1f} deg from {name}, over the limit of {max_step_mm:g} mm / "
+                    f"{max_step_deg:g} deg per command")
+    return None
