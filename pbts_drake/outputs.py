@@ -158,12 +158,14 @@ def MakeSubfolder(folder: Union[str, Path], name: str) -> Path:
     place, so that what a run writes there never lands in the link's target."""
     path = Path(folder) / name
     if path.is_symlink():
-        raise ValueError(f"{path} is a symbolic link: a run writes its own files there, never through a link; "
-                         "remove it, or use another output folder")
+        raise ValueError(f"{path} is a symbolic link (to {os.readlink(path)}): a run writes its files only into a "
+                         "folder of its own; nothing was written through it: remove the link, or use another --out")
     try:
-        path.mkdir(exist_ok=True)
+        path.mkdir(parents=True, exist_ok=True)
     except FileExistsError:
-        raise ValueError(f"{path} is a file, not a folder") from None
+        raise ValueError(f"{path} is a file, not a folder: use another --out") from None
+    if path.is_symlink() or not path.is_dir():  # (a link planted meanwhile)
+        raise ValueError(f"{path} is not a folder of the run's own: use another --out")
     return path
 
 

@@ -2,6 +2,7 @@
 
 import csv
 import filecmp
+import importlib.util
 import os
 import signal
 
@@ -61,7 +62,8 @@ def test_an_interrupted_parallel_collection_keeps_its_rows_and_resumes(tmp_path,
 
 
 def test_a_local_ray_cluster_gives_the_same_bytes(tmp_path, serial):
-    pytest.importorskip("ray", reason="Ray is not installed (pip install 'pbts-drake[ray]')")
+    if importlib.util.find_spec("ray") is None:  # (not imported: --ray local keeps Ray on loopback before it is)
+        pytest.skip("Ray is not installed (pip install 'pbts-drake[ray]')")
     Collect("edge", 6, seed=11, out_dir=tmp_path / "data", progress=False, workers=2, ray="local")
     _same_files(serial, tmp_path / "data")
 

@@ -123,7 +123,7 @@ DISTRIBUTION = {
     "google": "protobuf", "lcm": "lcm",
     # The tests'.
     "pytest": "pytest", "hypothesis": "hypothesis", "scipy": "scipy", "nbformat": "nbformat", "nbclient": "nbclient",
-    "psycopg2": "psycopg2-binary", "ray": "ray",
+    "psycopg2": "psycopg2-binary", "ray": "ray", "psutil": "psutil",
 }
 #: Imports of the package that need no run-time dependency: each in a function only, where it is
 #: used (the extra that brings it, or why none does).

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import ipaddress
 import os
 import time
@@ -16,27 +17,52 @@ from pbts_drake.outputs import OpenNew, OutputExistsError, PrepareRunFolder, Wri
 from pbts_drake.station import MakeMeshcat
 
 
-def _listening_addresses() -> dict[str, str]:
-    """The local addresses of this process's listening TCP sockets, by socket inode (from /proc)."""
+def _listening_addresses(pids=("self",), udp=False) -> dict[str, str]:
+    """The local addresses of the listening TCP (or bound UDP) sockets of processes ``pids``, by
+    socket inode (from /proc)."""
     inodes = set()
-    for fd in os.listdir("/proc/self/fd"):
+    for pid in pids:
         try:
-            target = os.readlink(f"/proc/self/fd/{fd}")
-        except OSError:
+            fds = os.listdir(f"/proc/{pid}/fd")
+        except OSError:  # gone, or not ours to read
             continue
-        if target.startswith("socket:["):
-            inodes.add(target[8:-1])
+        for fd in fds:
+            try:
+                target = os.readlink(f"/proc/{pid}/fd/{fd}")
+            except OSError:
+                continue
+            if target.startswith("socket:["):
+                inodes.add(target[8:-1])
     addresses = {}
-    for table, width in (("/proc/net/tcp", 8), ("/proc/net/tcp6", 32)):
+    for table in ("/proc/net/udp", "/proc/net/udp6") if udp else ("/proc/net/tcp", "/proc/net/tcp6"):
         for line in Path(table).read_text().splitlines()[1:]:
             fields = line.split()
-            if fields[3] != "0A" or fields[9] not in inodes:  # 0A: LISTEN
+            if fields[3] != ("07" if udp else "0A") or fields[9] not in inodes:  # 07: UDP unconnected; 0A: LISTEN
                 continue
             raw = bytes.fromhex(fields[1].split(":")[0])
             # /proc prints each 32-bit word in host (little-endian) order
             words = b"".join(raw[i:i + 4][::-1] for i in range(0, len(raw), 4))
-            addresses[fields[9]] = str(ipaddress.ip_address(words))
+            address = ipaddress.ip_address(words)
+            addresses[fields[9]] = str(getattr(address, "ipv4_mapped", None) or address)  # ::ffff:a.b.c.d as a.b.c.d
     return addresses
+
+
+def _descendants() -> list[int]:
+    """The pids of this process's children, theirs, and so on (from /proc)."""
+    parents = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = Path(f"/proc/{entry}/stat").read_text()
+            except OSError:
+                continue
+            parents.setdefault(int(stat.rsplit(")", 1)[1].split()[1]), []).append(int(entry))
+    found, todo = [], [os.getpid()]
+    while todo:
+        children = parents.get(todo.pop(), [])
+        found += children
+        todo += children
+    return found
 
 
 def _opened_by(make) -> tuple[object, list[str]]:
@@ -48,6 +74,52 @@ def _opened_by(make) -> tuple[object, list[str]]:
 
 def test_meshcat_listens_on_loopback_only_by_default():
     meshcat, opened = _opened_by(MakeMeshcat)
+    assert opened and all(ipaddress.ip_address(a).is_loopback for a in opened), opened
+
+
+def test_a_local_ray_cluster_listens_on_loopback_only(tmp_path, monkeypatch):
+    """While ``--ray local`` collects, every listening socket of Ray's processes (GCS, raylet,
+    agents, the actors) is on loopback."""
+    if importlib.util.find_spec("ray") is None:  # (not imported: --ray local keeps Ray on loopback before it is)
+        pytest.skip("Ray is not installed (pip install 'pbts-drake[ray]')")
+    from pbts_drake.experiments import collect
+
+    seen = {}
+    write = collect._write
+
+    def listing_once_running(results, *args):
+        def first_then_rest():
+            iterator = iter(results)
+            yield next(iterator)  # Ray is up and an actor has taken a sample
+            seen.update(_listening_addresses(["self", *_descendants()]))
+            yield from iterator
+        return write(first_then_rest(), *args)
+
+    monkeypatch.setattr(collect, "_write", listing_once_running)
+    Collect("edge", 2, seed=11, out_dir=tmp_path / "data", progress=False, workers=1, ray="local")
+    assert len(seen) >= 3, seen  # the GCS server, the raylet, a worker at least
+    assert all(ipaddress.ip_address(a).is_loopback for a in seen.values()), seen
+    assert len((tmp_path / "data" / "labels.csv").read_text().splitlines()) == 3
+
+
+def test_the_egm_driver_binds_loopback_only_by_default(tmp_path):
+    from pydrake.systems.analysis import Simulator
+
+    from pbts_drake.experiments.servo import BuildServoDiagram
+    from pbts_drake.station import StationDriver
+    from test_egm_driver import EmulatorProcess, egm_scenario, free_udp_port
+
+    port = free_udp_port()
+    with EmulatorProcess(port, tmp_path) as emulator:
+        servo = BuildServoDiagram(egm_scenario(port, 3))
+        driver = StationDriver(servo.station)
+        before = _listening_addresses(udp=True)
+        try:
+            Simulator(servo.diagram).Initialize()
+            opened = [a for inode, a in _listening_addresses(udp=True).items() if inode not in before]
+        finally:
+            driver.Close()
+        emulator.stop()
     assert opened and all(ipaddress.ip_address(a).is_loopback for a in opened), opened
 
 
@@ -174,14 +246,22 @@ def test_a_nan_reply_mid_run_ends_the_servo_run_by_name_and_keeps_its_steps(tmp_
 
 
 def test_a_collection_does_not_write_through_links_planted_in_its_folder(tmp_path):
-    out = tmp_path / "data"
-    (out / "images").mkdir(parents=True)
     victim = tmp_path / "precious.txt"
     victim.write_text("keep me")
-    (out / "images" / "000000.png").symlink_to(victim)
-    (out / "labels.csv").symlink_to(victim)
+    out = tmp_path / "data"
+    (out / "images").mkdir(parents=True)
+    (out / "images" / "000000.png").symlink_to(victim)  # an image's place: the link is replaced, not followed
     Collect("surface", 2, 0, out, progress=False)
     assert victim.read_text() == "keep me"
-    for path in (out / "images" / "000000.png", out / "labels.csv"):
-        assert path.is_file() and not path.is_symlink()
+    image = out / "images" / "000000.png"
+    assert image.is_file() and not image.is_symlink()
     assert len((out / "labels.csv").read_text().splitlines()) == 3
+    for name, target in (("labels.csv", victim), ("images", tmp_path)):  # refused before anything is written
+        planted = tmp_path / f"planted_{name}"
+        planted.mkdir()
+        (planted / name).symlink_to(target)
+        with pytest.raises(ValueError, match=f"{planted}.*(labels.csv but no meta.json|is a symbolic link)"):
+            Collect("surface", 2, 0, planted, progress=False)
+        assert sorted(p.name for p in planted.iterdir()) == [name]
+    assert victim.read_text() == "keep me" and sorted(p.name for p in tmp_path.iterdir()) == [
+        "data", "planted_images", "planted_labels.csv", "precious.txt"]

@@ -46,6 +46,8 @@ import dataclasses
 import io
 import json
 import logging
+import os
+import signal
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -62,10 +64,10 @@ from pydrake.systems.framework import DiagramBuilder
 import pbts_drake
 from pbts_drake.learning import MEASURED_COLUMNS, SKIN_COLUMNS
 from pbts_drake.experiments.randomisation import SPHERE_FILES, ParseRandomisation, Randomisation, SampleVariant
-from pbts_drake.experiments.stop_request import Interrupted, StopRequest
+from pbts_drake.experiments.stop_request import Interrupted, StopNow, StopRequest
 from pbts_drake.ground_truth import (EdgeGroundTruth, ExtentAlong, FirstSurfaceAlong, NearestSurface, NoGroundTruth,
                                      SurfaceGroundTruth)
-from pbts_drake.outputs import OpenForAppend, ReplaceFile, WriteAtomically
+from pbts_drake.outputs import MakeSubfolder, OpenForAppend, ReplaceFile, WriteAtomically
 from pbts_drake.paths import AddModelsFrom, scenarios_file
 from pbts_drake.pose import (COLUMN_SUFFIXES, COMPONENTS, PREDICTED_COMPONENTS, format_pose6, from_transform,
                              to_transform)
@@ -465,10 +467,16 @@ def _check_resumed_frames(previous: dict, frames: list[RigidTransform], out_dir:
         rows = [row for row in list(csv.reader(f))[1:] if len(row) == len(columns)]
     measured = [columns.index(c) for c in MEASURED_COLUMNS]
     for row in rows:
-        index = int(row[0])
+        try:  # (a row that is no sample's is refused by _check_resumed_rows, with what is wrong with it)
+            index = int(row[0])
+            label = np.array([float(v) for v in row[2:8]])
+            pose = [float(row[k]) for k in measured]
+        except ValueError:
+            continue
+        if not (np.all(np.isfinite(label)) and np.all(np.isfinite(pose))):
+            continue
         X_BF = frames[_sample_object(job, station, index, job.variant(index), len(frames))]
-        label = np.array([float(v) for v in row[2:8]])
-        expected = from_transform(X_BF.inverse() @ to_transform([float(row[k]) for k in measured]))
+        expected = from_transform(X_BF.inverse() @ to_transform(pose))
         if not np.allclose(label, expected, atol=FRAME_RESUME_TOLERANCE):
             raise ValueError(f"{out_dir} was collected with its labels in another feature frame than the one "
                              f"located on the stimulus's geometry (sample {index}: {np.round(label, 3).tolist()} "
@@ -476,25 +484,83 @@ def _check_resumed_frames(previous: dict, frames: list[RigidTransform], out_dir:
                              "model frame; use another --out")
 
 
-def _completed(out_dir: Path, columns: list[str]) -> int:
-    """How many samples a previous run wrote completely (rows whose image exists)."""
+def _read_rows(out_dir: Path, columns: list[str]) -> list[list[str]]:
+    """labels.csv's rows (none if it is missing); a header other than ``columns`` is refused."""
     labels = out_dir / "labels.csv"
     if not labels.exists():
-        return 0
+        return []
     with open(labels, newline="") as f:
-        rows = list(csv.reader(f))[1:]
+        rows = list(csv.reader(f))
+    if rows and rows[0] != columns:
+        raise ValueError(f"{labels} has another header than this collection's ({len(rows[0])} columns "
+                         f"{','.join(rows[0][:3])},... against {len(columns)} {','.join(columns[:3])},...); "
+                         "use another --out")
+    return rows[1:]
+
+
+def _written(out_dir: Path, row: list[str], columns: list[str]) -> bool:
+    """Whether a row was written whole: all its fields, and its image (written before it) there."""
+    return len(row) == len(columns) and (out_dir / row[1]).is_file()
+
+
+def _completed(out_dir: Path, columns: list[str]) -> int:
+    """How many samples a previous run wrote completely (rows whose image exists), unchecked."""
+    rows = _read_rows(out_dir, columns)
     done = 0
-    for row in rows:
-        if len(row) != len(columns) or not (out_dir / row[1]).exists():
-            break
+    while done < len(rows) and _written(out_dir, rows[done], columns):
         done += 1
-    if done < len(rows):  # drop a half-written tail
-        kept = io.StringIO()
-        writer = csv.writer(kept)
-        writer.writerow(columns)
-        writer.writerows(rows[:done])
-        WriteAtomically(labels, kept.getvalue())
     return done
+
+
+def _check_resumed_rows(out_dir: Path, columns: list[str], label_ranges: dict) -> tuple[int, int]:
+    """The rows a resume keeps, checked: (complete rows, all rows). A run stopped mid-sample leaves
+    at most a tail of incomplete rows (a row short of fields, or whose image is missing), which
+    the resume takes again; a kept row must be sample k on line k + 2 with its image
+    ``images/{k:06d}.png`` a file (not a link), every number finite and the label within
+    ``label_ranges`` (:func:`~pbts_drake.learning.dataset.label_range_error`). Anything else is
+    refused with a ValueError naming the file, the line and the sample: appending to it would
+    make a dataset that training refuses, or trains on wrong labels."""
+    labels = out_dir / "labels.csv"
+    rows = _read_rows(out_dir, columns)
+    if not rows:
+        return 0, 0
+    from pbts_drake.learning.dataset import image_filename, label_range_error
+
+    done = _completed(out_dir, columns)
+    fix = (f"the collection in {out_dir} cannot be resumed over it: fix or remove that row (and those after it), "
+           "or use another --out")
+    if any(_written(out_dir, row, columns) for row in rows[done + 1:]):
+        row = rows[done]
+        problem = (f"it has {len(row)} fields, not {len(columns)}" if len(row) != len(columns)
+                   else f"its image {out_dir / row[1]} is missing")
+        raise ValueError(f"{labels} line {done + 2} (sample {row[0] if row else '?'}): {problem}, but later rows "
+                         f"are complete; {fix}")
+    for k, row in enumerate(rows[:done]):
+        where = f"{labels} line {k + 2} (sample {row[0]})"
+        if row[0] != str(k) or row[1] != image_filename(k):
+            raise ValueError(f"{where}: sample {k} with the image {image_filename(k)} was due there, not "
+                             f"{row[0]!r} with {row[1]!r}; {fix}")
+        if (out_dir / row[1]).is_symlink():
+            raise ValueError(f"{where}: its image {out_dir / row[1]} is a symbolic link, not a file written by "
+                             f"the collection; {fix}")
+        try:
+            values = [float(v) for v in row[2:]]
+        except ValueError as e:
+            raise ValueError(f"{where}: {e}; {fix}") from None
+        error = label_range_error(values[:6], label_ranges) or next(
+            (f"{c} = {v} is not a finite number" for c, v in zip(columns[2:], values) if not np.isfinite(v)), None)
+        if error is not None:
+            raise ValueError(f"{where}: {error}; {fix}")
+    return done, len(rows)
+
+
+def _drop_tail(out_dir: Path, columns: list[str], done: int) -> None:
+    """Rewrites labels.csv with its first ``done`` rows: the half-written tail dropped."""
+    kept = io.StringIO()
+    writer = csv.writer(kept)
+    writer.writerow(columns)
+    writer.writerows(_read_rows(out_dir, columns)[:done])
+    WriteAtomically(out_dir / "labels.csv", kept.getvalue())
 
 
 @dataclasses.dataclass(frozen=True)
@@ -652,7 +718,7 @@ def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacemen
                          "nominal (mounting_offset and tcp_calibration zero)")
     frames = FeatureFrames(station, feature)  # a stimulus it cannot locate is refused before anything starts
     out_dir = Path(out_dir)
-    (out_dir / "images").mkdir(parents=True, exist_ok=True)
+    out_dir.mkdir(parents=True, exist_ok=True)
     meta = _meta(feature, samples, seed, displacement, station) | (
         {"randomisation": randomisation.meta()} if randomisation is not None else {}) | {
         "feature_frames": [_frame_record(X) for X in frames]}
@@ -661,33 +727,53 @@ def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacemen
                      tuple(tuple(float(v) for v in X.GetAsMatrix34().ravel()) for X in frames))
     meta_path = out_dir / "meta.json"
     if meta_path.exists():
-        previous = json.loads(meta_path.read_text())
-        if _comparable(previous) != _comparable(json.loads(json.dumps(meta))):
+        try:
+            previous = json.loads(meta_path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise ValueError(f"cannot read {meta_path}: {e}; use another --out") from None
+        if not isinstance(previous, dict) or _comparable(previous) != _comparable(json.loads(json.dumps(meta))):
+            version = previous.get("dataset_version", "1") if isinstance(previous, dict) else "?"
             raise ValueError(f"{out_dir} holds a different collection (feature, seed, ranges, sensor or dataset "
-                             f"version {previous.get('dataset_version', '1')} against {DATASET_VERSION} differ); "
-                             "use another --out")
+                             f"version {version} against {DATASET_VERSION} differ); use another --out")
         _check_resumed_frames(previous, frames, out_dir, columns, job, station)
-    start = _completed(out_dir, columns)
+    elif (out_dir / "labels.csv").exists():
+        raise ValueError(f"{out_dir} holds a labels.csv but no meta.json: not a collection this command can "
+                         "resume; use another --out")
+    start, rows = _check_resumed_rows(out_dir, columns, meta["label_ranges"])
+    if start > samples:  # meta.json must say what the folder holds: refused, nothing changed
+        raise ValueError(f"{out_dir} already holds {start} samples, more than --samples {samples}: give "
+                         f"--samples {start} or more (to keep them, or add to them), or use another --out")
+    if start < rows:
+        logger.info("%s: dropping %d half-written rows after sample %d", out_dir, rows - start, start - 1)
+        _drop_tail(out_dir, columns, start)
+    MakeSubfolder(out_dir, "images")  # (a link there refused: its target's files would be replaced)
     WriteAtomically(meta_path, json.dumps(meta, indent=2))
     if start >= samples:
         logger.info("%s already holds %d samples", out_dir, start)
         return meta
     if start:
         logger.info("resuming %s at sample %d of %d", out_dir, start, samples)
-    from pbts_drake.experiments.collect_workers import TakeSamples
+    from pbts_drake.experiments.collect_workers import TakeSamples, WorkerFailed
 
-    with StopRequest() as stop:
-        results = TakeSamples(job, range(start, samples), workers=workers, ray=ray)
-        try:
-            _write(results, out_dir, columns, start, samples, feature, progress, stop)
-        except BaseException:
-            logger.error("collection stopped with %d of %d samples in %s; the same command resumes it",
-                         _completed(out_dir, columns), samples, out_dir)
-            raise
-        finally:
-            results.close()  # ends the workers
+    def kept() -> str:
+        return f"{_completed(out_dir, columns)} of {samples} samples in {out_dir}; the same command resumes it"
+
+    stop = StopRequest()
+    try:
+        with stop:
+            results = TakeSamples(job, range(start, samples), workers=workers, ray=ray, stop=stop)
+            try:
+                _write(results, out_dir, columns, start, samples, feature, progress, stop)
+            finally:
+                results.close()  # ends the workers
+    except WorkerFailed as e:
+        raise WorkerFailed(f"{e}: the collection stopped with {kept()}") from None
+    except KeyboardInterrupt as e:  # a second signal (or Ctrl-C outside a StopRequest): stopped at once
+        received = e.signal if isinstance(e, StopNow) else stop.signal or signal.SIGINT
+        raise Interrupted(received, f"the collection was stopped at once ({received.name}) with {kept()}") from None
+    except BaseException:
+        logger.error("collection stopped with %s", kept())
+        raise
     if stop.signal is not None:
-        raise Interrupted(stop.signal, f"the collection was interrupted ({stop.signal.name}) with "
-                                       f"{_completed(out_dir, columns)} of {samples} samples in {out_dir}; "
-                                       "the same command resumes it")
+        raise Interrupted(stop.signal, f"the collection was interrupted ({stop.signal.name}) with {kept()}")
     return meta

@@ -3,8 +3,8 @@
 A run on a real arm must not be cut between sending a move and recording it. Inside
 ``with StopRequest() as stop:`` the first SIGINT or SIGTERM only sets :attr:`StopRequest.signal`;
 the loop checks it between steps, sends nothing more, closes the driver and writes its summary.
-A second signal raises KeyboardInterrupt at once (the run still keeps every recorded step). Outside
-the main thread (where Python cannot catch signals) it does nothing.
+A second signal raises :class:`StopNow` (a KeyboardInterrupt) at once (the run still keeps every
+recorded step). Outside the main thread (where Python cannot catch signals) it does nothing.
 """
 
 from __future__ import annotations
@@ -28,6 +28,14 @@ class Interrupted(Exception):
         self.exit_code = 128 + int(received)
 
 
+class StopNow(KeyboardInterrupt):
+    """A second signal while stopping: stop at once. ``signal`` is the one that was received."""
+
+    def __init__(self, received: signal.Signals):
+        super().__init__(f"second {received.name}")
+        self.signal = received
+
+
 class StopRequest:
     """Records the first SIGINT/SIGTERM while active (see module docstring)."""
 
@@ -42,7 +50,7 @@ class StopRequest:
 
     def _handle(self, signum, frame) -> None:
         if self.signal is not None:
-            raise KeyboardInterrupt(f"second {signal.Signals(signum).name}")
+            raise StopNow(signal.Signals(signum))
         self.signal = signal.Signals(signum)
         logger.warning("%s: stopping at the end of this step (again to stop at once)", self.signal.name)
 

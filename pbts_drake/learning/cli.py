@@ -6,6 +6,10 @@ The ``pbts`` command wires them in as sub-commands::
 
 Each ``run_*`` returns a process exit status and prints a short summary. They also run
 stand-alone: ``python -m pbts_drake.learning.cli {train,evaluate-model,search} ...``.
+
+``pbts train`` stops on Ctrl-C (or SIGTERM) after the current batch and writes the best model so
+far (its meta.json says ``stop_reason`` "interrupted"), with one line on stderr and the shell's
+status for the signal (130, 143); a second signal stops it at once, the same way.
 """
 
 from __future__ import annotations
@@ -237,9 +241,10 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _load_split(args, fine_tuning: bool = False):
-    from pbts_drake.learning.dataset import load_dataset, split
+    from pbts_drake.learning.dataset import check_labels_in_ranges, load_dataset, split
 
     data = load_dataset(args.data)
+    check_labels_in_ranges(data, f"--data {args.data}")
     seed = args.seed if args.seed is not None else 0
     n_train, n_val = getattr(args, "n_train", None), getattr(args, "n_val", None)
     if fine_tuning or len(data) < 2 * DEFAULT_SPLIT:  # small data: a split of all of it by default
@@ -288,6 +293,9 @@ def run_train(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"pbts train: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("pbts train: interrupted (SIGINT) before training: nothing written", file=sys.stderr)
+        return 130
     if initial is None:
         print(f"training a {data.feature} PoseNet on {len(train_set)} samples (validation {len(val_set)}) "
               f"of {args.data}: {config}")
@@ -299,8 +307,24 @@ def run_train(args: argparse.Namespace) -> int:
                   f"{', '.join(outside)}: scaled with its ranges all the same")
         print(f"fine-tuning {args.init} on {len(train_set)} samples (validation {len(val_set)}) "
               f"of {args.data}: {config}")
-    metrics = train(train_set, val_set, config, args.out, progress=not args.quiet, init=initial,
-                    overwrite=args.overwrite, mixed_precision=False if args.no_amp else None)
+    from pbts_drake.experiments.stop_request import StopRequest
+
+    stop = StopRequest()
+    try:
+        with stop:
+            metrics = train(train_set, val_set, config, args.out, progress=not args.quiet, init=initial,
+                            overwrite=args.overwrite, mixed_precision=False if args.no_amp else None, stop=stop)
+    except KeyboardInterrupt as e:  # a second signal before the training loop, or while the model was written
+        received = getattr(e, "signal", None) or stop.signal
+        name = received.name if received is not None else "SIGINT"
+        print(f"pbts train: stopped at once ({name}): no complete model in {args.out}", file=sys.stderr)
+        return _signal_status(name)
+    if metrics.get("interrupted"):
+        stopped = metrics["interrupted"]
+        print(f"pbts train: interrupted ({stopped['signal']}) in epoch {stopped['epoch']}: wrote the best model "
+              f"so far (epoch {metrics['best_epoch']}, validation loss {metrics['best_val_loss']:.4g}) to {args.out}",
+              file=sys.stderr)
+        return _signal_status(stopped["signal"])
     if initial is not None:
         print(f"validation loss of {args.init} on this data before fine-tuning: "
               f"{metrics['fine_tuned_from']['val_loss_before']:.4g}")
@@ -315,6 +339,13 @@ def run_train(args: argparse.Namespace) -> int:
     if args.test:
         return _evaluate(args.out, args.test, args.out / "test", args.device or "cpu", args.overwrite)
     return 0
+
+
+def _signal_status(name: str) -> int:
+    """The shell's exit status of a process ended by the signal ``name`` (130 SIGINT, 143 SIGTERM)."""
+    import signal
+
+    return 128 + int(signal.Signals[name])
 
 
 def add_evaluate_model_arguments(p: argparse.ArgumentParser) -> None:

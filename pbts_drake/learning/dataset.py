@@ -52,6 +52,9 @@ _FRICTION_LIMITS = ("shear_limit_per_depth", "torsion_limit_deg_per_depth")
 SKIN_OUTPUTS: dict[str, str] = {"shear_x": "x", "shear_y": "y", "twist": "gamma"}
 #: The keys meta.json must have.
 REQUIRED_META_KEYS: tuple[str, ...] = ("feature", "components", "label_ranges", "image_size")
+#: How far (mm or deg) a label may lie outside its dataset's label range: a label is the arm's
+#: measured pose, which a real arm puts within its repeatability (about 0.1 mm) of the drawn one.
+LABEL_RANGE_TOLERANCE = 0.5
 
 
 def image_filename(index: int) -> str:
@@ -91,6 +94,38 @@ def check_label_ranges(ranges: Mapping[str, Sequence[float]], where: str) -> dic
             raise ValueError(f"{where}: label_ranges[{c!r}] = {[lo, hi]} is not a finite range lo <= hi")
         out[c] = (lo, hi)
     return out
+
+
+def label_range_error(pose6: Sequence[float], label_ranges: Mapping[str, Sequence[float]]) -> str | None:
+    """What is wrong with one labelled pose (a paper 6-vector) against ``label_ranges``: its first
+    component that is not finite or lies outside its range by more than
+    :data:`LABEL_RANGE_TOLERANCE`, as ``"z_mm = -400 is outside the label range [-5, -1]"``; None
+    if there is none."""
+    for c, value in zip(COMPONENTS, pose6):
+        value = float(value)
+        if not math.isfinite(value):
+            return f"{COLUMN_NAMES[c]} = {value} is not a finite number"
+        lo, hi = (float(v) for v in label_ranges[c])
+        if not lo - LABEL_RANGE_TOLERANCE <= value <= hi + LABEL_RANGE_TOLERANCE:
+            return f"{COLUMN_NAMES[c]} = {value:g} is outside the label range [{lo:g}, {hi:g}]"
+    return None
+
+
+def check_labels_in_ranges(dataset: "TactileDataset", what: str) -> None:
+    """Refuses (ValueError starting with ``what``) a dataset with a label outside its own
+    meta.json ``label_ranges`` (see :func:`label_range_error`), naming the sample: such a label
+    is no pose the collection drew (a damaged or edited labels.csv), and scaled over the ranges it
+    would pull the network far off [-1, 1]."""
+    poses = dataset.poses.numpy().astype(np.float64)
+    lo = np.array([float(dataset.label_ranges[c][0]) for c in COMPONENTS]) - LABEL_RANGE_TOLERANCE
+    hi = np.array([float(dataset.label_ranges[c][1]) for c in COMPONENTS]) + LABEL_RANGE_TOLERANCE
+    bad = ~np.all((poses >= lo) & (poses <= hi), axis=1)  # (NaN compares false: bad too)
+    for row in np.flatnonzero(bad)[:1]:
+        error = label_range_error(poses[row], dataset.label_ranges)
+        if error is not None:
+            where = f" of {dataset.root / 'labels.csv'}" if dataset.root is not None else ""
+            raise ValueError(f"{what}: sample {int(dataset.indices[row])}{where}: {error} of the dataset's "
+                             f"meta.json (by more than {LABEL_RANGE_TOLERANCE:g}); fix or remove that row")
 
 
 class LabelScaler:

@@ -16,6 +16,14 @@ validation loss on the new data before fine-tuning).
 The run is seeded (Python, NumPy, torch; deterministic algorithms on CPU), so the same data,
 config and seed give the same weights on the same machine and torch build.
 
+Labels outside the data's own ``label_ranges`` are refused before anything is written
+(:func:`~pbts_drake.learning.dataset.check_labels_in_ranges`). Given a ``stop`` (``pbts train``
+passes its :class:`~pbts_drake.experiments.stop_request.StopRequest`), a first Ctrl-C or SIGTERM
+ends the training after the current batch (a second one, or KeyboardInterrupt, at once): the
+epoch cut short is validated, and the best weights so far are written as ever, with
+``stop_reason`` "interrupted" and ``interrupted`` (the signal, the epoch, its batches done) in
+meta.json.
+
 On CUDA the training uses mixed precision by default (:func:`mixed_precision_dtype`: float16
 autocast with a GradScaler), cuDNN's autotuner, and keeps the data on the GPU where they fit
 (:func:`data_on_device`; else each batch is copied from pinned memory). The data are tensors in
@@ -36,7 +44,7 @@ import random
 import time
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable, Mapping, Optional
+from typing import Any, Callable, Mapping, Optional, Protocol
 
 import numpy as np
 import torch
@@ -44,7 +52,7 @@ from tqdm.auto import tqdm
 
 from pbts_drake.learning import COLUMN_NAMES, LOSS_FIGURE, MODEL_OUTPUTS  # noqa: F401  (MODEL_OUTPUTS re-exported)
 from pbts_drake.learning.augment import MirrorAugmentation
-from pbts_drake.learning.dataset import SKIN_OUTPUTS, TactileDataset
+from pbts_drake.learning.dataset import SKIN_OUTPUTS, TactileDataset, check_labels_in_ranges
 from pbts_drake.learning.model import PoseNet, PoseNetConfig, WeightedLoss, resolve_device
 from pbts_drake.learning.model_folder import META_FILE, MODEL_FILE, MODEL_FORMAT, load_model
 from pbts_drake.outputs import PrepareRunFolder, WriteAtomically
@@ -54,6 +62,13 @@ logger = logging.getLogger(__name__)
 #: Called after every epoch with (epoch (1-based), train loss, val loss); may raise to stop
 #: (e.g. ``optuna.TrialPruned``).
 EpochCallback = Callable[[int, float, float], None]
+
+
+class StopFlag(Protocol):
+    """What :func:`train` watches to stop early: ``signal`` is set (e.g. by a
+    :class:`~pbts_drake.experiments.stop_request.StopRequest`) when a stop was asked for."""
+
+    signal: Any
 
 
 def package_version() -> str:
@@ -244,7 +259,7 @@ def _plot_losses(history: list[dict], best_epoch: int, path: Path, title: str, l
 def train(train_set: TactileDataset, val_set: TactileDataset, config: PoseNetConfig, out_dir: str | Path,
           progress: bool = True, epoch_callback: Optional[EpochCallback] = None,
           init: Optional[InitialModel] = None, overwrite: bool = False,
-          mixed_precision: Optional[bool] = None) -> dict:
+          mixed_precision: Optional[bool] = None, stop: Optional[StopFlag] = None) -> dict:
     """Trains a PoseNet on ``train_set``, early-stopped on ``val_set``; writes ``out_dir``.
 
     A folder that holds a model is refused before training starts, unless ``overwrite``.
@@ -252,10 +267,15 @@ def train(train_set: TactileDataset, val_set: TactileDataset, config: PoseNetCon
 
     ``init``: fine-tune this model (its weights the start, its label ranges the scaling; ``config``
     must keep its architecture, see :func:`fine_tuning_config`).
+    ``stop``: once its ``signal`` is set, training ends after the current batch and the best
+    weights so far are written (see the module docstring); so does a KeyboardInterrupt then.
+    Labels outside either set's ``label_ranges`` are refused (ValueError naming the sample).
     Returns the metrics written to meta.json (``epochs_run``, ``best_epoch``, ``best_val_loss``,
     ``train_wall_time_s``, ``val_mae`` per component in mm/deg, ``history``, ...; with ``init``
     also ``fine_tuned_from``).
     """
+    for name, data in (("training", train_set), ("validation", val_set)):  # before any rescaling to init's
+        check_labels_in_ranges(data, f"train: {name} data" + (f" {data.root}" if data.root else ""))
     if init is not None:
         train_set, val_set = init.relabel(train_set), init.relabel(val_set)
         changed = [f for f in ARCHITECTURE_FIELDS if getattr(config, f) != getattr(init.config, f)]
@@ -275,12 +295,19 @@ def train(train_set: TactileDataset, val_set: TactileDataset, config: PoseNetCon
     # Subnormal floats (tiny gradients and Adam moments late in training) are slow on x86 CPUs.
     flush_denormal_set = torch.set_flush_denormal(True)
     try:
-        return _train(train_set, val_set, config, out_dir, device, progress, epoch_callback, init, amp_dtype)
+        return _train(train_set, val_set, config, out_dir, device, progress, epoch_callback, init, amp_dtype, stop)
     finally:
         torch.use_deterministic_algorithms(deterministic_before)
         torch.backends.cudnn.benchmark = benchmark_before
         if flush_denormal_set:
             torch.set_flush_denormal(False)
+
+
+def _signal_name(received: Any) -> str:
+    """A stop request's signal as meta.json records it ("SIGINT"); "SIGINT" where none was recorded."""
+    if received is None:
+        return "SIGINT"
+    return getattr(received, "name", str(received))
 
 
 def _progress(config: PoseNetConfig, epochs_done: float, elapsed_s: float) -> float:
@@ -308,7 +335,7 @@ def _load_initial_weights(model: PoseNet, state: Mapping[str, torch.Tensor], n_o
 
 
 def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback, init=None,
-           amp_dtype: Optional[torch.dtype] = None) -> dict:
+           amp_dtype: Optional[torch.dtype] = None, stop: Optional[StopFlag] = None) -> dict:
     scaler = train_set.scaler
     n_skin = len(SKIN_OUTPUTS) if config.skin_aux_weight > 0 else 0  # auxiliary outputs, trained only
     model = PoseNet(config, scaler.n_outputs + n_skin, train_set.image_size).to(device)
@@ -353,71 +380,96 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
     bar = tqdm(total=config.max_epochs * batches, desc=f"train {train_set.feature} PoseNet", unit="batch",
                disable=not progress, leave=True)
     plateau_lr = config.learning_rate  # the learning rate as the plateau rule sets it
-    for epoch in range(1, config.max_epochs + 1):
-        bar.set_description(f"train {train_set.feature} PoseNet, epoch {epoch}/{config.max_epochs}")
-        model.train()
-        order = torch.randperm(n, generator=generator)
-        total, count = 0.0, 0
-        for i in range(0, n, config.batch_size):
-            if config.cosine_anneal:
-                fraction = _progress(config, epoch - 1 + i / n, time.perf_counter() - start)
+    interrupted: Optional[dict] = None  # a stop request's signal, the epoch and its batches done
+    epoch, count = 0, 0
+    try:
+        for epoch in range(1, config.max_epochs + 1):
+            bar.set_description(f"train {train_set.feature} PoseNet, epoch {epoch}/{config.max_epochs}")
+            model.train()
+            order = torch.randperm(n, generator=generator)
+            total, count = 0.0, 0
+            for i in range(0, n, config.batch_size):
+                if stop is not None and stop.signal is not None:
+                    interrupted = {"signal": _signal_name(stop.signal), "epoch": epoch,
+                                   "batches": math.ceil(count / config.batch_size), "of_batches": batches}
+                    break
+                if config.cosine_anneal:
+                    fraction = _progress(config, epoch - 1 + i / n, time.perf_counter() - start)
+                    lr = max(config.min_learning_rate, plateau_lr * 0.5 * (1 + math.cos(math.pi * fraction)))
+                    for group in optimizer.param_groups:
+                        group["lr"] = lr
+                rows = order[i:i + config.batch_size]
+                xb, yb = x_train[rows.to(x_train.device)], y_train[rows.to(y_train.device)]
+                if pin:
+                    xb, yb = xb.pin_memory(), yb.pin_memory()
+                xb, yb = xb.to(device, non_blocking=True), yb.to(device, non_blocking=True)
+                if augment is not None:
+                    xb, yb = augment(xb, yb, generator)
+                optimizer.zero_grad(set_to_none=True)
+                with (torch.autocast(device.type, dtype=amp_dtype) if amp_dtype is not None
+                      else contextlib.nullcontext()):
+                    predicted_b = model(xb)
+                fit = loss_fn(predicted_b.float(), yb)
+                loss = fit + model.penalty() if (config.l1 > 0 or config.l2 > 0) else fit
+                if grad_scaler is not None:  # float16 gradients scaled up, so that small ones do not vanish
+                    grad_scaler.scale(loss).backward()
+                    grad_scaler.step(optimizer)
+                    grad_scaler.update()
+                else:
+                    loss.backward()
+                    optimizer.step()
+                if averaged is not None:
+                    averaged.update_parameters(model)
+                total += float(fit.detach()) * len(rows)
+                count += len(rows)
+                bar.update()
+            if interrupted is not None and count == 0:  # stopped before this epoch's first batch
+                break
+            train_loss = total / count
+            if not math.isfinite(train_loss):
+                stop_reason = "diverged"
+                logger.warning("training diverged at epoch %d (loss %s)", epoch, train_loss)
+                history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": math.nan,
+                                "lr": optimizer.param_groups[0]["lr"], "time_s": time.perf_counter() - start})
+                break
+            val_loss = float(loss_fn(predict_scaled(evaluated, x_val, device), y_val))
+            used_lr = optimizer.param_groups[0]["lr"]  # the last step's (annealed) learning rate
+            if interrupted is None:
                 for group in optimizer.param_groups:
-                    group["lr"] = max(config.min_learning_rate, plateau_lr * 0.5 * (1 + math.cos(math.pi * fraction)))
-            rows = order[i:i + config.batch_size]
-            xb, yb = x_train[rows.to(x_train.device)], y_train[rows.to(y_train.device)]
-            if pin:
-                xb, yb = xb.pin_memory(), yb.pin_memory()
-            xb, yb = xb.to(device, non_blocking=True), yb.to(device, non_blocking=True)
-            if augment is not None:
-                xb, yb = augment(xb, yb, generator)
-            optimizer.zero_grad(set_to_none=True)
-            with (torch.autocast(device.type, dtype=amp_dtype) if amp_dtype is not None
-                  else contextlib.nullcontext()):
-                predicted_b = model(xb)
-            fit = loss_fn(predicted_b.float(), yb)
-            loss = fit + model.penalty() if (config.l1 > 0 or config.l2 > 0) else fit
-            if grad_scaler is not None:  # float16 gradients scaled up, so that small ones do not vanish
-                grad_scaler.scale(loss).backward()
-                grad_scaler.step(optimizer)
-                grad_scaler.update()
-            else:
-                loss.backward()
-                optimizer.step()
-            if averaged is not None:
-                averaged.update_parameters(model)
-            total += float(fit.detach()) * len(rows)
-            count += len(rows)
-            bar.update()
-        train_loss = total / count
-        if not math.isfinite(train_loss):
-            stop_reason = "diverged"
-            logger.warning("training diverged at epoch %d (loss %s)", epoch, train_loss)
-            history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": math.nan,
-                            "lr": optimizer.param_groups[0]["lr"], "time_s": time.perf_counter() - start})
-            break
-        val_loss = float(loss_fn(predict_scaled(evaluated, x_val, device), y_val))
-        used_lr = optimizer.param_groups[0]["lr"]  # the last step's (annealed) learning rate
-        for group in optimizer.param_groups:
-            group["lr"] = plateau_lr
-        plateau.step(val_loss)
-        plateau_lr = optimizer.param_groups[0]["lr"]
-        elapsed = time.perf_counter() - start
-        history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
-                        "lr": used_lr, "time_s": elapsed,
-                        "cpu_s": time.process_time() - cpu_start})
-        if val_loss < best_val:
-            best_val, best_epoch = val_loss, epoch
+                    group["lr"] = plateau_lr
+                plateau.step(val_loss)
+                plateau_lr = optimizer.param_groups[0]["lr"]
+            elapsed = time.perf_counter() - start
+            history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
+                            "lr": used_lr, "time_s": elapsed,
+                            "cpu_s": time.process_time() - cpu_start}
+                           | ({"partial": True, "batches": interrupted["batches"]} if interrupted else {}))
+            if val_loss < best_val:  # (the weights first: a second signal between leaves a true pair)
+                best_state = copy.deepcopy(evaluated.state_dict())
+                best_val, best_epoch = val_loss, epoch
+            bar.set_postfix(train=f"{train_loss:.2e}", val=f"{val_loss:.2e}", best=f"{best_val:.2e}",
+                            lr=f"{used_lr:.1e}")
+            if interrupted is not None:
+                break
+            if epoch_callback is not None:
+                epoch_callback(epoch, train_loss, val_loss)
+            if epoch - best_epoch >= config.patience:
+                stop_reason = "early_stopping"
+                break
+            if config.max_train_time_s is not None and elapsed >= config.max_train_time_s:
+                stop_reason = "time_limit"
+                break
+    except KeyboardInterrupt:  # a second signal (or Ctrl-C) mid-step: the best weights so far are kept
+        if stop is None:
+            raise
+        interrupted = {"signal": _signal_name(getattr(stop, "signal", None)), "epoch": epoch,
+                       "batches": math.ceil(count / config.batch_size), "of_batches": batches, "at_once": True}
+        logger.warning("training stopped at once in epoch %d", epoch)
+    if interrupted is not None:
+        stop_reason = "interrupted"
+        if not history:  # stopped before any validation: the weights as they are, validated now
             best_state = copy.deepcopy(evaluated.state_dict())
-        bar.set_postfix(train=f"{train_loss:.2e}", val=f"{val_loss:.2e}", best=f"{best_val:.2e}",
-                        lr=f"{used_lr:.1e}")
-        if epoch_callback is not None:
-            epoch_callback(epoch, train_loss, val_loss)
-        if epoch - best_epoch >= config.patience:
-            stop_reason = "early_stopping"
-            break
-        if config.max_train_time_s is not None and elapsed >= config.max_train_time_s:
-            stop_reason = "time_limit"
-            break
+            best_val = float(loss_fn(predict_scaled(evaluated, x_val, device), y_val))
     if not bar.disable and bar.n < bar.total:  # stopped early: the bar ends full at what ran, and says why
         bar.total = bar.n
         bar.set_postfix_str(f"{bar.postfix}, stopped: {stop_reason}" if bar.postfix else f"stopped: {stop_reason}")
@@ -446,6 +498,8 @@ def _train(train_set, val_set, config, out_dir, device, progress, epoch_callback
         "n_val": len(val_set),
         "history": history,
     }
+    if interrupted is not None:
+        metrics["interrupted"] = interrupted
     if init is not None:
         metrics["fine_tuned_from"] = {**init.provenance(), "val_loss_before": init_val_loss}
     dataset_meta = train_set.meta
