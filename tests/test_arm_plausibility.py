@@ -21,7 +21,7 @@ from pbts_drake.experiments.plots import ReadTrajectory
 from pbts_drake.hardware import rapid_cli
 from pbts_drake.hardware.lcm_driver import COMMAND_CHANNEL, CommandRefusedError, DecodeCommand, Irb120LcmEmulator
 from pbts_drake.hardware.rapid_driver import RapidDriverError
-from pbts_drake.hardware.rapid_emulator import READING_FAULTS, Irb120Model, RapidEmulator
+from pbts_drake.hardware.rapid_emulator import READING_FAULTS, Irb120Model
 from pbts_drake.hardware.rapid_protocol import Command, RapidClient
 from pbts_drake.pose import from_transform, to_transform
 from pbts_drake.systems.arm_driver import StepProblem
@@ -48,13 +48,6 @@ def model():
     return Irb120Model.FromStation()
 
 
-@pytest.fixture
-def server(model):
-    emulator = RapidEmulator(model=model, time_scale=0.0).start()
-    yield emulator
-    emulator.stop()
-
-
 def _move_count(emulator):
     return sum(1 for raw in emulator.wire_log if struct.unpack(">H", raw[:2])[0] == Command.MOVE_LINEAR)
 
@@ -71,11 +64,11 @@ def _lying_move(fault, after_moves):
 
 
 @pytest.mark.parametrize("fault", list(CASES))
-def test_a_reading_that_contradicts_the_move_faults_the_driver(model, server, fault):
+def test_a_reading_that_contradicts_the_move_faults_the_driver(model, emulator, fault):
     options, words = CASES[fault]
-    server.inject(fault, after_moves=4, **options)
+    emulator.inject(fault, after_moves=4, **options)
     lied = _lying_move(fault, 4)
-    rig = RapidRig(model.kinematics, model.q_start, server)
+    rig = RapidRig(model.kinematics, model.q_start, emulator)
     try:
         rig.simulator.Initialize()  # move 1: to the start pose
         for k in range(1, lied - 1):  # moves 2 .. lied - 1: 1 mm steps along x, read back where commanded
@@ -88,46 +81,46 @@ def test_a_reading_that_contradicts_the_move_faults_the_driver(model, server, fa
             rig.simulator.AdvanceTo(rig.context.get_time() + RAPID_PERIOD)
         status = rig.driver.status
         assert status.faulted and status.message.startswith("RapidDriverError: ") and "implausible" in status.message
-        assert server.moves_done == lied == _move_count(server)  # the move read back wrong was the last one sent
+        assert emulator.moves_done == lied == _move_count(emulator)  # the move read back wrong was the last one sent
         np.testing.assert_array_equal(rig.q_measured(), q_good)  # the implausible reading never reached the state
-        _assert_nothing_more_is_sent(rig, server)
-        assert server.moves_done == lied
+        _assert_nothing_more_is_sent(rig, emulator)
+        assert emulator.moves_done == lied
     finally:
         rig.close()
 
 
-def test_a_reading_off_at_start_up_faults_before_any_tick(model, server):
-    server.inject("offset_pose", after_moves=1)  # the move to the start pose reads 30 mm to the side
-    rig = RapidRig(model.kinematics, model.q_start, server)
+def test_a_reading_off_at_start_up_faults_before_any_tick(model, emulator):
+    emulator.inject("offset_pose", after_moves=1)  # the move to the start pose reads 30 mm to the side
+    rig = RapidRig(model.kinematics, model.q_start, emulator)
     try:
         with pytest.raises(RapidDriverError, match=r"at start-up: the get_joint_angles reply after the MoveL to the "
                                                    r"start pose is implausible: .*30\.00 mm"):
             rig.simulator.Initialize()
-        assert server.moves_done == 1
-        _assert_nothing_more_is_sent(rig, server)
+        assert emulator.moves_done == 1
+        _assert_nothing_more_is_sent(rig, emulator)
     finally:
         rig.close()
 
 
-def test_readings_within_the_repeatability_are_accepted(model, server):
+def test_readings_within_the_repeatability_are_accepted(model, emulator):
     # 0.2 deg on joint 6 turns the sensor about its own axis: 0.2 deg off, inside a 0.5 deg repeatability.
-    server.inject("offset_joints", joint=6, offset_deg=0.2)
-    rig = RapidRig(model.kinematics, model.q_start, server, repeatability_deg=0.5)
+    emulator.inject("offset_joints", joint=6, offset_deg=0.2)
+    rig = RapidRig(model.kinematics, model.q_start, emulator, repeatability_deg=0.5)
     try:
         rig.simulator.Initialize()
         rig.command(list(np.add(START, [1, 0, 0, 0, 0, 0])))
         rig.simulator.AdvanceTo(RAPID_PERIOD)
         assert not rig.driver.status.faulted
-        np.testing.assert_allclose(rig.q_measured()[5], np.radians(server.joint_angles_deg[5] + 0.2), atol=1e-6)
+        np.testing.assert_allclose(rig.q_measured()[5], np.radians(emulator.joint_angles_deg[5] + 0.2), atol=1e-6)
     finally:
         rig.close()
 
 
-def test_the_step_limit_counts_from_the_last_command_too(model, server):
-    """A server whose readings lie 30 mm to the side, within a (loose) repeatability: a command
+def test_the_step_limit_counts_from_the_last_command_too(model, emulator):
+    """A emulator whose readings lie 30 mm to the side, within a (loose) repeatability: a command
     2 mm from the reading is 30 mm from where the arm was sent, and is refused before it is sent."""
-    server.inject("offset_pose", after_moves=1)
-    rig = RapidRig(model.kinematics, model.q_start, server, repeatability_mm=50.0)
+    emulator.inject("offset_pose", after_moves=1)
+    rig = RapidRig(model.kinematics, model.q_start, emulator, repeatability_mm=50.0)
     try:
         rig.simulator.Initialize()
         X_read = model.kinematics.CalcSensorPose(rig.q_measured())
@@ -136,7 +129,7 @@ def test_the_step_limit_counts_from_the_last_command_too(model, server):
         with pytest.raises(RapidDriverError, match=r"is a step of 30\.1 mm / 0\.0 deg from the last commanded pose, "
                                                    r"over the limit of 10 mm / 10 deg per command; nothing was sent"):
             rig.simulator.AdvanceTo(RAPID_PERIOD)
-        assert server.moves_done == 1 == _move_count(server)  # only the start-up move
+        assert emulator.moves_done == 1 == _move_count(emulator)  # only the start-up move
     finally:
         rig.close()
 
@@ -179,33 +172,33 @@ def test_lcm_step_limit_counts_from_the_last_accepted_command(model):
 # ----------------------------------------------------------------------------------------------
 
 
-def test_emulator_reading_faults_lie_about_the_joints_not_the_arm(model, server):
+def test_emulator_reading_faults_lie_about_the_joints_not_the_arm(model, emulator):
     kinematics = model.kinematics
-    with RapidClient().connect(*server.address) as client:
-        pose = client.get_pose()  # of tool0, in the base frame (the server's defaults)
-        server.inject("offset_joints", after_moves=1, joint=2, offset_deg=1.5)
-        np.testing.assert_allclose(client.get_joint_angles(), server.joint_angles_deg, atol=1e-4)  # not yet
+    with RapidClient().connect(*emulator.address) as client:
+        pose = client.get_pose()  # of tool0, in the base frame (the emulator's defaults)
+        emulator.inject("offset_joints", after_moves=1, joint=2, offset_deg=1.5)
+        np.testing.assert_allclose(client.get_joint_angles(), emulator.joint_angles_deg, atol=1e-4)  # not yet
         client.move_linear([pose[0] + 2, *pose[1:]])
-        q_true = server.joint_angles_deg
+        q_true = emulator.joint_angles_deg
         np.testing.assert_allclose(client.get_joint_angles(), q_true + [0, 1.5, 0, 0, 0, 0], atol=1e-4)
 
-        server.inject("offset_pose", offset_mm=(0, 0, -5))  # replaces the first, at once
-        X_true = kinematics.CalcSensorPose(np.radians(server.joint_angles_deg))
+        emulator.inject("offset_pose", offset_mm=(0, 0, -5))  # replaces the first, at once
+        X_true = kinematics.CalcSensorPose(np.radians(emulator.joint_angles_deg))
         X_read = kinematics.CalcSensorPose(np.radians(client.get_joint_angles()))
         np.testing.assert_allclose((X_read.translation() - X_true.translation()) * 1e3, [0, 0, -5], atol=1e-3)
         np.testing.assert_allclose(X_read.rotation().matrix(), X_true.rotation().matrix(), atol=1e-5)
-        np.testing.assert_allclose(client.get_pose()[:3] - server.tcp_pose[:3], [0, 0, -5], atol=1e-3)
+        np.testing.assert_allclose(client.get_pose()[:3] - emulator.tcp_pose[:3], [0, 0, -5], atol=1e-3)
 
-        server.inject("freeze_joints", after_moves=1)
+        emulator.inject("freeze_joints", after_moves=1)
         client.move_linear([pose[0] + 4, *pose[1:]])
         q_frozen = client.get_joint_angles()
-        np.testing.assert_allclose(q_frozen, server.joint_angles_deg, atol=1e-4)  # right at the end of move 1
+        np.testing.assert_allclose(q_frozen, emulator.joint_angles_deg, atol=1e-4)  # right at the end of move 1
         client.move_linear([pose[0] + 9, *pose[1:]])
         np.testing.assert_array_equal(client.get_joint_angles(), q_frozen)  # and ever after
-        assert not np.allclose(server.joint_angles_deg, q_frozen, atol=0.1)  # the arm moved on
+        assert not np.allclose(emulator.joint_angles_deg, q_frozen, atol=0.1)  # the arm moved on
 
-        server.clear_reading_fault()
-        np.testing.assert_allclose(client.get_joint_angles(), server.joint_angles_deg, atol=1e-4)
+        emulator.clear_reading_fault()
+        np.testing.assert_allclose(client.get_joint_angles(), emulator.joint_angles_deg, atol=1e-4)
 
 
 @pytest.mark.parametrize("fault, options", [
@@ -216,9 +209,9 @@ def test_emulator_reading_faults_lie_about_the_joints_not_the_arm(model, server)
     ("freeze_joints", {"offset_deg": 1.0}),
     ("ack0_next", {"after_moves": 1}),
 ])
-def test_emulator_refuses_bad_reading_fault_options(server, fault, options):
+def test_emulator_refuses_bad_reading_fault_options(emulator, fault, options):
     with pytest.raises(ValueError):
-        server.inject(fault, **options)
+        emulator.inject(fault, **options)
 
 
 def test_emulator_cli_injects_a_reading_fault():
@@ -252,7 +245,7 @@ def test_emulator_cli_injects_a_reading_fault():
 
 
 # ----------------------------------------------------------------------------------------------
-# End to end: pbts servo against a lying server
+# End to end: pbts servo against a lying emulator
 # ----------------------------------------------------------------------------------------------
 
 
