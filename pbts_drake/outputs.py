@@ -21,6 +21,8 @@ plain ``open(path, "w")`` would: the temporary file of :func:`WriteAtomically` t
 
 from __future__ import annotations
 
+import csv
+import io
 import os
 import secrets
 from pathlib import Path
@@ -112,8 +114,12 @@ def ReplaceFile(path: Union[str, Path], data: bytes) -> Path:
     unlike :func:`WriteAtomically` it does not wait for the disk (for many small files)."""
     path = Path(path)
     path.unlink(missing_ok=True)
-    with OpenNew(path, binary=True) as f:
-        f.write(data)
+    try:
+        with OpenNew(path, binary=True) as f:
+            f.write(data)
+    except OSError as e:  # a full disk: no half file is left
+        path.unlink(missing_ok=True)
+        raise DiskWriteError(f"cannot write {path}: {e.strerror or e}") from e
     return path
 
 
@@ -201,6 +207,12 @@ class LineWriter:
         self._fd, self.path = file.fileno(), Path(path)
         self._size = os.lseek(self._fd, 0, os.SEEK_END)
         self.lines = 0
+
+    def WriteRow(self, values: Iterable) -> None:
+        """One CSV row, as csv.writer writes it (with its line end)."""
+        text = io.StringIO()
+        csv.writer(text).writerow(values)
+        self.WriteLine(text.getvalue())
 
     def WriteLine(self, line: str) -> None:
         data = line.encode()

@@ -18,7 +18,7 @@ import pytest
 from pbts_drake.cli import main
 from pbts_drake.hardware import egm_cli
 from pbts_drake.outputs import (
-    DiskWriteError, LineWriter, OpenNew, OutputExistsError, RewriteInPlace, WriteResultFile)
+    DiskWriteError, LineWriter, OpenNew, OutputExistsError, ReplaceFile, RewriteInPlace, WriteResultFile)
 from pbts_drake.systems.trajectory_recorder import TRAJECTORY_COLUMNS
 
 
@@ -159,3 +159,15 @@ def test_a_line_the_disk_refuses_is_cut_off_whole(tmp_path):
         finally:
             resource.setrlimit(resource.RLIMIT_FSIZE, resource_limit)
     assert path.read_bytes() == b"a,b\r\n"
+
+
+def test_a_file_the_disk_refuses_is_not_left_half_written(tmp_path):
+    path = tmp_path / "000000.png"
+    limit = resource.getrlimit(resource.RLIMIT_FSIZE)
+    try:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (8, limit[1]))
+        with pytest.raises(DiskWriteError, match=rf"cannot write {path}: File too large"):
+            ReplaceFile(path, b"\x89PNG" + bytes(100))
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, limit)
+    assert not path.exists()

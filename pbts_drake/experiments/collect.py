@@ -67,7 +67,7 @@ from pbts_drake.experiments.randomisation import SPHERE_FILES, ParseRandomisatio
 from pbts_drake.experiments.stop_request import Interrupted, StopNow, StopRequest
 from pbts_drake.ground_truth import (EdgeGroundTruth, ExtentAlong, FirstSurfaceAlong, NearestSurface, NoGroundTruth,
                                      SurfaceGroundTruth)
-from pbts_drake.outputs import MakeSubfolder, OpenForAppend, ReplaceFile, WriteAtomically
+from pbts_drake.outputs import LineWriter, MakeSubfolder, OpenForAppend, ReplaceFile, WriteAtomically
 from pbts_drake.paths import AddModelsFrom, scenarios_file
 from pbts_drake.pose import (COLUMN_SUFFIXES, COMPONENTS, PREDICTED_COMPONENTS, format_pose6, from_transform,
                              to_transform)
@@ -657,13 +657,12 @@ def _write(results, out_dir: Path, columns: list[str], start: int, samples: int,
     expected = start
     try:
         with OpenForAppend(labels_path) as f:
-            writer = csv.writer(f)
+            rows = LineWriter(f, labels_path)  # a full disk cuts no row in half
             for index, png, row in results:
                 if index != expected:
                     raise RuntimeError(f"collection: sample {index} arrived where {expected} was due")
                 ReplaceFile(out_dir / row[1], png)
-                writer.writerow(row)
-                f.flush()
+                rows.WriteRow(row)
                 expected += 1
                 if bar is not None:
                     bar.update()

@@ -8,8 +8,6 @@ at initialisation), after the step's updates, as Drake's vector loggers do.
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 from typing import Optional, Sequence
 
@@ -27,13 +25,6 @@ TRAJECTORY_COLUMNS = ["step", "t_s"] + [f"{p}_{s}" for p in PREFIXES for s in CO
                                                                                                    "feature"]
 
 
-def _csv_line(values: Sequence) -> str:
-    """One CSV row, as csv.writer writes it (with its line end)."""
-    text = io.StringIO()
-    csv.writer(text).writerow(values)
-    return text.getvalue()
-
-
 class TrajectoryLog:
     """The rows of a run: kept in memory and, once given a file, written one by one.
 
@@ -49,7 +40,7 @@ class TrajectoryLog:
     def WriteTo(self, lines: LineWriter) -> None:
         """Writes the header (and any rows so far) to ``lines``, and each later row as it comes."""
         self._lines = lines
-        lines.WriteLine(_csv_line(TRAJECTORY_COLUMNS))
+        lines.WriteRow(TRAJECTORY_COLUMNS)
         for k, t in enumerate(self._t):
             self._write(k, t, {p: self._values[p][k] for p in PREFIXES}, self._values["force"][k],
                         self._values["feature"][k])
@@ -76,7 +67,7 @@ class TrajectoryLog:
             row += ["" if math.isnan(v) else f"{v:.6f}" for v in sample[prefix]]
         row.append("" if force is None or math.isnan(force) else f"{force:.4f}")
         row.append(feature)
-        self._lines.WriteLine(_csv_line(row))
+        self._lines.WriteRow(row)
 
     def Last(self, prefix: str) -> Optional[np.ndarray]:
         """The newest row's 6-vector of ``prefix`` (mm, deg; NaN where unknown), or None before the first."""
