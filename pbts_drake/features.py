@@ -19,9 +19,9 @@ import numpy as np
 
 from pbts_drake.pose import COMPONENTS, PREDICTED_COMPONENTS, as_pose6, predicted_mask
 
-#: How far the TacTip's skin may be pressed in (mm): a reference deeper than this is refused, and a
-#: run whose sensor goes deeper into the object fails. 40 % of the 20 mm dome's radius: past it
-#: the real skin bottoms out on the inner lens, and PoseNet is trained on 1 to 5 mm.
+#: How far the TacTip's skin may be pressed in (mm): a reference deeper than this is refused. 40 %
+#: of the 20 mm dome's radius: past it the real skin bottoms out on the inner lens, and PoseNet is
+#: trained on 1 to 5 mm. (A run fails once the sensor is deeper than its dome: experiments/servo.py.)
 SKIN_TRAVEL_MM = 8.0
 
 #: The components the sensor moves in when it is kept vertical: all but roll and pitch.

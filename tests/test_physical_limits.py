@@ -31,13 +31,13 @@ def test_a_control_period_of_1e_300_is_refused(tmp_path, capsys):
     assert "control_period_sec must be a period in [0.0001, 10] s" in capsys.readouterr().err
 
 
-def test_a_run_that_presses_past_the_skin_fails_and_keeps_its_steps(tmp_path, capsys):
-    # The sphere's apex is at z 210 mm: a start at 198 mm is 12 mm deep, past the 8 mm of travel.
+def test_a_run_that_presses_the_sensor_past_its_dome_fails_and_keeps_its_steps(tmp_path, capsys):
+    # The sphere's apex is at z 210 mm: a start at 188 mm is 22 mm deep, past the 20 mm dome.
     out = tmp_path / "run"
-    assert main(["servo", "--start", "375,0,198,0,0,0", "--estimator", "oracle", "--steps", "5",
+    assert main(["servo", "--start", "375,0,188,0,0,0", "--estimator", "oracle", "--steps", "5",
                  "--out", str(out)]) == 1
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "failed"
-    assert summary["error"].startswith("SkinTravelError: step 0: the sensor is 12.0 mm into the object, past the "
-                                       "skin's travel of 8 mm")
+    assert summary["error"].startswith("TooDeepError: step 0: the sensor is 22.0 mm into the object, past its "
+                                       "dome's depth of 20 mm")
     assert summary["steps_recorded"] == 1 == len((out / "trajectory.csv").read_text().splitlines()) - 1

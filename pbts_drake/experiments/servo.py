@@ -36,7 +36,8 @@ from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Diagram, DiagramBuilder
 
-from pbts_drake.features import SKIN_TRAVEL_MM, Feature, resolve_feature
+from pbts_drake.features import Feature, resolve_feature
+from pbts_drake.sensor.config import DOME_RADIUS_MM
 from pbts_drake.ground_truth import EdgeGroundTruth, SurfaceGroundTruth
 from pbts_drake.pose import COLUMN_SUFFIXES, COMPONENTS, UNITS, from_transform, si_to_pose6, to_transform, vector_to_transform
 from pbts_drake.scenario import CommandPeriod, Scenario
@@ -382,17 +383,19 @@ def _status(error: Optional[str], ended_by: Optional[str], signal_name: Optional
     return "completed" if completed else "ended"
 
 
-class SkinTravelError(RuntimeError):
-    """The sensor went deeper into the object than its skin can be pressed (SKIN_TRAVEL_MM)."""
+class TooDeepError(RuntimeError):
+    """The sensor went deeper into the object than its dome is deep: the arm is pressing the
+    sensor's body into it."""
 
 
-def _check_indentation(log) -> None:
-    """Ends the run where the newest step's true depth is past the skin's travel: the arm is
-    crushing the sensor (or the object), whatever the estimate says."""
+def _check_depth(log, dome_depth_mm: float) -> None:
+    """Ends the run where the newest step's true depth passes the dome's, whatever the estimate
+    says (a soft object or a lost edge may press past the skin's travel for a few steps; no
+    sensor survives the dome's depth)."""
     true = log.Last("true")
-    if true is not None and true[2] < -SKIN_TRAVEL_MM:
-        raise SkinTravelError(f"step {len(log) - 1}: the sensor is {-true[2]:.1f} mm into the object, past the "
-                               f"skin's travel of {SKIN_TRAVEL_MM:g} mm")
+    if true is not None and true[2] < -dome_depth_mm:
+        raise TooDeepError(f"step {len(log) - 1}: the sensor is {-true[2]:.1f} mm into the object, past its "
+                           f"dome's depth of {dome_depth_mm:g} mm")
 
 
 def _WriteFinalSummary(path: Path, summary: dict) -> None:
@@ -444,6 +447,7 @@ def RunServo(scenario: Scenario, out_dir: Path, *, meshcat: Optional[Meshcat] = 
             visualizer.StartRecording(True)
         error = ended_by = None
         period = scenario.experiment.control_period_sec
+        dome_depth_mm = getattr(scenario.station.sensor, "dome_radius_mm", DOME_RADIUS_MM)
         bar = None
         if progress:
             from tqdm import tqdm
@@ -451,14 +455,14 @@ def RunServo(scenario: Scenario, out_dir: Path, *, meshcat: Optional[Meshcat] = 
         with StopRequest() as stop:
             try:
                 simulator.Initialize()  # step 0, at t = 0
-                _check_indentation(servo.log)
+                _check_depth(servo.log, dome_depth_mm)
                 if bar is not None:
                     bar.update()
                 for k in range(1, scenario.experiment.steps):
                     if stop.signal is not None:
                         break
                     simulator.AdvanceTo(k * period)
-                    _check_indentation(servo.log)
+                    _check_depth(servo.log, dome_depth_mm)
                     if bar is not None:
                         bar.update()
             except CameraStreamEnded as e:  # a recorded video has no more frames: the run is over

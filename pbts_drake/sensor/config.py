@@ -40,6 +40,9 @@ def _number(config, name: str, requirement: str, test) -> None:
     _require(_is_finite(value) and test(value), name, requirement, value)
 
 
+#: The paper's TacTip: a 40 mm hemispherical dome (a real sensor's too, where its config has none).
+DOME_RADIUS_MM = 20.0
+
 #: The largest sensor images and layouts taken (a larger one would only exhaust memory): camera
 #: frames and processed images up to 4096 px a side, the contact probe's depth image up to 512,
 #: up to 15 rings of pins (721; the TacTip has 127 or 331).
@@ -114,7 +117,7 @@ class SimTactip:
     frame_lead_sec: float = 0.001
     simulate_images: bool = True  # False: hold the rest frame (e.g. oracle runs that need no image)
     # Geometry of the dome and pins.
-    dome_radius_mm: float = 20.0
+    dome_radius_mm: float = DOME_RADIUS_MM
     pin_rings: int = 6  # rings around the centre pin: 1 + 3 r (r + 1) pins, 127 for 6
     max_pin_polar_angle_deg: float = 78.0
     pin_length_mm: float = 3.0
