@@ -46,7 +46,6 @@ import dataclasses
 import io
 import json
 import logging
-import os
 import signal
 from pathlib import Path
 from typing import Optional, Sequence
