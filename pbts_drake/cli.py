@@ -276,9 +276,13 @@ def scenario_from_args(args: argparse.Namespace):
         if scenario.experiment.switch is None:
             raise ValueError("--edge-detector is the feature switch's: add --switch-to edge")
         scenario.experiment.switch.detector = str(ResolveNetworkFolder(args.edge_detector))
-    for attr in ("steps", "estimator", "seed"):
+    for attr in ("steps", "estimator"):
         if getattr(args, attr) is not None:
             setattr(scenario.experiment, attr, getattr(args, attr))
+    if args.seed is not None:
+        if not scenario.station.simulated_sensor:
+            raise ValueError("--seed seeds the simulated sensor's noise: a camera (--camera) has none")
+        scenario.station.sensor.seed = args.seed
     _apply_rig_arguments(args, scenario.station)
     if args.lcm:
         scenario.experiment.lcm_url = args.lcm

@@ -550,7 +550,6 @@ class Experiment:
     # feature's mirrors), true (every mirror); default "pair" for a network trained with mirrors
     mirror_average: Optional[Union[bool, str]] = None
     estimator_threads: int = 1  # PoseNet intra-op threads on a CPU
-    seed: int = 0
     edge_probe_depth_mm: Optional[float] = None
     record_contact_force: bool = True  # fill trajectory.csv's force_n (about 1 ms per step)
     lcm_url: Optional[str] = None  # publish TACTIP_IMAGE, PBTS_X_FS_ESTIMATED, PBTS_X_BS_COMMAND here
@@ -577,7 +576,6 @@ class Experiment:
                      self.model)
             as_mirror_average(self.mirror_average)
             _require(self.estimator_threads >= 1, "estimator_threads", "a positive integer", self.estimator_threads)
-            _require(self.seed >= 0, "seed", "an integer >= 0", self.seed)
             _require(self.control in ("discrete", "velocity"), "control", "'discrete' or 'velocity'", self.control)
             if self.speed_mm_s is not None:
                 _positive(self, "speed_mm_s")

@@ -41,3 +41,16 @@ def test_a_run_that_presses_the_sensor_past_its_dome_fails_and_keeps_its_steps(t
     assert summary["error"].startswith("TooDeepError: step 0: the sensor is 22.0 mm into the object, past its "
                                        "dome's depth of 20 mm")
     assert summary["steps_recorded"] == 1 == len((out / "trajectory.csv").read_text().splitlines()) - 1
+
+
+def test_the_seed_reaches_the_simulated_sensor(tmp_path, capsys):
+    """``--seed`` seeds the simulated camera's noise: another seed, other images (so other
+    estimates); the same seed, the same bytes."""
+    def run(seed, name):
+        out = tmp_path / name
+        assert main(["servo", "--estimator", "posenet", "--steps", "4", "--seed", str(seed),
+                     "--out", str(out)]) == 0, capsys.readouterr().err
+        return (out / "trajectory.csv").read_bytes()
+
+    three, again, four = run(3, "a"), run(3, "b"), run(4, "c")
+    assert three == again and three != four

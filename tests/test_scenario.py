@@ -128,9 +128,9 @@ def test_load_from_file(tmp_path):
         s = LoadScenario(filename=filename, scenario_name="edge_run")
         assert s.experiment.feature.name == "edge" and s.station.driver.mode == "dynamic"
     single = tmp_path / "single.yaml"
-    single.write_text("experiment: {steps: 7, seed: 3}\n")
+    single.write_text("experiment: {steps: 7}\nstation: {sensor: !SimTactip {seed: 3}}\n")
     s = LoadScenario(filename=single)
-    assert s.experiment.steps == 7 and s.experiment.seed == 3
+    assert s.experiment.steps == 7 and s.station.sensor.seed == 3
 
 
 def test_malformed_file_error_names_the_file(tmp_path):

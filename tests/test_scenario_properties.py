@@ -210,7 +210,7 @@ def valid_scenarios(draw) -> Scenario:
         estimator="posenet" if real or not station.objects else draw(st.sampled_from(["oracle", "posenet"])),
         model=draw(st.none() | names.filter(str.strip)),
         mirror_average=draw(st.sampled_from([None, False, True, "pair"])),
-        seed=draw(st.integers(0, 2**31)), edge_probe_depth_mm=draw(st.none() | positive),
+        edge_probe_depth_mm=draw(st.none() | positive),
         lcm_url=draw(st.none() | lcm_urls))
     return Scenario(station=station, experiment=experiment).validate()
 

@@ -185,7 +185,7 @@ def test_add_models_from_refuses_an_escape_before_drake_parses_it():
      "scenario: station.plant_config.penetration_allowance must be a finite positive number, got 0.0"),
     (lambda s: setattr(s.station.plant_config, "discrete_contact_approximation", "fast"),
      "scenario: station.plant_config.discrete_contact_approximation must be one of"),
-    (lambda s: setattr(s.experiment, "seed", -1), "scenario: experiment.seed must be an integer >= 0, got -1"),
+    (lambda s: setattr(s.station.sensor, "seed", -1), "scenario: station.sensor.seed must be an integer >= 0, got -1"),
     (lambda s: setattr(s.experiment, "model", " "), "scenario: experiment.model must be a PoseNet model folder"),
     (lambda s: setattr(s.experiment.feature, "kp", [1, 1, -1, 1, 1, 1]),
      "scenario: experiment.feature.kp must be non-negative"),
@@ -276,6 +276,6 @@ def test_a_key_given_twice_is_refused_by_line(text, key, line):
 def test_anchors_and_merge_keys_are_not_duplicates():
     from pbts_drake.scenario import LoadScenario
 
-    text = ("base: &base\n  experiment: {steps: 3, seed: 1}\n"
+    text = ("base: &base\n  experiment: {steps: 3, estimator: oracle}\n"
             "run:\n  <<: *base\n  station: {start_pose: [350, 0, 197, 0, 0, 0]}\n")
     assert LoadScenario(data=text, scenario_name="run").experiment.steps == 3
