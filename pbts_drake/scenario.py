@@ -377,14 +377,16 @@ class Irb120RapidDriver:
 @dataclass
 class Irb120LcmDriver:
     """The IRB 120 over LCM: joint commands on ``command_channel`` (lcmt_iiwa_command), status on
-    ``status_channel`` (lcmt_iiwa_status), on the station's LCM bus ``lcm_bus``; see
-    hardware/lcm_driver.py."""
+    ``status_channel`` (lcmt_iiwa_status), on the station's LCM bus ``lcm_bus``; the RAPID driver's
+    workspace box and step limits; see hardware/lcm_driver.py."""
 
     lcm_bus: str = "default"
     period_sec: float = 0.01
     max_step_mm: float = 10.0
     max_step_deg: float = 10.0
     max_joint_step_deg: float = 15.0
+    workspace_min_mm: list[float] = field(default_factory=lambda: [150.0, -300.0, 80.0])
+    workspace_max_mm: list[float] = field(default_factory=lambda: [560.0, 300.0, 450.0])
     command_channel: str = "IRB120_COMMAND"
     status_channel: str = "IRB120_STATUS"
     initial_joint_guess_deg: list[float] = field(default_factory=lambda: list(DEFAULT_JOINT_GUESS_DEG))
@@ -394,6 +396,7 @@ class Irb120LcmDriver:
         _require(self.lcm_bus != "", "lcm_bus", "the name of one of station.lcm_buses", self.lcm_bus)
         _period(self, "period_sec")
         _positive(self, "max_step_mm", "max_step_deg", "max_joint_step_deg")
+        _workspace(self)
         for name in ("command_channel", "status_channel"):
             _require(getattr(self, name).strip() != "", name, "an LCM channel name", getattr(self, name))
         _require(self.status_channel != self.command_channel, "status_channel",

@@ -277,7 +277,8 @@ def _ApplyLcmDriver(config: Irb120LcmDriver, station: StationConfig, builder: Di
         kinematics, lcm, q_start, period_sec=config.period_sec,
         max_joint_step_rad=np.radians(config.max_joint_step_deg),
         max_step_m=config.max_step_mm * 1e-3, max_step_rad=np.radians(config.max_step_deg),
-        command_channel=config.command_channel, status_channel=config.status_channel))
+        command_channel=config.command_channel, status_channel=config.status_channel,
+        workspace_min_mm=config.workspace_min_mm, workspace_max_mm=config.workspace_max_mm))
 
 
 def _ApplyEgmDriver(config: Irb120EgmDriver, station: StationConfig, builder: DiagramBuilder,

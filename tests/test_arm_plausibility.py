@@ -167,6 +167,20 @@ def test_lcm_step_limit_counts_from_the_last_accepted_command(model):
     assert commands and all(np.array_equal(DecodeCommand(m), q_first) for m in commands)
 
 
+def test_the_lcm_driver_refuses_a_command_outside_its_workspace_box_before_publishing(model):
+    lcm = DrakeLcm("memq://")
+    emulator = Irb120LcmEmulator(lcm, model.kinematics, model.q_start)
+    commands = _recorder(lcm, COMMAND_CHANNEL, lcmt_iiwa_command)
+    # The start pose is 207 mm up: a box whose top is at 205 mm leaves it out.
+    rig = Rig(model.kinematics, lcm, model.q_start, to_transform(START), workspace_max_mm=[560.0, 300.0, 205.0])
+    emulator.Step(0.0)
+    with pytest.raises(CommandRefusedError, match=r"outside the workspace box \[150\.0, -300\.0, 80\.0\]\.\."
+                                                  r"\[560\.0, 300\.0, 205\.0\] mm"):
+        rig.simulator.Initialize()
+    lcm.HandleSubscriptions(0)
+    assert commands == [] and rig.driver.status.faulted  # nothing was ever published
+
+
 # ----------------------------------------------------------------------------------------------
 # The emulator's reading faults
 # ----------------------------------------------------------------------------------------------

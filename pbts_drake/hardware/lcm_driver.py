@@ -56,7 +56,8 @@ Design of the driver
   solved once a status has arrived (the IK starts from, and the step checks compare with, the
   measured joints); before that the outputs hold ``q_initial``.
 - A new ``X_BS_command`` (any change) is solved by IK warm-started from the last command, then
-  checked: joint limits (:meth:`Irb120Kinematics.CheckLimits`), the largest joint step from the
+  checked: inside the workspace box (``workspace_min_mm`` / ``workspace_max_mm``, as the RAPID and
+  EGM drivers'), joint limits (:meth:`Irb120Kinematics.CheckLimits`), the largest joint step from the
   measured joints (``max_joint_step_rad``) and the Cartesian step from the measured sensor pose
   and from the last accepted command (``max_step_m`` / ``max_step_rad``, as the RAPID driver's
   ``max_step_mm`` / ``max_step_deg``: the contract's :func:`~pbts_drake.systems.arm_driver.StepProblem`).
@@ -92,7 +93,7 @@ from pydrake.systems.sensors import ImageGrey8U
 
 from pbts_drake.kinematics import Irb120Kinematics, UnreachablePoseError
 from pbts_drake.pose import COLUMN_SUFFIXES, format_pose6, from_transform, to_transform
-from pbts_drake.systems.arm_driver import ArmDriverError, ArmDriverSystem, StepProblem
+from pbts_drake.systems.arm_driver import ArmDriverError, ArmDriverSystem, StepProblem, WorkspaceProblem
 
 logger = logging.getLogger(__name__)
 
@@ -219,7 +220,8 @@ class Irb120LcmArm(ArmDriverSystem):
                  q_initial: Optional[np.ndarray] = None, *, period_sec: float = 0.01,
                  max_joint_step_rad: float = np.radians(15.0), max_step_m: float = 0.010,
                  max_step_rad: float = np.radians(10.0), on_refusal: str = "raise",
-                 command_channel: str = COMMAND_CHANNEL, status_channel: str = STATUS_CHANNEL):
+                 command_channel: str = COMMAND_CHANNEL, status_channel: str = STATUS_CHANNEL,
+                 workspace_min_mm=(150.0, -300.0, 80.0), workspace_max_mm=(560.0, 300.0, 450.0)):
         q_initial = np.zeros(NUM_JOINTS) if q_initial is None else _joints(q_initial, "q_initial")
         super().__init__(kinematics, kinematics.CalcSensorPose(q_initial))
         if not period_sec > 0:
@@ -236,6 +238,7 @@ class Irb120LcmArm(ArmDriverSystem):
         self._max_step_m = float(max_step_m)
         self._max_step_rad = float(max_step_rad)
         self._on_refusal = on_refusal
+        self._workspace_mm = (tuple(map(float, workspace_min_mm)), tuple(map(float, workspace_max_mm)))
         self._command_channel = command_channel
         self._status_channel = status_channel
         self._status = Subscriber(lcm, status_channel, lcmt_iiwa_status)
@@ -284,7 +287,7 @@ class Irb120LcmArm(ArmDriverSystem):
 
     def _check(self, X_command: RigidTransform, q_goal: np.ndarray, q_measured: np.ndarray,
                X_goal: Optional[RigidTransform]) -> Optional[str]:
-        problem = self._kinematics.CheckLimits(q_goal)
+        problem = WorkspaceProblem(X_command, *self._workspace_mm) or self._kinematics.CheckLimits(q_goal)
         if problem:
             return problem
         steps = np.abs(q_goal - q_measured)

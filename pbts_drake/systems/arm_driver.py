@@ -140,12 +140,9 @@ class ArmDriverSystem(LeafSystem):
         ``X_commanded`` (each if given: a reading that lags or lies cannot stretch a step) and
         reachable within the joint limits. Returns the IK joints (warm-started from ``q_guess``),
         or raises :attr:`fault_error` (not yet recorded) naming the check."""
-        p = X_BS.translation()
-        lo, hi = np.array(limits.workspace_min_mm) * 1e-3, np.array(limits.workspace_max_mm) * 1e-3
-        if np.any(p < lo) or np.any(p > hi):
-            raise self.fault_error(f"command {format_pose6(from_transform(X_BS), 1)} is outside the workspace box "
-                                   f"{list(limits.workspace_min_mm)}..{list(limits.workspace_max_mm)} mm; "
-                                   "nothing was sent")
+        problem = WorkspaceProblem(X_BS, limits.workspace_min_mm, limits.workspace_max_mm)
+        if problem:
+            raise self.fault_error(f"command {format_pose6(from_transform(X_BS), 1)} is {problem}; nothing was sent")
         problem = StepProblem(X_BS, X_from, X_commanded, limits.max_step_mm, limits.max_step_deg)
         if problem:
             raise self.fault_error(f"command {format_pose6(from_transform(X_BS), 1)} is {problem}; nothing was sent")
@@ -190,6 +187,14 @@ def _Distance(X_a: RigidTransform, X_b: RigidTransform) -> tuple[float, float]:
     distance_mm = float(np.linalg.norm(X_b.translation() - X_a.translation()) * 1e3)
     angle_deg = float(np.degrees((X_a.rotation().inverse() @ X_b.rotation()).ToAngleAxis().angle()))
     return distance_mm, angle_deg
+
+
+def WorkspaceProblem(X_BS: RigidTransform, workspace_min_mm, workspace_max_mm) -> Optional[str]:
+    """Why a command ``X_BS`` lies outside a real driver's workspace box (mm, in B), or None."""
+    p_mm = X_BS.translation() * 1e3
+    if np.any(p_mm < np.asarray(workspace_min_mm)) or np.any(p_mm > np.asarray(workspace_max_mm)):
+        return f"outside the workspace box {list(workspace_min_mm)}..{list(workspace_max_mm)} mm"
+    return None
 
 
 def StepProblem(X_BS: RigidTransform, X_measured: Optional[RigidTransform], X_commanded: Optional[RigidTransform],
