@@ -1,10 +1,12 @@
 """The station as a contract: every arm driver and both sensors behind the same ports.
 
-Each driver (the simulated IRC5 kinematic and dynamic, RAPID against its emulator, LCM against
-its emulator) goes through the same checks: the contract's port names, types and sizes, a move and
+Each driver (the simulated IRC5 kinematic and dynamic, RAPID, LCM and EGM each against its
+emulator) goes through the same checks: the contract's port names, types and sizes, a move and
 its measurement, and a fault. Each sensor (simulated, or the camera reading a video) gives the
 station the same sensor ports.
 """
+
+import socket
 
 import cv2
 import numpy as np
@@ -16,23 +18,25 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import PortDataType
 from pydrake.systems.sensors import ImageGrey8U
 
+from pbts_drake.hardware.egm_emulator import EgmEmulator
 from pbts_drake.hardware.lcm_driver import Irb120LcmEmulator
-from pbts_drake.hardware.rapid_emulator import RapidEmulator
+from pbts_drake.hardware.rapid_emulator import Irb120Model, RapidEmulator
 from pbts_drake.pose import from_transform, to_transform
-from pbts_drake.scenario import Irb120LcmDriver, Irb120RapidDriver, Irb120SimDriver, ObjectSpec, StationConfig
+from pbts_drake.scenario import (
+    Irb120EgmDriver, Irb120LcmDriver, Irb120RapidDriver, Irb120SimDriver, ObjectSpec, StationConfig)
 from pbts_drake.sensor.config import TactipCamera
 from pbts_drake.sensor.rig import TactipRig
 from pbts_drake.station import SolveStartConfiguration, MakeStation, StationDriver, StationSensor
 from pbts_drake.systems.arm_driver import ARM_DRIVER_INPUT_PORTS, ARM_DRIVER_OUTPUT_PORTS, ArmStatus
 
-DRIVERS = ["sim_kinematic", "sim_dynamic", "rapid", "lcm"]
+DRIVERS = ["sim_kinematic", "sim_dynamic", "rapid", "lcm", "egm"]
 STATION_PORTS = ({"irb120.X_BS_command"},
                  {"irb120.X_BS_measured", "irb120.q_measured", "irb120.status", "tactip.camera_image",
                   "tactip.tactile_image", "tactip.marker_positions", "tactip.in_contact", "tactip.contact_force",
                   "query_object", "tactip.X_BS_true"})  # (the true pose: a simulated arm or sensor)
 #: How close a move's measurement comes to its command: exact for the kinematic sim, the tracking
 #: error of stiff PD joints for the dynamic one, the wire's float32 and the emulator's IK otherwise.
-MOVE_TOLERANCE_M = {"sim_kinematic": 1e-7, "sim_dynamic": 5e-5, "rapid": 1e-5, "lcm": 1e-5}
+MOVE_TOLERANCE_M = {"sim_kinematic": 1e-7, "sim_dynamic": 5e-5, "rapid": 1e-5, "lcm": 1e-5, "egm": 1e-5}
 PERIOD = 0.01
 
 
@@ -44,7 +48,7 @@ class Rig:
         self.config = StationConfig()
         if sensor is not None:
             self.config.sensor = sensor
-        self.rapid = self.lcm_emulator = None
+        self.rapid = self.lcm_emulator = self.egm = None
         if driver == "sim_dynamic":
             self.config.driver = Irb120SimDriver(mode="dynamic")
         elif driver == "rapid":
@@ -54,6 +58,10 @@ class Rig:
         elif driver == "lcm":
             self.config.driver = Irb120LcmDriver(period_sec=PERIOD)
             self.config.lcm_buses = {"default": DrakeLcmParams(lcm_url="memq://")}
+        elif driver == "egm":  # the robot streams from its own thread; generous timing for a loaded machine
+            port = _free_udp_port()
+            self.config.driver = Irb120EgmDriver(port=port, receive_timeout_sec=2.0, max_delay_sec=1.0)
+            self.egm = EgmEmulator(("127.0.0.1", port), model=Irb120Model.FromStation()).start()
         self.station = MakeStation(self.config)
         self.driver = StationDriver(self.station)
         if driver == "lcm":  # the robot end, on the driver's own memq bus
@@ -83,6 +91,14 @@ class Rig:
         self.driver.Close()
         if self.rapid is not None:
             self.rapid.stop()
+        if self.egm is not None:
+            self.egm.stop()
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 @pytest.fixture(params=DRIVERS)
