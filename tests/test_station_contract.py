@@ -6,8 +6,6 @@ its measurement, and a fault. Each sensor (simulated, or the camera reading a vi
 station the same sensor ports.
 """
 
-import socket
-
 import cv2
 import numpy as np
 import pytest
@@ -28,6 +26,8 @@ from pbts_drake.sensor.config import TactipCamera
 from pbts_drake.sensor.rig import TactipRig
 from pbts_drake.station import SolveStartConfiguration, MakeStation, StationDriver, StationSensor
 from pbts_drake.systems.arm_driver import ARM_DRIVER_INPUT_PORTS, ARM_DRIVER_OUTPUT_PORTS, ArmStatus
+
+from test_egm_driver import free_udp_port
 
 DRIVERS = ["sim_kinematic", "sim_dynamic", "rapid", "lcm", "egm"]
 STATION_PORTS = ({"irb120.X_BS_command"},
@@ -59,7 +59,7 @@ class Rig:
             self.config.driver = Irb120LcmDriver(period_sec=PERIOD)
             self.config.lcm_buses = {"default": DrakeLcmParams(lcm_url="memq://")}
         elif driver == "egm":  # the robot streams from its own thread; generous timing for a loaded machine
-            port = _free_udp_port()
+            port = free_udp_port()
             self.config.driver = Irb120EgmDriver(port=port, receive_timeout_sec=2.0, max_delay_sec=1.0)
             self.egm = EgmEmulator(("127.0.0.1", port), model=Irb120Model.FromStation()).start()
         self.station = MakeStation(self.config)
@@ -93,12 +93,6 @@ class Rig:
             self.rapid.stop()
         if self.egm is not None:
             self.egm.stop()
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(params=DRIVERS)
