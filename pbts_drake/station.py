@@ -304,7 +304,7 @@ def _ApplySimTactip(config: SimTactip, station: StationConfig, builder: DiagramB
     sensor = builder.AddNamedSystem(SENSOR_NAME, TactipSensor(
         config, dome_ids, X_BS_true_start, refine_on=primitive_ids(scene_graph.model_inspector(), object_ids)))
     builder.Connect(scene_graph.get_query_output_port(), sensor.GetInputPort("query_object"))
-    builder.Connect(X_BS_true, sensor.GetInputPort("X_BS_measured"))  # (the sensor's name for its pose input)
+    builder.Connect(X_BS_true, sensor.GetInputPort("X_BS_true"))
     return sensor
 
 

@@ -67,7 +67,7 @@ class TactipRig:
 
     def _place(self, X_BS: RigidTransform):
         self._plant.SetFreeBodyPose(self._plant_context, self._body, X_BS @ self._X_MS.inverse())
-        self.sensor.GetInputPort("X_BS_measured").FixValue(self._sensor_context, X_BS)
+        self.sensor.GetInputPort("X_BS_true").FixValue(self._sensor_context, X_BS)
         return self._scene_graph.get_query_output_port().Eval(self._scene_graph.GetMyContextFromRoot(self.context))
 
     def lift(self) -> None:

@@ -47,7 +47,8 @@ class TactipSensor(LeafSystem):
     it renders the object's depth from the dome centre, turns it into skin indentation (the
     skin's share of the overlap, against a compliant object), advances the skin's shear state,
     moves the 127 markers, draws the camera frame and processes it with the shared OpenCV
-    pipeline. The image outputs hold the last frame.
+    pipeline. The image outputs hold the last frame. ``X_BS_true`` is where the sensor really is
+    (the simulated arm's pose, not a measurement of it).
     With ``simulate_images`` false it has no periodic frames: it holds the rest frame until
     :meth:`CaptureFrame` takes one. ``contact_force`` is the hydroelastic force on the dome (N, in
     S), evaluated from the current geometry when asked for.
@@ -57,7 +58,7 @@ class TactipSensor(LeafSystem):
         name: TactipSensor
         input_ports:
         - query_object
-        - X_BS_measured
+        - X_BS_true
         output_ports:
         - camera_image
         - tactile_image
@@ -88,7 +89,7 @@ class TactipSensor(LeafSystem):
         self._period = config.frame_period_sec
         n = self._skin.num_pins
         self._query_port = self.DeclareAbstractInputPort("query_object", AbstractValue.Make(QueryObject()))
-        self._pose_port = self.DeclareAbstractInputPort("X_BS_measured", AbstractValue.Make(RigidTransform()))
+        self._pose_port = self.DeclareAbstractInputPort("X_BS_true", AbstractValue.Make(RigidTransform()))
         rest = self._render(None, SkinState.rest(X_BS_initial), X_BS_initial, index=0)
         self._skin_index = self.DeclareAbstractState(AbstractValue.Make(SkinState.rest(X_BS_initial)))
         self._frame_index = self.DeclareAbstractState(AbstractValue.Make(rest))
