@@ -564,7 +564,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
-    from pbts_drake.experiments.paper import EXPERIMENTS, Context, RunExperiments
+    from pbts_drake.experiments.paper import EXPERIMENTS, ExperimentSettings, RunExperiments
 
     if args.list or not args.names:
         for name, experiment in EXPERIMENTS.items():
@@ -574,8 +574,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     unknown = [n for n in args.names if n != "all" and n not in EXPERIMENTS]
     if unknown:
         raise ValueError(f"unknown experiment(s) {unknown}; `pbts experiment --list` lists them")
-    ctx = Context(args.out, quick=args.quick, estimator=args.estimator, jobs=args.jobs, overwrite=args.overwrite,
-                  progress=sys.stderr.isatty())
+    ctx = ExperimentSettings(args.out, quick=args.quick, estimator=args.estimator, jobs=args.jobs,
+                             overwrite=args.overwrite, progress=sys.stderr.isatty())
     results = RunExperiments(args.names, ctx)
     for name, r in results.items():
         traced = f", traced {r['traced']}" if "traced" in r else ""

@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 
 from pbts_drake.cli import main
-from pbts_drake.experiments.paper import EXPERIMENTS, Context, RunExperiments
+from pbts_drake.experiments.paper import EXPERIMENTS, ExperimentSettings, RunExperiments
 from pbts_drake.experiments.report import WriteReport
 
 
 @pytest.fixture(scope="module")
 def quick_results(tmp_path_factory):
     out = tmp_path_factory.mktemp("experiments")
-    return out, RunExperiments(["all"], Context(out, quick=True, jobs=2))
+    return out, RunExperiments(["all"], ExperimentSettings(out, quick=True, jobs=2))
 
 
 def test_the_list_names_every_experiment(capsys):

@@ -198,10 +198,10 @@ def test_cli_switch_to_edge(tmp_path):
 
 
 def test_explore_then_trace_experiment_quick(tmp_path):
-    from pbts_drake.experiments.paper import EXPERIMENTS, Context, RunExperiments
+    from pbts_drake.experiments.paper import EXPERIMENTS, ExperimentSettings, RunExperiments
 
     assert EXPERIMENTS["explore-then-trace"].beyond_paper
-    results = RunExperiments(["explore-then-trace"], Context(tmp_path, quick=True, estimator="oracle"))
+    results = RunExperiments(["explore-then-trace"], ExperimentSettings(tmp_path, quick=True, estimator="oracle"))
     runs = results["explore-then-trace"]["runs"]
     assert [r["name"] for r in runs] == ["disk_centre_0deg", "disk_offcentre_135deg"]
     for run in runs:

@@ -76,10 +76,10 @@ def test_the_servo_follows_the_rim_of_a_turning_disk(tmp_path, resting):
 
 
 def test_the_moving_disk_experiment_runs_a_static_and_a_turning_disk(tmp_path):
-    from pbts_drake.experiments.paper import EXPERIMENTS, Context, RunExperiments
+    from pbts_drake.experiments.paper import EXPERIMENTS, ExperimentSettings, RunExperiments
 
     assert EXPERIMENTS["moving-disk"].beyond_paper
-    results = RunExperiments(["moving-disk"], Context(tmp_path, quick=True, estimator="oracle"))["moving-disk"]
+    results = RunExperiments(["moving-disk"], ExperimentSettings(tmp_path, quick=True, estimator="oracle"))["moving-disk"]
     assert [r["name"] for r in results["runs"]] == ["static", "turntable_2_deg_s", "sliding_1_mm_s"]
     assert results["traced"] == "3/3"
 

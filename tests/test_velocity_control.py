@@ -138,10 +138,10 @@ def test_the_fastest_speed_within_the_discrete_loop_is_judged_on_depth_and_edge_
 
 
 def test_the_velocity_disk_experiment_compares_with_the_discrete_loop(tmp_path):
-    from pbts_drake.experiments.paper import EXPERIMENTS, Context, RunExperiments
+    from pbts_drake.experiments.paper import EXPERIMENTS, ExperimentSettings, RunExperiments
 
     assert EXPERIMENTS["velocity-disk"].beyond_paper and not EXPERIMENTS["disk"].beyond_paper
-    results = RunExperiments(["velocity-disk"], Context(tmp_path, quick=True, estimator="oracle"))["velocity-disk"]
+    results = RunExperiments(["velocity-disk"], ExperimentSettings(tmp_path, quick=True, estimator="oracle"))["velocity-disk"]
     names = [r["name"] for r in results["runs"]]
     assert names == ["discrete", "speed_20"] and results["traced"] == "2/2"
     assert results["fastest_speed_within_discrete_mm_s"] in (None, 20.0)

@@ -51,7 +51,7 @@ class PaperRun:
 
 
 @dataclasses.dataclass
-class Context:
+class ExperimentSettings:
     """What every experiment is run with."""
 
     out_dir: Path
@@ -88,7 +88,7 @@ def _run_one(job: tuple[str, str, str, bool]) -> dict:
     return {"name": name, "summary": summary}
 
 
-def _map(function: Callable, jobs: list, ctx: Context, what: str) -> list:
+def _map(function: Callable, jobs: list, ctx: ExperimentSettings, what: str) -> list:
     """``function`` over ``jobs``, in ``ctx.jobs`` spawned worker processes (in order)."""
     if ctx.jobs <= 1 or len(jobs) <= 1:
         return [function(job) for job in jobs]
@@ -156,7 +156,7 @@ def _run_result(run: PaperRun, summary: dict, folder: Path) -> dict:
     return result
 
 
-def RunServoSet(runs: list[PaperRun], folder: Path, ctx: Context) -> list[dict]:
+def RunServoSet(runs: list[PaperRun], folder: Path, ctx: ExperimentSettings) -> list[dict]:
     """Runs ``runs`` into ``folder/<run name>/``; returns their results.json entries."""
     jobs = [(r.name, yaml_dump_typed(r.scenario), str(folder / r.name), ctx.overwrite) for r in runs]
     done = {d["name"]: d["summary"] for d in _map(_run_one, jobs, ctx, folder.name)}
@@ -166,7 +166,7 @@ def RunServoSet(runs: list[PaperRun], folder: Path, ctx: Context) -> list[dict]:
 # --- the experiments ----------------------------------------------------------------------------
 
 
-def _sphere_directions(ctx: Context) -> list[PaperRun]:
+def _sphere_directions(ctx: ExperimentSettings) -> list[PaperRun]:
     phis = range(0, 360, 90 if ctx.quick else 45)
     return [PaperRun(f"phi_{phi:03d}", _scenario("sphere", reference=[math.cos(math.radians(phi)),
                                                                       math.sin(math.radians(phi)), -3, 0, 0, 0],
@@ -174,7 +174,7 @@ def _sphere_directions(ctx: Context) -> list[PaperRun]:
                      ("phi", float(phi))) for phi in phis]
 
 
-def _sphere_yaw(ctx: Context) -> list[PaperRun]:
+def _sphere_yaw(ctx: ExperimentSettings) -> list[PaperRun]:
     return [PaperRun(f"phi_{phi:03d}", _scenario("sphere", reference=[math.cos(math.radians(phi)),
                                                                       math.sin(math.radians(phi)), -3, 0, 0, 2],
                                                  steps=185, estimator=ctx.estimator, quick_steps=20, quick=ctx.quick),
@@ -187,7 +187,8 @@ SPHERE_SWEEPS = {"z": [-4.0, -3.5, -3.0, -2.5, -2.0], "alpha": [-10.0, -5.0, 0.0
 DISK_SWEEPS = {"x": [-3.0, -2.0, -1.0, 0.0, 1.0, 2.0], "z": [-4.0, -3.0, -2.0], "gamma": [-10.0, 0.0, 10.0]}
 
 
-def _sweep(name: str, base: list[float], sweeps: dict, steps: int, ctx: Context, quick_steps: int) -> list[PaperRun]:
+def _sweep(name: str, base: list[float], sweeps: dict, steps: int, ctx: ExperimentSettings,
+           quick_steps: int) -> list[PaperRun]:
     runs = []
     for component, values in sweeps.items():
         if ctx.quick:
@@ -201,21 +202,22 @@ def _sweep(name: str, base: list[float], sweeps: dict, steps: int, ctx: Context,
     return runs
 
 
-def _sphere_sweeps(ctx: Context) -> list[PaperRun]:
+def _sphere_sweeps(ctx: ExperimentSettings) -> list[PaperRun]:
     return _sweep("sphere", [1, 0, -3, 0, 0, 0], {k: v for k, v in SPHERE_SWEEPS.items()
                                                    if not ctx.quick or k == "z"}, 60, ctx, 20)
 
 
-def _disk(ctx: Context) -> list[PaperRun]:
+def _disk(ctx: ExperimentSettings) -> list[PaperRun]:
     return [PaperRun("disk", _scenario("disk", steps=360, estimator=ctx.estimator, quick_steps=40, quick=ctx.quick))]
 
 
-def _disk_sweeps(ctx: Context) -> list[PaperRun]:
+def _disk_sweeps(ctx: ExperimentSettings) -> list[PaperRun]:
     return _sweep("disk", [0, 1, -3, 0, 0, 0], {k: v for k, v in DISK_SWEEPS.items() if not ctx.quick or k == "x"},
                   360, ctx, 40)
 
 
-def _objects(names: list[str], ctx: Context, *, vertical: bool = False, quick_steps: int = 40) -> list[PaperRun]:
+def _objects(names: list[str], ctx: ExperimentSettings, *, vertical: bool = False,
+             quick_steps: int = 40) -> list[PaperRun]:
     runs = []
     for name in names[:1] if ctx.quick else names:
         scenario = _scenario(name, OBJECTS_FILE, estimator=ctx.estimator, quick_steps=quick_steps, quick=ctx.quick)
@@ -229,7 +231,7 @@ def _objects(names: list[str], ctx: Context, *, vertical: bool = False, quick_st
 PLANAR_EDGES = ["volute", "teardrop", "clover", "spiral"]
 
 
-def _mounting_offset(ctx: Context) -> list[PaperRun]:
+def _mounting_offset(ctx: ExperimentSettings) -> list[PaperRun]:
     """The disk with a 1.5 deg mounting error the arm does not know, and with it calibrated; with
     the oracle (the sensor exactly normal: the precession is the error's alone) and the estimator."""
     runs = []
@@ -252,7 +254,7 @@ VELOCITY_SPEEDS = (10.0, 20.0, 40.0, 80.0)
 VELOCITY_PATHS_MM = {"sphere": 80.0, "disk": 350.0}
 
 
-def _velocity(name: str, ctx: Context) -> list[PaperRun]:
+def _velocity(name: str, ctx: ExperimentSettings) -> list[PaperRun]:
     """The discrete loop and velocity control at each of :data:`VELOCITY_SPEEDS` over the same path."""
     from pbts_drake.scenario import WithVelocityControl
 
@@ -280,7 +282,7 @@ TURNTABLE_OFFSET_MM = 20.0
 SLIDE_SPEED_MM_S = 1.0
 
 
-def _moving_disk(ctx: Context) -> list[PaperRun]:
+def _moving_disk(ctx: ExperimentSettings) -> list[PaperRun]:
     """The disk at rest, turning on a turntable whose axis is off its centre (so its rim moves),
     and sliding at a constant twist."""
     from pbts_drake.scenario import ConstantTwist, Turntable
@@ -307,7 +309,7 @@ EXPLORE_STARTS = (
 )
 
 
-def _explore_then_trace(ctx: Context) -> list[PaperRun]:
+def _explore_then_trace(ctx: ExperimentSettings) -> list[PaperRun]:
     """From inside a flat top, explore along the sensor's x until the edge detector sees the rim,
     then trace the rim all the way round."""
     from pbts_drake.features import FeatureConfig
@@ -349,13 +351,13 @@ class PaperExperiment:
     name: str
     title: str
     paper: str
-    runs: Optional[Callable[[Context], list[PaperRun]]] = None
+    runs: Optional[Callable[[ExperimentSettings], list[PaperRun]]] = None
     figure: Optional[str] = None  # name of the plotting function in figures.py
-    run: Optional[Callable[[Context, Path], dict]] = None  # experiments that are not servo runs
+    run: Optional[Callable[[ExperimentSettings, Path], dict]] = None  # experiments that are not servo runs
     beyond_paper: bool = False  # not one of the paper's: left out of ``all`` and of docs/results.md
 
 
-def _accuracy(ctx: Context, folder: Path) -> dict:
+def _accuracy(ctx: ExperimentSettings, folder: Path) -> dict:
     """The shipped PoseNets' test MAE on fresh test sets of three seeds (the paper's Table)."""
     n = 100 if ctx.quick else 2000
     seeds = ACCURACY_SEEDS[:1] if ctx.quick else ACCURACY_SEEDS
@@ -388,7 +390,7 @@ def _accuracy_one(job: tuple) -> dict:
     return {"feature": feature, "seed": seed, "n": metrics["n"], "mae": metrics["mae"]}
 
 
-def _shear(ctx: Context, folder: Path) -> dict:
+def _shear(ctx: ExperimentSettings, folder: Path) -> dict:
     """PoseNets trained with and without the unlabelled displacement, tested with it."""
     from pbts_drake.experiments.shear_study import ShearStudy
 
@@ -444,7 +446,7 @@ EXPERIMENTS: dict[str, PaperExperiment] = {e.name: e for e in [
 ]}
 
 
-def RunExperiment(name: str, ctx: Context) -> dict:
+def RunExperiment(name: str, ctx: ExperimentSettings) -> dict:
     """Runs one experiment into ``ctx.out_dir / name``; writes results.json and its figure."""
     try:
         experiment = EXPERIMENTS[name]
@@ -471,7 +473,7 @@ def RunExperiment(name: str, ctx: Context) -> dict:
     return results
 
 
-def RunExperiments(names: list[str], ctx: Context) -> dict[str, dict]:
+def RunExperiments(names: list[str], ctx: ExperimentSettings) -> dict[str, dict]:
     """Runs each of ``names`` (``all``: every one of the paper's) in turn."""
     names = [n for n, e in EXPERIMENTS.items() if not e.beyond_paper] if names == ["all"] else names
     if not ctx.overwrite:  # an earlier result is refused before any experiment runs, not after some
