@@ -29,6 +29,8 @@ from pbts_drake.systems.arm_driver import StepProblem
 from test_arm_faults import RAPID_PERIOD, START, RapidRig, _assert_nothing_more_is_sent
 from test_lcm_driver import Rig, _recorder
 
+pytestmark = pytest.mark.network
+
 #: The three lying servers: the fault, its options, and what the driver's fault must say.
 CASES = {
     "offset_pose": ({"offset_mm": (0.0, 30.0, 0.0)},

@@ -379,6 +379,7 @@ def test_unreachable_mid_run_keeps_the_recorded_rows(tmp_path, capsys):
 
 # --- bench ----------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_bench(tmp_path, capsys):
     target = tmp_path / "sub" / "bench.json"  # the folder does not exist yet
     speed_paths = tmp_path / "speed_paths.json"
@@ -439,6 +440,7 @@ def test_bench_times_a_peer_environment_first_steps_apart():
 
 # --- the console script ---------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_console_entry_point(tmp_path):
     script = Path(sys.executable).with_name("pbts")
     command = [str(script)] if script.exists() else [sys.executable, "-m", "pbts_drake.cli"]

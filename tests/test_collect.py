@@ -70,6 +70,7 @@ def test_without_displacement_there_is_no_slide():
     assert np.any(shift != 0)
 
 
+@pytest.mark.slow
 def test_curved_collection_spreads_samples_over_the_disk_and_two_spheres(tmp_path):
     from pbts_drake.experiments.collect import CURVED_OBJECTS, SampleObject
 

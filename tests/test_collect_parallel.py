@@ -61,6 +61,7 @@ def test_an_interrupted_parallel_collection_keeps_its_rows_and_resumes(tmp_path,
     _same_files(serial, out)
 
 
+@pytest.mark.slow
 def test_a_local_ray_cluster_gives_the_same_bytes(tmp_path, serial):
     if importlib.util.find_spec("ray") is None:  # (not imported: --ray local keeps Ray on loopback before it is)
         pytest.skip("Ray is not installed (pip install 'pbts-drake[ray]')")

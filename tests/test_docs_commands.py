@@ -371,6 +371,7 @@ def run_page(page: Path, workspace: Path, monkeypatch) -> list[str]:
     return failures
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(REPO)))
 def test_documented_commands_run(page, tmp_path, monkeypatch):
     failures = run_page(page, tmp_path, monkeypatch)

@@ -31,6 +31,8 @@ from pbts_drake.systems.arm_driver import ArmDriverError, ArmStatus
 
 from test_station import EXPORTED_INPUTS, EXPORTED_OUTPUTS, _ports
 
+pytestmark = pytest.mark.network
+
 #: The degraded link of the velocity runs: 250 Hz, 4 ms latency, 1 ms jitter, 1 % loss.
 LINK = ["--latency-ms", "4", "--jitter-ms", "1", "--loss", "0.01", "--seed", "1"]
 
@@ -150,6 +152,7 @@ def test_the_egm_station_moves_measures_and_refuses_an_unreachable_command(tmp_p
     assert driver.address is None  # the socket is released
 
 
+@pytest.mark.slow
 def test_velocity_control_over_a_degraded_egm_link_slides_over_the_sphere(tmp_path):
     port = free_udp_port()
     with EmulatorProcess(port, tmp_path, *LINK) as emulator:
@@ -182,6 +185,7 @@ def test_velocity_control_over_a_degraded_egm_link_slides_over_the_sphere(tmp_pa
     (["--inject", "mci_error"], r"the robot stopped: .* reports motors on, MCI error"),
     (["--inject", "rapid_stopped"], r"the robot stopped: .* RAPID stopped"),
 ], ids=["silent", "loss_burst", "late", "motors_off", "mci_error", "rapid_stopped"])
+@pytest.mark.slow
 def test_each_link_fault_ends_the_run_by_name_and_nothing_more_is_sent(tmp_path, fault, words):
     port = free_udp_port()
     with EmulatorProcess(port, tmp_path, *LINK, *fault, "--inject-after", "100") as emulator:

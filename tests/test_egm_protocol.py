@@ -16,6 +16,8 @@ from pbts_drake.hardware.egm_protocol import (
     encode_sensor, seq_diff)
 from pbts_drake.hardware.rapid_emulator import Irb120Model
 
+pytestmark = pytest.mark.network
+
 Q = np.radians([10.0, -20.0, 30.0, -40.0, 50.0, -60.0])
 
 

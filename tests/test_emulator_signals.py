@@ -15,6 +15,8 @@ import pytest
 
 from pbts_drake.hardware import emulator_cli
 
+pytestmark = pytest.mark.network
+
 READY = "press Ctrl-C to stop"
 TRIES = 3
 
@@ -47,6 +49,7 @@ def _start_and_stop_at_ready(args):
         process.stderr.close()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("command", sorted(COMMANDS))
 def test_sigterm_right_after_the_ready_line_is_a_clean_exit(command):
     for attempt in range(TRIES):

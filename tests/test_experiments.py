@@ -31,6 +31,7 @@ def test_an_unknown_experiment_is_refused_by_name(tmp_path, capsys):
     assert "sphere-everything" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_every_experiment_writes_results_and_figures(quick_results):
     out, results = quick_results
     assert set(results) == {name for name, e in EXPERIMENTS.items() if not e.beyond_paper}  # "all": the paper's

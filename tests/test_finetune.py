@@ -19,6 +19,8 @@ from pbts_drake.learning.model import WeightedLoss
 from pbts_drake.learning.predictor import PosePredictor
 from pbts_drake.learning.train import FINE_TUNE_LR_FACTOR, fine_tuning_config, load_initial_model
 
+pytestmark = pytest.mark.training
+
 MODELS = Path(__file__).resolve().parents[1] / "models"
 N = 48  # samples per dataset: --init splits them 38 / 10 by default
 N_TRAIN, N_VAL = 38, 10

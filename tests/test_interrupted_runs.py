@@ -48,6 +48,7 @@ def _start_and_signal(args: list[str], out: Path, sig: signal.Signals, after_row
     return subprocess.CompletedProcess(process.args, process.returncode, stdout, stderr)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_a_signal_stops_a_simulated_run_at_a_step_and_keeps_every_step(tmp_path, sig, code):
     out = tmp_path / "run"
@@ -63,6 +64,7 @@ def test_a_signal_stops_a_simulated_run_at_a_step_and_keeps_every_step(tmp_path,
     assert all(r["bs_z_mm"] != "" for r in rows)  # every row complete: the loop stopped between steps
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_a_signal_stops_a_run_over_rapid_with_no_further_move(tmp_path, sig, code):
     with RapidEmulator("127.0.0.1", 0, time_scale=0.0) as server:
@@ -203,6 +205,7 @@ def _check_kept_and_resume(out: Path) -> None:
     assert len(resumed) == len(kept) + 2 and resumed[:len(kept)] == kept
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("when", ["as the workers start", "mid-collection"])
 def test_ctrl_c_stops_a_parallel_collection_once_and_promptly(tmp_path, when):
     """A terminal's Ctrl-C reaches the whole process group (the workers too), here as they start
@@ -235,6 +238,7 @@ def test_ctrl_c_stops_a_parallel_collection_once_and_promptly(tmp_path, when):
     _check_kept_and_resume(out)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_a_killed_worker_ends_the_collection_by_name_and_keeps_the_samples(tmp_path):
     out, log = tmp_path / "data", tmp_path / "stderr.txt"

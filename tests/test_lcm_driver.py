@@ -29,6 +29,8 @@ from pbts_drake.pose import to_transform
 from pbts_drake.scenario import Scenario
 from pbts_drake.station import MakeKinematics, SolveStartConfiguration
 
+pytestmark = pytest.mark.network
+
 PERIOD = 0.01
 START = list(Scenario().station.start_pose)  # the default scenario's start pose (mm, deg)
 NEARBY = list(np.add(START, [4.0, 2.0, -3.0, 3.0, -2.0, 4.0]))  # a few mm and degrees away: an allowed step

@@ -41,6 +41,7 @@ def test_shipped_models_exist_with_metrics():
         assert all(metrics["meets_paper"].values()) and len(metrics["meets_paper"]) == len(metrics["mae"]), metrics
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("phi_deg", range(0, 360, 45))
 def test_learned_loop_traces_the_sphere(tmp_path, phi_deg):
     phi = np.radians(phi_deg)

@@ -22,6 +22,8 @@ from pbts_drake.learning.model import CPU_DEFAULT, PAPER, PoseNet, PoseNetConfig
 from pbts_drake.learning.predictor import PosePredictor
 from pbts_drake.learning.train import train
 
+pytestmark = pytest.mark.training
+
 SIZE = 128
 RANGES = {"surface": {"x": [0, 0], "y": [0, 0], "z": [-5, -1], "alpha": [-15, 15], "beta": [-15, 15],
                       "gamma": [0, 0]},

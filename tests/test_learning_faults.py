@@ -20,6 +20,8 @@ from pbts_drake.learning.model import CPU_DEFAULT, PoseNetConfig
 from pbts_drake.learning.predictor import PosePredictor
 from test_learning import write_dataset
 
+pytestmark = pytest.mark.training
+
 MODELS = Path(__file__).resolve().parents[1] / "models"
 #: A small network and split for the synthetic data (30 samples).
 SMALL = ["--n-train", "20", "--n-val", "10", "--epochs", "1", "--quiet",

@@ -17,6 +17,8 @@ from pbts_drake.scenario import LoadScenario
 from pbts_drake.station import MakeMeshcat, ObjectGeometryIds
 from pbts_drake.systems.servo_visualizer import ServoVisualizer
 
+pytestmark = pytest.mark.network
+
 STEPS = 10
 # The arrow length BuildServoDiagram's ServoVisualizer draws with (its default, m).
 NORMAL_LENGTH = inspect.signature(ServoVisualizer).parameters["normal_length"].default

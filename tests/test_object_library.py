@@ -175,6 +175,7 @@ def _scenario_names():
     return [n for n in SCENARIOS if n not in NO_GROUND_TRUTH_YET]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", _scenario_names())
 def test_oracle_servo_on_each_object(tmp_path, name):
     scenario = LoadScenario(filename=OBJECTS_YAML, scenario_name=name)

@@ -25,6 +25,8 @@ from pbts_drake.hardware.rapid_protocol import (
     RapidClient, RapidCommandError, RapidConnectionError, RapidFaultedError, RapidTimeoutError,
     matrix_to_pose7, pose7_to_matrix)
 
+pytestmark = pytest.mark.network
+
 TCP = (0.0, 0.0, 89.1, 1.0, 0.0, 0.0, 0.0)  # the TacTip apex, z out of the flange (tool0)
 DOWN = (0.0, 0.0, 1.0, 0.0)  # tool z pointing down: 180 deg about y
 START_APEX = tuple(Scenario().station.start_pose[:3])  # the default scenario's start pose of the apex

@@ -32,6 +32,8 @@ from pbts_drake.hardware.rapid_protocol import (
     ACK_SIZE, COMMANDS, Command, RapidClient, RapidCommandError, RapidConnectionError, RapidError,
     RapidProtocolError, RapidTimeoutError)
 
+pytestmark = pytest.mark.network
+
 CODEC = settings(max_examples=200, deadline=None, database=None)
 SOCKET = settings(max_examples=40, deadline=None, database=None)
 
@@ -294,6 +296,7 @@ def test_client_agrees_with_the_codec_on_arbitrary_bytes(peer, code, data, close
         assert elapsed >= TIMEOUT_S - 1e-3  # not before its deadline
 
 
+@pytest.mark.slow
 @SOCKET
 @given(replies(), st.data())
 def test_a_truncated_reply_on_an_open_connection_times_out_at_the_deadline(peer, reply, data):

@@ -24,6 +24,8 @@ from pbts_drake.hardware.rapid_protocol import (
     RapidClient, RapidCommandError, RapidConnectionError, RapidFaultedError, RapidProtocolError,
     RapidTimeoutError)
 
+pytestmark = pytest.mark.network
+
 POSE_A = (370.0, -12.5, 197.25, 0.0, 0.0, 1.0, 0.0)
 POSE_B = (380.5, 10.0, 210.0, 0.5, 0.5, -0.5, 0.5)
 JOINTS = (0.0, 25.5, -22.25, 10.0, 42.0, -180.0)

@@ -16,6 +16,8 @@ from pbts_drake.station import MakeStation
 
 from test_station import EXPORTED_INPUTS, EXPORTED_OUTPUTS, _ports
 
+pytestmark = pytest.mark.network
+
 
 @pytest.fixture
 def emulator():

@@ -19,6 +19,8 @@ from pbts_drake.scenario import ObjectSpec, StationConfig
 from pbts_drake.sensor.rig import TactipRig
 from pbts_drake.station import MakeKinematics
 
+pytestmark = pytest.mark.network
+
 DISK = ObjectSpec("package://pbts_drake/objects/disk.sdf", [0, 0, 0, 0, 0, 0])  # top face at z = 0
 DEPTHS_MM = [-1.5, -2.0, -2.5, -3.0, -3.5, -4.0]  # of the frames after the rest frame
 

@@ -77,6 +77,7 @@ def test_meshcat_listens_on_loopback_only_by_default():
     assert opened and all(ipaddress.ip_address(a).is_loopback for a in opened), opened
 
 
+@pytest.mark.slow
 def test_a_local_ray_cluster_listens_on_loopback_only(tmp_path, monkeypatch):
     """While ``--ray local`` collects, every listening socket of Ray's processes (GCS, raylet,
     agents, the actors) is on loopback."""

@@ -23,6 +23,8 @@ from test_learning import write_dataset
 optuna = pytest.importorskip("optuna")
 from optuna.trial import TrialState  # noqa: E402
 
+pytestmark = [pytest.mark.network, pytest.mark.training]
+
 #: A network that trains on 20 samples in a fraction of a second.
 TINY = PoseNetConfig(conv_layers=3, filters=4, dense_units=8, batch_size=8, learning_rate=3e-3,
                      max_epochs=2, patience=8, lr_patience=3, seed=0)
@@ -48,6 +50,7 @@ def _params_key(params):
     return tuple(sorted(params.items()))
 
 
+@pytest.mark.slow
 def test_two_workers_find_the_best_of_one_worker(postgres, sets, tmp_path):  # noqa: F811
     from pbts_drake.learning.search import SEARCH_SPACE, draw_params, search
 
@@ -72,6 +75,7 @@ def test_two_workers_find_the_best_of_one_worker(postgres, sets, tmp_path):  # n
     assert runs[1]["best_value"] == pytest.approx(runs[2]["best_value"], rel=1e-4)
 
 
+@pytest.mark.slow
 def test_a_killed_worker_loses_no_trial(postgres, sets, tmp_path):  # noqa: F811
     from pbts_drake.learning.search import SEARCH_SPACE, draw_params, open_storage, search
 

@@ -35,6 +35,7 @@ def _check_surface_run(data, summary, depth=-3.0, min_path_mm=75.0):
     assert np.max(np.abs(data["true_beta_deg"][SETTLE:])) < 0.5
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("phi_deg", range(0, 360, 45))
 def test_sphere_from_apex_in_eight_directions(tmp_path, phi_deg):
     phi = np.radians(phi_deg)

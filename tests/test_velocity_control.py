@@ -79,6 +79,7 @@ def test_the_oracle_loop_holds_the_depth_over_the_sphere(tmp_path):
     assert summary["contact_path_length_mm"] > 60
 
 
+@pytest.mark.slow
 def test_the_learned_loop_goes_round_the_disk_at_20_mm_s(tmp_path):
     summary = RunServo(velocity_scenario("disk", speed=20.0, steps=185, estimator="posenet"), tmp_path / "run")
     assert summary["status"] == "completed"
@@ -148,6 +149,7 @@ def test_the_velocity_disk_experiment_compares_with_the_discrete_loop(tmp_path):
     assert all(Path(f).is_file() for f in results["figures"])
 
 
+@pytest.mark.slow
 def test_the_dynamic_arm_follows_velocity_control(tmp_path):
     """The commanded joints are integrated, not reset to the lagging measured ones, so the PD-servoed
     arm of the dynamic mode slides at the set speed too."""

@@ -200,6 +200,7 @@ PLANAR_EDGES = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("filename, name, steps", PLANAR_EDGES, ids=[p[1] for p in PLANAR_EDGES])
 def test_learned_vertical_loop_goes_all_the_way_round(tmp_path, filename, name, steps):
     scenario = LoadScenario(filename=filename, scenario_name=name)
