@@ -44,7 +44,7 @@ from pbts_drake.learning import as_mirror_average
 from pbts_drake.object_files import CheckModelFile
 from pbts_drake.paths import ResolveNetworkFolder
 from pbts_drake.pose import as_pose6
-from pbts_drake.sensor.config import PERIOD_RANGE_SEC, SimTactip, TactipCamera
+from pbts_drake.sensor.config import PERIOD_RANGE_SEC, CheckPeriods, SimTactip, TactipCamera
 
 DEFAULT_JOINT_GUESS_DEG = [0.0, 10.0, 20.0, 0.0, 60.0, 0.0]
 DEFAULT_LCM_URL = "udpm://239.255.76.67:7667?ttl=0"
@@ -74,14 +74,6 @@ def _positive(config, *names: str) -> None:
     for name in names:
         value = getattr(config, name)
         _require(value > 0, name, "a finite positive number", value)  # (finite: checked by _check_typed)
-
-
-def _period(config, *names: str) -> None:
-    """Refuses a period outside :data:`PERIOD_RANGE_SEC` (a tick of 1e-300 s would never end a step)."""
-    lo, hi = PERIOD_RANGE_SEC
-    for name in names:
-        value = getattr(config, name)
-        _require(lo <= value <= hi, name, f"a period in [{lo:g}, {hi:g}] s (at most {1 / lo:g} Hz)", value)
 
 
 def _pose(name: str, pose) -> None:
@@ -325,7 +317,7 @@ class Irb120SimDriver:
     def validate(self) -> "Irb120SimDriver":
         """Raises ValueError whose message starts with the bad field's name; returns self."""
         _require(self.mode in ("kinematic", "dynamic"), "mode", "'kinematic' or 'dynamic'", self.mode)
-        _period(self, "interpolation_period_sec")
+        CheckPeriods(self, "interpolation_period_sec")
         _positive(self, "tcp_speed_mm_s", "angular_speed_deg_s", "joint_stiffness",
                   "joint_damping")
         _joint_guess(self)
@@ -365,7 +357,7 @@ class Irb120RapidDriver:
         """Raises ValueError whose message starts with the bad field's name; returns self."""
         _host(self)
         _require(0 < self.port < 65536, "port", "a TCP port in [1, 65535]", self.port)
-        _period(self, "period_sec")
+        CheckPeriods(self, "period_sec")
         _positive(self, "tcp_speed_mm_s", "angular_speed_deg_s", "max_step_mm", "max_step_deg",
                   "connect_timeout_sec", "reply_timeout_sec", "move_timeout_sec", "repeatability_mm",
                   "repeatability_deg")
@@ -394,7 +386,7 @@ class Irb120LcmDriver:
     def validate(self) -> "Irb120LcmDriver":
         """Raises ValueError whose message starts with the bad field's name; returns self."""
         _require(self.lcm_bus != "", "lcm_bus", "the name of one of station.lcm_buses", self.lcm_bus)
-        _period(self, "period_sec")
+        CheckPeriods(self, "period_sec")
         _positive(self, "max_step_mm", "max_step_deg", "max_joint_step_deg")
         _workspace(self)
         for name in ("command_channel", "status_channel"):
@@ -437,7 +429,7 @@ class Irb120EgmDriver:
         _require(0 <= self.port < 65536, "port", "a UDP port in [0, 65535] (0 picks a free one)", self.port)
         _require(self.robot_host == "" or _is_ip_address(self.robot_host), "robot_host",
                  "an IP address, or empty (the first sender is the robot)", self.robot_host)
-        _period(self, "period_sec")
+        CheckPeriods(self, "period_sec")
         _positive(self, "startup_timeout_sec", "receive_timeout_sec", "max_delay_sec", "max_step_mm",
                   "max_step_deg")
         _require(self.max_lost_cycles >= 0, "max_lost_cycles", "an integer >= 0", self.max_lost_cycles)
@@ -570,7 +562,7 @@ class Experiment:
             _check_typed(self, Experiment)
             with _within("feature."):
                 self.feature.validate()
-            _period(self, "control_period_sec")
+            CheckPeriods(self, "control_period_sec")
             if self.edge_probe_depth_mm is not None:
                 _positive(self, "edge_probe_depth_mm")
             _require(self.steps >= 0, "steps", "an integer >= 0", self.steps)

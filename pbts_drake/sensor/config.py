@@ -55,7 +55,9 @@ MAX_PIN_RINGS = 15
 PERIOD_RANGE_SEC = (1e-4, 10.0)
 
 
-def _period(config, *names: str) -> None:
+def CheckPeriods(config, *names: str) -> None:
+    """Refuses a period field outside :data:`PERIOD_RANGE_SEC` (a tick of 1e-300 s would never
+    end a step), by the field's name; for every config with a period."""
     lo, hi = PERIOD_RANGE_SEC
     for name in names:
         _number(config, name, f"a period in [{lo:g}, {hi:g}] s (at most {1 / lo:g} Hz)", lambda v: lo <= v <= hi)
@@ -146,7 +148,7 @@ class SimTactip:
 
     def validate(self) -> "SimTactip":
         """Raises ValueError whose message starts with the bad field's name; returns self."""
-        _period(self, "frame_period_sec")
+        CheckPeriods(self, "frame_period_sec")
         _positive(self, "dome_radius_mm", "pin_length_mm", "marker_radius_mm", "falloff_mm",
                   "focal_length_px", "camera_behind_centre_mm")
         _non_negative(self, "noise_std", "brightness_variation", "gravity_sag_mm", "shear_limit_per_depth",
@@ -197,7 +199,7 @@ class TactipCamera:
         source = self.source
         _require((_is_int(source) and source >= 0) or (isinstance(source, str) and source.strip() != ""), "source",
                  "a device index >= 0, a device path, a video file or a stream URL", source)
-        _period(self, "frame_period_sec")
+        CheckPeriods(self, "frame_period_sec")
         _positive(self, "contact_displacement_px")
         _number(self, "frame_lead_sec", "in [0, frame_period_sec)", lambda v: 0 <= v < self.frame_period_sec)
         for name in ("frame_width", "frame_height"):
