@@ -60,15 +60,15 @@ experiments: $(STAMP)
 bench: $(STAMP)
 	$(VENV)/bin/pbts bench --out runs/bench.json --report docs/performance.md --speed-paths docs/speed_paths.json
 
-# pbts_drake/hardware/egm_pb2.py from egm.proto, by grpcio-tools' protoc in a throwaway venv (not .venv).
+# pbts_drake/abb/egm_pb2.py from egm.proto, by grpcio-tools' protoc in a throwaway venv (not .venv).
 PROTOC_VENV ?= /tmp/pbts-protoc-venv
 GRPCIO_TOOLS ?= 1.86.0
 egm-proto:
 	test -x $(PROTOC_VENV)/bin/python || $(PYTHON) -m venv $(PROTOC_VENV)
 	$(PROTOC_VENV)/bin/python -m pip install -q "grpcio-tools==$(GRPCIO_TOOLS)"
-	cd pbts_drake/hardware && $(abspath $(PROTOC_VENV))/bin/python -m grpc_tools.protoc -I. --python_out=. egm.proto
+	cd pbts_drake/abb && $(abspath $(PROTOC_VENV))/bin/python -m grpc_tools.protoc -I. --python_out=. egm.proto
 	sed -i '1i # Generated from egm.proto by `make egm-proto` (grpcio-tools $(GRPCIO_TOOLS)); do not edit.' \
-		pbts_drake/hardware/egm_pb2.py
+		pbts_drake/abb/egm_pb2.py
 
 clean:
 	rm -rf runs build *.egg-info

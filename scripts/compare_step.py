@@ -26,9 +26,9 @@ import torch
 torch.set_num_threads(1)
 import pbts_drake
 from pydrake.systems.analysis import Simulator
-from pbts_drake.experiments.servo import BuildServoDiagram
-from pbts_drake.paths import scenarios_file
-from pbts_drake.scenario import LoadScenario
+from pbts_drake.servo.run import BuildServoDiagram
+from pbts_drake.core.paths import scenarios_file
+from pbts_drake.servo.scenario import LoadScenario
 steps = int(sys.argv[1])
 result = {"package": pbts_drake.__file__}
 for name in ("sphere", "disk"):

@@ -18,13 +18,13 @@ import subprocess
 import sys
 from pathlib import Path
 
-from pbts_drake.experiments.paper import MaxAbsDeviation
+from pbts_drake.apps.paper import MaxAbsDeviation
 
 DISK_START = "405,0,197,0,0,0"
 
 
 def _pbts() -> list[str]:
-    return [sys.executable, "-m", "pbts_drake.cli"]
+    return [sys.executable, "-m", "pbts_drake.apps.cli"]
 
 
 def _wait_for_line(process: subprocess.Popen, pattern: str) -> None:

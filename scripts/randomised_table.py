@@ -45,7 +45,7 @@ def _run(*args: str) -> None:
 
 def _collect(out: Path, samples: int, seed: int, workers: int, randomise: str | None) -> Path:
     if not (out / "labels.csv").exists() or sum(1 for _ in open(out / "labels.csv")) <= samples:
-        _run(sys.executable, "-m", "pbts_drake.cli", "collect", "--feature", FEATURE, "--samples", str(samples),
+        _run(sys.executable, "-m", "pbts_drake.apps.cli", "collect", "--feature", FEATURE, "--samples", str(samples),
              "--seed", str(seed), "--out", str(out), "--workers", str(workers),
              *(["--randomise", randomise] if randomise else []))
     return out
@@ -54,7 +54,7 @@ def _collect(out: Path, samples: int, seed: int, workers: int, randomise: str | 
 def _train(data: Path, out: Path, samples: int, time_limit: float) -> Path:
     if not (out / "model.pt").exists():
         n_val = max(1, samples // 5)
-        _run(sys.executable, "-m", "pbts_drake.cli", "train", "--data", str(data), "--out", str(out), "--config", "cpu",
+        _run(sys.executable, "-m", "pbts_drake.apps.cli", "train", "--data", str(data), "--out", str(out), "--config", "cpu",
              "--n-train", str(samples - n_val), "--n-val", str(n_val), "--time-limit", str(time_limit), "--quiet")
     return out
 
@@ -83,9 +83,9 @@ def main() -> int:
             randomise = str(path)
         tests.append((row, _collect(out / f"test_{i}", args.test_samples, 1000, args.workers, randomise)))
 
-    from pbts_drake.learning.dataset import load_dataset
-    from pbts_drake.learning.evaluate import evaluate
-    from pbts_drake.learning.predictor import PosePredictor
+    from pbts_drake.posenet.dataset import load_dataset
+    from pbts_drake.posenet.evaluate import evaluate
+    from pbts_drake.posenet.predictor import PosePredictor
 
     predictors = {name: PosePredictor(path) for name, path in models.items()}
     keys = None

@@ -15,8 +15,8 @@ import shutil
 import sys
 from pathlib import Path
 
-from pbts_drake.learning.predictor import PosePredictor
-from pbts_drake.paths import models_dir
+from pbts_drake.core.paths import models_dir
+from pbts_drake.posenet.predictor import PosePredictor
 
 
 def main(argv=None) -> int:

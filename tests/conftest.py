@@ -12,10 +12,10 @@ import pytest  # noqa: E402
 def tiny_model(tmp_path_factory):
     """A PoseNet trained for a moment on a few edge samples collected through the station
     (for plumbing tests; it is not accurate)."""
-    from pbts_drake.experiments.collect import Collect
-    from pbts_drake.learning.dataset import load_dataset, split
-    from pbts_drake.learning.model import preset
-    from pbts_drake.learning.train import train
+    from pbts_drake.apps.collect import Collect
+    from pbts_drake.posenet.dataset import load_dataset, split
+    from pbts_drake.posenet.model import preset
+    from pbts_drake.posenet.train import train
 
     root = tmp_path_factory.mktemp("posenet")
     Collect("edge", 24, seed=5, out_dir=root / "data", progress=False)
@@ -28,8 +28,9 @@ def tiny_model(tmp_path_factory):
 @pytest.fixture
 def emulator():
     """A RAPID emulator on loopback whose moves take no time (the real rig's tests)."""
-    from pbts_drake.hardware.rapid_emulator import RapidEmulator
+    from pbts_drake.abb.rapid_emulator import RapidEmulator
+    from pbts_drake.station.make_station import Irb120ModelOf
 
-    server = RapidEmulator("127.0.0.1", 0, time_scale=0.0).start()
+    server = RapidEmulator("127.0.0.1", 0, time_scale=0.0, model=Irb120ModelOf()).start()
     yield server
     server.stop()

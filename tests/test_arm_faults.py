@@ -15,22 +15,21 @@ import time
 import numpy as np
 import pytest
 from drake import lcmt_iiwa_command
+from pydrake.lcm import DrakeLcm
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
-from pydrake.lcm import DrakeLcm
-
-from pbts_drake.hardware import rapid_protocol as rp
-from pbts_drake.hardware.lcm_driver import COMMAND_CHANNEL, Irb120LcmEmulator
-from pbts_drake.hardware.rapid_driver import Irb120RapidArm, RapidDriverError
-from pbts_drake.hardware.rapid_emulator import OUT_OF_LIMITS_DEG, Irb120Model, RapidEmulator
-from pbts_drake.hardware.rapid_protocol import (
-    Command, RapidClient, RapidFaultedError, RapidProtocolError, RapidTimeoutError)
-from pbts_drake.pose import to_transform
-from pbts_drake.scenario import Irb120RapidDriver, Scenario
-from pbts_drake.station import SensorInFlange
-from pbts_drake.systems.arm_driver import MEASURED_LIMIT_TOLERANCE_RAD, ArmDriverError
-
 from test_lcm_driver import NEARBY, PERIOD, Rig, _recorder
+
+from pbts_drake.abb import rapid_protocol as rp
+from pbts_drake.abb.rapid_emulator import OUT_OF_LIMITS_DEG, RapidEmulator
+from pbts_drake.abb.rapid_protocol import Command, RapidClient, RapidFaultedError, RapidProtocolError, RapidTimeoutError
+from pbts_drake.core.pose import to_transform
+from pbts_drake.servo.scenario import Scenario
+from pbts_drake.station.arm_driver import MEASURED_LIMIT_TOLERANCE_RAD, ArmDriverError
+from pbts_drake.station.config import Irb120RapidDriver
+from pbts_drake.station.lcm_driver import COMMAND_CHANNEL, Irb120LcmEmulator
+from pbts_drake.station.make_station import Irb120ModelOf, SensorInFlange
+from pbts_drake.station.rapid_driver import Irb120RapidArm, RapidDriverError
 
 START = list(Scenario().station.start_pose)  # mm, deg
 RAPID_PERIOD = Irb120RapidDriver().period_sec
@@ -38,7 +37,7 @@ RAPID_PERIOD = Irb120RapidDriver().period_sec
 
 @pytest.fixture(scope="module")
 def model():
-    return Irb120Model.FromStation()
+    return Irb120ModelOf()
 
 
 @pytest.fixture(scope="module")

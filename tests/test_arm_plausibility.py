@@ -15,19 +15,19 @@ import numpy as np
 import pytest
 from drake import lcmt_iiwa_command
 from pydrake.lcm import DrakeLcm
-
-from pbts_drake.cli import main
-from pbts_drake.experiments.plots import ReadTrajectory
-from pbts_drake.hardware import rapid_cli
-from pbts_drake.hardware.lcm_driver import COMMAND_CHANNEL, CommandRefusedError, DecodeCommand, Irb120LcmEmulator
-from pbts_drake.hardware.rapid_driver import RapidDriverError
-from pbts_drake.hardware.rapid_emulator import READING_FAULTS, Irb120Model
-from pbts_drake.hardware.rapid_protocol import Command, RapidClient
-from pbts_drake.pose import from_transform, to_transform
-from pbts_drake.systems.arm_driver import StepProblem
-
 from test_arm_faults import RAPID_PERIOD, START, RapidRig, _assert_nothing_more_is_sent
 from test_lcm_driver import Rig, _recorder
+
+from pbts_drake.abb.rapid_emulator import READING_FAULTS
+from pbts_drake.abb.rapid_protocol import Command, RapidClient
+from pbts_drake.apps import rapid_cli
+from pbts_drake.apps.cli import main
+from pbts_drake.apps.plots import ReadTrajectory
+from pbts_drake.core.pose import from_transform, to_transform
+from pbts_drake.station.arm_driver import StepProblem
+from pbts_drake.station.lcm_driver import COMMAND_CHANNEL, CommandRefusedError, DecodeCommand, Irb120LcmEmulator
+from pbts_drake.station.make_station import Irb120ModelOf
+from pbts_drake.station.rapid_driver import RapidDriverError
 
 pytestmark = pytest.mark.network
 
@@ -47,7 +47,7 @@ CASES = {
 
 @pytest.fixture(scope="module")
 def model():
-    return Irb120Model.FromStation()
+    return Irb120ModelOf()
 
 
 def _move_count(emulator):

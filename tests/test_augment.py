@@ -5,9 +5,9 @@ import pytest
 import torch
 from pydrake.math import RigidTransform
 
-from pbts_drake.experiments.collect import CollectionStation, FeatureFrame, _Station
-from pbts_drake.learning.augment import FEATURE_MIRRORS, MirrorAugmentation
-from pbts_drake.pose import to_transform
+from pbts_drake.apps.collect import CollectionStation, FeatureFrame, _Station
+from pbts_drake.core.pose import to_transform
+from pbts_drake.posenet.augment import FEATURE_MIRRORS, MirrorAugmentation
 
 
 def test_mirrors_flip_the_image_axis_and_negate_the_right_components():

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from pbts_drake.cli import main
+from pbts_drake.apps.cli import main
 
 
 def test_a_randomisation_file_that_is_not_yaml_is_named_with_its_line(tmp_path, capsys):
@@ -41,7 +41,7 @@ def test_a_scenario_file_of_megabytes_is_refused_at_once(tmp_path, capsys):
 
 def test_ctrl_c_while_loading_ends_with_one_line(tmp_path):
     """``pbts demo`` says what it runs before it loads Drake; a Ctrl-C then ends it with a line."""
-    process = subprocess.Popen([sys.executable, "-m", "pbts_drake.cli", "demo", "--out", str(tmp_path / "demo")],
+    process = subprocess.Popen([sys.executable, "-m", "pbts_drake.apps.cli", "demo", "--out", str(tmp_path / "demo")],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert process.stdout.readline().startswith("pbts demo:")  # ready: loading starts now

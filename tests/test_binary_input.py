@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from pbts_drake.learning.binary_input import _WINDOW_BITS, BinaryInputPoseNet, is_binary, mirror_codes, window_codes
-from pbts_drake.learning.model import PoseNet, PoseNetConfig
-from pbts_drake.sensor.image_processing import circular_mask
+from pbts_drake.posenet.binary_input import _WINDOW_BITS, BinaryInputPoseNet, is_binary, mirror_codes, window_codes
+from pbts_drake.posenet.model import PoseNet, PoseNetConfig
+from pbts_drake.tactip.image_processing import circular_mask
 
 SIZE = 64
 

@@ -1,4 +1,4 @@
-"""The ``pbts`` command (servo, bench), called in-process through ``pbts_drake.cli.main``.
+"""The ``pbts`` command (servo, bench), called in-process through ``pbts_drake.apps.cli.main``.
 
 One test runs the installed console script in a subprocess to prove the entry point works.
 """
@@ -17,11 +17,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pbts_drake.cli import main
-from pbts_drake.paths import scenarios_file
-from pbts_drake.experiments.servo import TRAJECTORY_COLUMNS
-from pbts_drake.paths import sdf_dir
-from pbts_drake.scenario import LoadScenario
+from pbts_drake.apps.cli import main
+from pbts_drake.core.paths import scenarios_file, sdf_dir
+from pbts_drake.servo.scenario import LoadScenario
+from pbts_drake.servo.trajectory_recorder import TRAJECTORY_COLUMNS
 
 SUFFIXES = ["x_mm", "y_mm", "z_mm", "alpha_deg", "beta_deg", "gamma_deg"]
 PREFIXES = ["bs", "est", "true", "err", "u"]
@@ -230,7 +229,7 @@ def test_scenario_file_holding_one_unnamed_scenario(tmp_path, capsys):
     start = (np.array(paper("sphere").station.start_pose) + [0, 0, -1, 0, 0, 0]).tolist()
     path = tmp_path / "single.yaml"
     path.write_text(f"experiment: {{steps: 4}}\nstation: {{start_pose: {start}}}\n")
-    from pbts_drake.scenario import LoadScenario as load
+    from pbts_drake.servo.scenario import LoadScenario as load
     assert load(filename=path).experiment.steps == 4  # the library reads it
     _, rows, _, _ = servo_ok(capsys, tmp_path / "out", "--scenario-file", path)
     assert len(rows) == 4
@@ -411,7 +410,7 @@ def test_bench(tmp_path, capsys):
 
 def test_bench_times_a_peer_environment_first_steps_apart():
     """The peer's step is timed through the gym interface, its first steps apart from the rest."""
-    from pbts_drake.experiments.bench import FIRST_STEPS, PeerStepMs
+    from pbts_drake.apps.bench import FIRST_STEPS, PeerStepMs
 
     class SlowStart:
         """A loopback stand-in for a gym environment: its first steps take 20 ms, later ones 2 ms."""
@@ -443,7 +442,7 @@ def test_bench_times_a_peer_environment_first_steps_apart():
 @pytest.mark.slow
 def test_console_entry_point(tmp_path):
     script = Path(sys.executable).with_name("pbts")
-    command = [str(script)] if script.exists() else [sys.executable, "-m", "pbts_drake.cli"]
+    command = [str(script)] if script.exists() else [sys.executable, "-m", "pbts_drake.apps.cli"]
     result = subprocess.run(command + ["servo", "--steps", "5", "--out", str(tmp_path / "run")],
                             cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr

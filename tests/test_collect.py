@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pbts_drake.experiments.collect import LABEL_RANGES, Collect, SamplePoses
+from pbts_drake.apps.collect import LABEL_RANGES, Collect, SamplePoses
 
 
 def _rows(folder):
@@ -72,7 +72,7 @@ def test_without_displacement_there_is_no_slide():
 
 @pytest.mark.slow
 def test_curved_collection_spreads_samples_over_the_disk_and_two_spheres(tmp_path):
-    from pbts_drake.experiments.collect import CURVED_OBJECTS, SampleObject
+    from pbts_drake.apps.collect import CURVED_OBJECTS, SampleObject
 
     curved, flat = tmp_path / "curved", tmp_path / "flat"
     n = 8
@@ -85,7 +85,8 @@ def test_curved_collection_spreads_samples_over_the_disk_and_two_spheres(tmp_pat
     assert len(set(on)) >= 2
     # The same labels and displacements, on other objects (the skin's recorded state and where the
     # arm was differ; the labels, from the measured pose, agree to the arm's IK tolerance).
-    from pbts_drake.learning import MEASURED_COLUMNS, SKIN_COLUMNS as skin
+    from pbts_drake.posenet import MEASURED_COLUMNS
+    from pbts_drake.posenet import SKIN_COLUMNS as skin
 
     assert all(name in _rows(flat)[0] for name in skin + MEASURED_COLUMNS)
     for a, b in zip(_rows(curved), _rows(flat)):
@@ -109,7 +110,7 @@ def test_curved_collection_spreads_samples_over_the_disk_and_two_spheres(tmp_pat
 
 
 def test_the_skin_state_at_capture_is_recorded_and_read_as_the_skin_targets(tmp_path):
-    from pbts_drake.learning.dataset import load_dataset
+    from pbts_drake.posenet.dataset import load_dataset
 
     Collect("edge", 6, seed=5, out_dir=tmp_path, progress=False)
     data = load_dataset(tmp_path)

@@ -9,10 +9,10 @@ import cv2
 import numpy as np
 import pytest
 
-from pbts_drake.cli import main
-from pbts_drake.experiments.collect import Collect, CollectionStation, FeatureFrames, SamplePoses
-from pbts_drake.pose import from_transform, to_transform
-from pbts_drake.scenario import ObjectSpec, Turntable
+from pbts_drake.apps.cli import main
+from pbts_drake.apps.collect import Collect, CollectionStation, FeatureFrames, SamplePoses
+from pbts_drake.core.pose import from_transform, to_transform
+from pbts_drake.station.config import ObjectSpec, Turntable
 
 LABEL = ("x_mm", "y_mm", "z_mm", "alpha_deg", "beta_deg", "gamma_deg")
 MEASURED = tuple(f"bs_{c}" for c in LABEL)

@@ -10,9 +10,9 @@ import cv2
 import numpy as np
 import pytest
 
-from pbts_drake.experiments.collect import Collect, CollectionStation, CollectJob, FeatureFrames, TakeSample, _Station
-from pbts_drake.experiments.randomisation import MountError, ParseRandomisation, Randomisation, SampleVariant
-from pbts_drake.experiments.stop_request import Interrupted
+from pbts_drake.apps.collect import Collect, CollectionStation, CollectJob, FeatureFrames, TakeSample, _Station
+from pbts_drake.apps.randomisation import MountError, ParseRandomisation, Randomisation, SampleVariant
+from pbts_drake.servo.stop_request import Interrupted
 
 
 def _rows(folder):
@@ -41,7 +41,7 @@ def test_two_workers_give_the_same_bytes_as_one(tmp_path, serial):
 
 
 def test_an_interrupted_parallel_collection_keeps_its_rows_and_resumes(tmp_path, serial, monkeypatch):
-    import pbts_drake.experiments.collect as collect
+    import pbts_drake.apps.collect as collect
 
     out = tmp_path / "data"
     write = collect.ReplaceFile
@@ -88,7 +88,7 @@ def test_a_randomised_collection_records_its_parameters_per_sample(tmp_path):
         assert mount == pytest.approx(drawn.mounting, abs=1e-6)
         assert np.all(np.abs(mount[:3]) <= 1.0) and np.all(np.abs(mount[3:]) <= 2.0)
     assert len({r["dr_pins"] for r in rows} | {r["dr_noise_std"] for r in rows}) >= 3
-    from pbts_drake.learning.dataset import load_dataset
+    from pbts_drake.posenet.dataset import load_dataset
 
     assert load_dataset(tmp_path / "a").poses.shape == (6, 6)
 
@@ -101,7 +101,7 @@ def test_the_mounting_error_is_that_of_a_misplaced_sensor():
     job = CollectJob("edge", 3, True, "", None)
     misplaced = CollectionStation("edge")
     misplaced.mount.mounting_offset = list(offset)
-    from pbts_drake.station import MakeKinematics, SensorInFlange
+    from pbts_drake.station.make_station import MakeKinematics, SensorInFlange
 
     X_SStrue = MountError(SensorInFlange(MakeKinematics(station)), offset)
     frames = FeatureFrames(station, "edge")
@@ -126,6 +126,6 @@ def test_bad_options_are_refused_clearly(tmp_path):
         Collect("edge", 2, seed=0, out_dir=tmp_path / "c", progress=False, randomise="curvature")
     with pytest.raises(ValueError, match="no such file"):
         ParseRandomisation(str(tmp_path / "missing.yaml"))
-    from pbts_drake.cli import main
+    from pbts_drake.apps.cli import main
 
     assert main(["collect", "--feature", "edge", "--samples", "2", "--out", str(tmp_path / "x"), "--workers", "0"]) != 0

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from pbts_drake.pose import to_transform
-from pbts_drake.scenario import ObjectSpec
-from pbts_drake.sensor.config import SimTactip
-from pbts_drake.sensor.rig import TactipRig
+from pbts_drake.core.pose import to_transform
+from pbts_drake.station.config import ObjectSpec
+from pbts_drake.station.tactip_rig import TactipRig
+from pbts_drake.tactip.config import SimTactip
 
 
 @pytest.mark.parametrize("size", [64, 96])

@@ -12,13 +12,13 @@ import re
 import shutil
 
 import pytest
-
-from pbts_drake.cli import main
-from pbts_drake.experiments.collect import Collect
-from pbts_drake.learning.dataset import load_dataset, split
-from pbts_drake.learning.model import preset
-from pbts_drake.learning.train import train
 from test_learning import write_dataset
+
+from pbts_drake.apps.cli import main
+from pbts_drake.apps.collect import Collect
+from pbts_drake.posenet.dataset import load_dataset, split
+from pbts_drake.posenet.model import preset
+from pbts_drake.posenet.train import train
 
 #: A small network for the synthetic data (30 samples), as in test_learning_faults.
 SMALL = ["--n-train", "20", "--n-val", "10", "--epochs", "1", "--quiet",

@@ -1,7 +1,7 @@
 """Every ``pbts`` command that README.md and docs/ show runs, in a short form.
 
 Each documented command is taken from the fenced code blocks (continuation lines joined, comments
-dropped), and from the README's prose where a code span holds a whole command, and run through ``pbts_drake.cli.main`` in the order the page gives, so that one page's
+dropped), and from the README's prose where a code span holds a whole command, and run through ``pbts_drake.apps.cli.main`` in the order the page gives, so that one page's
 collect, train and servo chain as a reader would run them. They run in a temporary folder laid
 out as a clone (the repository's ``models``, ``sdf`` and ``pbts_drake`` linked in), so that a
 page's relative paths hold and its outputs, defaults included, land there. The short form caps
@@ -31,7 +31,6 @@ from pathlib import Path
 from typing import Callable, Optional
 
 import pytest
-
 from test_readme import _CODE_SPAN, DOCS, README, REPO, fenced_blocks
 
 PAGES = [README, *DOCS, REPO / "sdf" / "objects" / "README.md"]
@@ -77,7 +76,7 @@ def documented_commands(text: str) -> list[str]:
 def inline_commands(text: str) -> list[str]:
     """The code spans of a page's prose that hold a whole ``pbts`` command (one the parser takes,
     with options, no placeholder): e.g. the README's ``pbts servo --control velocity --speed 20``."""
-    from pbts_drake.cli import build_parser
+    from pbts_drake.apps.cli import build_parser
 
     body, inside = [], False
     for line in text.splitlines():
@@ -251,10 +250,11 @@ class _Emulators:
         self._egm_port: Optional[int] = None
 
     def rapid(self) -> str:
-        from pbts_drake.hardware.rapid_emulator import RapidEmulator
+        from pbts_drake.abb.rapid_emulator import RapidEmulator
+        from pbts_drake.station.make_station import Irb120ModelOf
 
         if self._rapid is None:
-            self._rapid = RapidEmulator("127.0.0.1", 0, time_scale=0.0).start()
+            self._rapid = RapidEmulator("127.0.0.1", 0, time_scale=0.0, model=Irb120ModelOf()).start()
         host, port = self._rapid.address
         return f"rapid://{host}:{port}"
 
@@ -275,7 +275,7 @@ class _Emulators:
         self.stop_egm()
         log = self.workspace / "egm_emulator.log"
         with open(log, "w") as output:
-            self._egm = subprocess.Popen([sys.executable, "-m", "pbts_drake.cli", *words], cwd=REPO,
+            self._egm = subprocess.Popen([sys.executable, "-m", "pbts_drake.apps.cli", *words], cwd=REPO,
                                          stdout=output, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + 300  # only against a hang: the ready line ends the wait
         while READY_LINE not in log.read_text():
@@ -304,9 +304,9 @@ def _edge_video(path: Path) -> Path:
     import cv2
     import numpy as np
 
-    from pbts_drake.pose import to_transform
-    from pbts_drake.scenario import ObjectSpec
-    from pbts_drake.sensor.rig import TactipRig
+    from pbts_drake.core.pose import to_transform
+    from pbts_drake.station.config import ObjectSpec
+    from pbts_drake.station.tactip_rig import TactipRig
 
     rig = TactipRig([ObjectSpec("package://pbts_drake/objects/disk.sdf", [0, 0, 0, 0, 0, 0])])
     frames = [rig.press(to_transform([55.0, 0.0, 10.0, 0, 0, 0])).camera_image]
@@ -322,7 +322,7 @@ def _edge_video(path: Path) -> Path:
 
 def _prepare_readers_files(page_text: str, workspace: Path) -> None:
     """The reader's own object (a copy of the shipped disk) and the page's YAML blocks as my.yaml."""
-    from pbts_drake.paths import sdf_dir
+    from pbts_drake.core.paths import sdf_dir
 
     part = workspace / "my_part.sdf"
     shutil.copy(sdf_dir() / "objects" / "disk.sdf", part)
@@ -335,7 +335,7 @@ def _prepare_readers_files(page_text: str, workspace: Path) -> None:
 
 def run_page(page: Path, workspace: Path, monkeypatch) -> list[str]:
     """Runs every documented command of ``page`` in its short form; returns what failed."""
-    from pbts_drake.cli import main
+    from pbts_drake.apps.cli import main
 
     text = page.read_text()
     workspace.mkdir(parents=True, exist_ok=True)

@@ -2,7 +2,7 @@
 controller is), on 127.0.0.1: velocity control over a degraded link, and each fault ending the run
 by name with nothing sent after it.
 
-The emulator runs as ``python -m pbts_drake.hardware.egm_cli`` so that its real-time cycle is not
+The emulator runs as ``python -m pbts_drake.apps.egm_cli`` so that its real-time cycle is not
 held up by the simulation's Python; its ``--report`` says what it received. Time bounds are
 generous (a loaded machine); the checks are on what was sent and where the sensor went.
 """
@@ -17,19 +17,18 @@ import numpy as np
 import pytest
 from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
-
-from pbts_drake.cli import main
-from pbts_drake.experiments.plots import ReadTrajectory
-from pbts_drake.experiments.servo import BuildServoDiagram, RunServo
-from pbts_drake.hardware.egm_driver import EgmDriverError
-from pbts_drake.paths import scenarios_file
-from pbts_drake.pose import from_transform, to_transform
-from pbts_drake.scenario import (
-    CommandPeriod, Irb120EgmDriver, Irb120RapidDriver, LoadScenario, WithVelocityControl)
-from pbts_drake.station import MakeStation, StationDriver
-from pbts_drake.systems.arm_driver import ArmDriverError, ArmStatus
-
 from test_station import EXPORTED_INPUTS, EXPORTED_OUTPUTS, _ports
+
+from pbts_drake.apps.cli import main
+from pbts_drake.apps.plots import ReadTrajectory
+from pbts_drake.core.paths import scenarios_file
+from pbts_drake.core.pose import from_transform, to_transform
+from pbts_drake.servo.run import BuildServoDiagram, RunServo
+from pbts_drake.servo.scenario import LoadScenario, WithVelocityControl
+from pbts_drake.station.arm_driver import ArmDriverError, ArmStatus
+from pbts_drake.station.config import CommandPeriod, Irb120EgmDriver, Irb120RapidDriver
+from pbts_drake.station.egm_driver import EgmDriverError
+from pbts_drake.station.make_station import MakeStation, StationDriver
 
 pytestmark = pytest.mark.network
 
@@ -51,7 +50,7 @@ class EmulatorProcess:
         self.log_path = tmp_path / f"egm_emulator_{port}.log"
         self._log = open(self.log_path, "w")
         self.process = subprocess.Popen(
-            [sys.executable, "-m", "pbts_drake.hardware.egm_cli", "--sensor", f"127.0.0.1:{port}",
+            [sys.executable, "-m", "pbts_drake.apps.egm_cli", "--sensor", f"127.0.0.1:{port}",
              "--report", str(self.report_path), *flags], stdout=self._log, stderr=subprocess.STDOUT)
 
     def stop(self) -> dict:
@@ -240,7 +239,7 @@ def test_pbts_servo_over_egm_from_the_command_line(tmp_path, capsys):
 def test_a_second_sender_faults_the_run_unanswered(tmp_path, datagram):
     """Once the robot has spoken, a datagram from any other address (an EgmRobot message with the
     robot's joints, or garbage) faults the link: nothing more goes to the robot, nothing to the intruder."""
-    from pbts_drake.hardware.egm_protocol import RobotMessage, encode_robot
+    from pbts_drake.abb.egm_protocol import RobotMessage, encode_robot
 
     port = free_udp_port()
     scenario = egm_scenario(port, 12)

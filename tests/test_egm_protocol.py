@@ -9,12 +9,20 @@ import time
 import numpy as np
 import pytest
 
-from pbts_drake.hardware import egm_pb2
-from pbts_drake.hardware.egm_emulator import EgmEmulator
-from pbts_drake.hardware.egm_protocol import (
-    EgmProtocolError, EgmSocket, RobotMessage, SensorMessage, decode_robot, decode_sensor, encode_robot,
-    encode_sensor, seq_diff)
-from pbts_drake.hardware.rapid_emulator import Irb120Model
+from pbts_drake.abb import egm_pb2
+from pbts_drake.abb.egm_emulator import EgmEmulator
+from pbts_drake.abb.egm_protocol import (
+    EgmProtocolError,
+    EgmSocket,
+    RobotMessage,
+    SensorMessage,
+    decode_robot,
+    decode_sensor,
+    encode_robot,
+    encode_sensor,
+    seq_diff,
+)
+from pbts_drake.station.make_station import Irb120ModelOf
 
 pytestmark = pytest.mark.network
 
@@ -116,7 +124,7 @@ LISTEN_DEADLINE_S = 30.0
 
 @pytest.fixture(scope="module")
 def model():
-    return Irb120Model.FromStation()
+    return Irb120ModelOf()
 
 
 def _listen(sensor, reply=None, *, count=None, until=None):

@@ -13,7 +13,7 @@ import threading
 
 import pytest
 
-from pbts_drake.hardware import emulator_cli
+from pbts_drake.apps import emulator_cli
 
 pytestmark = pytest.mark.network
 
@@ -29,7 +29,7 @@ COMMANDS = {
 
 def _start_and_stop_at_ready(args):
     """Starts ``pbts ARGS``, sends SIGTERM as soon as the ready line is read; (status, stderr)."""
-    process = subprocess.Popen([sys.executable, "-m", "pbts_drake.cli", *args], stdout=subprocess.DEVNULL,
+    process = subprocess.Popen([sys.executable, "-m", "pbts_drake.apps.cli", *args], stdout=subprocess.DEVNULL,
                                stderr=subprocess.PIPE, text=True)
     lines = []
     try:

@@ -2,7 +2,7 @@
 
 import json
 
-from pbts_drake.cli import main
+from pbts_drake.apps.cli import main
 
 
 def test_evaluate_collects_fresh_data_and_writes_metrics(tiny_model, tmp_path, capsys):

@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
-from pbts_drake.cli import main
-from pbts_drake.experiments.paper import EXPERIMENTS, ExperimentSettings, RunExperiments
-from pbts_drake.experiments.report import WriteReport
+from pbts_drake.apps.cli import main
+from pbts_drake.apps.paper import EXPERIMENTS, ExperimentSettings, RunExperiments
+from pbts_drake.apps.report import WriteReport
 
 
 @pytest.fixture(scope="module")

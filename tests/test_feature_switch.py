@@ -9,18 +9,16 @@ import numpy as np
 import pytest
 import torch
 from pydrake.math import RigidTransform
-from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import ConstantVectorSource
 
-from pbts_drake.experiments.plots import ReadTrajectory
-from pbts_drake.experiments.servo import RunServo
-from pbts_drake.features import FeatureConfig, resolve_feature
-from pbts_drake.learning.edge_detector import load_edge_detector, train_edge_detector
-from pbts_drake.paths import models_dir, scenarios_file
-from pbts_drake.pose import to_transform
-from pbts_drake.scenario import EXPLORE_REFERENCE, FeatureSwitchConfig, LoadScenario
-from pbts_drake.systems.feature_switch import FeatureSwitch
-from pbts_drake.systems.pbts_controller import PbtsController
+from pbts_drake.apps.plots import ReadTrajectory
+from pbts_drake.core.features import FeatureConfig, resolve_feature
+from pbts_drake.core.paths import models_dir, scenarios_file
+from pbts_drake.core.pose import to_transform
+from pbts_drake.posenet.edge_detector import load_edge_detector, train_edge_detector
+from pbts_drake.servo.feature_switch import FeatureSwitch
+from pbts_drake.servo.pbts_controller import PbtsController
+from pbts_drake.servo.run import RunServo
+from pbts_drake.servo.scenario import EXPLORE_REFERENCE, FeatureSwitchConfig, LoadScenario
 
 SURFACE, EDGE = resolve_feature("surface"), resolve_feature("edge")
 
@@ -135,7 +133,7 @@ def test_scenario_refuses_a_switch_it_cannot_run(change, message):
 @pytest.fixture(scope="module")
 def collections(tmp_path_factory):
     """Six fresh surface and six fresh edge samples, collected through the station."""
-    from pbts_drake.experiments.collect import Collect
+    from pbts_drake.apps.collect import Collect
 
     root = tmp_path_factory.mktemp("switch_data")
     for feature in ("surface", "edge"):
@@ -144,7 +142,7 @@ def collections(tmp_path_factory):
 
 
 def test_the_shipped_detector_tells_surface_from_edge(collections):
-    from pbts_drake.learning.dataset import load_dataset
+    from pbts_drake.posenet.dataset import load_dataset
 
     detector = load_edge_detector(models_dir() / "edge_detector")
     for feature, edge in (("surface", False), ("edge", True)):
@@ -184,21 +182,21 @@ def test_train_a_detector_on_tiny_collections(collections, tmp_path):
 
 def test_cli_switch_to_edge(tmp_path):
     out = tmp_path / "run"
-    result = subprocess.run([sys.executable, "-m", "pbts_drake.cli", "servo", "--scenario-name", "disk",
+    result = subprocess.run([sys.executable, "-m", "pbts_drake.apps.cli", "servo", "--scenario-name", "disk",
                              "--feature", "surface", "--switch-to", "edge", "--start", "350,0,197,0,0,0",
                              "--steps", "70", "--out", str(out)], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["switch"]["step"] is not None
     assert summary["reference"] == [0, 1, -3, 0, 0, 0]  # the edge's, traced after the switch
-    bad = subprocess.run([sys.executable, "-m", "pbts_drake.cli", "servo", "--edge-detector", str(tmp_path),
+    bad = subprocess.run([sys.executable, "-m", "pbts_drake.apps.cli", "servo", "--edge-detector", str(tmp_path),
                           "--steps", "2", "--out", str(tmp_path / "bad")], capture_output=True, text=True)
     assert bad.returncode != 0 and "--switch-to" in bad.stderr
     assert EXPLORE_REFERENCE[0] > 0 and FeatureSwitchConfig().to.name == "edge"
 
 
 def test_explore_then_trace_experiment_quick(tmp_path):
-    from pbts_drake.experiments.paper import EXPERIMENTS, ExperimentSettings, RunExperiments
+    from pbts_drake.apps.paper import EXPERIMENTS, ExperimentSettings, RunExperiments
 
     assert EXPERIMENTS["explore-then-trace"].beyond_paper
     results = RunExperiments(["explore-then-trace"], ExperimentSettings(tmp_path, quick=True, estimator="oracle"))

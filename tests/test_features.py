@@ -1,9 +1,9 @@
-"""Tests for pbts_drake.features: the paper's controller table and scenario overrides."""
+"""Tests for pbts_drake.core.features: the paper's controller table and scenario overrides."""
 
 import numpy as np
 import pytest
 
-from pbts_drake.features import PAPER_FEATURES, Feature, FeatureConfig, resolve_feature
+from pbts_drake.core.features import PAPER_FEATURES, Feature, FeatureConfig, resolve_feature
 
 # The paper's Table "Pose-based servo control parameters", typed in again here (mm, mm, mm; deg).
 TABLE = {

@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 import torch
 
-from pbts_drake.cli import main
-from pbts_drake.learning.dataset import load_dataset, split
-from pbts_drake.learning.model import WeightedLoss
-from pbts_drake.learning.predictor import PosePredictor
-from pbts_drake.learning.train import FINE_TUNE_LR_FACTOR, fine_tuning_config, load_initial_model
+from pbts_drake.apps.cli import main
+from pbts_drake.posenet.dataset import load_dataset, split
+from pbts_drake.posenet.model import WeightedLoss
+from pbts_drake.posenet.predictor import PosePredictor
+from pbts_drake.posenet.train import FINE_TUNE_LR_FACTOR, fine_tuning_config, load_initial_model
 
 pytestmark = pytest.mark.training
 
@@ -27,7 +27,7 @@ N_TRAIN, N_VAL = 38, 10
 
 
 def _collect(feature, root, seed):
-    from pbts_drake.experiments.collect import Collect
+    from pbts_drake.apps.collect import Collect
 
     Collect(feature, N, seed, root, progress=False)
     return root
@@ -56,7 +56,7 @@ def _state(model_dir):
 
 
 def _sensor_config():
-    from pbts_drake.sensor import config
+    from pbts_drake.tactip import config
 
     return (getattr(config, "SimTactip", None) or config.TactipSensorConfig)()  # (the name of either version)
 
@@ -111,7 +111,7 @@ def test_fine_tuning_starts_from_the_initial_model_and_records_it(fine_tuned, su
 def test_fine_tuned_model_loads_in_the_predictor_and_the_estimator(fine_tuned, surface_dir):
     from pydrake.systems.sensors import ImageGrey8U
 
-    from pbts_drake.systems.pose_estimator import PoseEstimator
+    from pbts_drake.servo.pose_estimator import PoseEstimator
 
     _, out = fine_tuned
     data = load_dataset(surface_dir)

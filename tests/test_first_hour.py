@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from pbts_drake.cli import build_parser, main
-from pbts_drake.paths import ResolveNetworkFolder, models_dir, sdf_dir
+from pbts_drake.apps.cli import build_parser, main
+from pbts_drake.core.paths import ResolveNetworkFolder, models_dir, sdf_dir
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -45,7 +45,7 @@ REFUSED_EARLY = [
 @pytest.mark.parametrize("argv, needle", REFUSED_EARLY, ids=[" ".join(a) for a, _ in REFUSED_EARLY])
 def test_bad_arguments_are_refused_before_the_heavy_imports(tmp_path, argv, needle):
     """Refused with exit 2, the problem named, and neither Drake nor torch loaded to find it out."""
-    script = ("import sys; from pbts_drake.cli import main; code = main(sys.argv[1:]); "
+    script = ("import sys; from pbts_drake.apps.cli import main; code = main(sys.argv[1:]); "
               "heavy = [m for m in ('pydrake', 'torch', 'cv2') if m in sys.modules]; "
               "print('HEAVY', heavy); sys.exit(code)")
     result = subprocess.run([sys.executable, "-c", script, *argv], cwd=tmp_path, capture_output=True, text=True)
@@ -57,7 +57,7 @@ def test_bad_arguments_are_refused_before_the_heavy_imports(tmp_path, argv, need
 
 def test_an_earlier_run_is_refused_before_the_heavy_imports(tmp_path):
     (tmp_path / "summary.json").write_text("{}")
-    script = ("import sys; from pbts_drake.cli import main; code = main(sys.argv[1:]); "
+    script = ("import sys; from pbts_drake.apps.cli import main; code = main(sys.argv[1:]); "
               "assert 'pydrake' not in sys.modules; sys.exit(code)")
     result = subprocess.run([sys.executable, "-c", script, "servo", "--out", str(tmp_path)], capture_output=True,
                             text=True)
@@ -115,7 +115,7 @@ def test_networks_by_folder_name_and_package(tmp_path, monkeypatch):
 
 
 def test_a_scenario_file_s_paths_are_relative_to_it(tmp_path, monkeypatch):
-    from pbts_drake.scenario import LoadScenario
+    from pbts_drake.servo.scenario import LoadScenario
 
     folder = tmp_path / "lab" / "scenarios"
     folder.mkdir(parents=True)
@@ -130,8 +130,8 @@ def test_a_scenario_file_s_paths_are_relative_to_it(tmp_path, monkeypatch):
 
 
 def test_velocity_control_slides_the_discrete_run_s_path():
-    from pbts_drake.paths import scenarios_file
-    from pbts_drake.scenario import DiscreteSlideSpeed, LoadScenario, WithVelocityControl
+    from pbts_drake.core.paths import scenarios_file
+    from pbts_drake.servo.scenario import DiscreteSlideSpeed, LoadScenario, WithVelocityControl
 
     sphere = LoadScenario(filename=scenarios_file(), scenario_name="sphere")
     assert DiscreteSlideSpeed(sphere.experiment) == pytest.approx(10.0)  # 1 mm a 0.1 s step
@@ -151,9 +151,9 @@ def test_small_data_trains_with_the_defaults(tmp_path, capsys):
 
 
 def test_the_servo_bar_counts_every_step(tmp_path, capsys):
-    from pbts_drake.experiments.servo import RunServo
-    from pbts_drake.paths import scenarios_file
-    from pbts_drake.scenario import LoadScenario
+    from pbts_drake.core.paths import scenarios_file
+    from pbts_drake.servo.run import RunServo
+    from pbts_drake.servo.scenario import LoadScenario
 
     scenario = LoadScenario(filename=scenarios_file(), scenario_name="sphere")
     scenario.experiment.steps = 4

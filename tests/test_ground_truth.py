@@ -6,13 +6,12 @@ from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
 from pydrake.systems.framework import DiagramBuilder
-
-from pbts_drake.ground_truth import EdgeGroundTruth, NoGroundTruth, SurfaceGroundTruth
-from pbts_drake.paths import add_package
-from pbts_drake.pose import from_transform, to_transform
-from pbts_drake.systems.contact_frame_ground_truth import ContactFrameGroundTruth, IsDefined
-
 from unshipped_objects import write_trefoil
+
+from pbts_drake.core.contact_frame_ground_truth import ContactFrameGroundTruth, IsDefined
+from pbts_drake.core.ground_truth import EdgeGroundTruth, NoGroundTruth, SurfaceGroundTruth
+from pbts_drake.core.paths import add_package
+from pbts_drake.core.pose import from_transform, to_transform
 
 _KEEP_ALIVE = []
 

@@ -1,5 +1,5 @@
 """The ground truth at corners: the nearest feature's frame, NaN and a flag only where it is truly
-undefined, and never what stops a servo run (pbts_drake/ground_truth.py)."""
+undefined, and never what stops a servo run (pbts_drake/core/ground_truth.py)."""
 
 import importlib.util
 import sys
@@ -10,18 +10,17 @@ import numpy as np
 import pytest
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.analysis import Simulator
-
-from pbts_drake.experiments.plots import ReadTrajectory
-from pbts_drake.experiments.servo import RunServo
-from pbts_drake.features import resolve_feature
-from pbts_drake.ground_truth import EdgeGroundTruth
-from pbts_drake.pose import from_transform, to_transform
-from pbts_drake.scenario import LoadScenario
-from pbts_drake.systems.contact_frame_ground_truth import ContactFrameGroundTruth, IsDefined, UndefinedTransform
-from pbts_drake.systems.oracle_estimator import OracleEstimator
-
 from test_object_library import _scene as object_scene
 from unshipped_objects import write_extruded_mesh
+
+from pbts_drake.apps.plots import ReadTrajectory
+from pbts_drake.core.contact_frame_ground_truth import ContactFrameGroundTruth, IsDefined, UndefinedTransform
+from pbts_drake.core.features import resolve_feature
+from pbts_drake.core.ground_truth import EdgeGroundTruth
+from pbts_drake.core.pose import from_transform, to_transform
+from pbts_drake.servo.oracle_estimator import OracleEstimator
+from pbts_drake.servo.run import RunServo
+from pbts_drake.servo.scenario import LoadScenario
 
 REPO = Path(__file__).resolve().parents[1]
 OBJECTS_YAML = Path(str(files("pbts_drake.scenarios"))) / "objects.yaml"

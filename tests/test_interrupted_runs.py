@@ -19,11 +19,12 @@ from pathlib import Path
 
 import pytest
 
-from pbts_drake.cli import main
-from pbts_drake.hardware.rapid_emulator import RapidEmulator
-from pbts_drake.hardware.rapid_protocol import Command
+from pbts_drake.abb.rapid_emulator import RapidEmulator
+from pbts_drake.abb.rapid_protocol import Command
+from pbts_drake.apps.cli import main
+from pbts_drake.station.make_station import Irb120ModelOf
 
-SERVO = [sys.executable, "-m", "pbts_drake.cli", "servo"]
+SERVO = [sys.executable, "-m", "pbts_drake.apps.cli", "servo"]
 
 
 def _rows(path: Path) -> list[dict]:
@@ -67,7 +68,7 @@ def test_a_signal_stops_a_simulated_run_at_a_step_and_keeps_every_step(tmp_path,
 @pytest.mark.slow
 @pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_a_signal_stops_a_run_over_rapid_with_no_further_move(tmp_path, sig, code):
-    with RapidEmulator("127.0.0.1", 0, time_scale=0.0) as server:
+    with RapidEmulator("127.0.0.1", 0, time_scale=0.0, model=Irb120ModelOf()) as server:
         host, port = server.address
         out = tmp_path / "run"
         result = _start_and_signal(["--robot", f"rapid://{host}:{port}", "--steps", "2000"], out, sig)
@@ -98,7 +99,7 @@ def test_a_killed_run_keeps_the_rows_it_flushed(tmp_path):
 def test_an_unwritable_output_is_found_before_the_arm_moves(tmp_path, capsys):
     out = tmp_path / "run"
     (out / "trajectory.csv").mkdir(parents=True)
-    with RapidEmulator("127.0.0.1", 0, time_scale=0.0) as server:
+    with RapidEmulator("127.0.0.1", 0, time_scale=0.0, model=Irb120ModelOf()) as server:
         host, port = server.address
         code = main(["servo", "--robot", f"rapid://{host}:{port}", "--steps", "5", "--out", str(out)])
         connections = server.connections
@@ -138,7 +139,7 @@ def test_outputs_are_not_written_through_symbolic_links(tmp_path, capsys):
 
 def test_an_interrupted_collection_exits_with_the_signal_and_resumes(tmp_path):
     out = tmp_path / "data"
-    command = [sys.executable, "-m", "pbts_drake.cli", "collect", "--feature", "surface", "--samples", "400",
+    command = [sys.executable, "-m", "pbts_drake.apps.cli", "collect", "--feature", "surface", "--samples", "400",
                "--seed", "3", "--out", str(out)]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
@@ -157,7 +158,7 @@ def test_an_interrupted_collection_exits_with_the_signal_and_resumes(tmp_path):
 
 # --- parallel collection: Ctrl-C and dead workers; training: Ctrl-C --------------------------------------------
 
-COLLECT = [sys.executable, "-m", "pbts_drake.cli", "collect", "--feature", "surface", "--seed", "3", "--workers", "2"]
+COLLECT = [sys.executable, "-m", "pbts_drake.apps.cli", "collect", "--feature", "surface", "--seed", "3", "--workers", "2"]
 
 
 def _wait_for(condition, process, what: str, timeout_s: float = 120.0) -> None:
@@ -195,7 +196,7 @@ def _importing_drake(workers: list) -> bool:
 
 def _check_kept_and_resume(out: Path) -> None:
     """The rows kept are whole samples 0..n-1, and the same collection resumes from them."""
-    from pbts_drake.experiments.collect import Collect
+    from pbts_drake.apps.collect import Collect
 
     kept = _rows(out / "labels.csv")
     assert [int(r["index"]) for r in kept] == list(range(len(kept)))
@@ -270,9 +271,10 @@ def test_a_killed_worker_ends_the_collection_by_name_and_keeps_the_samples(tmp_p
 
 @pytest.mark.timeout(300)
 def test_a_worker_that_raises_ends_the_collection_with_its_error():
-    from pbts_drake.experiments.collect import CollectionStation, CollectJob
-    from pbts_drake.experiments.collect_workers import TakeSamples, WorkerFailed
     from pydrake.common.yaml import yaml_dump_typed
+
+    from pbts_drake.apps.collect import CollectionStation, CollectJob
+    from pbts_drake.apps.collect_workers import TakeSamples, WorkerFailed
 
     station = yaml_dump_typed(CollectionStation("edge"))
     broken = CollectJob("edge", 0, True, "not a station: [", None)
@@ -287,11 +289,11 @@ def test_a_worker_that_raises_ends_the_collection_with_its_error():
 def test_ctrl_c_during_training_writes_the_best_model_so_far(tmp_path):
     from test_learning import write_dataset
 
-    from pbts_drake.learning.predictor import PosePredictor
+    from pbts_drake.posenet.predictor import PosePredictor
 
     data, out, log = tmp_path / "data", tmp_path / "model", tmp_path / "stderr.txt"
     write_dataset(data, n=30, seed=3)
-    command = [sys.executable, "-m", "pbts_drake.cli", "train", "--data", str(data), "--out", str(out),
+    command = [sys.executable, "-m", "pbts_drake.apps.cli", "train", "--data", str(data), "--out", str(out),
                "--n-train", "20", "--n-val", "10", "--epochs", "100000", "--set", "patience=100000",
                "--set", "conv_layers=3", "--set", "filters=4", "--set", "dense_units=8"]
     with open(log, "w") as stderr:
@@ -323,9 +325,9 @@ def test_a_stop_request_ends_library_training_after_the_batch(tmp_path):
 
     from test_learning import write_dataset
 
-    from pbts_drake.learning.dataset import load_dataset, split
-    from pbts_drake.learning.model import preset
-    from pbts_drake.learning.train import train
+    from pbts_drake.posenet.dataset import load_dataset, split
+    from pbts_drake.posenet.model import preset
+    from pbts_drake.posenet.train import train
 
     write_dataset(tmp_path / "data", n=30, seed=3)
     train_set, val_set = split(load_dataset(tmp_path / "data"), 20, 10, seed=0)

@@ -13,21 +13,32 @@ import pytest
 from drake import lcmt_drake_signal, lcmt_iiwa_command, lcmt_iiwa_status, lcmt_image
 from pydrake.common.value import AbstractValue
 from pydrake.lcm import DrakeLcm, Subscriber
-from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantValueSource
 from pydrake.systems.sensors import ImageGrey8U
 
-from pbts_drake.hardware.lcm_driver import (
-    COMMAND_CHANNEL, IMAGE_CHANNEL, POSE_COORDS, STATUS_CHANNEL, X_BS_COMMAND_CHANNEL, X_FS_ESTIMATED_CHANNEL,
-    AddTactipLcmPublishers, CommandRefusedError, DecodeCommand, DecodeImageMessage, DecodePoseSignal,
-    DecodeStatus, Irb120LcmArm, Irb120LcmEmulator, MakeCommandMessage,
+from pbts_drake.core.kinematics import UnreachablePoseError
+from pbts_drake.core.pose import to_transform
+from pbts_drake.servo.scenario import Scenario
+from pbts_drake.station.lcm_driver import (
+    COMMAND_CHANNEL,
+    IMAGE_CHANNEL,
+    POSE_COORDS,
+    STATUS_CHANNEL,
+    X_BS_COMMAND_CHANNEL,
+    X_FS_ESTIMATED_CHANNEL,
+    AddTactipLcmPublishers,
+    CommandRefusedError,
+    DecodeCommand,
+    DecodeImageMessage,
+    DecodePoseSignal,
+    DecodeStatus,
+    Irb120LcmArm,
+    Irb120LcmEmulator,
+    MakeCommandMessage,
 )
-from pbts_drake.kinematics import UnreachablePoseError
-from pbts_drake.pose import to_transform
-from pbts_drake.scenario import Scenario
-from pbts_drake.station import MakeKinematics, SolveStartConfiguration
+from pbts_drake.station.make_station import MakeKinematics, SolveStartConfiguration
 
 pytestmark = pytest.mark.network
 
@@ -298,11 +309,11 @@ def test_udpm_bus_with_lcm_logger(kinematics, q_start, tmp_path):
 
 def test_lcm_station_exports_the_sim_ports():
     from pydrake.lcm import DrakeLcmParams
-
-    from pbts_drake.scenario import Irb120LcmDriver, Scenario
-    from pbts_drake.station import MakeStation
-
     from test_station import EXPORTED_INPUTS, EXPORTED_OUTPUTS, _ports
+
+    from pbts_drake.servo.scenario import Scenario
+    from pbts_drake.station.config import Irb120LcmDriver
+    from pbts_drake.station.make_station import MakeStation
 
     scenario = Scenario()
     scenario.station.driver = Irb120LcmDriver()
@@ -315,9 +326,9 @@ def test_servo_publishes_image_estimate_and_command_on_lcm(tmp_path):
     from pydrake.lcm import DrakeLcm
     from pydrake.systems.analysis import Simulator
 
-    from pbts_drake.paths import scenarios_file
-    from pbts_drake.experiments.servo import BuildServoDiagram
-    from pbts_drake.scenario import LoadScenario
+    from pbts_drake.core.paths import scenarios_file
+    from pbts_drake.servo.run import BuildServoDiagram
+    from pbts_drake.servo.scenario import LoadScenario
 
     scenario = LoadScenario(filename=scenarios_file(), scenario_name="sphere")
     scenario.experiment.lcm_url = "memq://"

@@ -6,11 +6,10 @@ comments; see the README's PoseNet results)."""
 import numpy as np
 import pytest
 
-from pbts_drake.paths import scenarios_file
-from pbts_drake.experiments.plots import ReadTrajectory
-from pbts_drake.experiments.servo import RunServo
-from pbts_drake.paths import models_dir
-from pbts_drake.scenario import LoadScenario
+from pbts_drake.apps.plots import ReadTrajectory
+from pbts_drake.core.paths import models_dir, scenarios_file
+from pbts_drake.servo.run import RunServo
+from pbts_drake.servo.scenario import LoadScenario
 
 SETTLE = 10
 
@@ -30,7 +29,7 @@ def test_shipped_models_exist_with_metrics():
     test-time mirroring), and meets the paper's MAE in every component."""
     import json
 
-    from pbts_drake.learning.predictor import PosePredictor
+    from pbts_drake.posenet.predictor import PosePredictor
 
     for feature in ("surface", "edge"):
         folder = models_dir() / feature
@@ -68,8 +67,8 @@ def test_learned_loop_goes_round_the_disk(tmp_path):
 def test_the_loop_alone_runs_without_ground_truth_or_recorder():
     from pydrake.systems.analysis import Simulator
 
-    from pbts_drake.experiments.servo import BuildServoDiagram
-    from pbts_drake.pose import transform_to_vector
+    from pbts_drake.core.pose import transform_to_vector
+    from pbts_drake.servo.run import BuildServoDiagram
 
     scenario = _scenario("sphere", steps=5)
     servo = BuildServoDiagram(scenario, record=False)
@@ -86,7 +85,7 @@ def test_the_loop_alone_runs_without_ground_truth_or_recorder():
 
 
 def test_the_oracle_loop_needs_the_ground_truth():
-    from pbts_drake.experiments.servo import BuildServoDiagram
+    from pbts_drake.servo.run import BuildServoDiagram
 
     scenario = _scenario("sphere", steps=5)
     scenario.experiment.estimator = "oracle"

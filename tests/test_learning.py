@@ -1,4 +1,4 @@
-"""Tests for pbts_drake.learning (plain torch): dataset format, PoseNet, training, loading, search.
+"""Tests for pbts_drake.posenet (plain torch): dataset format, PoseNet, training, loading, search.
 
 The data are synthetic, written in the exact folder format of ``pbts collect``: a white disc
 whose centre encodes (alpha, beta) and whose radius encodes z, a mapping a small CNN learns in a
@@ -15,12 +15,12 @@ import numpy as np
 import pytest
 import torch
 
-from pbts_drake.learning import COMPONENTS, PREDICTED_COMPONENTS
-from pbts_drake.learning.dataset import LABELS_HEADER, LabelScaler, image_filename, load_dataset, split
-from pbts_drake.learning.evaluate import PAPER_MAE, evaluate, format_comparison
-from pbts_drake.learning.model import CPU_DEFAULT, PAPER, PoseNet, PoseNetConfig, preset
-from pbts_drake.learning.predictor import PosePredictor
-from pbts_drake.learning.train import train
+from pbts_drake.posenet import COMPONENTS, PREDICTED_COMPONENTS
+from pbts_drake.posenet.dataset import LABELS_HEADER, LabelScaler, image_filename, load_dataset, split
+from pbts_drake.posenet.evaluate import PAPER_MAE, evaluate, format_comparison
+from pbts_drake.posenet.model import CPU_DEFAULT, PAPER, PoseNet, PoseNetConfig, preset
+from pbts_drake.posenet.predictor import PosePredictor
+from pbts_drake.posenet.train import train
 
 pytestmark = pytest.mark.training
 
@@ -330,7 +330,7 @@ def test_coord_channels_tell_the_network_where_it_looks(surface_data, tmp_path):
 def test_precision_is_float32_unless_bfloat16_is_asked_for():
     """No precision is chosen from the CPU's flags: the presets train in float32, and "auto" is
     refused by name."""
-    from pbts_drake.learning.model import CPU_DEFAULT, PAPER
+    from pbts_drake.posenet.model import CPU_DEFAULT, PAPER
 
     assert all(c.precision == "float32" for preset in (CPU_DEFAULT, PAPER) for c in preset.values())
     with pytest.raises(ValueError, match="precision"):
@@ -401,7 +401,7 @@ def test_predictor_reproduces_the_trained_model(trained):
 
 def test_mirror_averaged_prediction_is_equivariant(trained):
     """Averaged over the mirrors, a mirrored image gets exactly the mirrored pose."""
-    from pbts_drake.learning.augment import MIRROR_X, MIRROR_Y
+    from pbts_drake.posenet.augment import MIRROR_X, MIRROR_Y
 
     out, _, _, val_set = trained
     plain, averaged = PosePredictor(out), PosePredictor(out, mirror_average=True)
@@ -422,7 +422,7 @@ def test_mirror_averaged_prediction_is_equivariant(trained):
 def test_mirror_pair_averages_the_image_and_its_half_turn(trained):
     """``mirror_average="pair"``: the image and its mirror through both surface mirrors (its 180
     degree rotation), so a rotated image gets exactly the rotated pose; anything else is refused."""
-    from pbts_drake.learning.augment import MIRROR_X, MIRROR_Y
+    from pbts_drake.posenet.augment import MIRROR_X, MIRROR_Y
 
     out, _, _, val_set = trained
     plain, pair = PosePredictor(out), PosePredictor(out, mirror_average="pair")
@@ -513,7 +513,7 @@ def test_evaluate_writes_metrics(trained, tmp_path):
 
 def test_search_is_resumable(surface_data, tmp_path):
     optuna = pytest.importorskip("optuna")
-    from pbts_drake.learning.search import search
+    from pbts_drake.posenet.search import search
 
     train_set, val_set = split(surface_data, 48, 32, seed=0)
     base = TINY.replace(max_epochs=2, filters=4, dense_units=16)
@@ -533,7 +533,7 @@ def test_search_is_resumable(surface_data, tmp_path):
 
 
 def test_cli_train(surface_dir, tmp_path, capsys):
-    from pbts_drake.learning.cli import main
+    from pbts_drake.apps.learning_cli import main
 
     out = tmp_path / "cli_model"
     status = main(["train", "--data", str(surface_dir), "--out", str(out), "--n-train", "40", "--n-val", "20",
@@ -551,8 +551,8 @@ def test_cli_train_on_data_without_skin_state_drops_the_presets_skin_outputs(tmp
     """The default edge preset learns the skin's shear and twist as auxiliary outputs; data
     without them (no friction limits recorded, as a real sensor's) trains without, with a note,
     and asking for them there is refused."""
-    from pbts_drake.learning.cli import main
-    from pbts_drake.learning.model import preset
+    from pbts_drake.apps.learning_cli import main
+    from pbts_drake.posenet.model import preset
 
     assert preset("cpu", "edge").skin_aux_weight > 0
     root = tmp_path / "edge"
@@ -569,8 +569,8 @@ def test_cli_train_on_data_without_skin_state_drops_the_presets_skin_outputs(tmp
 
 
 def test_learning_does_not_import_drake():
-    code = ("import sys; import pbts_drake.learning.cli, pbts_drake.learning.train, pbts_drake.learning.predictor, "
-            "pbts_drake.learning.evaluate, pbts_drake.learning.search, pbts_drake.learning.dataset; "
+    code = ("import sys; import pbts_drake.apps.learning_cli, pbts_drake.posenet.train, pbts_drake.posenet.predictor, "
+            "pbts_drake.posenet.evaluate, pbts_drake.posenet.search, pbts_drake.posenet.dataset; "
             "assert not [m for m in sys.modules if m.startswith('pydrake')], 'pydrake imported'")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
 
@@ -588,7 +588,7 @@ def test_predictor_gives_the_networks_outputs_for_binary_and_grey_images(trained
 
 
 def test_skin_targets_are_the_displacement_clipped_at_the_friction_limits():
-    from pbts_drake.learning.dataset import TactileDataset
+    from pbts_drake.posenet.dataset import TactileDataset
 
     meta = {"feature": "edge", "components": list(PREDICTED_COMPONENTS["edge"]), "label_ranges": RANGES["edge"],
             "image_size": SIZE, "sensor": {"shear_limit_per_depth": 0.35, "torsion_limit_deg_per_depth": 1.5}}
@@ -609,7 +609,7 @@ def test_skin_targets_are_the_displacement_clipped_at_the_friction_limits():
 
 
 def test_mirrors_give_the_skin_outputs_the_signs_of_x_y_and_gamma():
-    from pbts_drake.learning.augment import MirrorAugmentation
+    from pbts_drake.posenet.augment import MirrorAugmentation
 
     components = PREDICTED_COMPONENTS["edge"]
     augment = MirrorAugmentation("edge", components, np.zeros(len(components)), sign_like=("x", "y", "gamma"))

@@ -14,11 +14,11 @@ from pathlib import Path
 
 import pytest
 import torch
-
-from pbts_drake.cli import main
-from pbts_drake.learning.model import CPU_DEFAULT, PoseNetConfig
-from pbts_drake.learning.predictor import PosePredictor
 from test_learning import write_dataset
+
+from pbts_drake.apps.cli import main
+from pbts_drake.posenet.model import CPU_DEFAULT, PoseNetConfig
+from pbts_drake.posenet.predictor import PosePredictor
 
 pytestmark = pytest.mark.training
 
@@ -104,7 +104,7 @@ def test_set_is_read_as_the_fields_type_and_checked(item, message, data_dir, tmp
 
 
 def test_set_reads_each_kind_of_field():
-    from pbts_drake.learning.cli import _parse_set
+    from pbts_drake.apps.learning_cli import _parse_set
 
     assert _parse_set(["filters=16,32,64", "max_train_time_s=none", "cosine_anneal=true", "seed=7",
                        'loss_weights={"x": 2}', "learning_rate=3e-4", "activation=elu"]) == {

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from pbts_drake.scenario import ObjectSpec
-from pbts_drake.sensor.markers import MarkerDetectionConfig, detect_markers
-from pbts_drake.sensor.rig import TactipRig, poses
+from pbts_drake.station.config import ObjectSpec
+from pbts_drake.station.tactip_rig import TactipRig, poses
+from pbts_drake.tactip.markers import MarkerDetectionConfig, detect_markers
 
 DISK = ObjectSpec("package://pbts_drake/objects/disk.sdf", [0, 0, 0, 0, 0, 0])  # top face at z = 0, radius 55 mm
 #: A real TacTip camera frame (640x480 grey) to check the detection on, if the environment names one.

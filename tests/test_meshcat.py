@@ -11,11 +11,11 @@ import pytest
 from pydrake.geometry import Cylinder, Sphere
 from pydrake.systems.analysis import Simulator
 
-from pbts_drake.paths import scenarios_file
-from pbts_drake.experiments.servo import BuildServoDiagram
-from pbts_drake.scenario import LoadScenario
-from pbts_drake.station import MakeMeshcat, ObjectGeometryIds
-from pbts_drake.systems.servo_visualizer import ServoVisualizer
+from pbts_drake.core.paths import scenarios_file
+from pbts_drake.servo.run import BuildServoDiagram
+from pbts_drake.servo.scenario import LoadScenario
+from pbts_drake.servo.servo_visualizer import ServoVisualizer
+from pbts_drake.station.make_station import MakeMeshcat, ObjectGeometryIds
 
 pytestmark = pytest.mark.network
 
@@ -145,10 +145,10 @@ def test_edge_triads(meshcat):
 
 
 def test_triads_every_n_steps(meshcat):
-    from pydrake.systems.framework import DiagramBuilder
-    from pydrake.systems.primitives import ConstantValueSource
     from pydrake.common.value import AbstractValue
     from pydrake.math import RigidTransform
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import ConstantValueSource
 
     meshcat.Delete()
     builder = DiagramBuilder()

@@ -13,14 +13,21 @@ from pydrake.geometry import Role
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.analysis import Simulator
 
-from pbts_drake.experiments.plots import ReadTrajectory
-from pbts_drake.experiments.servo import RunServo
-from pbts_drake.hardware.rapid_emulator import RapidEmulator
-from pbts_drake.paths import scenarios_file
-from pbts_drake.pose import from_transform, to_transform
-from pbts_drake.scenario import Irb120RapidDriver, LoadScenario, SensorMount, StationConfig
-from pbts_drake.sensor.config import TactipCamera
-from pbts_drake.station import TRUE_POSE_PORT, EvaluationSensorPose, MakeStation, StationDriver
+from pbts_drake.abb.rapid_emulator import RapidEmulator
+from pbts_drake.apps.plots import ReadTrajectory
+from pbts_drake.core.paths import scenarios_file
+from pbts_drake.core.pose import from_transform, to_transform
+from pbts_drake.servo.run import RunServo
+from pbts_drake.servo.scenario import LoadScenario
+from pbts_drake.station.config import Irb120RapidDriver, SensorMount, StationConfig
+from pbts_drake.station.make_station import (
+    TRUE_POSE_PORT,
+    EvaluationSensorPose,
+    Irb120ModelOf,
+    MakeStation,
+    StationDriver,
+)
+from pbts_drake.tactip.config import TactipCamera
 
 MOUNTING_ERROR = [0.0, 0.0, 0.0, 1.5, 0.0, 0.0]  # a 1.5 deg tilt of the sensor on the flange
 SETTLING_STEPS = 20
@@ -136,7 +143,7 @@ def test_a_real_rig_is_evaluated_on_the_arms_measured_pose(tmp_path):
 def test_the_rapid_driver_sets_the_calibrated_tcp_not_the_mounting_error():
     offset = [0.0, 5.0, 0.0, 2.0, 0.0, 0.0]
     calibration = [1.0, -2.0, 0.5, 0.0, -1.0, 3.0]
-    with RapidEmulator("127.0.0.1", 0, time_scale=0.0) as emulator:
+    with RapidEmulator("127.0.0.1", 0, time_scale=0.0, model=Irb120ModelOf()) as emulator:
         host, port = emulator.address
         config = StationConfig(mount=SensorMount(mounting_offset=offset, tcp_calibration=calibration),
                                driver=Irb120RapidDriver(host=host, port=port))

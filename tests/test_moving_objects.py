@@ -2,15 +2,16 @@
 
 import numpy as np
 import pytest
-
-from pbts_drake.experiments.plots import ReadTrajectory
-from pbts_drake.experiments.servo import RunServo
-from pbts_drake.paths import scenarios_file
-from pbts_drake.scenario import ConstantTwist, LoadScenario, Turntable
-from pbts_drake.station import MakeStation, ObjectGeometryIds
-from pbts_drake.pose import to_transform
 from pydrake.common.eigen_geometry import AngleAxis
 from pydrake.math import RigidTransform, RotationMatrix
+
+from pbts_drake.apps.plots import ReadTrajectory
+from pbts_drake.core.paths import scenarios_file
+from pbts_drake.core.pose import to_transform
+from pbts_drake.servo.run import RunServo
+from pbts_drake.servo.scenario import LoadScenario
+from pbts_drake.station.config import ConstantTwist, Turntable
+from pbts_drake.station.make_station import MakeStation, ObjectGeometryIds
 
 YAML = """
 turning_disk:
@@ -76,7 +77,7 @@ def test_the_servo_follows_the_rim_of_a_turning_disk(tmp_path, resting):
 
 
 def test_the_moving_disk_experiment_runs_a_static_and_a_turning_disk(tmp_path):
-    from pbts_drake.experiments.paper import EXPERIMENTS, ExperimentSettings, RunExperiments
+    from pbts_drake.apps.paper import EXPERIMENTS, ExperimentSettings, RunExperiments
 
     assert EXPERIMENTS["moving-disk"].beyond_paper
     results = RunExperiments(["moving-disk"], ExperimentSettings(tmp_path, quick=True, estimator="oracle"))["moving-disk"]

@@ -1,6 +1,5 @@
 """The notebooks run end to end (in their short mode)."""
 
-import os
 from pathlib import Path
 
 import nbformat

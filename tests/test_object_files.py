@@ -7,14 +7,13 @@ import numpy as np
 import pytest
 from pydrake.multibody.parsing import PackageMap, Parser
 from pydrake.multibody.plant import MultibodyPlant
-
-from pbts_drake import object_files
-from pbts_drake.cli import main
-from pbts_drake.object_files import CheckModelFile, ObjectFileError, ReadMesh
-from pbts_drake.paths import AddModelsFrom, resolve_model_file, sdf_dir
-from pbts_drake.scenario import LoadScenario
-
 from unshipped_objects import write_trefoil
+
+from pbts_drake.apps.cli import main
+from pbts_drake.core import object_files
+from pbts_drake.core.object_files import CheckModelFile, ObjectFileError, ReadMesh
+from pbts_drake.core.paths import AddModelsFrom, resolve_model_file, sdf_dir
+from pbts_drake.servo.scenario import LoadScenario
 
 SHIPPED = sorted(p.name for p in (sdf_dir() / "objects").glob("*.sdf"))
 # A 40 mm cube centred on its origin: 8 corners, 12 outward triangles.
@@ -167,7 +166,7 @@ def test_a_mesh_file_over_the_byte_limit_is_refused_before_it_is_read(tmp_path, 
 def test_a_large_mesh_is_logged_as_it_starts_loading(tmp_path, monkeypatch, caplog):
     sdf = object_with_mesh(tmp_path, "large")
     monkeypatch.setattr(object_files, "LARGE_MESH_BYTES", 10)
-    with caplog.at_level(logging.INFO, logger="pbts_drake.object_files"):
+    with caplog.at_level(logging.INFO, logger="pbts_drake.core.object_files"):
         CheckModelFile(str(sdf))
     assert any("large mesh" in r.getMessage() and "large.obj" in r.getMessage() and r.levelno == logging.INFO
                for r in caplog.records)

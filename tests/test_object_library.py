@@ -17,10 +17,10 @@ from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
 from pydrake.systems.framework import DiagramBuilder
 from scipy.spatial import ConvexHull
 
-from pbts_drake.experiments.plots import ReadTrajectory
-from pbts_drake.experiments.servo import RunServo
-from pbts_drake.paths import add_package
-from pbts_drake.scenario import LoadScenario
+from pbts_drake.apps.plots import ReadTrajectory
+from pbts_drake.core.paths import add_package
+from pbts_drake.servo.run import RunServo
+from pbts_drake.servo.scenario import LoadScenario
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "scripts" / "make_objects.py"

@@ -15,11 +15,18 @@ import sys
 
 import pytest
 
-from pbts_drake.cli import main
-from pbts_drake.hardware import egm_cli
-from pbts_drake.outputs import (
-    DiskWriteError, LineWriter, OpenNew, OutputExistsError, ReplaceFile, RewriteInPlace, WriteResultFile)
-from pbts_drake.systems.trajectory_recorder import TRAJECTORY_COLUMNS
+from pbts_drake.apps import egm_cli
+from pbts_drake.apps.cli import main
+from pbts_drake.core.outputs import (
+    DiskWriteError,
+    LineWriter,
+    OpenNew,
+    OutputExistsError,
+    ReplaceFile,
+    RewriteInPlace,
+    WriteResultFile,
+)
+from pbts_drake.servo.trajectory_recorder import TRAJECTORY_COLUMNS
 
 
 @pytest.fixture
@@ -64,9 +71,9 @@ def test_a_results_file_replaces_a_plain_file_and_a_link_only_when_asked(tmp_pat
 def test_a_search_refuses_a_link_at_its_best_parameters_before_any_trial(tmp_path, victim):
     import torch
 
-    from pbts_drake.learning.dataset import TactileDataset
-    from pbts_drake.learning.model import CPU_DEFAULT
-    from pbts_drake.learning.search import BEST_PARAMS_FILE, search
+    from pbts_drake.posenet.dataset import TactileDataset
+    from pbts_drake.posenet.model import CPU_DEFAULT
+    from pbts_drake.posenet.search import BEST_PARAMS_FILE, search
 
     data = TactileDataset(images=torch.zeros((2, 1, 128, 128), dtype=torch.uint8), poses=torch.zeros((2, 6)),
                           displacements=torch.zeros((2, 6)), indices=torch.arange(2), meta={"feature": "surface", "components": ["z", "alpha", "beta"],
@@ -84,7 +91,7 @@ def _run_servo_with_file_size_limit(out, limit_bytes, steps=40):
     def limit():
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
 
-    return subprocess.run([sys.executable, "-m", "pbts_drake.cli", "servo", "--estimator", "oracle", "--steps",
+    return subprocess.run([sys.executable, "-m", "pbts_drake.apps.cli", "servo", "--estimator", "oracle", "--steps",
                            str(steps), "--out", str(out)], preexec_fn=limit, capture_output=True, text=True,
                           timeout=600)
 
@@ -114,9 +121,9 @@ def test_a_disk_full_before_the_run_names_the_summary_and_moves_nothing(tmp_path
 
 
 def test_a_summary_the_disk_cannot_take_is_rewritten_in_place_never_left_running(tmp_path, monkeypatch):
-    from pbts_drake.experiments import servo
-    from pbts_drake.paths import scenarios_file
-    from pbts_drake.scenario import LoadScenario
+    from pbts_drake.core.paths import scenarios_file
+    from pbts_drake.servo import run as servo
+    from pbts_drake.servo.scenario import LoadScenario
 
     write = servo.WriteAtomically
     writes = []

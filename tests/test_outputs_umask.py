@@ -1,12 +1,12 @@
 """Output files follow the user's umask: mode 0666 & ~umask, as a plain ``open(path, "w")`` gives,
-however they are written (pbts_drake/outputs.py), the atomic writes' temporary files included."""
+however they are written (pbts_drake/core/outputs.py), the atomic writes' temporary files included."""
 
 import os
 import stat
 
 import pytest
 
-from pbts_drake.outputs import OpenForAppend, OpenNew, PrepareRunFolder, ReplaceFile, WriteAtomically
+from pbts_drake.core.outputs import OpenForAppend, OpenNew, PrepareRunFolder, ReplaceFile, WriteAtomically
 
 
 @pytest.fixture(params=[0o022, 0o002, 0o077], ids=lambda mask: f"umask{mask:03o}")
@@ -23,7 +23,7 @@ def _mode(path):
 
 
 def _write_each_way(folder):
-    """The files each writer of pbts_drake.outputs makes in ``folder``, by name."""
+    """The files each writer of pbts_drake.core.outputs makes in ``folder``, by name."""
     with OpenNew(folder / "new.csv") as f:
         f.write("a,b\n")
     with OpenNew(folder / "new.bin", binary=True) as f:

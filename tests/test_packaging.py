@@ -19,7 +19,7 @@ SHIPPED = [
     "pbts_drake/sdf/objects/sphere.sdf",
     "pbts_drake/sdf/objects/disk.sdf",
     "pbts_drake/scenarios/paper.yaml",
-    "pbts_drake/cli.py",
+    "pbts_drake/apps/cli.py",
 ]
 
 
@@ -56,13 +56,13 @@ def test_wheel_contents(wheel):
     # Every module of the package ships (a sub-package missing from pyproject.toml would not).
     for source in (REPO / "pbts_drake").rglob("*.py"):
         assert source.relative_to(REPO).as_posix() in names, source
-    assert "pbts=pbts_drake.cli:main" in lines
+    assert "pbts=pbts_drake.apps.cli:main" in lines
 
 
 CHECK_INSTALLED = textwrap.dedent("""\
     import sys
     from pathlib import Path
-    import pbts_drake, pbts_drake.paths as paths
+    import pbts_drake, pbts_drake.core.paths as paths
     from pydrake.multibody.parsing import Parser
     from pydrake.multibody.plant import MultibodyPlant
 
@@ -81,9 +81,9 @@ CHECK_INSTALLED = textwrap.dedent("""\
     plant.Finalize()
     assert plant.num_positions(arm) == 6, plant.num_positions(arm)  # the six revolute joints
     assert plant.HasBodyNamed("tactip_body", tactip)
-    from pbts_drake.paths import scenarios_file
+    from pbts_drake.core.paths import scenarios_file
     assert scenarios_file().resolve().is_relative_to(site)
-    from pbts_drake.scenario import LoadScenario
+    from pbts_drake.servo.scenario import LoadScenario
     LoadScenario(filename=scenarios_file(), scenario_name="disk")
     print("OK", sdf)
 """)

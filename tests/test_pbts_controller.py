@@ -16,9 +16,9 @@ from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 from scipy.spatial.transform import Rotation
 
-from pbts_drake.features import FeatureConfig, resolve_feature
-from pbts_drake.pose import from_transform, to_transform
-from pbts_drake.systems.pbts_controller import PbtsController
+from pbts_drake.core.features import FeatureConfig, resolve_feature
+from pbts_drake.core.pose import from_transform, to_transform
+from pbts_drake.servo.pbts_controller import PbtsController
 
 MM = 1e-3
 DEG = np.pi / 180

@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from pbts_drake.cli import main
+from pbts_drake.apps.cli import main
 
 
 @pytest.mark.parametrize("argv, words", [

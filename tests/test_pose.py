@@ -1,4 +1,4 @@
-"""Tests for pbts_drake.pose: the paper 6-vector <-> RigidTransform conversion and pose algebra.
+"""Tests for pbts_drake.core.pose: the paper 6-vector <-> RigidTransform conversion and pose algebra.
 
 Every expected value is computed independently of Drake, with scipy rotations and plain 4x4
 homogeneous matrices (mm -> m, deg -> rad by hand), so a convention slip in the library shows up.
@@ -9,7 +9,7 @@ import pytest
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from scipy.spatial.transform import Rotation
 
-from pbts_drake.pose import (
+from pbts_drake.core.pose import (
     COLUMN_SUFFIXES,
     COMPONENTS,
     as_pose6,

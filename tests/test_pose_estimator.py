@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from pydrake.systems.sensors import ImageGrey8U
 
-from pbts_drake.sensor.config import SimTactip
-from pbts_drake.systems.pose_estimator import NoContactError, PoseEstimator
+from pbts_drake.servo.pose_estimator import NoContactError, PoseEstimator
+from pbts_drake.tactip.config import SimTactip
 
 
 def _image(array):

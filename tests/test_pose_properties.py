@@ -1,4 +1,4 @@
-"""Property-based tests of the pose algebra in pbts_drake.pose (hypothesis).
+"""Property-based tests of the pose algebra in pbts_drake.core.pose (hypothesis).
 
 Poses are compared as transforms (rotation matrices and translations), not as Euler angles, so that
 equal rotations written with different angles compare equal. Random poses keep |beta| below 85 deg,
@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pydrake.math import RigidTransform
 
-from pbts_drake.pose import (
+from pbts_drake.core.pose import (
     COMPONENTS,
     as_pose6,
     compose,

@@ -9,21 +9,28 @@ guarantee, never an upper bound (how busy the machine is is for ``pbts bench``).
 import math
 import signal
 import socket
+import struct
 import subprocess
 import sys
-import struct
 import threading
 import time
 
 import numpy as np
 import pytest
 
-from pbts_drake.hardware import rapid_cli
-from pbts_drake.scenario import Scenario
-from pbts_drake.hardware.rapid_emulator import FAULTS, Irb120Model, RapidEmulator
-from pbts_drake.hardware.rapid_protocol import (
-    RapidClient, RapidCommandError, RapidConnectionError, RapidFaultedError, RapidTimeoutError,
-    matrix_to_pose7, pose7_to_matrix)
+from pbts_drake.abb.rapid_emulator import FAULTS, RapidEmulator
+from pbts_drake.abb.rapid_protocol import (
+    RapidClient,
+    RapidCommandError,
+    RapidConnectionError,
+    RapidFaultedError,
+    RapidTimeoutError,
+    matrix_to_pose7,
+    pose7_to_matrix,
+)
+from pbts_drake.apps import rapid_cli
+from pbts_drake.servo.scenario import Scenario
+from pbts_drake.station.make_station import Irb120ModelOf
 
 pytestmark = pytest.mark.network
 
@@ -34,7 +41,7 @@ START_APEX = tuple(Scenario().station.start_pose[:3])  # the default scenario's 
 
 @pytest.fixture(scope="module")
 def model():
-    return Irb120Model.FromStation()
+    return Irb120ModelOf()
 
 
 @pytest.fixture
@@ -397,7 +404,7 @@ def test_cli_serves_until_interrupted(caplog):
 
 def test_the_command_stops_on_sigterm():
     """``pbts rapid-emulator`` in its own process ends cleanly (status 0) on SIGTERM, as on Ctrl-C."""
-    process = subprocess.Popen([sys.executable, "-m", "pbts_drake.cli", "rapid-emulator", "--port", "0"],
+    process = subprocess.Popen([sys.executable, "-m", "pbts_drake.apps.cli", "rapid-emulator", "--port", "0"],
                                stderr=subprocess.PIPE, text=True)
     try:
         for line in process.stderr:

@@ -27,10 +27,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pbts_drake.hardware import rapid_protocol as rp
-from pbts_drake.hardware.rapid_protocol import (
-    ACK_SIZE, COMMANDS, Command, RapidClient, RapidCommandError, RapidConnectionError, RapidError,
-    RapidProtocolError, RapidTimeoutError)
+from pbts_drake.abb import rapid_protocol as rp
+from pbts_drake.abb.rapid_protocol import (
+    ACK_SIZE,
+    COMMANDS,
+    Command,
+    RapidClient,
+    RapidCommandError,
+    RapidConnectionError,
+    RapidError,
+    RapidProtocolError,
+    RapidTimeoutError,
+)
 
 pytestmark = pytest.mark.network
 

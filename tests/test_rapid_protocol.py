@@ -19,10 +19,15 @@ import time
 import numpy as np
 import pytest
 
-from pbts_drake.hardware import rapid_protocol as rp
-from pbts_drake.hardware.rapid_protocol import (
-    RapidClient, RapidCommandError, RapidConnectionError, RapidFaultedError, RapidProtocolError,
-    RapidTimeoutError)
+from pbts_drake.abb import rapid_protocol as rp
+from pbts_drake.abb.rapid_protocol import (
+    RapidClient,
+    RapidCommandError,
+    RapidConnectionError,
+    RapidFaultedError,
+    RapidProtocolError,
+    RapidTimeoutError,
+)
 
 pytestmark = pytest.mark.network
 
@@ -148,7 +153,7 @@ def test_quaternion_helpers_wxyz():
 
 
 def test_protocol_module_does_not_import_drake():
-    code = ("import sys, pbts_drake.hardware.rapid_protocol; "
+    code = ("import sys, pbts_drake.abb.rapid_protocol; "
             "bad = [m for m in sys.modules if m.startswith(('pydrake', 'drake'))]; "
             "assert not bad, bad")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)

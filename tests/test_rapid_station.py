@@ -4,24 +4,24 @@ import struct
 
 import numpy as np
 import pytest
-
-from pbts_drake.cli import main
-from pbts_drake.paths import scenarios_file
-from pbts_drake.experiments.plots import ReadTrajectory
-from pbts_drake.experiments.servo import RunServo
-from pbts_drake.hardware.rapid_emulator import RapidEmulator
-from pbts_drake.hardware.rapid_protocol import Command
-from pbts_drake.scenario import Irb120RapidDriver, LoadScenario
-from pbts_drake.station import MakeStation
-
 from test_station import EXPORTED_INPUTS, EXPORTED_OUTPUTS, _ports
+
+from pbts_drake.abb.rapid_emulator import RapidEmulator
+from pbts_drake.abb.rapid_protocol import Command
+from pbts_drake.apps.cli import main
+from pbts_drake.apps.plots import ReadTrajectory
+from pbts_drake.core.paths import scenarios_file
+from pbts_drake.servo.run import RunServo
+from pbts_drake.servo.scenario import LoadScenario
+from pbts_drake.station.config import Irb120RapidDriver
+from pbts_drake.station.make_station import Irb120ModelOf, MakeStation
 
 pytestmark = pytest.mark.network
 
 
 @pytest.fixture
 def emulator():
-    server = RapidEmulator("127.0.0.1", 0, time_scale=0.0)
+    server = RapidEmulator("127.0.0.1", 0, time_scale=0.0, model=Irb120ModelOf())
     server.start()
     yield server
     server.stop()
@@ -73,7 +73,8 @@ def test_each_fault_stops_the_run_and_keeps_the_trajectory(emulator, tmp_path, f
     scenario.station.driver.move_timeout_sec = 1.0
 
     def arm_fault_after_moves(n):
-        import threading, time
+        import threading
+        import time
 
         def watch():
             deadline = time.monotonic() + 30

@@ -8,16 +8,16 @@ import cv2
 import numpy as np
 import pytest
 
-from pbts_drake.cli import main
-from pbts_drake.experiments.collect import SamplePoses
-from pbts_drake.experiments.plots import ReadTrajectory
-from pbts_drake.hardware.rapid_emulator import RapidEmulator
-from pbts_drake.hardware.rapid_protocol import Command, decode_reply
-from pbts_drake.paths import models_dir
-from pbts_drake.pose import from_transform, to_transform
-from pbts_drake.scenario import ObjectSpec, StationConfig
-from pbts_drake.sensor.rig import TactipRig
-from pbts_drake.station import MakeKinematics
+from pbts_drake.abb.rapid_emulator import RapidEmulator
+from pbts_drake.abb.rapid_protocol import Command, decode_reply
+from pbts_drake.apps.cli import main
+from pbts_drake.apps.collect import SamplePoses
+from pbts_drake.apps.plots import ReadTrajectory
+from pbts_drake.core.paths import models_dir
+from pbts_drake.core.pose import from_transform, to_transform
+from pbts_drake.station.config import ObjectSpec, StationConfig
+from pbts_drake.station.make_station import Irb120ModelOf, MakeKinematics
+from pbts_drake.station.tactip_rig import TactipRig
 
 pytestmark = pytest.mark.network
 
@@ -115,8 +115,8 @@ def test_collect_on_the_real_rig_labels_the_measured_pose(rig, emulator, tmp_pat
         measured = [float(row[f"bs_{c}"]) for c in ("x_mm", "y_mm", "z_mm", "alpha_deg", "beta_deg", "gamma_deg")]
         np.testing.assert_allclose(measured, from_transform(X_BS), atol=0.01)
     # The images are the video's frames after the rest frame, processed as the camera does.
-    from pbts_drake.sensor.config import ImageProcessingConfig
-    from pbts_drake.sensor.image_processing import process_frame
+    from pbts_drake.tactip.config import ImageProcessingConfig
+    from pbts_drake.tactip.image_processing import process_frame
     for k in range(4):
         image = cv2.imread(str(out / f"images/{k:06d}.png"), cv2.IMREAD_GRAYSCALE)
         np.testing.assert_array_equal(image, process_frame(frames[k + 1], ImageProcessingConfig()))
@@ -129,7 +129,7 @@ def test_collect_on_the_real_rig_resumes_after_the_camera_is_lost(rig, tmp_path)
     rest = write_video(tmp_path / "rest.avi", frames[:1] + frames[4:])
     for name, videos in (("uninterrupted", [whole]), ("resumed", [first, rest])):
         for video, expected_rc in zip(videos, [2, 0] if len(videos) == 2 else [0]):
-            with RapidEmulator("127.0.0.1", 0, time_scale=0.0) as server:
+            with RapidEmulator("127.0.0.1", 0, time_scale=0.0, model=Irb120ModelOf()) as server:
                 host, port = server.address
                 rc = main(["collect", "--robot", f"rapid://{host}:{port}", "--camera", str(video), *COLLECT,
                            "--samples", "6", "--out", str(tmp_path / name)])

@@ -11,10 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from pbts_drake.cli import _meshcat, main
-from pbts_drake.experiments.collect import Collect, CollectionStation
-from pbts_drake.outputs import OpenNew, OutputExistsError, PrepareRunFolder, WriteAtomically
-from pbts_drake.station import MakeMeshcat
+from pbts_drake.apps.cli import _meshcat, main
+from pbts_drake.apps.collect import Collect, CollectionStation
+from pbts_drake.core.outputs import OpenNew, OutputExistsError, PrepareRunFolder, WriteAtomically
+from pbts_drake.station.make_station import MakeMeshcat
 
 
 def _listening_addresses(pids=("self",), udp=False) -> dict[str, str]:
@@ -83,7 +83,7 @@ def test_a_local_ray_cluster_listens_on_loopback_only(tmp_path, monkeypatch):
     agents, the actors) is on loopback."""
     if importlib.util.find_spec("ray") is None:  # (not imported: --ray local keeps Ray on loopback before it is)
         pytest.skip("Ray is not installed (pip install 'pbts-drake[ray]')")
-    from pbts_drake.experiments import collect
+    from pbts_drake.apps import collect
 
     seen = {}
     write = collect._write
@@ -105,10 +105,10 @@ def test_a_local_ray_cluster_listens_on_loopback_only(tmp_path, monkeypatch):
 
 def test_the_egm_driver_binds_loopback_only_by_default(tmp_path):
     from pydrake.systems.analysis import Simulator
-
-    from pbts_drake.experiments.servo import BuildServoDiagram
-    from pbts_drake.station import StationDriver
     from test_egm_driver import EmulatorProcess, egm_scenario, free_udp_port
+
+    from pbts_drake.servo.run import BuildServoDiagram
+    from pbts_drake.station.make_station import StationDriver
 
     port = free_udp_port()
     with EmulatorProcess(port, tmp_path) as emulator:
@@ -133,7 +133,7 @@ def test_the_command_line_meshcat_is_loopback_unless_asked(caplog):
 
 
 def test_a_far_slide_is_refused_before_it_renders(tmp_path, capsys, monkeypatch):
-    from pbts_drake.sensor.rig import TactipRig
+    from pbts_drake.station.tactip_rig import TactipRig
 
     frames = []
     render_frame = TactipRig.frame
@@ -184,7 +184,7 @@ def test_outputs_refuse_links_and_earlier_files(tmp_path):
 
 
 def test_a_pose_that_starts_with_a_minus_sign_is_read_as_a_pose(tmp_path):
-    from pbts_drake.cli import _attach_pose_values
+    from pbts_drake.apps.cli import _attach_pose_values
 
     argv = ["servo", "--reference", "-1,0,-3,0,0,0", "--steps", "2", "--out", str(tmp_path / "run")]
     assert _attach_pose_values(argv)[1] == "--reference=-1,0,-3,0,0,0"
@@ -201,7 +201,7 @@ def test_an_lcm_url_drake_cannot_open_is_refused_before_the_run(tmp_path, capsys
 def test_training_into_a_folder_with_a_model_is_refused_before_it_starts(tmp_path, capsys):
     import shutil
 
-    from pbts_drake.paths import models_dir
+    from pbts_drake.core.paths import models_dir
 
     model = tmp_path / "model"
     shutil.copytree(models_dir() / "surface", model)
@@ -215,14 +215,15 @@ def test_a_nan_reply_mid_run_ends_the_servo_run_by_name_and_keeps_its_steps(tmp_
     import json
     import threading
 
-    from pbts_drake.hardware.rapid_emulator import RapidEmulator
-    from pbts_drake.hardware.rapid_protocol import Command
+    from pbts_drake.abb.rapid_emulator import RapidEmulator
+    from pbts_drake.abb.rapid_protocol import Command
+    from pbts_drake.station.make_station import Irb120ModelOf
 
     def moves(server) -> int:
         return [int.from_bytes(r[:2], "big") for r in list(server.wire_log)].count(Command.MOVE_LINEAR)
 
     out = tmp_path / "run"
-    with RapidEmulator("127.0.0.1", 0, time_scale=0.0) as server:
+    with RapidEmulator("127.0.0.1", 0, time_scale=0.0, model=Irb120ModelOf()) as server:
         host, port = server.address
 
         def inject_after_five_moves():

@@ -10,10 +10,10 @@ from pathlib import Path
 
 import pytest
 
-from pbts_drake.paths import scenarios_file
-from pbts_drake.experiments.replay import ReplayLog
-from pbts_drake.experiments.servo import RunServo
-from pbts_drake.scenario import LoadScenario
+from pbts_drake.apps.replay import ReplayLog
+from pbts_drake.core.paths import scenarios_file
+from pbts_drake.servo.run import RunServo
+from pbts_drake.servo.scenario import LoadScenario
 
 UDPM = "udpm://239.255.76.67:7667?ttl=0"
 

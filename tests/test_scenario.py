@@ -1,4 +1,4 @@
-"""Tests for pbts_drake.scenario: typed scenarios loaded with yaml_load_typed, and their validation."""
+"""Tests for pbts_drake.servo.scenario: typed scenarios loaded with yaml_load_typed, and their validation."""
 
 import dataclasses
 import re
@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pbts_drake.features import FeatureConfig, resolve_feature
-from pbts_drake.scenario import Irb120SimDriver, LoadScenario, ObjectSpec, Scenario, SensorMount, StationConfig, replace
+from pbts_drake.core.features import FeatureConfig, resolve_feature
+from pbts_drake.servo.scenario import LoadScenario, Scenario, replace
+from pbts_drake.station.config import Irb120SimDriver, ObjectSpec, SensorMount, StationConfig
 
 SDF_DIR = Path(str(files("pbts_drake.sdf")))
 PAPER_YAML = Path(str(files("pbts_drake.scenarios"))) / "paper.yaml"
@@ -278,8 +279,8 @@ def test_validate_returns_self():
     ("!Irb120LcmDriver {period_sec: 0.005}", "!TactipCamera {source: runs/video.avi}"),
 ])
 def test_driver_and_sensor_by_yaml_tag(driver, sensor):
-    from pbts_drake.scenario import Irb120LcmDriver, Irb120RapidDriver
-    from pbts_drake.sensor.config import SimTactip, TactipCamera
+    from pbts_drake.station.config import Irb120LcmDriver, Irb120RapidDriver
+    from pbts_drake.tactip.config import SimTactip, TactipCamera
 
     s = LoadScenario(data=f"station: {{driver: {driver}, sensor: {sensor}}}\nexperiment: {{estimator: posenet}}\n")
     assert type(s.station.driver).__name__ == driver.split()[0][1:]

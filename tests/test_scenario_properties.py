@@ -18,11 +18,18 @@ from pydrake.common.yaml import yaml_dump_typed
 from pydrake.lcm import DrakeLcmParams
 from pydrake.multibody.plant import MultibodyPlantConfig
 
-from pbts_drake.features import FeatureConfig
-from pbts_drake.paths import scenarios_file
-from pbts_drake.scenario import (Experiment, Irb120LcmDriver, Irb120RapidDriver, Irb120SimDriver, LoadScenario,
-                                 ObjectSpec, Scenario, SensorMount, StationConfig)
-from pbts_drake.sensor.config import SimTactip, TactipCamera
+from pbts_drake.core.features import FeatureConfig
+from pbts_drake.core.paths import scenarios_file
+from pbts_drake.servo.scenario import Experiment, LoadScenario, Scenario
+from pbts_drake.station.config import (
+    Irb120LcmDriver,
+    Irb120RapidDriver,
+    Irb120SimDriver,
+    ObjectSpec,
+    SensorMount,
+    StationConfig,
+)
+from pbts_drake.tactip.config import SimTactip, TactipCamera
 
 PROPERTIES = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 PREFIXES = ("scenario:", "malformed scenario")

@@ -7,10 +7,11 @@ from pydrake.lcm import DrakeLcmParams
 from pydrake.multibody.parsing import PackageMap, Parser
 from pydrake.multibody.plant import MultibodyPlant
 
-from pbts_drake.paths import AddModelsFrom, resolve_model_file, sdf_dir
-from pbts_drake.scenario import (Irb120LcmDriver, Irb120RapidDriver, LoadScenario, ObjectSpec, Scenario, StationConfig,
-                                 check_lcm_url)
-from pbts_drake.sensor.config import SimTactip, TactipCamera
+from pbts_drake.core.config_checks import check_lcm_url
+from pbts_drake.core.paths import AddModelsFrom, resolve_model_file, sdf_dir
+from pbts_drake.servo.scenario import LoadScenario, Scenario
+from pbts_drake.station.config import Irb120LcmDriver, Irb120RapidDriver, ObjectSpec, StationConfig
+from pbts_drake.tactip.config import SimTactip, TactipCamera
 
 ESCAPE = "package://pbts_drake/../../../etc/passwd"
 
@@ -81,7 +82,7 @@ def test_an_lcm_bus_may_take_drake_lcms_default_url():
 def test_a_package_uri_that_escapes_the_package_is_refused():
     message = refused(f"station: {{objects: [{{file: '{ESCAPE}'}}]}}")
     assert message.startswith("scenario: station.objects[0].file: ") and ESCAPE in message and "outside" in message
-    message = refused(f"station: {{mount: {{file: 'package://pbts_drake/../pyproject.toml'}}}}")
+    message = refused("station: {mount: {file: 'package://pbts_drake/../pyproject.toml'}}")
     assert message.startswith("scenario: station.mount.file: ") and "outside" in message
 
 
@@ -267,14 +268,14 @@ def test_a_mapping_with_keys_that_are_not_names_is_refused(text):
     ("station:\n  driver: !Irb120SimDriver {mode: kinematic, mode: dynamic}\n", "mode", 2),
 ])
 def test_a_key_given_twice_is_refused_by_line(text, key, line):
-    from pbts_drake.scenario import LoadScenario
+    from pbts_drake.servo.scenario import LoadScenario
 
     with pytest.raises(ValueError, match=rf"line {line}: the key '{key}' is given twice"):
         LoadScenario(data=text)
 
 
 def test_anchors_and_merge_keys_are_not_duplicates():
-    from pbts_drake.scenario import LoadScenario
+    from pbts_drake.servo.scenario import LoadScenario
 
     text = ("base: &base\n  experiment: {steps: 3, estimator: oracle}\n"
             "run:\n  <<: *base\n  station: {start_pose: [350, 0, 197, 0, 0, 0]}\n")

@@ -14,11 +14,11 @@ import time
 import numpy as np
 import pytest
 import torch
-
-from pbts_drake.learning.dataset import load_dataset, split
-from pbts_drake.learning.model import PoseNetConfig, preset
 from postgres_fixture import postgres  # noqa: F401  (the fixture)
 from test_learning import write_dataset
+
+from pbts_drake.posenet.dataset import load_dataset, split
+from pbts_drake.posenet.model import PoseNetConfig, preset
 
 optuna = pytest.importorskip("optuna")
 from optuna.trial import TrialState  # noqa: E402
@@ -52,7 +52,7 @@ def _params_key(params):
 
 @pytest.mark.slow
 def test_two_workers_find_the_best_of_one_worker(postgres, sets, tmp_path):  # noqa: F811
-    from pbts_drake.learning.search import SEARCH_SPACE, draw_params, search
+    from pbts_drake.posenet.search import SEARCH_SPACE, draw_params, search
 
     train_set, val_set = sets
     runs = {}
@@ -77,7 +77,7 @@ def test_two_workers_find_the_best_of_one_worker(postgres, sets, tmp_path):  # n
 
 @pytest.mark.slow
 def test_a_killed_worker_loses_no_trial(postgres, sets, tmp_path):  # noqa: F811
-    from pbts_drake.learning.search import SEARCH_SPACE, draw_params, open_storage, search
+    from pbts_drake.posenet.search import SEARCH_SPACE, draw_params, open_storage, search
 
     train_set, val_set = sets
     url = postgres.new_database("killed")
@@ -116,7 +116,7 @@ def test_a_killed_worker_loses_no_trial(postgres, sets, tmp_path):  # noqa: F811
 
 
 def test_pruning_prunes(postgres, sets, tmp_path):  # noqa: F811
-    from pbts_drake.learning.search import search
+    from pbts_drake.posenet.search import search
 
     train_set, val_set = sets
     url = postgres.new_database("pruning")
@@ -131,9 +131,9 @@ def test_pruning_prunes(postgres, sets, tmp_path):  # noqa: F811
 
 
 def test_cli_workers_and_export_best(postgres, data_dir, tmp_path, capsys):  # noqa: F811
-    from pbts_drake.cli import main
-    from pbts_drake.learning.predictor import PosePredictor
-    from pbts_drake.learning.model_folder import load_model
+    from pbts_drake.apps.cli import main
+    from pbts_drake.posenet.model_folder import load_model
+    from pbts_drake.posenet.predictor import PosePredictor
 
     url = postgres.new_database("cli")
     argv = ["search", "--data", str(data_dir), "--n-train", "20", "--n-val", "10", "--epochs", "1", "--quiet",
@@ -167,7 +167,7 @@ def test_cli_workers_and_export_best(postgres, data_dir, tmp_path, capsys):  # n
 
 
 def test_mixed_precision_is_float16_on_cuda_only():
-    from pbts_drake.learning.train import mixed_precision_dtype
+    from pbts_drake.posenet.train import mixed_precision_dtype
 
     cuda, cpu = torch.device("cuda"), torch.device("cpu")
     assert mixed_precision_dtype(TINY, cuda) == torch.float16
@@ -179,7 +179,7 @@ def test_mixed_precision_is_float16_on_cuda_only():
 
 
 def test_data_live_on_the_gpu_where_they_fit():
-    from pbts_drake.learning.train import data_on_device
+    from pbts_drake.posenet.train import data_on_device
 
     assert not data_on_device(10, torch.device("cpu"))
     assert data_on_device(100, torch.device("cuda"), free_bytes=1000)
@@ -187,7 +187,7 @@ def test_data_live_on_the_gpu_where_they_fit():
 
 
 def test_train_refuses_mixed_precision_on_the_cpu(sets, tmp_path):
-    from pbts_drake.learning.train import train
+    from pbts_drake.posenet.train import train
 
     with pytest.raises(ValueError, match="is for CUDA"):
         train(*sets, TINY, tmp_path / "m", progress=False, mixed_precision=True)
@@ -200,8 +200,8 @@ def test_the_mixed_precision_steps_run(sets, tmp_path):
     import math
     import warnings
 
-    from pbts_drake.learning import train as training
-    from pbts_drake.learning.model_folder import load_model
+    from pbts_drake.posenet import train as training
+    from pbts_drake.posenet.model_folder import load_model
 
     out = training.PrepareRunFolder(tmp_path / "m", training.MODEL_OUTPUTS)
     with warnings.catch_warnings():
@@ -223,7 +223,7 @@ def test_the_mixed_precision_steps_run(sets, tmp_path):
 def test_the_paper_preset_trains_where_the_hardware_is(cuda, argv, expected, data_dir, tmp_path, monkeypatch):
     import argparse
 
-    from pbts_drake.learning import cli
+    from pbts_drake.apps import learning_cli as cli
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: cuda)
     parser = argparse.ArgumentParser()
@@ -236,7 +236,7 @@ def test_the_paper_preset_trains_where_the_hardware_is(cuda, argv, expected, dat
 
 
 def test_a_database_that_is_not_there_is_named(postgres, data_dir, tmp_path, capsys):  # noqa: F811
-    from pbts_drake.cli import main
+    from pbts_drake.apps.cli import main
 
     url = postgres.url("no_such_db")
     status = main(["search", "--data", str(data_dir), "--n-train", "20", "--n-val", "10", "--quiet",

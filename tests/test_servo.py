@@ -1,18 +1,16 @@
 """Closed-loop oracle servo runs: the paper's sphere and disk experiments, and unshipped objects."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-from pbts_drake.experiments.plots import ReadTrajectory
-from pbts_drake.experiments.servo import RunServo
-from pbts_drake.features import FeatureConfig
-from pbts_drake.scenario import LoadScenario, ObjectSpec
-from pbts_drake.paths import scenarios_file
-
 from unshipped_objects import write_ellipsoid, write_trefoil
+
+from pbts_drake.apps.plots import ReadTrajectory
+from pbts_drake.core.paths import scenarios_file
+from pbts_drake.servo.run import RunServo
+from pbts_drake.servo.scenario import LoadScenario
+from pbts_drake.station.config import ObjectSpec
 
 SETTLE = 10
 

@@ -5,7 +5,7 @@ import json
 
 import numpy as np
 
-from pbts_drake.experiments.shear_study import ShearStudy
+from pbts_drake.apps.shear_study import ShearStudy
 
 
 def test_shear_study_trains_with_and_without_displacement(tmp_path):

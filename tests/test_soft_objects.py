@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 from pydrake.geometry import Role
 
-from pbts_drake.paths import sdf_dir
-from pbts_drake.pose import to_transform
-from pbts_drake.scenario import LoadScenario, ObjectSpec
-from pbts_drake.sensor.contact import HydroelasticModulus, ObjectModulus
-from pbts_drake.sensor.rig import TactipRig
-from pbts_drake.station import MakeStation, StationSensor
+from pbts_drake.core.paths import sdf_dir
+from pbts_drake.core.pose import to_transform
+from pbts_drake.servo.scenario import LoadScenario
+from pbts_drake.station.config import ObjectSpec
+from pbts_drake.station.make_station import MakeStation, StationSensor
+from pbts_drake.station.tactip_rig import TactipRig
+from pbts_drake.tactip.contact import HydroelasticModulus, ObjectModulus
 
 OBJECTS_YAML = Path(str(files("pbts_drake.scenarios"))) / "objects.yaml"
 

@@ -5,11 +5,11 @@ import pytest
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.analysis import Simulator
 
-from pbts_drake.kinematics import UnreachablePoseError
-from pbts_drake.pose import from_transform, to_transform
-from pbts_drake.scenario import Scenario
-from pbts_drake.station import MakeKinematics, MakeStation, ObjectGeometryIds, StationDriver
-from pbts_drake.systems.irb120_sim_driver import PATH_ORIENTATION_TOLERANCE_RAD, PATH_POSITION_TOLERANCE_M
+from pbts_drake.core.kinematics import UnreachablePoseError
+from pbts_drake.core.pose import from_transform, to_transform
+from pbts_drake.servo.scenario import Scenario
+from pbts_drake.station.irb120_sim_driver import PATH_ORIENTATION_TOLERANCE_RAD, PATH_POSITION_TOLERANCE_M
+from pbts_drake.station.make_station import MakeKinematics, MakeStation, ObjectGeometryIds, StationDriver
 
 EXPORTED_INPUTS = {"irb120.X_BS_command"}
 EXPORTED_OUTPUTS = {"irb120.X_BS_measured", "irb120.q_measured", "irb120.status",

@@ -9,25 +9,35 @@ station the same sensor ports.
 import cv2
 import numpy as np
 import pytest
-from pydrake.common.value import AbstractValue
 from pydrake.lcm import DrakeLcmParams
 from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import PortDataType
 from pydrake.systems.sensors import ImageGrey8U
-
-from pbts_drake.hardware.egm_emulator import EgmEmulator
-from pbts_drake.hardware.lcm_driver import Irb120LcmEmulator
-from pbts_drake.hardware.rapid_emulator import Irb120Model, RapidEmulator
-from pbts_drake.pose import from_transform, to_transform
-from pbts_drake.scenario import (
-    Irb120EgmDriver, Irb120LcmDriver, Irb120RapidDriver, Irb120SimDriver, ObjectSpec, StationConfig)
-from pbts_drake.sensor.config import TactipCamera
-from pbts_drake.sensor.rig import TactipRig
-from pbts_drake.station import SolveStartConfiguration, MakeStation, StationDriver, StationSensor
-from pbts_drake.systems.arm_driver import ARM_DRIVER_INPUT_PORTS, ARM_DRIVER_OUTPUT_PORTS, ArmStatus
-
 from test_egm_driver import free_udp_port
+
+from pbts_drake.abb.egm_emulator import EgmEmulator
+from pbts_drake.abb.rapid_emulator import RapidEmulator
+from pbts_drake.core.pose import from_transform, to_transform
+from pbts_drake.station.arm_driver import ARM_DRIVER_INPUT_PORTS, ARM_DRIVER_OUTPUT_PORTS, ArmStatus
+from pbts_drake.station.config import (
+    Irb120EgmDriver,
+    Irb120LcmDriver,
+    Irb120RapidDriver,
+    Irb120SimDriver,
+    ObjectSpec,
+    StationConfig,
+)
+from pbts_drake.station.lcm_driver import Irb120LcmEmulator
+from pbts_drake.station.make_station import (
+    Irb120ModelOf,
+    MakeStation,
+    SolveStartConfiguration,
+    StationDriver,
+    StationSensor,
+)
+from pbts_drake.station.tactip_rig import TactipRig
+from pbts_drake.tactip.config import TactipCamera
 
 DRIVERS = ["sim_kinematic", "sim_dynamic", "rapid", "lcm", "egm"]
 STATION_PORTS = ({"irb120.X_BS_command"},
@@ -52,7 +62,7 @@ class Rig:
         if driver == "sim_dynamic":
             self.config.driver = Irb120SimDriver(mode="dynamic")
         elif driver == "rapid":
-            self.rapid = RapidEmulator("127.0.0.1", 0, time_scale=0.0).start()
+            self.rapid = RapidEmulator("127.0.0.1", 0, time_scale=0.0, model=Irb120ModelOf()).start()
             host, port = self.rapid.address
             self.config.driver = Irb120RapidDriver(host=host, port=port, period_sec=PERIOD)
         elif driver == "lcm":
@@ -61,7 +71,7 @@ class Rig:
         elif driver == "egm":  # the robot streams from its own thread; generous timing for a loaded machine
             port = free_udp_port()
             self.config.driver = Irb120EgmDriver(port=port, receive_timeout_sec=2.0, max_delay_sec=1.0)
-            self.egm = EgmEmulator(("127.0.0.1", port), model=Irb120Model.FromStation()).start()
+            self.egm = EgmEmulator(("127.0.0.1", port), model=Irb120ModelOf()).start()
         self.station = MakeStation(self.config)
         self.driver = StationDriver(self.station)
         if driver == "lcm":  # the robot end, on the driver's own memq bus

@@ -4,14 +4,13 @@ import cv2
 import numpy as np
 import pytest
 from pydrake.math import RigidTransform, RotationMatrix
-
-from pbts_drake.pose import to_transform
-from pbts_drake.scenario import ObjectSpec
-from pbts_drake.sensor.config import SimTactip
-from pbts_drake.sensor.pins import pin_directions
-from pbts_drake.sensor.rig import TactipRig
-
 from unshipped_objects import write_trefoil
+
+from pbts_drake.core.pose import to_transform
+from pbts_drake.station.config import ObjectSpec
+from pbts_drake.station.tactip_rig import TactipRig
+from pbts_drake.tactip.config import SimTactip
+from pbts_drake.tactip.pins import pin_directions
 
 R = 0.02
 DISK = ObjectSpec("package://pbts_drake/objects/disk.sdf", [0, 0, 0, 0, 0, 0])  # top face at z = 0, r 55 mm
@@ -302,7 +301,7 @@ def test_frames_are_seeded():
 def test_the_sensor_sets_opencv_to_one_thread_unless_told_not_to():
     """The simulated TacTip's OpenCV calls are too small to split: it sets one worker thread
     (process-wide), and leaves the setting alone with opencv_threads=None."""
-    from pbts_drake.systems.tactip_sensor import TactipSensor
+    from pbts_drake.tactip.tactip_sensor import TactipSensor
 
     before = cv2.getNumThreads()
     try:

@@ -7,14 +7,13 @@ import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
 
-from pbts_drake.hardware import tactip_camera
-from pbts_drake.hardware.tactip_camera import TactipCameraSensor
-from pbts_drake.sensor.config import TactipCamera
-from pbts_drake.pose import to_transform
-from pbts_drake.scenario import ObjectSpec
-from pbts_drake.sensor.config import ImageProcessingConfig
-from pbts_drake.sensor.image_processing import process_frame
-from pbts_drake.sensor.rig import TactipRig
+from pbts_drake.core.pose import to_transform
+from pbts_drake.station.config import ObjectSpec
+from pbts_drake.station.tactip_rig import TactipRig
+from pbts_drake.tactip import tactip_camera
+from pbts_drake.tactip.config import ImageProcessingConfig, TactipCamera
+from pbts_drake.tactip.image_processing import process_frame
+from pbts_drake.tactip.tactip_camera import TactipCameraSensor
 
 DISK = ObjectSpec("package://pbts_drake/objects/disk.sdf", [0, 0, 0, 0, 0, 0])  # top face at z = 0
 DEPTHS_MM = [None, None, None, 1.5, 3.0, None]  # None: 30 mm above the disk (rest); else pressed this deep

@@ -6,16 +6,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pbts_drake.cli import main
-from pbts_drake.experiments.plots import ReadTrajectory
-from pbts_drake.experiments.servo import RunServo
-from pbts_drake.features import resolve_feature
-from pbts_drake.kinematics import UnreachablePoseError
-from pbts_drake.paths import scenarios_file
-from pbts_drake.pose import pose6_to_si, to_transform
-from pbts_drake.scenario import Irb120RapidDriver, LoadScenario, WithVelocityControl
-from pbts_drake.station import MakeKinematics, SolveStartConfiguration
-from pbts_drake.systems.pbts_velocity_controller import PbtsVelocityController, twist_in_sensor_frame
+from pbts_drake.apps.cli import main
+from pbts_drake.apps.plots import ReadTrajectory
+from pbts_drake.core.features import resolve_feature
+from pbts_drake.core.kinematics import UnreachablePoseError
+from pbts_drake.core.paths import scenarios_file
+from pbts_drake.core.pose import pose6_to_si, to_transform
+from pbts_drake.servo.pbts_velocity_controller import PbtsVelocityController, twist_in_sensor_frame
+from pbts_drake.servo.run import RunServo
+from pbts_drake.servo.scenario import LoadScenario, WithVelocityControl
+from pbts_drake.station.config import Irb120RapidDriver
+from pbts_drake.station.make_station import MakeKinematics, SolveStartConfiguration
 
 
 def velocity_scenario(name, speed=20.0, steps=60, estimator="oracle"):
@@ -126,7 +127,7 @@ def test_the_command_line_runs_velocity_control_and_refuses_a_speed_without_it(t
 
 
 def test_the_fastest_speed_within_the_discrete_loop_is_judged_on_depth_and_edge_position():
-    from pbts_drake.experiments.paper import FastestWithinDiscrete
+    from pbts_drake.apps.paper import FastestWithinDiscrete
 
     def run(name, speed, x, z, gamma, traced=True):
         return {"name": name, "traced": traced, "swept": None if speed is None else {"component": "speed", "value": speed},
@@ -139,7 +140,7 @@ def test_the_fastest_speed_within_the_discrete_loop_is_judged_on_depth_and_edge_
 
 
 def test_the_velocity_disk_experiment_compares_with_the_discrete_loop(tmp_path):
-    from pbts_drake.experiments.paper import EXPERIMENTS, ExperimentSettings, RunExperiments
+    from pbts_drake.apps.paper import EXPERIMENTS, ExperimentSettings, RunExperiments
 
     assert EXPERIMENTS["velocity-disk"].beyond_paper and not EXPERIMENTS["disk"].beyond_paper
     results = RunExperiments(["velocity-disk"], ExperimentSettings(tmp_path, quick=True, estimator="oracle"))["velocity-disk"]

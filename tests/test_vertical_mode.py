@@ -11,13 +11,13 @@ from pydrake.math import RigidTransform
 from scipy.spatial.transform import Rotation
 from test_pbts_controller import command, out6
 
-from pbts_drake.experiments.plots import ReadTrajectory
-from pbts_drake.experiments.servo import RunServo
-from pbts_drake.features import FeatureConfig, resolve_feature
-from pbts_drake.paths import scenarios_file
-from pbts_drake.pose import from_transform, to_transform
-from pbts_drake.scenario import LoadScenario
-from pbts_drake.systems.pbts_controller import PbtsController, project_to_vertical, tilt_from_vertical
+from pbts_drake.apps.plots import ReadTrajectory
+from pbts_drake.core.features import FeatureConfig, resolve_feature
+from pbts_drake.core.paths import scenarios_file
+from pbts_drake.core.pose import from_transform, to_transform
+from pbts_drake.servo.pbts_controller import PbtsController, project_to_vertical, tilt_from_vertical
+from pbts_drake.servo.run import RunServo
+from pbts_drake.servo.scenario import LoadScenario
 
 MM = 1e-3
 DEG = np.pi / 180

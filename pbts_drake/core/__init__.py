@@ -1,0 +1,1 @@
+"""Geometry, poses, kinematics, features, ground truth, files: what every layer uses."""

@@ -1,1 +1,0 @@
-"""Hardware interfaces: the ABB RAPID socket protocol (client and emulator), drivers and cameras."""

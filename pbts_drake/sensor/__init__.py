@@ -1,1 +1,0 @@
-"""The simulated BRL TacTip: pin layout, skin mechanics, camera rendering and image processing."""

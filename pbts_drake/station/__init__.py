@@ -1,0 +1,1 @@
+"""The station: its config, MakeStation and the arm drivers."""
