@@ -26,17 +26,17 @@ import torch
 torch.set_num_threads(1)
 import pbts_drake
 from pydrake.systems.analysis import Simulator
-from pbts_drake.servo.run import BuildServoDiagram
+from pbts_drake.servo.builder import BuildServoDiagram
 from pbts_drake.core.paths import scenarios_file
 from pbts_drake.servo.scenario import LoadScenario
 steps = int(sys.argv[1])
 result = {"package": pbts_drake.__file__}
 for name in ("sphere", "disk"):
     scenario = LoadScenario(filename=scenarios_file(), scenario_name=name)
-    scenario.experiment.estimator = "posenet"
-    scenario.experiment.record_contact_force = False
+    scenario.experiment.estimator = PoseNet()
+    scenario.experiment.recording.contact_force = False
     scenario.experiment.steps = steps + 12
-    period = scenario.experiment.control_period_sec
+    period = scenario.experiment.period_sec
     servo = BuildServoDiagram(scenario, record=False)
     simulator = Simulator(servo.diagram)
     simulator.Initialize()

@@ -23,8 +23,9 @@ from pbts_drake.apps.cli import main
 from pbts_drake.apps.plots import ReadTrajectory
 from pbts_drake.core.paths import scenarios_file
 from pbts_drake.core.pose import from_transform, to_transform
-from pbts_drake.servo.run import BuildServoDiagram, RunServo
-from pbts_drake.servo.scenario import LoadScenario, WithVelocityControl
+from pbts_drake.servo.builder import BuildServoDiagram
+from pbts_drake.servo.run import RunServo
+from pbts_drake.servo.scenario import LoadScenario, Oracle, WithVelocityControl
 from pbts_drake.station.arm_driver import ArmDriverError, ArmStatus
 from pbts_drake.station.config import CommandPeriod, Irb120EgmDriver, Irb120RapidDriver
 from pbts_drake.station.egm_driver import EgmDriverError
@@ -78,7 +79,7 @@ class EmulatorProcess:
 def egm_scenario(port, steps, **driver):
     scenario = LoadScenario(filename=scenarios_file(), scenario_name="sphere")
     scenario.experiment.steps = steps
-    scenario.experiment.estimator = "oracle"
+    scenario.experiment.estimator = Oracle()
     # Generous timing limits: a loaded 2-core machine holds processes up by tens of ms.
     scenario.station.driver = Irb120EgmDriver(port=port, max_delay_sec=0.25, **driver)
     return WithVelocityControl(scenario, speed_mm_s=20.0)
@@ -95,7 +96,7 @@ def test_the_egm_driver_is_a_scenario_tag_and_takes_velocity_control():
     scenario = LoadScenario(data="""
 station:
   driver: !Irb120EgmDriver {host: 127.0.0.1, port: 6511, period_sec: 0.008, max_lost_cycles: 3}
-experiment: {control: velocity}
+experiment: {controller: !VelocityPi {}}
 """)
     driver = scenario.station.driver
     assert isinstance(driver, Irb120EgmDriver) and (driver.port, driver.max_lost_cycles) == (6511, 3)
@@ -196,12 +197,13 @@ def test_each_link_fault_ends_the_run_by_name_and_nothing_more_is_sent(tmp_path,
             with pytest.raises(EgmDriverError, match=words):
                 simulator.Initialize()
                 for k in range(1, scenario.experiment.steps):
-                    simulator.AdvanceTo(k * scenario.experiment.control_period_sec)
+                    simulator.AdvanceTo(k * scenario.experiment.period_sec)
             assert driver.status.faulted and driver.status.message.startswith("EgmDriverError: ")
             sent = driver.counts["sent"]
             assert sent >= 100  # the fault came 100 replies in
-            assert 2 <= len(servo.log) < scenario.experiment.steps  # the steps before it are kept, the run cut short
-            print(f"{sent} targets sent, {len(servo.log)} steps recorded")
+            log = servo.GetLog(simulator.get_context())
+            assert 2 <= len(log) < scenario.experiment.steps  # the steps before it are kept, the run cut short
+            print(f"{sent} targets sent, {len(log)} steps recorded")
             with pytest.raises(ArmDriverError, match="faulted.*nothing more is sent"):
                 simulator.Initialize()
             assert driver.counts["sent"] == sent
@@ -253,12 +255,12 @@ def test_a_second_sender_faults_the_run_unanswered(tmp_path, datagram):
         driver = StationDriver(servo.station)
         try:
             simulator.Initialize()
-            simulator.AdvanceTo(2 * scenario.experiment.control_period_sec)
+            simulator.AdvanceTo(2 * scenario.experiment.period_sec)
             intruder.sendto(payload, ("127.0.0.1", port))
             with pytest.raises(EgmDriverError, match=rf"a datagram from 127.0.0.1:{intruder.getsockname()[1]}, "
                                                      r"not the robot at 127.0.0.1:\d+: another sender"):
                 for k in range(3, scenario.experiment.steps):
-                    simulator.AdvanceTo(k * scenario.experiment.control_period_sec)
+                    simulator.AdvanceTo(k * scenario.experiment.period_sec)
             assert driver.status.faulted
             sent = driver.counts["sent"]
             with pytest.raises(BlockingIOError):

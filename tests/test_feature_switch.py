@@ -18,7 +18,7 @@ from pbts_drake.posenet.edge_detector import load_edge_detector, train_edge_dete
 from pbts_drake.servo.feature_switch import FeatureSwitch
 from pbts_drake.servo.pbts_controller import PbtsController
 from pbts_drake.servo.run import RunServo
-from pbts_drake.servo.scenario import EXPLORE_REFERENCE, FeatureSwitchConfig, LoadScenario
+from pbts_drake.servo.scenario import EXPLORE_REFERENCE, FeatureSwitchConfig, LoadScenario, VelocityPi
 
 SURFACE, EDGE = resolve_feature("surface"), resolve_feature("edge")
 
@@ -119,7 +119,7 @@ def test_a_detector_that_never_fires_keeps_exploring(tmp_path):
 @pytest.mark.parametrize("change, message", [
     (lambda e: setattr(e.feature, "reference", [0, 1, -3, 0, 0, 0]), "within 45 deg of the sensor's x-axis"),
     (lambda e: setattr(e, "feature", FeatureConfig(name="edge")), "a feature switch explores a surface first"),
-    (lambda e: setattr(e, "control", "velocity"), "'discrete' under a feature switch"),
+    (lambda e: setattr(e, "controller", VelocityPi()), "!DiscretePi under a feature switch"),
     (lambda e: setattr(e.switch, "to", FeatureConfig(name="surface")), "switch.to.name"),
     (lambda e: setattr(e.switch, "frames", 0), "switch.frames"),
 ])

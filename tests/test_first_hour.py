@@ -122,11 +122,11 @@ def test_a_scenario_file_s_paths_are_relative_to_it(tmp_path, monkeypatch):
     shutil.copy(sdf_dir() / "objects" / "disk.sdf", folder / "part.sdf")
     (folder / "my.yaml").write_text(
         "part:\n  station:\n    objects: [{file: part.sdf, pose: [350, 0, 200, 0, 0, 0]}]\n"
-        "  experiment:\n    feature: {name: edge}\n    estimator: posenet\n    model: edge\n")
+        "  experiment:\n    feature: {name: edge}\n    estimator: !PoseNet {model: edge}\n")
     monkeypatch.chdir(tmp_path)
     scenario = LoadScenario(filename="lab/scenarios/my.yaml", scenario_name="part")
     assert Path(scenario.station.objects[0].file) == (folder / "part.sdf").absolute()
-    assert Path(scenario.experiment.model) == models_dir() / "edge"  # a shipped network by name
+    assert Path(scenario.experiment.estimator.model) == models_dir() / "edge"  # a shipped network by name
 
 
 def test_velocity_control_slides_the_discrete_run_s_path():

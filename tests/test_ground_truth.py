@@ -156,7 +156,7 @@ def test_ground_truth_system_reports_nan_and_a_flag_where_unknown(disk):
     system = ContactFrameGroundTruth(EdgeGroundTruth(ids, np.array([0, 0, 1.0])))
     context = system.CreateDefaultContext()
     system.GetInputPort("query_object").FixValue(context, query)
-    system.GetInputPort("X_BS_measured").FixValue(context, RigidTransform([0.35, 0.02, 0.197]))
+    system.GetInputPort("X_BS_true").FixValue(context, RigidTransform([0.35, 0.02, 0.197]))
     assert np.all(np.isnan(system.GetOutputPort("X_FS_true_vector").Eval(context)))
     assert system.GetOutputPort("ground_truth_defined").Eval(context)[0] == 0.0
     # The poses are all NaN, not an exception: the ground truth never stops a run.
@@ -164,7 +164,7 @@ def test_ground_truth_system_reports_nan_and_a_flag_where_unknown(disk):
         X = system.GetOutputPort(port).Eval(context)
         assert not IsDefined(X) and np.all(np.isnan(X.GetAsMatrix34()))
     # On the rim it is defined.
-    system.GetInputPort("X_BS_measured").FixValue(
+    system.GetInputPort("X_BS_true").FixValue(
         context, RigidTransform(RotationMatrix.MakeZRotation(0.3), [0.35 + 0.055 * np.cos(0.3), 0.02 + 0.055 * np.sin(0.3), 0.197]))
     np.testing.assert_allclose(system.GetOutputPort("X_FS_true_vector").Eval(context), [0, 0, -0.003, 0, 0, 0], atol=1e-8)
     assert system.GetOutputPort("ground_truth_defined").Eval(context)[0] == 1.0

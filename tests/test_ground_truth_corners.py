@@ -20,7 +20,7 @@ from pbts_drake.core.ground_truth import EdgeGroundTruth
 from pbts_drake.core.pose import from_transform, to_transform
 from pbts_drake.servo.oracle_estimator import OracleEstimator
 from pbts_drake.servo.run import RunServo
-from pbts_drake.servo.scenario import LoadScenario
+from pbts_drake.servo.scenario import LoadScenario, PoseNet
 
 REPO = Path(__file__).resolve().parents[1]
 OBJECTS_YAML = Path(str(files("pbts_drake.scenarios"))) / "objects.yaml"
@@ -192,7 +192,7 @@ def test_the_system_gives_nan_and_the_flag_off_where_undefined(teardrop):
     context = system.CreateDefaultContext()
     system.GetInputPort("query_object").FixValue(context, query)
     for p, defined in ((TEARDROP_MM + [-100, 0], True), (TEARDROP_MM, False), (TEARDROP_MM + [-99.5, 0.2], True)):
-        system.GetInputPort("X_BS_measured").FixValue(context, _sensor(p))
+        system.GetInputPort("X_BS_true").FixValue(context, _sensor(p))
         assert system.GetOutputPort("ground_truth_defined").Eval(context)[0] == float(defined)
         vector = system.GetOutputPort("X_FS_true_vector").Eval(context)
         X_FS = system.GetOutputPort("X_FS_true").Eval(context)
@@ -256,7 +256,7 @@ def test_learned_servo_on_the_teardrop_is_not_stopped_by_the_ground_truth(tmp_pa
     """PoseNet round the teardrop: whatever ends the run (the model loses the edge at the point and
     the arm runs out of wrist), it is not the ground truth, which is recorded past the point."""
     scenario = LoadScenario(filename=OBJECTS_YAML, scenario_name="teardrop")
-    scenario.experiment.estimator = "posenet"
+    scenario.experiment.estimator = PoseNet()
     summary = RunServo(scenario, tmp_path)
     assert "GroundTruth" not in (summary["error"] or ""), summary["error"]
     assert summary["steps_recorded"] > TIP_STEP + 20

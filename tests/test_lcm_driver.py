@@ -323,15 +323,16 @@ def test_lcm_station_exports_the_sim_ports():
 
 
 def test_servo_publishes_image_estimate_and_command_on_lcm(tmp_path):
-    from pydrake.lcm import DrakeLcm
+    from pydrake.lcm import DrakeLcm, DrakeLcmParams
     from pydrake.systems.analysis import Simulator
 
     from pbts_drake.core.paths import scenarios_file
-    from pbts_drake.servo.run import BuildServoDiagram
+    from pbts_drake.servo.builder import BuildServoDiagram
     from pbts_drake.servo.scenario import LoadScenario
 
     scenario = LoadScenario(filename=scenarios_file(), scenario_name="sphere")
-    scenario.experiment.lcm_url = "memq://"
+    scenario.station.lcm_buses["taps"] = DrakeLcmParams(lcm_url="memq://")
+    scenario.experiment.lcm_bus = "taps"
     servo = BuildServoDiagram(scenario)
     lcm = servo.lcm
     received = {"TACTIP_IMAGE": 0, "PBTS_X_FS_ESTIMATED": 0, "PBTS_X_BS_COMMAND": 0}

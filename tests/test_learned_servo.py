@@ -9,14 +9,14 @@ import pytest
 from pbts_drake.apps.plots import ReadTrajectory
 from pbts_drake.core.paths import models_dir, scenarios_file
 from pbts_drake.servo.run import RunServo
-from pbts_drake.servo.scenario import LoadScenario
+from pbts_drake.servo.scenario import LoadScenario, Oracle, PoseNet
 
 SETTLE = 10
 
 
 def _scenario(name, reference=None, steps=None):
     scenario = LoadScenario(filename=scenarios_file(), scenario_name=name)
-    scenario.experiment.estimator = "posenet"
+    scenario.experiment.estimator = PoseNet()
     if reference is not None:
         scenario.experiment.feature.reference = list(reference)
     if steps is not None:
@@ -68,26 +68,26 @@ def test_the_loop_alone_runs_without_ground_truth_or_recorder():
     from pydrake.systems.analysis import Simulator
 
     from pbts_drake.core.pose import transform_to_vector
-    from pbts_drake.servo.run import BuildServoDiagram
+    from pbts_drake.servo.builder import BuildServoDiagram
 
     scenario = _scenario("sphere", steps=5)
     servo = BuildServoDiagram(scenario, record=False)
-    assert servo.log is None
+    assert servo.GetLog(servo.diagram.CreateDefaultContext()) is None
     assert not servo.diagram.HasSubsystemNamed("ground_truth")
     simulator = Simulator(servo.diagram)
     simulator.Initialize()
     measured = servo.station.GetOutputPort("irb120.X_BS_measured")
     station_context = servo.station.GetMyContextFromRoot(simulator.get_context())
     start = transform_to_vector(measured.Eval(station_context))
-    simulator.AdvanceTo(4 * scenario.experiment.control_period_sec)
+    simulator.AdvanceTo(4 * scenario.experiment.period_sec)
     moved = transform_to_vector(measured.Eval(station_context))
     assert np.linalg.norm(moved[:3] - start[:3]) > 1e-3  # the loop slid the sensor (>1 mm)
 
 
 def test_the_oracle_loop_needs_the_ground_truth():
-    from pbts_drake.servo.run import BuildServoDiagram
+    from pbts_drake.servo.builder import BuildServoDiagram
 
     scenario = _scenario("sphere", steps=5)
-    scenario.experiment.estimator = "oracle"
+    scenario.experiment.estimator = Oracle()
     with pytest.raises(ValueError, match="ground truth"):
         BuildServoDiagram(scenario, record=False)

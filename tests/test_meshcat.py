@@ -12,7 +12,7 @@ from pydrake.geometry import Cylinder, Sphere
 from pydrake.systems.analysis import Simulator
 
 from pbts_drake.core.paths import scenarios_file
-from pbts_drake.servo.run import BuildServoDiagram
+from pbts_drake.servo.builder import BuildServoDiagram
 from pbts_drake.servo.scenario import LoadScenario
 from pbts_drake.servo.servo_visualizer import ServoVisualizer
 from pbts_drake.station.make_station import MakeMeshcat, ObjectGeometryIds
@@ -38,7 +38,7 @@ def run(meshcat, name: str, steps: int = STEPS):
     assert servo.visualizer is not None
     simulator = Simulator(servo.diagram)
     simulator.Initialize()
-    simulator.AdvanceTo((steps - 1) * scenario.experiment.control_period_sec)
+    simulator.AdvanceTo((steps - 1) * scenario.experiment.period_sec)
     return scenario, servo
 
 

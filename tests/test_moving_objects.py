@@ -9,7 +9,7 @@ from pbts_drake.apps.plots import ReadTrajectory
 from pbts_drake.core.paths import scenarios_file
 from pbts_drake.core.pose import to_transform
 from pbts_drake.servo.run import RunServo
-from pbts_drake.servo.scenario import LoadScenario
+from pbts_drake.servo.scenario import EstimatorNamed, LoadScenario
 from pbts_drake.station.config import ConstantTwist, Turntable
 from pbts_drake.station.make_station import MakeStation, ObjectGeometryIds
 
@@ -30,7 +30,7 @@ turning_disk:
 def disk(speed=None, steps=60, estimator="oracle"):
     scenario = LoadScenario(filename=scenarios_file(), scenario_name="disk")
     scenario.experiment.steps = steps
-    scenario.experiment.estimator = estimator
+    scenario.experiment.estimator = EstimatorNamed(estimator)
     if speed is not None:
         pose = scenario.station.objects[0].pose
         scenario.station.objects[0].motion = Turntable(speed, [pose[0] + 20.0, pose[1]])

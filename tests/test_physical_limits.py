@@ -26,9 +26,9 @@ def test_a_control_period_of_1e_300_is_refused(tmp_path, capsys):
     scenario = tmp_path / "tiny.yaml"
     scenario.write_text("station:\n  objects:\n  - file: package://pbts_drake/objects/sphere.sdf\n"
                         "    pose: [375, 0, 60, 0, 0, 0]\n  start_pose: [375, 0, 207, 0, 0, 0]\n"
-                        "experiment:\n  control_period_sec: 1e-300\n  steps: 3\n")
+                        "experiment:\n  controller: {period_sec: 1e-300}\n  steps: 3\n")
     assert main(["servo", "--scenario-file", str(scenario), "--out", str(tmp_path / "run")]) == 2
-    assert "control_period_sec must be a period in [0.0001, 10] s" in capsys.readouterr().err
+    assert "controller.period_sec must be a period in [0.0001, 10] s" in capsys.readouterr().err
 
 
 def test_a_run_that_presses_the_sensor_past_its_dome_fails_and_keeps_its_steps(tmp_path, capsys):

@@ -107,7 +107,7 @@ def test_the_egm_driver_binds_loopback_only_by_default(tmp_path):
     from pydrake.systems.analysis import Simulator
     from test_egm_driver import EmulatorProcess, egm_scenario, free_udp_port
 
-    from pbts_drake.servo.run import BuildServoDiagram
+    from pbts_drake.servo.builder import BuildServoDiagram
     from pbts_drake.station.make_station import StationDriver
 
     port = free_udp_port()

@@ -13,7 +13,9 @@ import pytest
 from pbts_drake.apps.replay import ReplayLog
 from pbts_drake.core.paths import scenarios_file
 from pbts_drake.servo.run import RunServo
-from pbts_drake.servo.scenario import LoadScenario
+from pydrake.lcm import DrakeLcmParams
+
+from pbts_drake.servo.scenario import LoadScenario, PoseNet
 
 UDPM = "udpm://239.255.76.67:7667?ttl=0"
 
@@ -25,12 +27,14 @@ def test_recorded_run_replays_to_the_same_estimates(tiny_model, tmp_path):
         pytest.skip("lcm-logger is not on the PATH")
     model_dir, _ = tiny_model
     scenario = LoadScenario(filename=scenarios_file(), scenario_name="disk")
-    scenario.experiment.estimator, scenario.experiment.model, scenario.experiment.steps = "posenet", str(model_dir), 8
+    scenario.experiment.estimator, scenario.experiment.steps = PoseNet(model=str(model_dir)), 8
     scenario.station.driver.tcp_speed_mm_s = scenario.station.driver.angular_speed_deg_s = 500.0  # moves end within a step
     port = 7667 + int(uuid.uuid4().int % 500)  # a private port: other runs may share the group
-    scenario.experiment.lcm_url = UDPM.replace("7667", str(port))
+    url = UDPM.replace("7667", str(port))
+    scenario.station.lcm_buses["taps"] = DrakeLcmParams(lcm_url=url)
+    scenario.experiment.lcm_bus = "taps"
     log = tmp_path / "run.lcmlog"
-    recorder = subprocess.Popen([logger_exe, f"--lcm-url={scenario.experiment.lcm_url}", "-f", "-q", "--flush-interval=20",
+    recorder = subprocess.Popen([logger_exe, f"--lcm-url={url}", "-f", "-q", "--flush-interval=20",
                                  str(log)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         time.sleep(0.5)

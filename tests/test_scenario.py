@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pbts_drake.core.features import FeatureConfig, resolve_feature
-from pbts_drake.servo.scenario import LoadScenario, Scenario, replace
+from pbts_drake.servo.scenario import DiscretePi, LoadScenario, Scenario, replace
 from pbts_drake.station.config import Irb120SimDriver, ObjectSpec, SensorMount, StationConfig
 
 SDF_DIR = Path(str(files("pbts_drake.sdf")))
@@ -18,7 +18,7 @@ PAPER_YAML = Path(str(files("pbts_drake.scenarios"))) / "paper.yaml"
 NAMED = """
 slow:
   experiment:
-    control_period_sec: 0.5
+    controller: !DiscretePi {period_sec: 0.5}
     steps: 3
 edge_run:
   station:
@@ -52,8 +52,8 @@ def test_empty_mapping_gives_the_dataclass_defaults():
     s = LoadScenario(data="{}")
     assert isinstance(s, Scenario)
     assert s == Scenario()
-    assert s.experiment.control_period_sec == 0.1
-    assert s.experiment.estimator == "oracle"
+    assert s.experiment.period_sec == 0.1
+    assert not s.experiment.learned
     assert s.station.driver.mode == "kinematic"
     assert s.experiment.feature.name == "surface"
     assert len(s.station.objects) == 1 and s.station.objects[0].file.endswith("sphere.sdf")
@@ -102,14 +102,14 @@ def test_object_list_entries_take_object_defaults():
 
 def test_named_child_scenario_from_text():
     s = LoadScenario(data=NAMED, scenario_name="slow")
-    assert s.experiment.control_period_sec == 0.5 and s.experiment.steps == 3
+    assert s.experiment.period_sec == 0.5 and s.experiment.steps == 3
     assert s.experiment.feature.name == "surface" and s.station.start_pose == Scenario().station.start_pose
 
     e = LoadScenario(data=NAMED, scenario_name="edge_run")
     assert e.station.objects == [ObjectSpec(file="package://pbts_drake/objects/disk.sdf", pose=[350.0, 0.0, 200.0, 0, 0, 0])]
     assert e.station.start_pose == [405.0, 0.0, 197.0, 0.0, 0.0, 0.0]
     assert e.station.driver.mode == "dynamic" and e.station.driver.tcp_speed_mm_s == 50.0
-    assert e.experiment.control_period_sec == Scenario().experiment.control_period_sec
+    assert e.experiment.period_sec == Scenario().experiment.period_sec
 
 
 def test_missing_child_name_is_reported():
@@ -193,20 +193,22 @@ def test_feature_bounds_override_from_yaml():
         ("driver: {mode: fast}", ["driver.mode", "fast"]),
         ("driver: {tcp_speed_mm_s: 0}", ["driver.tcp_speed_mm_s", "positive"]),
         ("driver: {initial_joint_guess_deg: [0, 0]}", ["initial_joint_guess_deg"]),
-        ("control_period_sec: -0.1", ["control_period_sec", "a period in [0.0001, 10] s"]),
-        ("control_period_sec: 0", ["control_period_sec", "a period"]),
-        ("control_period_sec: 1e-300", ["control_period_sec", "a period", "at most 10000 Hz"]),
+        ("controller: {period_sec: -0.1}", ["controller.period_sec", "a period in [0.0001, 10] s"]),
+        ("controller: !VelocityPi {period_sec: 0}", ["controller.period_sec", "a period"]),
+        ("controller: {period_sec: 1e-300}", ["controller.period_sec", "a period", "at most 10000 Hz"]),
         ("driver: {interpolation_period_sec: 1e-7}", ["driver.interpolation_period_sec", "a period"]),
         ("feature: {reference: [1, 0, -500, 0, 0, 0]}", ["reference", "skin's travel", "[-8, 0) mm"]),
         ("feature: {reference: [1, 0, 2, 0, 0, 0]}", ["reference", "must press into the surface"]),
-        ("control_period_sec: abc", ["abc", "float"]),
+        ("controller: {period_sec: abc}", ["abc", "float"]),
         ("start_pose: [1, 2, a, 4, 5, 6]", ["'a'", "float"]),
         ("start_pose: [1, 2, .nan, 4, 5, 6]", ["finite"]),
         ("steps: 1.5", ["steps", "int"]),
         ("steps: -1", ["steps", ">= 0"]),
-        ("estimator: magic", ["estimator", "magic"]),
-        ("estimator_threads: 0", ["estimator_threads", "positive"]),
-        ("mirror_average: all", ["mirror_average", "'all'"]),
+        ("estimator: !Magic {}", ["estimator", "Magic"]),
+        ("estimator: !PoseNet {threads: 0}", ["estimator.threads", "positive"]),
+        ("estimator: !PoseNet {mirror_average: all}", ["mirror_average", "'all'"]),
+        ("controller: !TorquePi {}", ["controller", "TorquePi"]),
+        ("lcm_bus: nowhere", ["lcm_bus", "nowhere", "lcm_buses"]),
         ("- 1\n- 2\n", ["dict"]),
     ],
 )
@@ -239,8 +241,8 @@ def test_wrong_mounting_offset_length_names_the_field():
 
 
 def test_nan_control_period_is_rejected():
-    with pytest.raises(ValueError, match="control_period_sec"):
-        LoadScenario(data=split("control_period_sec: .nan"))
+    with pytest.raises(ValueError, match="controller.period_sec"):
+        LoadScenario(data=split("controller: {period_sec: .nan}"))
 
 
 def test_nan_driver_speed_is_rejected():
@@ -256,8 +258,8 @@ def test_replace_validates():
     t = replace(s, experiment=dataclasses.replace(s.experiment, steps=5, feature=FeatureConfig(name="edge")))
     assert t.experiment.steps == 5 and t.experiment.feature.name == "edge"
     assert s.experiment.steps == Scenario().experiment.steps
-    with pytest.raises(ValueError, match="control_period_sec"):
-        replace(s, experiment=dataclasses.replace(s.experiment, control_period_sec=-1.0))
+    with pytest.raises(ValueError, match="controller.period_sec"):
+        replace(s, experiment=dataclasses.replace(s.experiment, controller=DiscretePi(period_sec=-1.0)))
     with pytest.raises(ValueError, match="unknown feature"):
         replace(s, experiment=dataclasses.replace(s.experiment, feature=FeatureConfig(name="corner")))
     with pytest.raises(ValueError, match="objects\\[0\\].pose"):
@@ -282,7 +284,7 @@ def test_driver_and_sensor_by_yaml_tag(driver, sensor):
     from pbts_drake.station.config import Irb120LcmDriver, Irb120RapidDriver
     from pbts_drake.tactip.config import SimTactip, TactipCamera
 
-    s = LoadScenario(data=f"station: {{driver: {driver}, sensor: {sensor}}}\nexperiment: {{estimator: posenet}}\n")
+    s = LoadScenario(data=f"station: {{driver: {driver}, sensor: {sensor}}}\nexperiment: {{estimator: !PoseNet {{}}}}\n")
     assert type(s.station.driver).__name__ == driver.split()[0][1:]
     assert type(s.station.sensor).__name__ == sensor.split()[0][1:]
     assert isinstance(s.station.driver, (Irb120SimDriver, Irb120RapidDriver, Irb120LcmDriver))
@@ -292,7 +294,7 @@ def test_driver_and_sensor_by_yaml_tag(driver, sensor):
 
 
 def test_a_real_sensor_needs_the_learned_estimator():
-    with pytest.raises(ValueError, match="posenet"):
+    with pytest.raises(ValueError, match="PoseNet"):
         LoadScenario(data="station: {sensor: !TactipCamera {source: 0}}\n")
 
 

@@ -20,7 +20,8 @@ from pydrake.multibody.plant import MultibodyPlantConfig
 
 from pbts_drake.core.features import FeatureConfig
 from pbts_drake.core.paths import scenarios_file
-from pbts_drake.servo.scenario import Experiment, LoadScenario, Scenario
+from pbts_drake.servo.scenario import (
+    DiscretePi, Experiment, LoadScenario, Oracle, PoseNet, Recording, Scenario, VelocityPi)
 from pbts_drake.station.config import (
     Irb120LcmDriver,
     Irb120RapidDriver,
@@ -41,16 +42,20 @@ def _base_scenarios() -> list[str]:
     rapid = Scenario()
     rapid.station.driver = Irb120RapidDriver(host="192.168.125.1")
     rapid.station.sensor = TactipCamera(source="/dev/video0", exposure=-6.0)
-    rapid.experiment.estimator = "posenet"
-    rapid.experiment.mirror_average = "pair"
+    rapid.experiment.estimator = PoseNet()
+    rapid.experiment.estimator.mirror_average = "pair"
     lcm = Scenario()
     lcm.station.driver = Irb120LcmDriver()
     lcm.station.lcm_buses = {"default": DrakeLcmParams(lcm_url="memq://")}
     lcm.station.objects = [ObjectSpec("package://pbts_drake/objects/disk.sdf", [350, 0, 200, 0, 0, 0])]
     lcm.experiment.feature = FeatureConfig(name="edge", reference=[0, 1, -3, 0, 0, 0], kp=[1] * 6)
     lcm.experiment.edge_probe_depth_mm = 2.0
-    lcm.experiment.lcm_url = "udpm://239.255.76.67:7667?ttl=0"
-    texts = [yaml_dump_typed(s.validate()) for s in (Scenario(), rapid, lcm)]
+    lcm.station.lcm_buses["taps"] = DrakeLcmParams(lcm_url="udpm://239.255.76.67:7667?ttl=0")
+    lcm.experiment.lcm_bus = "taps"
+    lcm.experiment.recording = Recording(contact_force=False)
+    velocity = Scenario()
+    velocity.experiment.controller = VelocityPi(speed_mm_s=20.0)
+    texts = [yaml_dump_typed(s.validate()) for s in (Scenario(), rapid, lcm, velocity)]
     paper = yaml.safe_load(scenarios_file().read_text())
     return texts + [yaml.safe_dump(paper["disk"]), yaml.safe_dump(paper["sphere_dynamic"])]
 
@@ -165,7 +170,8 @@ def test_random_text_loads_or_is_refused_with_a_value_error(text):
 
 yaml_leaves = st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=10)
 yaml_keys = st.sampled_from(["station", "experiment", "objects", "driver", "sensor", "feature", "pose", "file", "steps",
-                             "kp", "plant_config", "lcm_buses", "lcm_url", "default", "x"])
+                             "kp", "plant_config", "lcm_buses", "lcm_url", "lcm_bus", "estimator",
+                             "controller", "period_sec", "default", "x"])
 yaml_trees = st.recursive(yaml_leaves, lambda children: st.lists(children, max_size=4)
                           | st.dictionaries(yaml_keys, children, max_size=4), max_leaves=20)
 
@@ -212,13 +218,13 @@ def valid_scenarios(draw) -> Scenario:
         plant_config=MultibodyPlantConfig(time_step=draw(st.floats(1e-4, 0.1)),
                                           discrete_contact_approximation=draw(st.sampled_from(["sap", "lagged"]))),
         lcm_buses={"default": DrakeLcmParams(lcm_url=draw(lcm_urls))})
+    posenet = PoseNet(model=draw(st.none() | names.filter(str.strip)),
+                      mirror_average=draw(st.sampled_from([None, False, True, "pair"])), threads=draw(st.integers(1, 8)))
     experiment = Experiment(
-        feature=draw(features), control_period_sec=draw(st.floats(1e-3, 10)), steps=draw(st.integers(0, 10**6)),
-        estimator="posenet" if real or not station.objects else draw(st.sampled_from(["oracle", "posenet"])),
-        model=draw(st.none() | names.filter(str.strip)),
-        mirror_average=draw(st.sampled_from([None, False, True, "pair"])),
-        edge_probe_depth_mm=draw(st.none() | positive),
-        lcm_url=draw(st.none() | lcm_urls))
+        feature=draw(features), controller=DiscretePi(period_sec=draw(st.floats(1e-3, 10))),
+        steps=draw(st.integers(0, 10**6)),
+        estimator=posenet if real or not station.objects else draw(st.sampled_from([Oracle(), posenet])),
+        edge_probe_depth_mm=draw(st.none() | positive), lcm_bus=draw(st.none() | st.just("default")))
     return Scenario(station=station, experiment=experiment).validate()
 
 

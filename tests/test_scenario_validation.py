@@ -9,7 +9,7 @@ from pydrake.multibody.plant import MultibodyPlant
 
 from pbts_drake.core.config_checks import check_lcm_url
 from pbts_drake.core.paths import AddModelsFrom, resolve_model_file, sdf_dir
-from pbts_drake.servo.scenario import LoadScenario, Scenario
+from pbts_drake.servo.scenario import LoadScenario, PoseNet, Scenario
 from pbts_drake.station.config import Irb120LcmDriver, Irb120RapidDriver, ObjectSpec, StationConfig
 from pbts_drake.tactip.config import SimTactip, TactipCamera
 
@@ -24,7 +24,7 @@ def refused(text: str) -> str:
 
 
 @pytest.mark.parametrize("text, message", [
-    ("station: {driver: !Irb120RapidDriver {workspace_min_mm: [.nan, 0, 0]}}\nexperiment: {estimator: posenet}",
+    ("station: {driver: !Irb120RapidDriver {workspace_min_mm: [.nan, 0, 0]}}\nexperiment: {estimator: !PoseNet {}}",
      "scenario: station.driver.workspace_min_mm[0] must be finite, got nan"),
     ("station: {plant_config: {penetration_allowance: .nan}}",
      "scenario: station.plant_config.penetration_allowance must be finite, got nan"),
@@ -38,9 +38,9 @@ def refused(text: str) -> str:
     ("station: {sensor: {image_processing: {threshold_offset: .nan}}}",
      "scenario: station.sensor.image_processing.threshold_offset must be finite, got nan"),
     ("station: {sensor: {shear_relax_time_sec: .inf}}", "scenario: station.sensor.shear_relax_time_sec must be finite"),
-    ("station: {sensor: !TactipCamera {exposure: .nan}}\nexperiment: {estimator: posenet}",
+    ("station: {sensor: !TactipCamera {exposure: .nan}}\nexperiment: {estimator: !PoseNet {}}",
      "scenario: station.sensor.exposure must be finite, got nan"),
-    ("station: {sensor: !TactipCamera {markers: {min_area: .inf}}}\nexperiment: {estimator: posenet}",
+    ("station: {sensor: !TactipCamera {markers: {min_area: .inf}}}\nexperiment: {estimator: !PoseNet {}}",
      "scenario: station.sensor.markers.min_area must be finite, got inf"),
     ("station: {objects: [{pose: [0, 0, 0, .nan, 0, 0]}]}", "scenario: station.objects[0].pose[3] must be finite"),
     ("experiment: {edge_probe_depth_mm: .nan}", "scenario: experiment.edge_probe_depth_mm must be finite, got nan"),
@@ -50,10 +50,10 @@ def test_a_non_finite_number_is_refused_by_its_field_path(text, message):
 
 
 @pytest.mark.parametrize("text, path", [
-    ("experiment: {lcm_url: 'bogus://x'}", "experiment.lcm_url"),
-    ("experiment: {lcm_url: 'udpm://10.0.0.1:7667'}", "experiment.lcm_url"),  # not a multicast group
-    ("experiment: {lcm_url: 'udpm://239.255.76.67:7667?tll=0'}", "experiment.lcm_url"),  # a misspelt option
-    ("experiment: {lcm_url: ''}", "experiment.lcm_url"),
+    ("station: {lcm_buses: {taps: {lcm_url: 'bogus://x'}}}", "station.lcm_buses['taps'].lcm_url"),
+    ("station: {lcm_buses: {taps: {lcm_url: 'udpm://10.0.0.1:7667'}}}", "station.lcm_buses['taps'].lcm_url"),
+    ("station: {lcm_buses: {taps: {lcm_url: 'udpm://239.255.76.67:7667?tll=0'}}}",  # a misspelt option
+     "station.lcm_buses['taps'].lcm_url"),
     ("station: {lcm_buses: {default: {lcm_url: 'tcpq://localhost:7700'}}}", "station.lcm_buses['default'].lcm_url"),
 ])
 def test_an_lcm_url_drake_lcm_cannot_open_is_refused(text, path):
@@ -62,16 +62,23 @@ def test_an_lcm_url_drake_lcm_cannot_open_is_refused(text, path):
 
 
 def test_a_bogus_lcm_scheme_is_named():
-    assert "'bogus'" in refused("experiment: {lcm_url: 'bogus://x'}")
+    assert "'bogus'" in refused("station: {lcm_buses: {default: {lcm_url: 'bogus://x'}}}")
+
+
+def test_the_taps_name_one_of_the_stations_lcm_buses():
+    message = refused("experiment: {lcm_bus: taps}")
+    assert message.startswith("scenario: experiment.lcm_bus 'taps' is not among station.lcm_buses ['default']")
+    s = LoadScenario(data="experiment: {lcm_bus: taps}\nstation: {lcm_buses: {taps: {lcm_url: 'memq://'}}}")
+    assert s.experiment.lcm_bus == "taps"
 
 
 @pytest.mark.parametrize("url", ["udpm://239.255.76.67:7667?ttl=0", "udpm://239.255.76.67:7667", "memq://",
                                  "udpm://224.0.0.1:1?ttl=1&recv_buf_size=2097152"])
 def test_lcm_urls_drake_lcm_opens_are_accepted(url):
     assert check_lcm_url(url) == url
-    s = LoadScenario(data=f"experiment: {{lcm_url: '{url}'}}\n"
+    s = LoadScenario(data=f"experiment: {{lcm_bus: default}}\n"
                           f"station: {{lcm_buses: {{default: {{lcm_url: '{url}'}}}}}}")
-    assert s.experiment.lcm_url == url and s.station.lcm_buses["default"].lcm_url == url
+    assert s.experiment.lcm_bus == "default" and s.station.lcm_buses["default"].lcm_url == url
 
 
 def test_an_lcm_bus_may_take_drake_lcms_default_url():
@@ -102,7 +109,7 @@ def test_an_unknown_package_is_refused_by_name():
 
 
 def test_no_objects_with_a_real_sensor_need_no_files():
-    s = LoadScenario(data="station: {objects: [], sensor: !TactipCamera {source: 0}}\nexperiment: {estimator: posenet}")
+    s = LoadScenario(data="station: {objects: [], sensor: !TactipCamera {source: 0}}\nexperiment: {estimator: !PoseNet {}}")
     assert s.station.objects == []
 
 
@@ -164,15 +171,15 @@ def test_add_models_from_refuses_an_escape_before_drake_parses_it():
 @pytest.mark.parametrize("change, message", [
     (lambda s: setattr(s.experiment, "steps", 2.5), "scenario: experiment.steps must be an integer, got 2.5"),
     (lambda s: setattr(s.experiment, "steps", True), "scenario: experiment.steps must be an integer, got True"),
-    (lambda s: setattr(s.experiment, "record_contact_force", 1),
-     "scenario: experiment.record_contact_force must be true or false, got 1"),
+    (lambda s: setattr(s.experiment.recording, "contact_force", 1),
+     "scenario: experiment.recording.contact_force must be true or false, got 1"),
     (lambda s: setattr(s.station.sensor, "simulate_images", "no"),
      "scenario: station.sensor.simulate_images must be true or false, got 'no'"),
     (lambda s: setattr(s.station.lcm_buses["default"], "lcm_url", "memq://x"),
      "scenario: station.lcm_buses['default'].lcm_url: a memq:// URL must be just 'memq://'"),
     (lambda s: setattr(s.station, "lcm_buses", {3: s.station.lcm_buses["default"]}),
      "scenario: station.lcm_buses key 3 must be a string"),
-    (lambda s: setattr(s.experiment, "mirror_average", 1), "scenario: experiment.mirror_average must be"),
+    (lambda s: setattr(s.experiment, "estimator", PoseNet(mirror_average=1)), "scenario: experiment.estimator.mirror_average must be"),
     (lambda s: setattr(s.station, "start_pose", (375, 0, 207, 0, 0, 0)), "scenario: station.start_pose must be a list"),
     (lambda s: setattr(s.station.objects[0], "pose", [0, 0, "a", 0, 0, 0]),
      "scenario: station.objects[0].pose[2] must be a number, got 'a'"),
@@ -187,7 +194,7 @@ def test_add_models_from_refuses_an_escape_before_drake_parses_it():
     (lambda s: setattr(s.station.plant_config, "discrete_contact_approximation", "fast"),
      "scenario: station.plant_config.discrete_contact_approximation must be one of"),
     (lambda s: setattr(s.station.sensor, "seed", -1), "scenario: station.sensor.seed must be an integer >= 0, got -1"),
-    (lambda s: setattr(s.experiment, "model", " "), "scenario: experiment.model must be a PoseNet model folder"),
+    (lambda s: setattr(s.experiment, "estimator", PoseNet(model=" ")), "scenario: experiment.estimator.model must be a PoseNet model folder"),
     (lambda s: setattr(s.experiment.feature, "kp", [1, 1, -1, 1, 1, 1]),
      "scenario: experiment.feature.kp must be non-negative"),
     (lambda s: setattr(s.experiment.feature, "name", "corner"), "scenario: experiment.feature.name: unknown feature"),
@@ -277,6 +284,6 @@ def test_a_key_given_twice_is_refused_by_line(text, key, line):
 def test_anchors_and_merge_keys_are_not_duplicates():
     from pbts_drake.servo.scenario import LoadScenario
 
-    text = ("base: &base\n  experiment: {steps: 3, estimator: oracle}\n"
+    text = ("base: &base\n  experiment: {steps: 3, estimator: !Oracle {}}\n"
             "run:\n  <<: *base\n  station: {start_pose: [350, 0, 197, 0, 0, 0]}\n")
     assert LoadScenario(data=text, scenario_name="run").experiment.steps == 3

@@ -14,7 +14,7 @@ from pbts_drake.core.paths import scenarios_file
 from pbts_drake.core.pose import pose6_to_si, to_transform
 from pbts_drake.servo.pbts_velocity_controller import PbtsVelocityController, twist_in_sensor_frame
 from pbts_drake.servo.run import RunServo
-from pbts_drake.servo.scenario import LoadScenario, WithVelocityControl
+from pbts_drake.servo.scenario import EstimatorNamed, LoadScenario, VelocityPi, WithVelocityControl
 from pbts_drake.station.config import Irb120RapidDriver
 from pbts_drake.station.make_station import MakeKinematics, SolveStartConfiguration
 
@@ -22,7 +22,7 @@ from pbts_drake.station.make_station import MakeKinematics, SolveStartConfigurat
 def velocity_scenario(name, speed=20.0, steps=60, estimator="oracle"):
     scenario = LoadScenario(filename=scenarios_file(), scenario_name=name)
     scenario.experiment.steps = steps
-    scenario.experiment.estimator = estimator
+    scenario.experiment.estimator = EstimatorNamed(estimator)
     return WithVelocityControl(scenario, speed_mm_s=speed)
 
 
@@ -36,24 +36,25 @@ def test_the_twist_makes_the_correction_in_the_time_constant():
 def test_with_velocity_control_sets_the_rates_and_leaves_the_original():
     scenario = LoadScenario(filename=scenarios_file(), scenario_name="disk")
     velocity = WithVelocityControl(scenario, speed_mm_s=15, command_rate_hz=250, frame_rate_hz=60)
-    assert velocity.experiment.control == "velocity" and velocity.experiment.speed_mm_s == 15
+    assert velocity.experiment.velocity and velocity.experiment.controller.speed_mm_s == 15
     assert velocity.station.driver.interpolation_period_sec == pytest.approx(0.004)
     assert velocity.station.sensor.frame_period_sec == pytest.approx(1 / 60)
-    assert scenario.experiment.control == "discrete"  # a copy
+    assert not scenario.experiment.velocity  # a copy
     with pytest.raises(ValueError, match="frame rate"):
         WithVelocityControl(scenario, frame_rate_hz=0)
 
 
 @pytest.mark.parametrize("change, fragment", [
-    (lambda s: setattr(s.experiment, "control", "torque"), "experiment.control"),
-    (lambda s: setattr(s.experiment, "speed_mm_s", -5.0), "speed_mm_s"),
-    (lambda s: setattr(s.experiment, "joint_acceleration_limit_deg_s2", 0.0), "joint_acceleration_limit_deg_s2"),
+    (lambda s: setattr(s.experiment, "controller", "torque"), "experiment.controller"),
+    (lambda s: setattr(s.experiment.controller, "speed_mm_s", -5.0), "controller.speed_mm_s"),
+    (lambda s: setattr(s.experiment.controller, "joint_acceleration_limit_deg_s2", 0.0),
+     "controller.joint_acceleration_limit_deg_s2"),
     (lambda s: setattr(s.station, "driver", Irb120RapidDriver()), "only the simulated arm"),
     (lambda s: setattr(s.experiment.feature, "vertical", True), "vertical"),
 ])
 def test_bad_velocity_scenarios_are_refused_by_name(change, fragment):
     scenario = LoadScenario(filename=scenarios_file(), scenario_name="disk")
-    scenario.experiment.control = "velocity"
+    scenario.experiment.controller = VelocityPi()
     change(scenario)
     with pytest.raises(ValueError, match=fragment):
         scenario.validate()

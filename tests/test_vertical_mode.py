@@ -17,7 +17,7 @@ from pbts_drake.core.paths import scenarios_file
 from pbts_drake.core.pose import from_transform, to_transform
 from pbts_drake.servo.pbts_controller import PbtsController, project_to_vertical, tilt_from_vertical
 from pbts_drake.servo.run import RunServo
-from pbts_drake.servo.scenario import LoadScenario
+from pbts_drake.servo.scenario import LoadScenario, PoseNet
 
 MM = 1e-3
 DEG = np.pi / 180
@@ -206,7 +206,7 @@ def test_learned_vertical_loop_goes_all_the_way_round(tmp_path, filename, name, 
     scenario = LoadScenario(filename=filename, scenario_name=name)
     start = np.asarray(scenario.station.start_pose)
     assert start[3] == 0 and start[4] == 0, "a vertical run starts vertical"
-    scenario.experiment.estimator = "posenet"
+    scenario.experiment.estimator = PoseNet()
     scenario.experiment.feature.vertical = True
     scenario.experiment.steps = steps
     summary = RunServo(scenario.validate(), tmp_path)

@@ -20,7 +20,7 @@ from pbts_drake.core.outputs import WriteResultFile
 from pbts_drake.core.paths import scenarios_file
 from pbts_drake.core.pose import from_transform, to_transform
 from pbts_drake.servo.pbts_controller import PbtsController
-from pbts_drake.servo.scenario import LoadScenario, Scenario
+from pbts_drake.servo.scenario import LoadScenario, PoseNet, Scenario
 from pbts_drake.station.make_station import MakeKinematics, MakeStation
 
 #: Steps of a fresh servo diagram timed apart from the steady state (its first estimates and
@@ -72,7 +72,7 @@ def _driver_step_ms(scenario: Scenario, repeats: int, steps: int = 50) -> float:
         start_pose = np.array(scenario.station.start_pose)
         command.FixValue(context, to_transform(start_pose))
         simulator.Initialize()
-        period = scenario.experiment.control_period_sec
+        period = scenario.experiment.period_sec
         start = time.perf_counter()
         for k in range(1, steps + 1):
             command.FixValue(context, to_transform(start_pose + [k, 0, 0, 0, 0, 0]))
@@ -85,9 +85,9 @@ def _servo_step_ms(scenario: Scenario, repeats: int, record: bool = True) -> tup
     """Wall time per control step of a servo run (``record``: with ground truth and the recorder):
     the medians over ``repeats`` fresh diagrams of its first :data:`FIRST_STEPS` steps and of the
     steps after them (the steady state)."""
-    from pbts_drake.servo.run import BuildServoDiagram
+    from pbts_drake.servo.builder import BuildServoDiagram
 
-    period = scenario.experiment.control_period_sec
+    period = scenario.experiment.period_sec
     steps = scenario.experiment.steps
 
     def run() -> tuple[float, float]:
@@ -234,7 +234,7 @@ def RunBench(repeats: int = 5) -> dict:
     # The bare loop: no images, no force logging; then the whole station.
     bare_sphere = LoadScenario(filename=scenarios_file(), scenario_name="sphere")
     bare_sphere.station.sensor.simulate_images = False
-    bare_sphere.experiment.record_contact_force = False
+    bare_sphere.experiment.recording.contact_force = False
     dynamic = LoadScenario(filename=scenarios_file(), scenario_name="sphere_dynamic")
     dynamic.experiment.steps = 2 * FIRST_STEPS
     figures = []
@@ -281,23 +281,23 @@ def RunBench(repeats: int = 5) -> dict:
         elif wall:
             add(f"PoseNet training wall time ({feature}, shipped model)", float(wall) / 60, "min", "<= 15 min")
         learned = LoadScenario(filename=scenarios_file(), scenario_name="sphere" if feature == "surface" else "disk")
-        learned.experiment.estimator = "posenet"
-        learned.experiment.record_contact_force = False
+        learned.experiment.estimator = PoseNet()
+        learned.experiment.recording.contact_force = False
         learned.experiment.steps = 60
         learned_steps[feature] = add(
             f"learned servo step ({feature}; the loop alone: sensor, PoseNet, controller, kinematic arm)",
             _servo_step_ms(learned, repeats, record=False), "ms", "<= 3.5 ms")
         add(f"learned servo step ({feature}), with the ground truth and the recorder of a servo run",
             _servo_step_ms(learned, repeats), "ms")
-        learned.experiment.mirror_average = False
+        learned.experiment.estimator.mirror_average = False
         add(f"learned servo step ({feature}), the loop alone, one image per estimate (no test-time mirroring)",
             _servo_step_ms(learned, repeats, record=False), "ms")
         if feature == "edge":
             from pbts_drake.servo.scenario import WithVelocityControl
 
-            learned.experiment.mirror_average = None
+            learned.experiment.estimator.mirror_average = None
             velocity = WithVelocityControl(learned, speed_mm_s=20.0)
-            ticks = velocity.experiment.control_period_sec / velocity.station.driver.interpolation_period_sec
+            ticks = velocity.experiment.period_sec / velocity.station.driver.interpolation_period_sec
             first, steady = _servo_step_ms(velocity, repeats, record=False)
             add("velocity loop (edge, 20 mm/s): wall time per 4 ms command tick, with the 60 fps TacTip and PoseNet",
                 (first / ticks, steady / ticks), "ms", "<= 4 ms")
@@ -311,7 +311,7 @@ def RunBench(repeats: int = 5) -> dict:
     return {
         "machine": Machine(),
         "repeats": repeats,
-        "control_period_sec": sphere.experiment.control_period_sec,
+        "control_period_sec": sphere.experiment.period_sec,
         "interpolation_period_sec": sphere.station.driver.interpolation_period_sec,
         "figures": figures,
         "peer": peer,
@@ -330,13 +330,13 @@ def Soak(steps: int = 10_000, scenario_name: str = "disk", samples: int = 20, pr
 
     The disk's edge is a closed loop, so the servo goes round it for as long as it runs."""
     scenario = LoadScenario(filename=scenarios_file(), scenario_name=scenario_name)
-    scenario.experiment.estimator = "posenet"
+    scenario.experiment.estimator = PoseNet()
     scenario.experiment.steps = steps
-    from pbts_drake.servo.run import BuildServoDiagram
+    from pbts_drake.servo.builder import BuildServoDiagram
 
     servo = BuildServoDiagram(scenario, record=False)
     simulator = Simulator(servo.diagram)
-    period = scenario.experiment.control_period_sec
+    period = scenario.experiment.period_sec
     rss = [(0, _rss_mib())]
     start = time.perf_counter()
     simulator.Initialize()

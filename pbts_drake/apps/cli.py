@@ -79,6 +79,8 @@ def _version() -> str:
 def _add_servo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario-file", type=Path, help="YAML file of scenarios (default: the shipped paper.yaml)")
     p.add_argument("--scenario-name", help="named scenario in --scenario-file (default: sphere, or disk for edges)")
+    p.add_argument("--scenario-text", metavar="YAML",
+                   help="a YAML snippet layered on the scenario, e.g. \"{experiment: {estimator: !PoseNet {}}}\"")
     p.add_argument("--object", help="SDF file (or package:// URI) holding one object model (default: the "
                                     "scenario's, the sphere or the disk)")
     p.add_argument("--object-pose", type=_pose_argument,
@@ -236,18 +238,39 @@ def _check_servo_arguments(args: argparse.Namespace, run_files: Sequence[str]) -
     _refuse_earlier_output(args, args.out, run_files, [args.html, args.diagram])
 
 
+def _tap_lcm(scenario, url: str) -> None:
+    """``--lcm URL``: the servo's taps on the station's LCM bus of that URL, added as ``servo`` if
+    no bus has it (one DrakeLcm per URL)."""
+    from pydrake.lcm import DrakeLcmParams
+
+    from pbts_drake.core.config_checks import check_lcm_url
+
+    check_lcm_url(url)
+    buses = scenario.station.lcm_buses
+    named = [name for name, params in buses.items() if params.lcm_url == url]
+    if named:
+        scenario.experiment.lcm_bus = named[0]
+        return
+    name = "servo" if "servo" not in buses else "servo_taps"
+    buses[name] = DrakeLcmParams(lcm_url=url)
+    scenario.experiment.lcm_bus = name
+
+
 def scenario_from_args(args: argparse.Namespace):
-    """The Scenario named by --scenario-file/--scenario-name, with the command-line overrides."""
+    """The Scenario named by --scenario-file/--scenario-name, with --scenario-text layered on it
+    and then the command-line overrides."""
     from pbts_drake.core.features import FeatureConfig
     from pbts_drake.core.paths import ResolveNetworkFolder, scenarios_file
-    from pbts_drake.servo.scenario import LoadScenario, WithVelocityControl
+    from pbts_drake.servo.scenario import (
+        DiscretePi, EstimatorName, EstimatorNamed, LoadScenario, PoseNet, WithVelocityControl)
     from pbts_drake.station.config import ObjectSpec
 
     if args.scenario_file is not None:  # a file of named scenarios, or one unnamed scenario
-        scenario = LoadScenario(filename=args.scenario_file, scenario_name=args.scenario_name)
+        scenario = LoadScenario(filename=args.scenario_file, scenario_name=args.scenario_name,
+                                scenario_text=getattr(args, "scenario_text", None))
     else:
         name = args.scenario_name or ("disk" if args.feature == "edge" else "sphere")
-        scenario = LoadScenario(filename=scenarios_file(), scenario_name=name)
+        scenario = LoadScenario(filename=scenarios_file(), scenario_name=name, scenario_text=getattr(args, "scenario_text", None))
     if args.object:
         pose = args.object_pose or scenario.station.objects[0].pose
         scenario.station.objects = [ObjectSpec(file=str(Path(args.object).resolve()) if "://" not in args.object
@@ -255,7 +278,7 @@ def scenario_from_args(args: argparse.Namespace):
     elif args.camera is not None:  # a real sensor: the stimulus is modelled only if --object names it
         scenario.station.objects = []
         if args.estimator is None:
-            scenario.experiment.estimator = "posenet"
+            scenario.experiment.estimator = PoseNet()
     elif args.object_pose:
         scenario.station.objects[0].pose = args.object_pose
     if args.feature and args.feature != scenario.experiment.feature.name:
@@ -277,33 +300,36 @@ def scenario_from_args(args: argparse.Namespace):
         if scenario.experiment.switch is None:
             raise ValueError("--edge-detector is the feature switch's: add --switch-to edge")
         scenario.experiment.switch.detector = str(ResolveNetworkFolder(args.edge_detector))
-    for attr in ("steps", "estimator"):
-        if getattr(args, attr) is not None:
-            setattr(scenario.experiment, attr, getattr(args, attr))
+    if args.steps is not None:
+        scenario.experiment.steps = args.steps
+    if args.estimator is not None and args.estimator != EstimatorName(scenario.experiment.estimator):
+        scenario.experiment.estimator = EstimatorNamed(args.estimator)
     if args.seed is not None:
         if not scenario.station.simulated_sensor:
             raise ValueError("--seed seeds the simulated sensor's noise: a camera (--camera) has none")
         scenario.station.sensor.seed = args.seed
     _apply_rig_arguments(args, scenario.station)
     if args.lcm:
-        scenario.experiment.lcm_url = args.lcm
+        _tap_lcm(scenario, args.lcm)
     if args.mode:
         if not scenario.station.simulated_arm:
             raise ValueError("--mode applies to the simulated arm, not to --robot")
         scenario.station.driver.mode = args.mode
     if args.model:
-        scenario.experiment.model = str(ResolveNetworkFolder(args.model))
-        if args.estimator is None:
-            scenario.experiment.estimator = "posenet"
-    if args.speed is not None and args.control != "velocity" and scenario.experiment.control != "velocity":
+        if not scenario.experiment.learned:
+            if args.estimator is not None:
+                raise ValueError("--model is PoseNet's: it does not go with --estimator oracle")
+            scenario.experiment.estimator = PoseNet()
+        scenario.experiment.estimator.model = str(ResolveNetworkFolder(args.model))
+    if args.speed is not None and args.control != "velocity" and not scenario.experiment.velocity:
         raise ValueError("--speed sets the slide of velocity control: add --control velocity")
     if args.control == "velocity":  # the discrete run's path, unless --steps says otherwise
         scenario = WithVelocityControl(scenario, args.speed, args.command_rate, args.frame_rate,
                                        same_path=args.steps is None)
-    elif args.control == "discrete":
-        scenario.experiment.control = "discrete"
+    elif args.control == "discrete" and scenario.experiment.velocity:
+        scenario.experiment.controller = DiscretePi(period_sec=scenario.experiment.period_sec)
     elif args.speed is not None:
-        scenario.experiment.speed_mm_s = args.speed
+        scenario.experiment.controller.speed_mm_s = args.speed
     return scenario.validate()
 
 
@@ -415,7 +441,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from pbts_drake.apps.plots import PlotDeviations
     from pbts_drake.core.paths import models_dir, scenarios_file
     from pbts_drake.servo.run import RunServo
-    from pbts_drake.servo.scenario import LoadScenario
+    from pbts_drake.servo.scenario import LoadScenario, PoseNet
 
     status = 0
     meshcat = _meshcat(args)
@@ -424,8 +450,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         scenario = LoadScenario(filename=scenarios_file(), scenario_name=name)
         # The learned loop where the shipped PoseNet exists, else the oracle.
         if not args.oracle and (models_dir() / scenario.experiment.feature.name / "model.pt").is_file():
-            scenario.experiment.estimator = "posenet"
-        loop = "the shipped PoseNet" if scenario.experiment.estimator == "posenet" else "the oracle (ground truth)"
+            scenario.experiment.estimator = PoseNet()
+        loop = "the shipped PoseNet" if scenario.experiment.learned else "the oracle (ground truth)"
         print(f"== {name}: {what}, {scenario.experiment.steps} steps on {loop} ==", flush=True)
         meshcat.Delete()
         summary = RunServo(scenario, out, meshcat=meshcat, html_path=out / "replay.html",
@@ -554,7 +580,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     _check_servo_arguments(args, ["replay.csv"])
     from pbts_drake.apps.replay import ReplayLog
     from pbts_drake.core.features import resolve_feature
-    from pbts_drake.servo.run import ModelDir
+    from pbts_drake.servo.builder import ModelDir
 
     scenario = scenario_from_args(args)
     model = ModelDir(scenario, resolve_feature(scenario.experiment.feature))

@@ -31,7 +31,7 @@ from pydrake.common.yaml import yaml_dump_typed
 from pbts_drake.core.outputs import PrepareRunFolder, RefuseEarlierRun, WriteAtomically
 from pbts_drake.core.paths import scenarios_file
 from pbts_drake.core.pose import COMPONENTS, PREDICTED_COMPONENTS, UNITS
-from pbts_drake.servo.scenario import LoadScenario, Scenario
+from pbts_drake.servo.scenario import EstimatorName, EstimatorNamed, LoadScenario, Scenario
 
 logger = logging.getLogger(__name__)
 
@@ -65,7 +65,7 @@ class ExperimentSettings:
 def _scenario(name: str, file: Path = None, *, reference=None, steps=None, estimator="posenet",
               quick_steps: Optional[int] = None, quick: bool = False) -> Scenario:
     scenario = LoadScenario(filename=file or scenarios_file(), scenario_name=name)
-    scenario.experiment.estimator = estimator
+    scenario.experiment.estimator = EstimatorNamed(estimator)
     if reference is not None:
         scenario.experiment.feature.reference = [float(v) for v in reference]
     if steps is not None:
@@ -135,7 +135,7 @@ def _run_result(run: PaperRun, summary: dict, folder: Path) -> dict:
         "object": run.scenario.station.objects[0].file if run.scenario.station.objects else None,
         "feature": feature,
         "vertical": bool(getattr(run.scenario.experiment.feature, "vertical", False)),
-        "estimator": run.scenario.experiment.estimator,
+        "estimator": EstimatorName(run.scenario.experiment.estimator),
         "reference": reference,
         "swept": {"component": run.swept[0], "value": run.swept[1]} if run.swept else None,
         "steps_requested": run.scenario.experiment.steps,

@@ -68,12 +68,12 @@ def ReplayLog(log_file: Path, scenario: Scenario, model_dir: Path, out_dir: Path
         raise ValueError(f"{log_file} holds no complete control step (channels {sorted(_TYPES)})")
     feature = resolve_feature(scenario.experiment.feature)
     estimator = PoseEstimator(model_dir, feature.name, scenario.station.sensor,
-                              mirror_average=scenario.experiment.mirror_average,
-                              threads=scenario.experiment.estimator_threads)
+                              mirror_average=scenario.experiment.estimator.mirror_average,
+                              threads=scenario.experiment.estimator.threads)
     e_context = estimator.CreateDefaultContext()
     estimator.GetInputPort("in_contact").FixValue(e_context, [1.0])
     first = steps[complete[0]]
-    controller = PbtsController(feature, scenario.experiment.control_period_sec,
+    controller = PbtsController(feature, scenario.experiment.period_sec,
                                 DecodePoseSignal(first[X_BS_COMMAND_CHANNEL]))
     c_context = controller.CreateDefaultContext()
     rows, est_diff, cmd_diff = [], [], []

@@ -70,6 +70,11 @@ def _field_types(cls) -> list[tuple[str, object]]:
     return [(f.name, f.type) for f in cls.__fields__]
 
 
+def FieldTypesChanged() -> None:
+    """Forgets the field types read so far: a registered type has joined a config's union."""
+    _field_types.cache_clear()
+
+
 def _is_a(value, hint) -> bool:
     """Whether ``value`` has the (non-union) type ``hint``; bools are not numbers here."""
     if hint is type(None):

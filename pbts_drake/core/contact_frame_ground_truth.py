@@ -23,7 +23,7 @@ def IsDefined(X: RigidTransform) -> bool:
 
 
 class ContactFrameGroundTruth(LeafSystem):
-    """The true F_P_S of the sensor at ``X_BS_measured`` on the object's surface or edge.
+    """The true F_P_S of the sensor at ``X_BS_true`` (where it really is) on the object's surface or edge.
 
     The ground truth is for evaluation: it never stops a run. Where the geometry does not define
     the contact frame (see :mod:`pbts_drake.core.ground_truth`: e.g. the sensor far in over an edge
@@ -36,7 +36,7 @@ class ContactFrameGroundTruth(LeafSystem):
         name: ContactFrameGroundTruth
         input_ports:
         - query_object
-        - X_BS_measured
+        - X_BS_true
         output_ports:
         - X_FS_true
         - X_FS_true_vector
@@ -48,7 +48,7 @@ class ContactFrameGroundTruth(LeafSystem):
         super().__init__()
         self._ground_truth = ground_truth
         self._query_port = self.DeclareAbstractInputPort("query_object", AbstractValue.Make(QueryObject()))
-        self._pose_port = self.DeclareAbstractInputPort("X_BS_measured", AbstractValue.Make(RigidTransform()))
+        self._pose_port = self.DeclareAbstractInputPort("X_BS_true", AbstractValue.Make(RigidTransform()))
         # [X_BF, X_FS], each UndefinedTransform() where there is no contact frame.
         frame_cache = self.DeclareCacheEntry(
             "contact frame", ValueProducer(allocate=lambda: AbstractValue.Make([RigidTransform(), RigidTransform()]),

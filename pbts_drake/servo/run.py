@@ -1,7 +1,8 @@
 """Closed-loop servo runs: build the diagram, simulate, record the trajectory and deviations.
 
-The diagram is station + ground truth + estimator + PbtsController (+ Meshcat drawing), sampled
-once per control step by a :class:`TrajectoryRecorder`. ``RunServo`` writes, into a folder that
+The diagram is the station and its servo loop (servo/builder.py: ground truth, estimator,
+controller, recorder; Meshcat drawing), sampled once per control step by a
+:class:`TrajectoryRecorder`. ``RunServo`` writes, into a folder that
 holds no earlier run (or with ``overwrite``),
 
 - ``trajectory.csv``: one row per control step, appended and flushed as the step is made; columns
@@ -22,7 +23,6 @@ columns are empty.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import shutil
@@ -33,11 +33,9 @@ from typing import Optional
 import numpy as np
 from pydrake.geometry import Meshcat
 from pydrake.systems.analysis import Simulator
-from pydrake.systems.framework import Diagram, DiagramBuilder
+from pydrake.systems.framework import Diagram
 
-from pbts_drake.core.contact_frame_ground_truth import ContactFrameGroundTruth
 from pbts_drake.core.features import Feature, resolve_feature
-from pbts_drake.core.ground_truth import EdgeGroundTruth, SurfaceGroundTruth
 from pbts_drake.core.outputs import (
     RUN_FILES,
     CheckOutputPath,
@@ -47,216 +45,17 @@ from pbts_drake.core.outputs import (
     RewriteInPlace,
     WriteAtomically,
 )
-from pbts_drake.core.paths import ResolveNetworkFolder, models_dir
 from pbts_drake.core.pose import COMPONENTS, UNITS, to_transform
-from pbts_drake.servo.edge_detector import EdgeDetector
-from pbts_drake.servo.feature_switch import FeatureSwitch
-from pbts_drake.servo.oracle_estimator import OracleEstimator
-from pbts_drake.servo.pbts_controller import PbtsController
-from pbts_drake.servo.pbts_velocity_controller import PbtsVelocityController
-from pbts_drake.servo.pose_estimator import PoseEstimator
-from pbts_drake.servo.scenario import Scenario
-from pbts_drake.servo.servo_visualizer import ServoVisualizer
+from pbts_drake.servo.builder import BuildServoDiagram
+from pbts_drake.servo.scenario import EstimatorName, Scenario
 from pbts_drake.servo.stop_request import StopRequest
-from pbts_drake.servo.trajectory_recorder import TrajectoryLog, TrajectoryRecorder
-from pbts_drake.station.config import CommandPeriod
-from pbts_drake.station.make_station import (
-    EvaluationSensorPose,
-    MakeKinematics,
-    MakeMeshcat,
-    MakeStation,
-    ObjectGeometryIds,
-    SolveStartConfiguration,
-    StationDriver,
-    StationSensor,
-    StationVisualizer,
-)
+from pbts_drake.station.make_station import MakeMeshcat, StationDriver, StationSensor, StationVisualizer
 from pbts_drake.tactip.config import DOME_RADIUS_MM
 from pbts_drake.tactip.tactip_camera import CameraStreamEnded
 
 logger = logging.getLogger(__name__)
 
 SETTLING_STEPS = 10
-
-
-@dataclasses.dataclass
-class ServoDiagram:
-    """A built servo diagram and the handles a run needs."""
-
-    diagram: Diagram
-    station: Diagram
-    controller: PbtsController
-    feature: Feature
-    log: Optional[TrajectoryLog]  # the recorded rows (None for the loop alone)
-    visualizer: Optional[ServoVisualizer] = None
-    lcm: Optional[object] = None  # the DrakeLcm the run publishes on, if any
-    features: tuple[Feature, ...] = ()  # every feature servoed on: (feature,) or (explore, trace)
-    feature_switch: Optional[FeatureSwitch] = None
-
-
-def MakeGroundTruth(scenario: Scenario, station: Diagram, feature: Feature):
-    """The surface or edge ground truth of the scenario's first object."""
-    ids = ObjectGeometryIds(station, 0)
-    if feature.name == "surface":
-        return SurfaceGroundTruth(ids)
-    top_normal = to_transform(scenario.station.objects[0].pose).rotation().col(2)
-    probe_mm = scenario.experiment.edge_probe_depth_mm
-    depth = None if probe_mm is None else probe_mm * 1e-3
-    return EdgeGroundTruth(ids, top_normal, depth)
-
-
-def ModelDir(scenario: Scenario, feature: Feature) -> Path:
-    """The PoseNet folder of a scenario's feature: its ``model`` (the switch's ``model`` for the
-    feature switched to), else the shipped one for the feature."""
-    switch = scenario.experiment.switch
-    model = switch.model if switch is not None and feature.name == switch.to.name else scenario.experiment.model
-    if model:
-        return ResolveNetworkFolder(model)
-    shipped = models_dir() / feature.name
-    if not (shipped / "model.pt").is_file():
-        raise ValueError(f"no shipped PoseNet for the {feature.name} feature in {shipped}; give --model DIR")
-    return shipped
-
-
-def DetectorDir(scenario: Scenario) -> Path:
-    """The edge detector folder of a feature switch: its ``detector``, else the shipped one."""
-    switch = scenario.experiment.switch
-    return ResolveNetworkFolder(switch.detector) if switch.detector else models_dir() / "edge_detector"
-
-
-def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None, record: bool = True) -> ServoDiagram:
-    """Wires station, ground truth, estimator, controller and recorder for ``scenario``.
-
-    The recorder keeps each step in ``log`` (and writes it to a file given by ``log.WriteTo``).
-    ``record=False`` builds the loop alone, as it runs on a robot: no ground truth and no recorder
-    (``log`` is None), e.g. to time it; it needs the learned estimator. The ground truth is recorded
-    where the station has an object."""
-    feature = resolve_feature(scenario.experiment.feature)
-    switch = scenario.experiment.switch
-    features = (feature,) + ((resolve_feature(switch.to),) if switch is not None else ())
-    velocity = scenario.experiment.control == "velocity"
-    if not record and scenario.experiment.estimator != "posenet":
-        raise ValueError(f"the {scenario.experiment.estimator!r} estimator reads the ground truth: "
-                         "it needs record=True")
-    builder = DiagramBuilder()
-    station = builder.AddNamedSystem("station", MakeStation(
-        scenario.station, meshcat, control_period_sec=scenario.experiment.control_period_sec))
-    measured = station.GetOutputPort("irb120.X_BS_measured")
-    period = scenario.experiment.control_period_sec
-
-    # One ground truth and one estimator per feature; the first feature's keep the plain names.
-    with_truth = record and bool(scenario.station.objects)
-    estimates, truths = [], []
-    for i, f in enumerate(features):
-        suffix = "" if i == 0 else f"_{f.name}"
-        truth = None
-        if with_truth:
-            truth = builder.AddNamedSystem(f"ground_truth{suffix}",
-                                           ContactFrameGroundTruth(MakeGroundTruth(scenario, station, f)))
-            builder.Connect(station.GetOutputPort("query_object"), truth.GetInputPort("query_object"))
-            # Where the sensor really is (a simulated arm or sensor), not where the arm believes it is.
-            builder.Connect(EvaluationSensorPose(station), truth.GetInputPort("X_BS_measured"))
-            truths.append(truth.GetOutputPort("X_FS_true_vector"))
-        estimator = _AddEstimator(builder, scenario, station, f, truth, suffix)
-        estimates.append(estimator.GetOutputPort("X_FS_estimated"))
-
-    feature_switch = None
-    if switch is not None:
-        sensor = scenario.station.sensor
-        detector = builder.AddNamedSystem("edge_detector", EdgeDetector(
-            DetectorDir(scenario), sensor if scenario.station.simulated_sensor else None))
-        builder.Connect(station.GetOutputPort("tactip.tactile_image"), detector.GetInputPort("tactile_image"))
-        feature_switch = builder.AddNamedSystem("feature_switch", FeatureSwitch(
-            features, period, confidence=switch.confidence, frames=switch.frames))
-        builder.Connect(detector.GetOutputPort("edge_probability"), feature_switch.GetInputPort("edge_probability"))
-        for f, estimate in zip(features, estimates):
-            builder.Connect(estimate, feature_switch.GetInputPort(f"X_FS_estimated_{f.name}"))
-        for f, truth in zip(features, truths):
-            builder.Connect(truth, feature_switch.GetInputPort(f"X_FS_true_vector_{f.name}"))
-        estimate = feature_switch.GetOutputPort("X_FS_estimated")
-        truth_vector = feature_switch.GetOutputPort("X_FS_true_vector") if truths else None
-    else:
-        estimate, truth_vector = estimates[0], (truths[0] if truths else None)
-
-    if velocity:
-        kinematics = MakeKinematics(scenario.station)
-        controller = builder.AddNamedSystem("pbts_controller", PbtsVelocityController(
-            feature, CommandPeriod(scenario.station), kinematics,
-            SolveStartConfiguration(kinematics, scenario.station),
-            time_constant_sec=scenario.experiment.control_period_sec, speed_mm_s=scenario.experiment.speed_mm_s,
-            joint_acceleration_limit_rad_s2=np.radians(scenario.experiment.joint_acceleration_limit_deg_s2)))
-    else:
-        controller = builder.AddNamedSystem("pbts_controller", PbtsController(
-            features, period, to_transform(scenario.station.start_pose)))
-        builder.Connect(measured, controller.GetInputPort("X_BS_measured"))
-        if feature_switch is not None:
-            builder.Connect(feature_switch.GetOutputPort("feature_index"), controller.GetInputPort("feature_index"))
-    builder.Connect(estimate, controller.GetInputPort("X_FS_estimated"))
-    builder.Connect(controller.GetOutputPort("X_BS_command"), station.GetInputPort("irb120.X_BS_command"))
-
-    log = None
-    if record:
-        log = TrajectoryLog(max_rows=scenario.experiment.steps)
-        recorder = builder.AddNamedSystem("trajectory_recorder", TrajectoryRecorder(
-            period, log, [f.name for f in features]))
-        builder.Connect(measured, recorder.GetInputPort("X_BS_measured"))
-        builder.Connect(estimate, recorder.GetInputPort("X_FS_estimated"))
-        if truth_vector is not None:
-            builder.Connect(truth_vector, recorder.GetInputPort("X_FS_true_vector"))
-        if feature_switch is not None:
-            builder.Connect(feature_switch.GetOutputPort("feature_index"), recorder.GetInputPort("feature_index"))
-        builder.Connect(controller.GetOutputPort("pose_error"), recorder.GetInputPort("pose_error"))
-        builder.Connect(controller.GetOutputPort("control_correction"), recorder.GetInputPort("control_correction"))
-        if scenario.experiment.record_contact_force and scenario.station.simulated_sensor:
-            builder.Connect(station.GetOutputPort("tactip.contact_force"), recorder.GetInputPort("contact_force"))
-
-    lcm = None
-    if scenario.experiment.lcm_url:
-        # Each control step's image, estimate and command on LCM (lcm-logger records, lcm-spy shows).
-        from pydrake.lcm import DrakeLcm
-
-        from pbts_drake.station.lcm_driver import X_BS_MEASURED_CHANNEL, AddTactipLcmPublishers, PoseLcmPublisher
-
-        lcm = DrakeLcm(scenario.experiment.lcm_url)
-        AddTactipLcmPublishers(
-            builder, lcm, publish_period_sec=period, tactile_image=station.GetOutputPort("tactip.tactile_image"),
-            X_FS_estimated=estimate,
-            X_BS_command=controller.GetOutputPort("X_BS_command"))
-        measured_publisher = builder.AddNamedSystem("X_BS_measured_lcm", PoseLcmPublisher(
-            lcm, X_BS_MEASURED_CHANNEL, "X_BS_measured", publish_period_sec=period))
-        builder.Connect(measured, measured_publisher.get_input_port())
-
-    visualizer = None
-    if meshcat is not None:
-        visualizer = builder.AddNamedSystem("servo_visualizer", ServoVisualizer(
-            meshcat, period, draw_edge_normal=feature.name == "edge"))
-        builder.Connect(measured, visualizer.GetInputPort("X_BS_measured"))
-        builder.Connect(estimate, visualizer.GetInputPort("X_FS_estimated"))
-    diagram = builder.Build()
-    diagram.set_name("pbts_servo")
-    return ServoDiagram(diagram, station, controller, feature, log, visualizer, lcm, features, feature_switch)
-
-
-def _AddEstimator(builder: DiagramBuilder, scenario: Scenario, station: Diagram, feature: Feature, truth,
-                  suffix: str):
-    """The learned estimator of ``feature`` on the station's tactile image, or the oracle on ``truth``."""
-    if scenario.experiment.estimator == "posenet":
-        sensor = scenario.station.sensor
-        estimator = builder.AddNamedSystem(f"pose_estimator{suffix}", PoseEstimator(
-            ModelDir(scenario, feature), feature.name, sensor if scenario.station.simulated_sensor else None,
-            mirror_average=scenario.experiment.mirror_average,
-            threads=scenario.experiment.estimator_threads))
-        builder.Connect(station.GetOutputPort("tactip.tactile_image"), estimator.GetInputPort("tactile_image"))
-        builder.Connect(station.GetOutputPort("tactip.in_contact"), estimator.GetInputPort("in_contact"))
-        return estimator
-    # The ground truth sampled as the estimate would be: each control period, or each camera
-    # frame under velocity control.
-    estimate_period = scenario.experiment.control_period_sec
-    if scenario.experiment.control == "velocity":
-        estimate_period = scenario.station.sensor.frame_period_sec
-    estimator = builder.AddNamedSystem(f"pose_estimator{suffix}", OracleEstimator(feature, estimate_period))
-    builder.Connect(truth.GetOutputPort("X_FS_true"), estimator.GetInputPort("X_FS_true"))
-    return estimator
 
 
 def _stats(values: np.ndarray) -> dict[str, dict[str, Optional[float]]]:
@@ -326,7 +125,7 @@ def Summarize(scenario: Scenario, feature: Feature, recorded: dict[str, np.ndarr
     deviation = true - reference  # per-component deviation from the reference
     summary = {
         "feature": feature.name,
-        "estimator": scenario.experiment.estimator,
+        "estimator": EstimatorName(scenario.experiment.estimator),
         "object": scenario.station.objects[0].file if scenario.station.objects else None,
         "reference": reference.tolist(),
         "steps_requested": scenario.experiment.steps,
@@ -441,25 +240,26 @@ def RunServo(scenario: Scenario, out_dir: Path, *, meshcat: Optional[Meshcat] = 
         meshcat = MakeMeshcat()
     summary_path = out_dir / "summary.json"
     servo = BuildServoDiagram(scenario, meshcat)  # moves nothing yet
+    simulator = Simulator(servo.diagram)
+    context = simulator.get_mutable_context()
+    log = servo.GetLog(context)
     with OpenNew(out_dir / "trajectory.csv") as trajectory_csv:
-        servo.log.WriteTo(LineWriter(trajectory_csv, out_dir / "trajectory.csv"))
+        log.WriteTo(LineWriter(trajectory_csv, out_dir / "trajectory.csv"))
         WriteAtomically(summary_path, json.dumps(
-            Summarize(scenario, servo.feature, servo.log.Recorded(), None) | {"status": "running"}, indent=2))
+            Summarize(scenario, servo.feature, log.Recorded(), None) | {"status": "running"}, indent=2))
         if meshcat is not None:
             target = to_transform(scenario.station.start_pose).translation()
             meshcat.SetCameraPose(target + np.array([0.45, -0.55, 0.3]), target)
         if diagram_path is not None:
             WriteDiagram(servo.diagram, diagram_path, overwrite)
-        simulator = Simulator(servo.diagram)
         if realtime:
             simulator.set_target_realtime_rate(1.0)
-        context = simulator.get_mutable_context()
         visualizer = None
         if meshcat is not None and html_path is not None:
             visualizer = StationVisualizer(servo.station)
             visualizer.StartRecording(True)
         error = ended_by = None
-        period = scenario.experiment.control_period_sec
+        period = scenario.experiment.period_sec
         dome_depth_mm = getattr(scenario.station.sensor, "dome_radius_mm", DOME_RADIUS_MM)
         bar = None
         if progress:
@@ -468,14 +268,14 @@ def RunServo(scenario: Scenario, out_dir: Path, *, meshcat: Optional[Meshcat] = 
         with StopRequest() as stop:
             try:
                 simulator.Initialize()  # step 0, at t = 0
-                _check_depth(servo.log, dome_depth_mm)
+                _check_depth(log, dome_depth_mm)
                 if bar is not None:
                     bar.update()
                 for k in range(1, scenario.experiment.steps):
                     if stop.signal is not None:
                         break
                     simulator.AdvanceTo(k * period)
-                    _check_depth(servo.log, dome_depth_mm)
+                    _check_depth(log, dome_depth_mm)
                     if bar is not None:
                         bar.update()
             except CameraStreamEnded as e:  # a recorded video has no more frames: the run is over
@@ -497,9 +297,9 @@ def RunServo(scenario: Scenario, out_dir: Path, *, meshcat: Optional[Meshcat] = 
                 sensor.Close()  # a camera is released
             signal_name = stop.signal.name if stop.signal is not None else None
     if signal_name:
-        ended_by = f"interrupted by {signal_name} after {len(servo.log)} steps"
+        ended_by = f"interrupted by {signal_name} after {len(log)} steps"
         logger.warning("servo run %s", ended_by)
-    summary = Summarize(scenario, servo.feature, servo.log.Recorded(), error, ended_by)
+    summary = Summarize(scenario, servo.feature, log.Recorded(), error, ended_by)
     summary["status"] = _status(error, ended_by, signal_name, summary["completed"])
     summary["signal"] = signal_name
     summary["station"] = {"arm": type(driver).__name__, "sensor": type(sensor).__name__,

@@ -22,6 +22,7 @@ e.g. ``scenario: station.plant_config.penetration_allowance must be finite, got 
 import copy
 import dataclasses
 import math
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional, Union
@@ -30,7 +31,7 @@ import numpy as np
 import yaml
 from pydrake.common.yaml import yaml_load_typed
 
-from pbts_drake.core.config_checks import RefuseDuplicateKeys, check_lcm_url, check_typed, positive, require, within
+from pbts_drake.core.config_checks import FieldTypesChanged, RefuseDuplicateKeys, check_typed, positive, require, within
 from pbts_drake.core.features import FeatureConfig, resolve_feature
 from pbts_drake.core.paths import ResolveNetworkFolder
 from pbts_drake.posenet import as_mirror_average
@@ -72,63 +73,141 @@ EXPLORE_REFERENCE = [1.0, 0.0, -3.0, 0.0, 0.0, 0.0]
 
 
 @dataclass
-class Experiment:
-    """The experiment's part of a scenario: the servo task and what is recorded.
+class Oracle:
+    """The estimator that reads the ground truth (the object's geometry, by SceneGraph queries),
+    reduced to the components a tactile image determines: simulation only."""
 
+    def validate(self) -> "Oracle":
+        return self
+
+
+@dataclass
+class PoseNet:
+    """The learned estimator: PoseNet on the TacTip's processed image.
+
+    ``model``: a model folder or a shipped network's name (default: the shipped models/<feature>);
+    ``mirror_average``: test-time mirroring, false (one image), "pair" (the image and its mirror
+    through all the feature's mirrors), true (every mirror) or null (the model's default);
+    ``threads``: intra-op threads of the network on a CPU, set when the diagram is built."""
+
+    model: Optional[str] = None
+    mirror_average: Optional[Union[bool, str]] = None
+    threads: int = 1
+
+    def validate(self) -> "PoseNet":
+        require(self.model is None or self.model.strip() != "", "model", "a PoseNet model folder or null",
+                self.model)
+        as_mirror_average(self.mirror_average)
+        require(self.threads >= 1, "threads", "a positive integer", self.threads)
+        return self
+
+
+@dataclass
+class DiscretePi:
+    """The paper's discrete PI controller: one pose command per ``period_sec`` (the feature's
+    gains and integral bounds are ``experiment.feature``'s)."""
+
+    period_sec: float = 0.1
+
+    def validate(self) -> "DiscretePi":
+        CheckPeriods(self, "period_sec")
+        return self
+
+
+@dataclass
+class VelocityPi:
+    """The same PI law as a twist of the sensor: joint rates by differential IK, a command each
+    tick of the arm interface (the simulated arm's interpolation period, or the EGM cycle).
+
+    ``period_sec`` is the law's time constant and the period of a recorded step; ``speed_mm_s``
+    the slide along the reference's invariant direction (default: the discrete law's, K_P r per
+    period); ``joint_acceleration_limit_deg_s2`` differential IK's bound."""
+
+    period_sec: float = 0.1
+    speed_mm_s: Optional[float] = None
+    joint_acceleration_limit_deg_s2: float = 1000.0
+
+    def validate(self) -> "VelocityPi":
+        CheckPeriods(self, "period_sec")
+        if self.speed_mm_s is not None:
+            positive(self, "speed_mm_s")
+        positive(self, "joint_acceleration_limit_deg_s2")
+        return self
+
+
+@dataclass
+class Recording:
+    """What a run records beside the poses: the contact force fills trajectory.csv's ``force_n``
+    (the simulated TacTip's; about 1 ms per step)."""
+
+    contact_force: bool = True
+
+    def validate(self) -> "Recording":
+        return self
+
+
+EstimatorConfig = Union[Oracle, PoseNet]
+ControllerConfig = Union[DiscretePi, VelocityPi]
+
+
+@dataclass
+class Experiment:
+    """The experiment's part of a scenario: the servo task, its estimator and controller (tagged:
+    ``estimator: !PoseNet {}``, ``controller: !VelocityPi {speed_mm_s: 20}``) and what is recorded.
+
+    ``lcm_bus`` names one of ``station.lcm_buses``: each step's image, estimate, command and
+    measured pose go out on it (lcm-logger records them, ``pbts replay`` replays them).
     Defaults: the paper's sphere experiment with the oracle estimator."""
 
     feature: FeatureConfig = field(default_factory=FeatureConfig)
-    control_period_sec: float = 0.1
     steps: int = 80
-    estimator: str = "oracle"  # or "posenet"
-    model: Optional[str] = None  # PoseNet model folder (default: the shipped models/<feature>)
-    # PoseNet test-time mirroring: false (one image), "pair" (the image and its mirror through all the
-    # feature's mirrors), true (every mirror); default "pair" for a network trained with mirrors
-    mirror_average: Optional[Union[bool, str]] = None
-    estimator_threads: int = 1  # PoseNet intra-op threads on a CPU
+    estimator: EstimatorConfig = field(default_factory=Oracle)
+    controller: ControllerConfig = field(default_factory=DiscretePi)
     edge_probe_depth_mm: Optional[float] = None
-    record_contact_force: bool = True  # fill trajectory.csv's force_n (about 1 ms per step)
-    lcm_url: Optional[str] = None  # publish TACTIP_IMAGE, PBTS_X_FS_ESTIMATED, PBTS_X_BS_COMMAND here
-    # "discrete": the paper's PI controller, one pose command per control period; "velocity": the
-    # same law as a twist, joint rates by differential IK, a command per tick of the arm interface
-    # (the sim arm's interpolation period), control_period_sec its time constant
-    control: str = "discrete"
-    speed_mm_s: Optional[float] = None  # velocity control: the slide's speed (default: K_P r / period)
-    joint_acceleration_limit_deg_s2: float = 1000.0  # velocity control: differential IK's bound
+    recording: Recording = field(default_factory=Recording)
+    lcm_bus: Optional[str] = None
     switch: Optional[FeatureSwitchConfig] = None  # explore the surface, then trace its edge
+
+    @property
+    def period_sec(self) -> float:
+        """The period of a step: the discrete controller's, or the velocity law's time constant."""
+        return self.controller.period_sec
+
+    @property
+    def learned(self) -> bool:
+        """Whether the estimate comes from the tactile image (not the ground truth)."""
+        return not isinstance(self.estimator, Oracle)
+
+    @property
+    def velocity(self) -> bool:
+        return isinstance(self.controller, VelocityPi)
 
     def validate(self) -> "Experiment":
         """Raises ValueError naming the first malformed field (``scenario: experiment...``); returns self."""
         with within("scenario: experiment."):
             check_typed(self, Experiment)
-            with within("feature."):
-                self.feature.validate()
-            CheckPeriods(self, "control_period_sec")
+            for name in ("feature", "estimator", "controller", "recording"):
+                with within(f"{name}."):
+                    getattr(self, name).validate()
             if self.edge_probe_depth_mm is not None:
                 positive(self, "edge_probe_depth_mm")
             require(self.steps >= 0, "steps", "an integer >= 0", self.steps)
-            require(self.estimator in ("oracle", "posenet"), "estimator", "'oracle' or 'posenet'", self.estimator)
-            require(self.model is None or self.model.strip() != "", "model", "a PoseNet model folder or null",
-                     self.model)
-            as_mirror_average(self.mirror_average)
-            require(self.estimator_threads >= 1, "estimator_threads", "a positive integer", self.estimator_threads)
-            require(self.control in ("discrete", "velocity"), "control", "'discrete' or 'velocity'", self.control)
-            if self.speed_mm_s is not None:
-                positive(self, "speed_mm_s")
-            positive(self, "joint_acceleration_limit_deg_s2")
+            require(self.lcm_bus is None or self.lcm_bus != "", "lcm_bus", "the name of one of station.lcm_buses",
+                    self.lcm_bus)
             if self.switch is not None:
                 with within("switch."):
                     self.switch.validate()
                 require(self.feature.name == "surface", "feature.name",
-                         "'surface' (a feature switch explores a surface first)", self.feature.name)
+                        "'surface' (a feature switch explores a surface first)", self.feature.name)
                 reference = resolve_feature(self.feature).reference
                 require(reference[0] > abs(reference[1]), "feature.reference",
-                         f"a reference heading within 45 deg of the sensor's x-axis (r_x > |r_y|) under a feature "
-                         f"switch, e.g. {EXPLORE_REFERENCE}", list(reference))
-                require(self.control == "discrete", "control", "'discrete' under a feature switch", self.control)
-            if self.lcm_url is not None:
-                with within("lcm_url: "):
-                    check_lcm_url(self.lcm_url)
+                        f"a reference heading within 45 deg of the sensor's x-axis (r_x > |r_y|) under a feature "
+                        f"switch, e.g. {EXPLORE_REFERENCE}", list(reference))
+                require(isinstance(self.controller, DiscretePi), "controller", "!DiscretePi under a feature switch",
+                        type(self.controller).__name__)
+            if self.velocity and self.feature.vertical:
+                raise ValueError("feature.vertical: the vertical mode is for the discrete controller "
+                                 "(controller: !DiscretePi)")
         return self
 
 
@@ -140,28 +219,52 @@ class Scenario:
     experiment: Experiment = field(default_factory=Experiment)
 
     def validate(self) -> "Scenario":
-        """Raises ValueError naming the first malformed field (``scenario: ...``); returns self."""
+        """Raises ValueError naming the first malformed field (``scenario: ...``); returns self; each
+        rule that ties the experiment to the station is checked here."""
         with within("scenario: "):
             check_typed(self, Scenario)  # every value's type and finiteness, before any range
         self.station.validate()
         self.experiment.validate()
-        if not self.station.objects and self.station.simulated_sensor:
+        experiment, station = self.experiment, self.station
+        if not station.objects and station.simulated_sensor:
             raise ValueError("scenario: station.objects: the simulated TacTip needs at least one object")
-        if self.experiment.estimator == "oracle" and not self.station.objects:
+        if not experiment.learned and not station.objects:
             raise ValueError("scenario: the oracle estimator reads the ground truth, which needs an object "
                              "(station.objects)")
-        if self.experiment.control == "velocity":
-            if not isinstance(self.station.driver, (Irb120SimDriver, Irb120EgmDriver)):
-                raise ValueError("scenario: experiment.control: velocity control streams a command every tick of "
-                                 "the arm interface; of the drivers, only the simulated arm (!Irb120SimDriver) "
-                                 "and EGM streaming (!Irb120EgmDriver) take it")
-            if self.experiment.feature.vertical:
-                raise ValueError("scenario: experiment.feature.vertical: the vertical mode is for the discrete "
-                                 "controller (experiment.control: discrete)")
-        if not self.station.simulated_sensor and self.experiment.estimator == "oracle":
+        if experiment.velocity and not isinstance(station.driver, (Irb120SimDriver, Irb120EgmDriver)):
+            raise ValueError("scenario: experiment.controller: velocity control streams a command every tick of "
+                             "the arm interface; of the drivers, only the simulated arm (!Irb120SimDriver) "
+                             "and EGM streaming (!Irb120EgmDriver) take it")
+        if not station.simulated_sensor and not experiment.learned:
             raise ValueError("scenario: a real TacTip (!TactipCamera) needs the learned estimator "
-                             "(experiment.estimator: posenet)")
+                             "(experiment.estimator: !PoseNet)")
+        if experiment.lcm_bus is not None and experiment.lcm_bus not in station.lcm_buses:
+            raise ValueError(f"scenario: experiment.lcm_bus {experiment.lcm_bus!r} is not among station.lcm_buses "
+                             f"{sorted(station.lcm_buses)}")
         return self
+
+
+def RegisterEstimatorType(config_type: type) -> None:
+    """Lets ``experiment.estimator`` take ``!<config_type's name>`` in YAML (and in code): a new
+    estimator is a config dataclass with a ``validate`` and a builder (servo/builder.py's
+    ``RegisterEstimator``)."""
+    _AddToUnion(Experiment, "estimator", config_type)
+
+
+def RegisterControllerType(config_type: type) -> None:
+    """As :func:`RegisterEstimatorType`, for ``experiment.controller``."""
+    _AddToUnion(Experiment, "controller", config_type)
+
+
+def _AddToUnion(cls: type, name: str, config_type: type) -> None:
+    if not (dataclasses.is_dataclass(config_type) and callable(getattr(config_type, "validate", None))):
+        raise TypeError(f"{config_type!r} must be a dataclass with a validate() method")
+    member = next(f for f in dataclasses.fields(cls) if f.name == name)
+    if config_type in typing.get_args(member.type):
+        return
+    member.type = Union[tuple(typing.get_args(member.type)) + (config_type,)]
+    cls.__annotations__[name] = member.type
+    FieldTypesChanged()
 
 
 def _InFolder(folder: Path, path: str) -> str:
@@ -194,7 +297,8 @@ def ResolvePathsAgainst(scenario: Scenario, folder: Path) -> Scenario:
     if isinstance(sensor, TactipCamera) and isinstance(sensor.source, str) and not sensor.source.strip().isdigit():
         sensor.source = _InFolder(folder, sensor.source)
     experiment = scenario.experiment
-    experiment.model = _NetworkInFolder(folder, experiment.model)
+    if isinstance(experiment.estimator, PoseNet):
+        experiment.estimator.model = _NetworkInFolder(folder, experiment.estimator.model)
     if experiment.switch is not None:
         experiment.switch.model = _NetworkInFolder(folder, experiment.switch.model)
         experiment.switch.detector = _NetworkInFolder(folder, experiment.switch.detector)
@@ -206,10 +310,11 @@ MAX_SCENARIO_BYTES = 2**20
 
 
 def LoadScenario(*, filename: "str | Path | None" = None, data: "str | None" = None,
-                 scenario_name: "str | None" = None) -> Scenario:
-    """Loads a :class:`Scenario` from a YAML file or string, optionally a named child of it. A
-    file's relative paths are relative to its folder (:func:`ResolvePathsAgainst`); a string's, to
-    the current folder."""
+                 scenario_name: "str | None" = None, scenario_text: "str | None" = None) -> Scenario:
+    """Loads a :class:`Scenario` from a YAML file or string, optionally a named child of it, with
+    ``scenario_text`` (a YAML snippet, as Drake's hardware_sim takes) layered on it. A file's
+    relative paths are relative to its folder (:func:`ResolvePathsAgainst`); a string's, to the
+    current folder."""
     if (filename is None) == (data is None):
         raise ValueError("LoadScenario needs exactly one of filename= or data=")
     source = f"file {filename}" if filename is not None else "YAML text"
@@ -238,7 +343,18 @@ def LoadScenario(*, filename: "str | Path | None" = None, data: "str | None" = N
         raise ValueError(f"malformed scenario in {source}{where}: {detail}") from None
     if filename is not None:
         ResolvePathsAgainst(scenario, Path(filename).parent)
+    if scenario_text is not None:
+        scenario = _Layered(scenario, scenario_text)
     return scenario.validate()
+
+
+def _Layered(scenario: Scenario, text: str) -> Scenario:
+    """``scenario`` with the fields that the YAML ``text`` gives replaced (a tagged field whole)."""
+    try:
+        RefuseDuplicateKeys(text)
+        return ResolvePathsAgainst(yaml_load_typed(schema=Scenario, data=text, defaults=scenario), Path.cwd())
+    except (RuntimeError, KeyError, TypeError, ValueError, AttributeError, AssertionError, yaml.YAMLError) as e:
+        raise ValueError(f"malformed --scenario-text {text!r}: {str(e) or type(e).__name__}") from None
 
 
 def replace(scenario: Scenario, **changes) -> Scenario:
@@ -251,7 +367,7 @@ def DiscreteSlideSpeed(experiment: Experiment) -> float:
     invariant translation per control period."""
     feature = resolve_feature(experiment.feature)
     slide = np.where(feature.invariant, feature.kp * feature.reference, 0.0)[:3]
-    return float(np.linalg.norm(slide)) / experiment.control_period_sec
+    return float(np.linalg.norm(slide)) / experiment.period_sec
 
 
 def WithVelocityControl(scenario: Scenario, speed_mm_s: Optional[float] = None, command_rate_hz: float = 250.0,
@@ -266,12 +382,15 @@ def WithVelocityControl(scenario: Scenario, speed_mm_s: Optional[float] = None, 
         raise ValueError(f"velocity control: the command rate ({command_rate_hz:g} Hz) and the frame rate "
                          f"({frame_rate_hz:g} Hz) must be in [{lo:g}, {hi:g}] Hz")
     scenario = copy.deepcopy(scenario)
-    if same_path and speed_mm_s is not None and scenario.experiment.control == "discrete":
-        discrete_speed = DiscreteSlideSpeed(scenario.experiment)
+    experiment = scenario.experiment
+    if same_path and speed_mm_s is not None and not experiment.velocity:
+        discrete_speed = DiscreteSlideSpeed(experiment)
         if discrete_speed > 0:
-            scenario.experiment.steps = math.ceil(scenario.experiment.steps * discrete_speed / speed_mm_s)
-    scenario.experiment.control = "velocity"
-    scenario.experiment.speed_mm_s = speed_mm_s
+            experiment.steps = math.ceil(experiment.steps * discrete_speed / speed_mm_s)
+    controller = experiment.controller
+    experiment.controller = VelocityPi(
+        period_sec=controller.period_sec, speed_mm_s=speed_mm_s,
+        joint_acceleration_limit_deg_s2=getattr(controller, "joint_acceleration_limit_deg_s2", VelocityPi.joint_acceleration_limit_deg_s2))
     if isinstance(scenario.station.driver, Irb120SimDriver):
         scenario.station.driver.interpolation_period_sec = 1.0 / command_rate_hz
     elif isinstance(scenario.station.driver, Irb120EgmDriver):
@@ -280,3 +399,19 @@ def WithVelocityControl(scenario: Scenario, speed_mm_s: Optional[float] = None, 
     sensor.frame_period_sec = 1.0 / frame_rate_hz
     sensor.frame_lead_sec = min(sensor.frame_lead_sec, 0.5 * sensor.frame_period_sec)
     return scenario.validate()
+
+
+#: The estimators by the names the command line takes (``--estimator``) and summaries give.
+ESTIMATOR_NAMES = {"oracle": Oracle, "posenet": PoseNet}
+
+
+def EstimatorNamed(name: str) -> EstimatorConfig:
+    """The default config of the estimator called ``name`` (``ESTIMATOR_NAMES``)."""
+    if name not in ESTIMATOR_NAMES:
+        raise ValueError(f"unknown estimator {name!r}; expected one of {sorted(ESTIMATOR_NAMES)}")
+    return ESTIMATOR_NAMES[name]()
+
+
+def EstimatorName(config) -> str:
+    """What a summary calls the estimator: its config type's name, lower case (oracle, posenet)."""
+    return type(config).__name__.lower()

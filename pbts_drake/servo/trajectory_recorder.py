@@ -3,18 +3,20 @@
 A run on a real arm may end at any step (a fault, Ctrl-C, a kill): a row that is written the
 moment it is sampled is never lost, and one a full disk refuses is cut off whole (a
 :class:`~pbts_drake.core.outputs.LineWriter`). The recorder samples at the control period (and
-at initialisation), after the step's updates, as Drake's vector loggers do.
+at initialisation), after the step's updates, as Drake's vector loggers do, and keeps its log
+in the Context, as they do: each fresh context starts an empty log.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import Optional, Sequence
 
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
-from pydrake.systems.framework import Context, EventStatus, LeafSystem
+from pydrake.systems.framework import Context, EventStatus, LeafContext, LeafSystem
 
 from pbts_drake.core.outputs import LineWriter
 from pbts_drake.core.pose import COLUMN_SUFFIXES, from_transform, si_to_pose6
@@ -36,6 +38,13 @@ class TrajectoryLog:
         self._max_rows = max_rows
         self._t: list[float] = []
         self._values: dict[str, list] = {name: [] for name in PREFIXES + ("force", "feature")}
+
+    def __deepcopy__(self, memo) -> "TrajectoryLog":
+        """A copy of the rows that writes nowhere (a context's copy must not write into the file)."""
+        duplicate = TrajectoryLog(self._max_rows)
+        duplicate._t = list(self._t)
+        duplicate._values = copy.deepcopy(self._values, memo)
+        return duplicate
 
     def WriteTo(self, lines: LineWriter) -> None:
         """Writes the header (and any rows so far) to ``lines``, and each later row as it comes."""
@@ -88,7 +97,8 @@ class TrajectoryLog:
 
 
 class TrajectoryRecorder(LeafSystem):
-    """Samples the servo's poses at ``period_sec`` into a :class:`TrajectoryLog`.
+    """Samples the servo's poses at ``period_sec`` into the :class:`TrajectoryLog` of its context
+    (``GetLog``), at most ``max_rows`` of them (None: no bound).
 
     ``X_FS_true_vector`` (SI 6-vector) and ``contact_force`` (N, 3) may be left unconnected: no
     ground truth (no modelled object), no force (a real sensor). ``feature_index`` picks the
@@ -107,9 +117,9 @@ class TrajectoryRecorder(LeafSystem):
         - feature_index
     """
 
-    def __init__(self, period_sec: float, log: TrajectoryLog, feature_names: Sequence[str] = ("",)):
+    def __init__(self, period_sec: float, feature_names: Sequence[str] = ("",), max_rows: Optional[int] = None):
         super().__init__()
-        self._log = log
+        self._log_index = self.DeclareAbstractState(AbstractValue.Make(TrajectoryLog(max_rows)))
         self._feature_names = tuple(feature_names)
         self._measured = self.DeclareAbstractInputPort("X_BS_measured", AbstractValue.Make(RigidTransform()))
         self._estimated = self.DeclareAbstractInputPort("X_FS_estimated", AbstractValue.Make(RigidTransform()))
@@ -120,9 +130,11 @@ class TrajectoryRecorder(LeafSystem):
         self._feature_index = self.DeclareVectorInputPort("feature_index", 1)
         self.DeclarePeriodicPublishEvent(period_sec, 0.0, self._record)
 
-    @property
-    def log(self) -> TrajectoryLog:
-        return self._log
+    def GetLog(self, context: Context) -> TrajectoryLog:
+        """The log of ``context`` (this system's context, or the root context of its diagram)."""
+        if not isinstance(context, LeafContext):  # a diagram's root context
+            context = self.GetMyContextFromRoot(context)
+        return context.get_abstract_state(self._log_index).get_value()
 
     def _record(self, context: Context) -> EventStatus:
         sample = {
@@ -135,5 +147,6 @@ class TrajectoryRecorder(LeafSystem):
         }
         force = float(np.linalg.norm(self._force.Eval(context))) if self._force.HasValue(context) else None
         index = int(self._feature_index.Eval(context)[0]) if self._feature_index.HasValue(context) else 0
-        self._log.Append(context.get_time(), sample, force, self._feature_names[index])
+        # In place, as Drake's loggers write their context's log: a publish event changes no state.
+        self.GetLog(context).Append(context.get_time(), sample, force, self._feature_names[index])
         return EventStatus.Succeeded()
