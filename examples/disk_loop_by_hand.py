@@ -42,7 +42,7 @@ def BuildDiskLoop(steps: int):
     builder.Connect(EvaluationSensorPose(station), truth.GetInputPort("X_BS_true"))
 
     # PoseNet on the TacTip's processed image.
-    estimator = builder.AddNamedSystem("pose_estimator", PoseEstimator(
+    estimator = builder.AddNamedSystem("posenet_estimator", PoseEstimator(
         models_dir() / "edge", "edge", scenario.station.sensor))
     builder.Connect(station.GetOutputPort("tactip.tactile_image"), estimator.GetInputPort("tactile_image"))
     builder.Connect(station.GetOutputPort("tactip.in_contact"), estimator.GetInputPort("in_contact"))

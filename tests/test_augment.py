@@ -5,7 +5,7 @@ import pytest
 import torch
 from pydrake.math import RigidTransform
 
-from pbts_drake.apps.collect import CollectionStation, FeatureFrame, _Station
+from pbts_drake.apps.collect import CollectionStation, FeatureFrame, _CollectionRig
 from pbts_drake.core.pose import to_transform
 from pbts_drake.posenet.augment import FEATURE_MIRRORS, MirrorAugmentation
 
@@ -49,7 +49,7 @@ def test_the_simulated_sensor_is_mirror_symmetric(feature):
     config = CollectionStation(feature)
     config.sensor.noise_std = 0.0
     config.sensor.brightness_variation = 0.0
-    station = _Station(config)
+    station = _CollectionRig(config)
     X_BF = FeatureFrame(config, feature)
     up = X_BF.rotation().col(2)
 

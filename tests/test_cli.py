@@ -258,7 +258,7 @@ def test_diagram(tmp_path, capsys):
         assert not target.exists()
         text = target.with_suffix(".dot").read_text()
         assert "digraph" in text
-    for system in ("station", "pbts_controller", "pose_estimator", "ground_truth"):
+    for system in ("station", "pbts_controller", "oracle_estimator", "ground_truth"):
         assert system in text, system
 
 

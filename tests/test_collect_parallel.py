@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pbts_drake.apps.collect import Collect, CollectionStation, CollectJob, FeatureFrames, TakeSample, _Station
+from pbts_drake.apps.collect import Collect, CollectionStation, CollectJob, FeatureFrames, TakeSample, _CollectionRig
 from pbts_drake.apps.randomisation import MountError, ParseRandomisation, Randomisation, SampleVariant
 from pbts_drake.servo.stop_request import Interrupted
 
@@ -106,8 +106,8 @@ def test_the_mounting_error_is_that_of_a_misplaced_sensor():
     X_SStrue = MountError(SensorInFlange(MakeKinematics(station)), offset)
     frames = FeatureFrames(station, "edge")
     for index in (0, 1):
-        _, png_a, row_a = TakeSample(_Station(station), job, station, frames, index, SampleVariant(), X_SStrue)
-        _, png_b, row_b = TakeSample(_Station(misplaced), job, misplaced, frames, index, SampleVariant())
+        _, png_a, row_a = TakeSample(_CollectionRig(station), job, station, frames, index, SampleVariant(), X_SStrue)
+        _, png_b, row_b = TakeSample(_CollectionRig(misplaced), job, misplaced, frames, index, SampleVariant())
         a, b = (cv2.imdecode(np.frombuffer(p, np.uint8), cv2.IMREAD_GRAYSCALE) for p in (png_a, png_b))
         assert np.mean(a != b) < 0.002  # (identical where checked; the arms' joints differ within IK's tolerance)
         assert [float(v) for v in row_a[2:]] == pytest.approx([float(v) for v in row_b[2:]], abs=1e-5)

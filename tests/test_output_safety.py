@@ -123,7 +123,7 @@ def test_a_disk_full_before_the_run_names_the_summary_and_moves_nothing(tmp_path
 def test_a_summary_the_disk_cannot_take_is_rewritten_in_place_never_left_running(tmp_path, monkeypatch):
     from pbts_drake.core.paths import scenarios_file
     from pbts_drake.servo import run as servo
-    from pbts_drake.servo.scenario import LoadScenario
+    from pbts_drake.servo.scenario import LoadScenario, Oracle
 
     write = servo.WriteAtomically
     writes = []
@@ -136,7 +136,7 @@ def test_a_summary_the_disk_cannot_take_is_rewritten_in_place_never_left_running
 
     monkeypatch.setattr(servo, "WriteAtomically", full_after_the_first)
     scenario = LoadScenario(filename=scenarios_file(), scenario_name="sphere")
-    scenario.experiment.steps, scenario.experiment.estimator = 4, "oracle"
+    scenario.experiment.steps, scenario.experiment.estimator = 4, Oracle()
     summary = servo.RunServo(scenario, tmp_path / "run")
     saved = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert saved["status"] == summary["status"] == "failed"

@@ -29,19 +29,38 @@ def test_estimate_from_an_image(tiny_model):
     np.testing.assert_allclose(X.translation() * 1e3, estimate[:3], atol=1e-9)
 
 
-def test_threads_set_torch_intra_op_threads(tiny_model):
+def test_an_estimate_on_two_threads_is_the_estimate_on_one(tiny_model):
     import torch
+
+    from pbts_drake.core.threads import SetComputeThreads
 
     model_dir, data = tiny_model
     before = torch.get_num_threads()
     try:
         image = data.images[0, 0].numpy()
-        two = PoseEstimator(model_dir, "edge", SimTactip(), threads=2)
+        estimator = PoseEstimator(model_dir, "edge", SimTactip())
+        SetComputeThreads(torch_threads=2)
         assert torch.get_num_threads() == 2
-        on_two = two.predictor.predict_one(image)
-        one = PoseEstimator(model_dir, "edge", SimTactip())
-        assert torch.get_num_threads() == 1
-        np.testing.assert_allclose(one.predictor.predict_one(image), on_two, atol=1e-5)
+        on_two = estimator.predictor.predict_one(image)
+        SetComputeThreads(torch_threads=1)
+        np.testing.assert_allclose(estimator.predictor.predict_one(image), on_two, atol=1e-5)
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_a_servo_run_sets_the_posenet_threads_of_its_scenario(tmp_path):
+    import torch
+
+    from pbts_drake.core.paths import scenarios_file
+    from pbts_drake.servo.run import RunServo
+    from pbts_drake.servo.scenario import LoadScenario, PoseNet
+
+    before = torch.get_num_threads()
+    try:
+        scenario = LoadScenario(filename=scenarios_file(), scenario_name="sphere")
+        scenario.experiment.estimator, scenario.experiment.steps = PoseNet(threads=2), 2
+        RunServo(scenario, tmp_path / "run")
+        assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
 

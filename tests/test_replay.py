@@ -9,12 +9,11 @@ import uuid
 from pathlib import Path
 
 import pytest
+from pydrake.lcm import DrakeLcmParams
 
 from pbts_drake.apps.replay import ReplayLog
 from pbts_drake.core.paths import scenarios_file
 from pbts_drake.servo.run import RunServo
-from pydrake.lcm import DrakeLcmParams
-
 from pbts_drake.servo.scenario import LoadScenario, PoseNet
 
 UDPM = "udpm://239.255.76.67:7667?ttl=0"

@@ -21,7 +21,15 @@ from pydrake.multibody.plant import MultibodyPlantConfig
 from pbts_drake.core.features import FeatureConfig
 from pbts_drake.core.paths import scenarios_file
 from pbts_drake.servo.scenario import (
-    DiscretePi, Experiment, LoadScenario, Oracle, PoseNet, Recording, Scenario, VelocityPi)
+    DiscretePi,
+    Experiment,
+    LoadScenario,
+    Oracle,
+    PoseNet,
+    Recording,
+    Scenario,
+    VelocityPi,
+)
 from pbts_drake.station.config import (
     Irb120LcmDriver,
     Irb120RapidDriver,

@@ -89,15 +89,15 @@ def test_an_estimator_type_registered_from_outside_runs_from_yaml(tmp_path):
     built = []
 
     @RegisterEstimator(HeldEstimate)
-    def _ApplyHeldEstimate(config, builder, station, scenario, feature, truth, name):
-        built.append((feature.name, name))
-        return builder.AddNamedSystem(name, _HeldEstimate(to_transform(config.pose)))
+    def _ApplyHeldEstimate(config, builder, station, scenario, feature, truth, suffix):
+        built.append((feature.name, suffix))
+        return builder.AddNamedSystem(f"held_estimate{suffix}", _HeldEstimate(to_transform(config.pose)))
 
     scenario = LoadScenario(data=text)
     assert isinstance(scenario.experiment.estimator, HeldEstimate)
     assert scenario.experiment.estimator.pose == [0, 0, -2, 0, 0, 0]
     summary = RunServo(scenario, tmp_path / "run")
-    assert built == [("surface", "pose_estimator")]
+    assert built == [("surface", "")]
     assert summary["completed"] and summary["estimator"] == "heldestimate"
     rows = list(csv.DictReader((tmp_path / "run" / "trajectory.csv").open()))
     assert [float(row["est_z_mm"]) for row in rows] == [-2.0] * 6

@@ -298,18 +298,28 @@ def test_frames_are_seeded():
     assert not np.array_equal(fa.camera_image, fc.camera_image)
 
 
-def test_the_sensor_sets_opencv_to_one_thread_unless_told_not_to():
-    """The simulated TacTip's OpenCV calls are too small to split: it sets one worker thread
-    (process-wide), and leaves the setting alone with opencv_threads=None."""
+def test_the_application_sets_the_threads_and_the_sensor_leaves_them():
+    """Compute threads are process-wide: SetComputeThreads (the applications') sets OpenCV's and
+    torch's; making a TacTip or a PoseNet estimator changes neither."""
+    import torch
+
+    from pbts_drake.core.paths import models_dir
+    from pbts_drake.core.threads import SetComputeThreads
+    from pbts_drake.servo.pose_estimator import PoseEstimator
     from pbts_drake.tactip.tactip_sensor import TactipSensor
 
-    before = cv2.getNumThreads()
+    before = cv2.getNumThreads(), torch.get_num_threads()
     try:
         cv2.setNumThreads(2)
-        other = cv2.getNumThreads()  # 2, or 1 where OpenCV was built without a parallel backend
-        TactipSensor(SimTactip(), [], opencv_threads=None)
-        assert cv2.getNumThreads() == other
+        torch.set_num_threads(2)
+        other = cv2.getNumThreads(), torch.get_num_threads()  # (1 where OpenCV has no parallel backend)
         TactipSensor(SimTactip(), [])
-        assert cv2.getNumThreads() == 1
+        PoseEstimator(models_dir() / "surface", "surface", SimTactip())
+        assert (cv2.getNumThreads(), torch.get_num_threads()) == other
+        SetComputeThreads(torch_threads=1, opencv_threads=1)
+        assert (cv2.getNumThreads(), torch.get_num_threads()) == (1, 1)
+        SetComputeThreads(torch_threads=None, opencv_threads=None)
+        assert (cv2.getNumThreads(), torch.get_num_threads()) == (1, 1)
     finally:
-        cv2.setNumThreads(before)
+        cv2.setNumThreads(before[0])
+        torch.set_num_threads(before[1])

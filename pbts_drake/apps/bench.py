@@ -19,6 +19,7 @@ from pbts_drake.core.features import resolve_feature
 from pbts_drake.core.outputs import WriteResultFile
 from pbts_drake.core.paths import scenarios_file
 from pbts_drake.core.pose import from_transform, to_transform
+from pbts_drake.core.threads import SetComputeThreads
 from pbts_drake.servo.pbts_controller import PbtsController
 from pbts_drake.servo.scenario import LoadScenario, PoseNet, Scenario
 from pbts_drake.station.make_station import MakeKinematics, MakeStation
@@ -228,6 +229,7 @@ def RunBench(repeats: int = 5) -> dict:
     """Times the pieces of the loop and returns {"machine": ..., "figures": [...]}: each figure
     the median over ``repeats`` runs; servo steps also with ``first_steps``, the median of a fresh
     diagram's first :data:`FIRST_STEPS` steps (the value is the steady state after them)."""
+    SetComputeThreads(torch_threads=1, opencv_threads=1)
 
     sphere = LoadScenario(filename=scenarios_file(), scenario_name="sphere")
     disk = LoadScenario(filename=scenarios_file(), scenario_name="disk")

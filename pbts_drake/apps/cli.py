@@ -262,7 +262,13 @@ def scenario_from_args(args: argparse.Namespace):
     from pbts_drake.core.features import FeatureConfig
     from pbts_drake.core.paths import ResolveNetworkFolder, scenarios_file
     from pbts_drake.servo.scenario import (
-        DiscretePi, EstimatorName, EstimatorNamed, LoadScenario, PoseNet, WithVelocityControl)
+        DiscretePi,
+        EstimatorName,
+        EstimatorNamed,
+        LoadScenario,
+        PoseNet,
+        WithVelocityControl,
+    )
     from pbts_drake.station.config import ObjectSpec
 
     if args.scenario_file is not None:  # a file of named scenarios, or one unnamed scenario

@@ -80,11 +80,13 @@ from pbts_drake.core.pose import (
     from_transform,
     to_transform,
 )
+from pbts_drake.core.threads import SetComputeThreads
 from pbts_drake.posenet import MEASURED_COLUMNS, SKIN_COLUMNS
 from pbts_drake.servo.scenario import LoadScenario
 from pbts_drake.servo.stop_request import Interrupted, StopNow, StopRequest
 from pbts_drake.station.config import Irb120SimDriver, ObjectSpec, StationConfig
-from pbts_drake.station.make_station import MakeStation, StationDriver, StationSensor
+from pbts_drake.station.make_station import MakeStation
+from pbts_drake.tactip.sensor_system import SensorFrame
 
 logger = logging.getLogger(__name__)
 
@@ -281,7 +283,7 @@ def _locate_edge(query, ids, X_BO: RigidTransform, name: str) -> RigidTransform:
     return X_BF
 
 
-def FeatureFrames(station: StationConfig, feature: str) -> list[RigidTransform]:
+def FeatureFrames(station_config: StationConfig, feature: str) -> list[RigidTransform]:
     """X_BF of the features samples are taken on, located on the station's objects' geometry:
     every object's surface (the surface ground truth's frame where the model's +z axis through its
     origin, cast down from above, meets it) or the first object's edge (the edge ground truth's
@@ -290,19 +292,19 @@ def FeatureFrames(station: StationConfig, feature: str) -> list[RigidTransform]:
     they cannot be found is refused with a ValueError naming it."""
     if feature not in LABEL_RANGES:
         raise ValueError(f"unknown feature {feature!r}; expected 'surface' or 'edge'")
-    if not station.objects:
+    if not station_config.objects:
         raise ValueError("the collection station has no object to collect on")
-    objects = station.objects if feature == "surface" else station.objects[:1]
+    objects = station_config.objects if feature == "surface" else station_config.objects[:1]
     geometry = StimulusGeometry(objects)
     return [LocateFeatureFrame(geometry, spec, i, feature) for i, spec in enumerate(objects)]
 
 
-def FeatureFrame(station: StationConfig, feature: str, object_index: int = 0) -> RigidTransform:
+def FeatureFrame(station_config: StationConfig, feature: str, object_index: int = 0) -> RigidTransform:
     """X_BF of the feature of object ``object_index`` (see :func:`FeatureFrames`): the disk's
     top-face centre or a sphere's apex for the surface, the disk's rim at +x for the edge."""
     if feature == "edge" and object_index != 0:
         raise ValueError(f"the edge is the first object's: there is no edge frame of object {object_index}")
-    return FeatureFrames(station, feature)[object_index]
+    return FeatureFrames(station_config, feature)[object_index]
 
 
 #: How near the measured pose must come to a command for a move to be done: the simulated arm
@@ -314,25 +316,26 @@ ARM_ARRIVAL_TOLERANCE_RAD = np.radians(0.05)
 MAX_MOVE_MM = 1000.0
 
 
-class _Station:
-    """The station (simulated or real); moved and read through its exported ports only."""
+class _CollectionRig:
+    """The station (simulated or real); the arm moved and read through its exported ports only, the
+    sensor through the sensor contract alone (:class:`~pbts_drake.tactip.sensor_system.TactileSensorSystem`)."""
 
-    def __init__(self, station: StationConfig):
-        self.station = MakeStation(station)
+    def __init__(self, station_config: StationConfig):
+        self.station = MakeStation(station_config)
         self.simulator = Simulator(self.station)
         self.context = self.simulator.get_mutable_context()
         self.command = self.station.GetInputPort("irb120.X_BS_command")
         self.measured = self.station.GetOutputPort("irb120.X_BS_measured")
-        self.tactip = StationSensor(self.station)
+        self.tactip = self.station.GetSensor()
         self.tactip_context = self.tactip.GetMyContextFromRoot(self.context)
-        self.simulated_sensor = station.simulated_sensor
-        driver = station.driver
+        self.simulated_sensor = station_config.simulated_sensor
+        driver = station_config.driver
         self.simulated_arm = isinstance(driver, Irb120SimDriver)
         self.h = driver.interpolation_period_sec if self.simulated_arm else driver.period_sec
         # A real arm's driver refuses long steps (a safety limit): long moves go in shorter ones.
         self.max_step = None if self.simulated_arm else (
             0.9e-3 * driver.max_step_mm, np.radians(0.9 * driver.max_step_deg))
-        self._start = to_transform(station.start_pose)
+        self._start = to_transform(station_config.start_pose)
         self.command.FixValue(self.context, self._start)
         self.simulator.Initialize()
         # A fully simulated station can start every sample from the same state (see reset).
@@ -359,8 +362,8 @@ class _Station:
         self.simulator.Initialize()
 
     def close(self) -> None:
-        StationDriver(self.station).Close()
-        self.tactip.Close()
+        """Closes the arm's link and releases the sensor (:meth:`~pbts_drake.station.make_station.Station.Close`)."""
+        self.station.Close()
 
     def _arrived(self, X_BS: RigidTransform) -> bool:
         X = self.measured.Eval(self.context)
@@ -402,28 +405,25 @@ class _Station:
     def measured_pose(self) -> RigidTransform:
         return RigidTransform(self.measured.Eval(self.context))
 
-    def frame(self, draw: bool, noise_key: Optional[int] = None):
-        """Takes a frame now (a simulated sensor: ``draw=False`` only advances the skin)."""
-        if self.simulated_sensor:
-            return self.tactip.CaptureFrame(self.tactip_context, draw=draw, noise_key=noise_key)
-        return self.tactip.CaptureFrame(self.tactip_context) if draw else None
+    def frame(self, draw: bool, noise_key: Optional[int] = None) -> SensorFrame:
+        """Takes a frame now (``draw=False``: none, the simulated skin's state advances alone)."""
+        return self.tactip.CaptureFrame(self.tactip_context, draw=draw, noise_key=noise_key)
 
     def relax(self) -> None:
         """Lets the simulated skin come fully to rest (out of contact). A frame out of contact
         leaves e^-10 of the shear, which would carry one sample's history into the next (and a
         resumed run's first sample would differ from the uninterrupted run's by that much)."""
-        if self.simulated_sensor:
-            self.tactip.ResetSkin(self.tactip_context)
+        self.tactip.RelaxSkin(self.tactip_context)
 
     def skin_values(self) -> list[float]:
         """The simulated skin's shear (mm) and twist (deg), or nothing for a real sensor."""
-        if not self.simulated_sensor:
+        shear = self.tactip.GetSkinShear(self.tactip_context)
+        if shear is None:
             return []
-        skin = self.tactip.GetSkinState(self.tactip_context)
-        return [skin.shear[0] * 1e3, skin.shear[1] * 1e3, np.degrees(skin.torsion)]
+        return [shear[0] * 1e3, shear[1] * 1e3, np.degrees(shear[2])]
 
 
-def _meta(feature: str, samples: int, seed: int, displacement: bool, station: StationConfig) -> dict:
+def _meta(feature: str, samples: int, seed: int, displacement: bool, station_config: StationConfig) -> dict:
     return {
         "feature": feature,
         "components": list(PREDICTED_COMPONENTS[feature]),
@@ -431,21 +431,21 @@ def _meta(feature: str, samples: int, seed: int, displacement: bool, station: St
         "seed": seed,
         "label_ranges": LABEL_RANGES[feature],
         "displacement_ranges": DISPLACEMENT_RANGES if displacement else NO_DISPLACEMENT,
-        "image_size": station.sensor.image_processing.size,
-        "sensor": _sensor_meta(station),
-        "arm": type(station.driver).__name__,
-        "object": station.objects[0].file,
-        "object_pose": list(station.objects[0].pose),
+        "image_size": station_config.sensor.image_processing.size,
+        "sensor": _sensor_meta(station_config),
+        "arm": type(station_config.driver).__name__,
+        "object": station_config.objects[0].file,
+        "object_pose": list(station_config.objects[0].pose),
         "version": f"pbts-drake {pbts_drake.__version__}, dataset {DATASET_VERSION}",
         "dataset_version": DATASET_VERSION,
-    } | ({"objects": [o.file for o in station.objects]} if feature == "surface" and len(station.objects) > 1
+    } | ({"objects": [o.file for o in station_config.objects]} if feature == "surface" and len(station_config.objects) > 1
          else {})
 
 
-def _sensor_meta(station: StationConfig) -> dict:
+def _sensor_meta(station_config: StationConfig) -> dict:
     """The sensor's parameters (a camera's source is where it was, not what it is: left out)."""
-    sensor = dataclasses.asdict(station.sensor)
-    if not station.simulated_sensor:
+    sensor = dataclasses.asdict(station_config.sensor)
+    if not station_config.simulated_sensor:
         sensor = {"type": "TactipCamera"} | {k: v for k, v in sensor.items() if k != "source"}
     return sensor
 
@@ -460,7 +460,7 @@ def _frame_record(X_BF: RigidTransform) -> list[float]:
 
 
 def _check_resumed_frames(previous: dict, frames: list[RigidTransform], out_dir: Path, columns: list[str],
-                          job: CollectJob, station: StationConfig) -> None:
+                          job: CollectJob, station_config: StationConfig) -> None:
     """A collection resumes only into a folder whose labels are in the same feature frames: those
     its meta.json records or, in a folder written before frames were located on the geometry
     (none recorded), those in which its rows' measured poses give their labels."""
@@ -486,7 +486,7 @@ def _check_resumed_frames(previous: dict, frames: list[RigidTransform], out_dir:
             continue
         if not (np.all(np.isfinite(label)) and np.all(np.isfinite(pose))):
             continue
-        X_BF = frames[_sample_object(job, station, index, job.variant(index), len(frames))]
+        X_BF = frames[_sample_object(job, station_config, index, job.variant(index), len(frames))]
         expected = from_transform(X_BF.inverse() @ to_transform(pose))
         if not np.allclose(label, expected, atol=FRAME_RESUME_TOLERANCE):
             raise ValueError(f"{out_dir} was collected with its labels in another feature frame than the one "
@@ -591,17 +591,17 @@ class CollectJob:
     def station(self) -> StationConfig:
         return yaml_load_typed(schema=StationConfig, data=self.station_yaml)
 
-    def feature_frames(self, station: StationConfig) -> list[RigidTransform]:
+    def feature_frames(self, station_config: StationConfig) -> list[RigidTransform]:
         """X_BF of the features samples are taken on (those located when the job was made)."""
         if not self.frames:
-            return FeatureFrames(station, self.feature)
+            return FeatureFrames(station_config, self.feature)
         return [RigidTransform(np.reshape(X, (3, 4))) for X in self.frames]
 
     def variant(self, index: int) -> SampleVariant:
         return self.randomisation.draw(self.seed, index) if self.randomisation is not None else SampleVariant()
 
 
-def TakeSample(rig: _Station, job: CollectJob, station: StationConfig, frames: list[RigidTransform], index: int,
+def TakeSample(rig: _CollectionRig, job: CollectJob, station_config: StationConfig, frames: list[RigidTransform], index: int,
                variant: SampleVariant, mount_error: Optional[RigidTransform] = None) -> tuple[int, bytes, list[str]]:
     """The touch-slide-capture procedure of sample ``index``: its PNG and its labels.csv row.
 
@@ -609,7 +609,7 @@ def TakeSample(rig: _Station, job: CollectJob, station: StationConfig, frames: l
     :func:`~pbts_drake.apps.randomisation.MountError`) misplaces the sensor on the flange."""
     feature, seed = job.feature, job.seed
     label, shift = SamplePoses(feature, seed, index, job.displacement)
-    X_BF = frames[_sample_object(job, station, index, variant, len(frames))]
+    X_BF = frames[_sample_object(job, station_config, index, variant, len(frames))]
     up = X_BF.rotation().col(2)
     X_SStrue = mount_error if mount_error is not None else RigidTransform()
     rig.reset()  # a simulated station: from its initial state
@@ -636,17 +636,17 @@ def TakeSample(rig: _Station, job: CollectJob, station: StationConfig, frames: l
     return index, cv2.imencode(".png", frame.tactile_image)[1].tobytes(), row
 
 
-def _sample_object(job: CollectJob, station: StationConfig, index: int, variant: SampleVariant, n_frames: int) -> int:
+def _sample_object(job: CollectJob, station_config: StationConfig, index: int, variant: SampleVariant, n_frames: int) -> int:
     """Which of the station's objects (feature frames) sample ``index`` is taken on."""
     if variant.curvature is not None:
-        return _object_of_radius(station, variant.curvature)
+        return _object_of_radius(station_config, variant.curvature)
     return SampleObject(job.seed, index, n_frames)
 
 
-def _object_of_radius(station: StationConfig, radius: float) -> int:
+def _object_of_radius(station_config: StationConfig, radius: float) -> int:
     """The station's object of a randomised curvature: the disk (radius 0) or a shipped sphere."""
     file = "package://pbts_drake/objects/disk.sdf" if radius == 0 else SPHERE_FILES[radius]
-    for i, spec in enumerate(station.objects):
+    for i, spec in enumerate(station_config.objects):
         if spec.file == file:
             return i
     raise ValueError(f"the collection station has no object {file} for the curvature radius {radius:g} mm")
@@ -698,6 +698,7 @@ def Collect(feature: str, samples: int, seed: int, out_dir: Path, *, displacemen
     samples on a station of their own; the data are the same bytes for any split. ``randomise``
     draws sensor, mount and object parameters per sample (see
     :mod:`~pbts_drake.apps.randomisation`)."""
+    SetComputeThreads(torch_threads=None)
     if feature not in LABEL_RANGES:
         raise ValueError(f"unknown feature {feature!r}; expected 'surface' or 'edge'")
     if samples < 1:

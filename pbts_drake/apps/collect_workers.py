@@ -32,8 +32,9 @@ from typing import Iterator, Optional, Protocol, Sequence
 
 from pydrake.math import RigidTransform
 
-from pbts_drake.apps.collect import CollectJob, TakeSample, _Station
+from pbts_drake.apps.collect import CollectJob, TakeSample, _CollectionRig
 from pbts_drake.apps.randomisation import MountError, SampleVariant
+from pbts_drake.core.threads import SetComputeThreads
 
 logger = logging.getLogger(__name__)
 
@@ -68,10 +69,10 @@ class SampleTaker:
         self.job = job
         self.station = job.station()
         self.frames = job.feature_frames(self.station)
-        self._rigs: "collections.OrderedDict[tuple, _Station]" = collections.OrderedDict()
+        self._rigs: "collections.OrderedDict[tuple, _CollectionRig]" = collections.OrderedDict()
         self._X_tool0_S: Optional[RigidTransform] = None
 
-    def _rig(self, variant: SampleVariant) -> _Station:
+    def _rig(self, variant: SampleVariant) -> _CollectionRig:
         key = variant.sensor_key
         if key in self._rigs:
             self._rigs.move_to_end(key)
@@ -82,7 +83,7 @@ class SampleTaker:
         if any(v is not None for v in key):
             station = self.job.station()
             station.sensor = variant.sensor(station.sensor)
-        self._rigs[key] = rig = _Station(station)
+        self._rigs[key] = rig = _CollectionRig(station)
         return rig
 
     def _mount_error(self, variant: SampleVariant) -> Optional[RigidTransform]:
@@ -137,6 +138,7 @@ def _worker_main(job: CollectJob, connection) -> None:
     text)`` (index None: the station could not be made) and ends it. SIGINT is ignored (from the
     start, see :func:`_start_workers`): Ctrl-C is the parent's to handle."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    SetComputeThreads(torch_threads=None)
     index = None
     try:
         taker = SampleTaker(job)

@@ -21,6 +21,7 @@ from pydrake.systems.sensors import ImageGrey8U
 from pbts_drake.core.features import resolve_feature
 from pbts_drake.core.outputs import OpenNew, PrepareRunFolder
 from pbts_drake.core.pose import COLUMN_SUFFIXES, from_transform
+from pbts_drake.core.threads import SetComputeThreads
 from pbts_drake.servo.pbts_controller import PbtsController
 from pbts_drake.servo.pose_estimator import PoseEstimator
 from pbts_drake.servo.scenario import Scenario
@@ -67,9 +68,9 @@ def ReplayLog(log_file: Path, scenario: Scenario, model_dir: Path, out_dir: Path
     if not complete:
         raise ValueError(f"{log_file} holds no complete control step (channels {sorted(_TYPES)})")
     feature = resolve_feature(scenario.experiment.feature)
+    SetComputeThreads(torch_threads=scenario.experiment.estimator.threads)
     estimator = PoseEstimator(model_dir, feature.name, scenario.station.sensor,
-                              mirror_average=scenario.experiment.estimator.mirror_average,
-                              threads=scenario.experiment.estimator.threads)
+                              mirror_average=scenario.experiment.estimator.mirror_average)
     e_context = estimator.CreateDefaultContext()
     estimator.GetInputPort("in_contact").FixValue(e_context, [1.0])
     first = steps[complete[0]]

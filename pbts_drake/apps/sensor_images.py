@@ -12,6 +12,7 @@ import numpy as np
 
 from pbts_drake.core.outputs import RENDER_FILES, PrepareRunFolder, WriteAtomically
 from pbts_drake.core.pose import to_transform
+from pbts_drake.core.threads import SetComputeThreads
 from pbts_drake.station.config import ObjectSpec
 from pbts_drake.station.tactip_rig import TactipRig
 from pbts_drake.tactip.config import SimTactip
@@ -31,6 +32,7 @@ def RenderSensor(object_spec: ObjectSpec, pose6: Sequence[float], out_dir: Path,
     """Writes raw.png, tactile.png and markers.csv for the sensor at ``pose6`` (mm, deg, in B);
     with ``slide_from6`` it touches down there first and slides in contact to ``pose6``. Earlier
     files in ``out_dir`` are kept (and the render refused) unless ``overwrite``."""
+    SetComputeThreads(torch_threads=None)
     out_dir = PrepareRunFolder(out_dir, RENDER_FILES, overwrite)
     config = config or SimTactip()
     config.seed = seed

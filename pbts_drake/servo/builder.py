@@ -4,7 +4,7 @@
 ground truth, one estimator per feature, the feature switch, the controller, the recorder and
 the LCM taps, each by one ``Apply`` function of the role:
 
-- ``ApplyEstimator(config, builder, station, scenario, feature, truth, name)`` -> the estimator,
+- ``ApplyEstimator(config, builder, station, scenario, feature, truth, suffix)`` -> the estimator,
   a system with an ``X_FS_estimated`` output (RigidTransform);
 - ``ApplyController(config, builder, station, scenario, features)`` -> the controller, with an
   ``X_FS_estimated`` input, an ``X_BS_command`` output and the ``pose_error`` and
@@ -141,18 +141,19 @@ def DetectorDir(scenario: Scenario) -> Path:
 
 @functools.singledispatch
 def ApplyEstimator(config, builder: DiagramBuilder, station: Diagram, scenario: Scenario, feature: Feature,
-                   truth: Optional[ContactFrameGroundTruth], name: str) -> System:
-    """Adds the estimator of ``feature`` that ``config`` describes, named ``name`` (module docstring)."""
+                   truth: Optional[ContactFrameGroundTruth], suffix: str) -> System:
+    """Adds the estimator of ``feature`` that ``config`` describes, its name ending in ``suffix`` ("" for
+    the first feature, "_edge" for the one a switch goes to; module docstring)."""
     raise TypeError(f"no builder for the estimator {type(config).__name__}: register one with RegisterEstimator")
 
 
 @ApplyEstimator.register
 def _ApplyPoseNet(config: PoseNet, builder: DiagramBuilder, station: Diagram, scenario: Scenario, feature: Feature,
-                  truth: Optional[ContactFrameGroundTruth], name: str) -> System:
+                  truth: Optional[ContactFrameGroundTruth], suffix: str) -> System:
     sensor = scenario.station.sensor
-    estimator = builder.AddNamedSystem(name, PoseEstimator(
+    estimator = builder.AddNamedSystem(f"posenet_estimator{suffix}", PoseEstimator(
         ModelDir(scenario, feature), feature.name, sensor if scenario.station.simulated_sensor else None,
-        mirror_average=config.mirror_average, threads=config.threads))
+        mirror_average=config.mirror_average))
     builder.Connect(station.GetOutputPort("tactip.tactile_image"), estimator.GetInputPort("tactile_image"))
     builder.Connect(station.GetOutputPort("tactip.in_contact"), estimator.GetInputPort("in_contact"))
     return estimator
@@ -160,7 +161,7 @@ def _ApplyPoseNet(config: PoseNet, builder: DiagramBuilder, station: Diagram, sc
 
 @ApplyEstimator.register
 def _ApplyOracle(config: Oracle, builder: DiagramBuilder, station: Diagram, scenario: Scenario, feature: Feature,
-                 truth: Optional[ContactFrameGroundTruth], name: str) -> System:
+                 truth: Optional[ContactFrameGroundTruth], suffix: str) -> System:
     if truth is None:
         raise ValueError("the oracle estimator reads the ground truth: the loop must be recorded (record=True) "
                          "and the station must hold an object")
@@ -169,7 +170,7 @@ def _ApplyOracle(config: Oracle, builder: DiagramBuilder, station: Diagram, scen
     period = scenario.experiment.period_sec
     if scenario.experiment.velocity:
         period = scenario.station.sensor.frame_period_sec
-    estimator = builder.AddNamedSystem(name, OracleEstimator(feature, period))
+    estimator = builder.AddNamedSystem(f"oracle_estimator{suffix}", OracleEstimator(feature, period))
     builder.Connect(truth.GetOutputPort("X_FS_true"), estimator.GetInputPort("X_FS_true"))
     return estimator
 
@@ -317,8 +318,7 @@ def AddServoLoop(builder: DiagramBuilder, station: Diagram, scenario: Scenario, 
         if record and scenario.station.objects:
             truth = AddGroundTruth(builder, station, scenario, f, f"ground_truth{suffix}")
             truths.append(truth.GetOutputPort("X_FS_true_vector"))
-        estimator = ApplyEstimator(experiment.estimator, builder, station, scenario, f, truth,
-                                   f"pose_estimator{suffix}")
+        estimator = ApplyEstimator(experiment.estimator, builder, station, scenario, f, truth, suffix)
         estimates.append(estimator.GetOutputPort("X_FS_estimated"))
     feature_switch = None
     estimate, truth_vector = estimates[0], (truths[0] if truths else None)

@@ -54,15 +54,8 @@ class PoseEstimator(LeafSystem):
     """
 
     def __init__(self, model_dir: Path, feature: str, sensor_config: Optional[SimTactip] = None,
-                 device: str = "cpu", mirror_average: "bool | str | None" = None, threads: int = 1):
+                 device: str = "cpu", mirror_average: "bool | str | None" = None):
         super().__init__()
-        # torch's intra-op threads (process-wide). One is the safe default: the workers spin
-        # between calls and can starve the renderer and the rest of the loop on a busy machine
-        # (docs/performance.md).
-        if device == "cpu":
-            import torch
-
-            torch.set_num_threads(int(threads))
         self._predictor = PosePredictor(model_dir, device=device, mirror_average=mirror_average)
         size = sensor_config.image_processing.size if sensor_config else self._predictor.image_size
         self._predictor.check_compatible(feature, size,

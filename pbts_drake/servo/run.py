@@ -46,10 +46,11 @@ from pbts_drake.core.outputs import (
     WriteAtomically,
 )
 from pbts_drake.core.pose import COMPONENTS, UNITS, to_transform
+from pbts_drake.core.threads import SetComputeThreads
 from pbts_drake.servo.builder import BuildServoDiagram
 from pbts_drake.servo.scenario import EstimatorName, Scenario
 from pbts_drake.servo.stop_request import StopRequest
-from pbts_drake.station.make_station import MakeMeshcat, StationDriver, StationSensor, StationVisualizer
+from pbts_drake.station.make_station import MakeMeshcat, StationVisualizer
 from pbts_drake.tactip.config import DOME_RADIUS_MM
 from pbts_drake.tactip.tactip_camera import CameraStreamEnded
 
@@ -233,6 +234,7 @@ def RunServo(scenario: Scenario, out_dir: Path, *, meshcat: Optional[Meshcat] = 
     moves; ``realtime`` paces the simulation to the wall clock (to watch it in Meshcat). Returns the
     summary; ``summary["signal"]`` names a SIGINT/SIGTERM that stopped the run."""
     out_dir = PrepareRunFolder(out_dir, RUN_FILES, overwrite)
+    SetComputeThreads(torch_threads=getattr(scenario.experiment.estimator, "threads", None))
     for path in (html_path, diagram_path):
         if path is not None:
             CheckOutputPath(path, overwrite)
@@ -290,11 +292,9 @@ def RunServo(scenario: Scenario, out_dir: Path, *, meshcat: Optional[Meshcat] = 
             finally:
                 if bar is not None:
                     bar.close()
-                driver = StationDriver(servo.station)
+                driver, sensor = servo.station.GetDriver(), servo.station.GetSensor()
                 arm_status = driver.status
-                driver.Close()  # a hardware link: the server goes back to listening
-                sensor = StationSensor(servo.station)
-                sensor.Close()  # a camera is released
+                servo.station.Close()  # a RAPID server goes back to listening; a camera is released
             signal_name = stop.signal.name if stop.signal is not None else None
     if signal_name:
         ended_by = f"interrupted by {signal_name} after {len(log)} steps"

@@ -345,10 +345,10 @@ class StationConfig:
         return isinstance(self.driver, Irb120SimDriver)
 
 
-def CommandPeriod(station: StationConfig) -> float:
+def CommandPeriod(station_config: StationConfig) -> float:
     """The period (s) of the arm interface's ticks, at which velocity control commands: the
     simulated arm's interpolation period, or the EGM cycle."""
-    driver = station.driver
+    driver = station_config.driver
     if isinstance(driver, Irb120SimDriver):
         return driver.interpolation_period_sec
     if isinstance(driver, Irb120EgmDriver):

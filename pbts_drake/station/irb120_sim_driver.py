@@ -99,7 +99,8 @@ class Irb120SimArm(ArmDriverSystem):
         - v_command
         - X_BS_goal
 
-    State: discrete group 0 is [q_command; v_command] (12); abstract state is the active segment.
+    State: discrete group 0 is [q_command; v_command] (12); abstract state is the active segment
+    and whether the run has warned that a move outlasts ``control_period_sec``.
     """
 
     def __init__(self, kinematics: Irb120Kinematics, q_initial: np.ndarray, *, tcp_speed: float,
@@ -112,10 +113,11 @@ class Irb120SimArm(ArmDriverSystem):
         self._angular_speed = float(angular_speed)
         self._h = float(interpolation_period_sec)
         self._control_period = control_period_sec
-        self._warned_slow = False
         self._state_index = self.DeclareDiscreteState(np.concatenate([q_initial, np.zeros(6)]))
         self._motion_index = self.DeclareAbstractState(
             AbstractValue.Make(_Motion(X_initial, X_initial, 0.0, 0.0, q_initial, q_initial)))
+        # Whether this run has warned that a move outlasts the control period (once a run).
+        self._warned_slow_index = self.DeclareAbstractState(AbstractValue.Make(False))
         if measured_from_plant:
             plant_state = self.DeclareVectorInputPort("joint_state_measured", 12)
             self._DeclareMeasuredOutputs(lambda c: plant_state.Eval(c)[:6], {plant_state.ticket()})
@@ -167,11 +169,12 @@ class Irb120SimArm(ArmDriverSystem):
                 self._fail(e)
             duration, limited_by = self._duration(X_now, X_command, q, q_goal)
             budget = None if self._control_period is None else self._control_period - self._h
-            if budget is not None and duration > budget and not self._warned_slow:
+            if budget is not None and duration > budget and not context.get_abstract_state(
+                    self._warned_slow_index).get_value():
                 logger.warning("at t = %.2f s a move takes %.3f s (limited by %s), longer than the %.3f s "
                                "left in the control period: the arm lags its commands", t, duration,
                                limited_by, budget)
-                self._warned_slow = True
+                state.get_mutable_abstract_state(self._warned_slow_index).set_value(True)
             motion = _Motion(X_now, X_command, t, duration, q, q_goal)
             state.get_mutable_abstract_state(self._motion_index).set_value(motion)
         if motion.reaches_goal_by(t):  # q is already on the goal: come to rest

@@ -192,6 +192,7 @@ class _Bookkeeping:
     status_count: int = 0
     X_goal: Optional[RigidTransform] = None  # the last accepted command (None: none yet)
     X_last_seen: Optional[RigidTransform] = None  # the last command looked at (accepted or refused)
+    waiting_logged: bool = False  # whether this run has said that a command waits for the first status
 
 
 class Irb120LcmArm(ArmDriverSystem):
@@ -245,7 +246,6 @@ class Irb120LcmArm(ArmDriverSystem):
         problem = kinematics.CheckLimits(q_initial)
         if problem:
             raise ValueError(f"q_initial: {problem}")
-        self._waiting_logged = False
 
         self._q_measured_index = self.DeclareDiscreteState(q_initial)
         self._q_command_index = self.DeclareDiscreteState(q_initial)
@@ -317,9 +317,9 @@ class Irb120LcmArm(ArmDriverSystem):
             state.get_mutable_abstract_state(self._book_index).set_value(book)
             return
         if not book.has_status:
-            if not self._waiting_logged:
+            if not book.waiting_logged:
                 logger.info("t = %.3f s: no %s yet; the command waits", context.get_time(), self._status_channel)
-                self._waiting_logged = True
+                book.waiting_logged = True
             state.get_mutable_abstract_state(self._book_index).set_value(book)
             return
         book.X_last_seen = X_command

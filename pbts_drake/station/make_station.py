@@ -32,6 +32,13 @@ The sensor likewise: ``!SimTactip`` (the simulated TacTip on the plant's geometr
 ``!TactipCamera`` (a real TacTip's camera, or a video of one). With hardware the plant only shows
 the arm at its measured joints (and carries the objects for ground truth and the simulated sensor).
 
+The station is a :class:`Station` (a Diagram) that owns its devices: ``with MakeStation(config)
+as station:`` closes the arm driver's link and releases the sensor's camera when the block ends,
+also on an exception, as :meth:`Station.Close` does. Everything a simulation changes lives in its
+Context, so one station simulated from two fresh contexts runs the same twice; what lives in the
+systems is the devices (a RAPID or EGM socket, an LCM subscriber, a camera) and a driver's fault,
+which stops the station until :meth:`~pbts_drake.station.arm_driver.ArmDriverSystem.Reset`.
+
 Inner systems are found by name (``station.GetSubsystemByName``): ``irb120_driver``, ``tactip``,
 ``scene_graph``, ``sensor_pose_true`` (with ``tactip.X_BS_true``), ``meshcat_visualizer`` (with a
 Meshcat) and, in dynamic mode, ``plant``. Objects are welded to the world at their poses under
@@ -65,7 +72,7 @@ from pydrake.multibody.tree import (
     RevoluteJoint,
     SpatialInertia,
 )
-from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem, OutputPort
+from pydrake.systems.framework import Diagram, DiagramBuilder, OutputPort
 from pydrake.systems.primitives import Multiplexer
 from pydrake.systems.rendering import MultibodyPositionToGeometryPose
 
@@ -92,6 +99,7 @@ from pbts_drake.station.rapid_driver import Irb120RapidArm
 from pbts_drake.station.sensor_pose import SensorPose
 from pbts_drake.tactip.config import SimTactip, TactipCamera
 from pbts_drake.tactip.contact import TACTIP_RENDERER, EnsureHydroelastic, MakeTactipRenderEngine, primitive_ids
+from pbts_drake.tactip.sensor_system import SENSOR_OUTPUT_PORTS, TactileSensorSystem
 from pbts_drake.tactip.tactip_camera import TactipCameraSensor
 from pbts_drake.tactip.tactip_sensor import TactipSensor
 
@@ -102,7 +110,6 @@ SENSOR_FRAME = "tactip_tip"
 OBJECT_PREFIX = "object_"
 DRIVER_NAME = "irb120_driver"
 SENSOR_NAME = "tactip"
-SENSOR_OUTPUT_PORTS = ("camera_image", "tactile_image", "marker_positions", "in_contact", "contact_force")
 TRUE_POSE_NAME = "sensor_pose_true"
 TRUE_POSE_PORT = "tactip.X_BS_true"
 
@@ -247,9 +254,52 @@ def EvaluationSensorPose(station: Diagram) -> OutputPort:
     return station.GetOutputPort(TRUE_POSE_PORT)
 
 
-def StationSensor(station: Diagram) -> LeafSystem:
+def StationSensor(station: Diagram) -> TactileSensorSystem:
     """The station's TacTip system (simulated ``TactipSensor`` or real ``TactipCameraSensor``)."""
     return station.GetSubsystemByName(SENSOR_NAME)
+
+
+class Station(Diagram):
+    """The station Diagram (see the module docstring), which owns its devices: :meth:`Close` (or
+    leaving a ``with`` block) closes the arm driver's link and releases the sensor."""
+
+    def __init__(self, builder: DiagramBuilder):
+        super().__init__()
+        builder.BuildInto(self)
+        self._closed = False
+
+    def GetDriver(self) -> ArmDriverSystem:
+        """The arm driver (see :func:`StationDriver`)."""
+        return StationDriver(self)
+
+    def GetSensor(self) -> TactileSensorSystem:
+        """The TacTip system (see :func:`StationSensor`)."""
+        return StationSensor(self)
+
+    def GetEvaluationSensorPose(self) -> OutputPort:
+        """The sensor pose to evaluate against (see :func:`EvaluationSensorPose`)."""
+        return EvaluationSensorPose(self)
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def Close(self) -> None:
+        """Closes the arm driver's link (a RAPID server goes back to listening) and releases the
+        sensor (a camera), the sensor even when closing the driver raises; a second call does nothing."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.GetDriver().Close()
+        finally:
+            self.GetSensor().Close()
+
+    def __enter__(self) -> "Station":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.Close()
 
 
 #: Meshcat's server listens here unless asked otherwise: it has no authentication.
@@ -272,7 +322,7 @@ def StationVisualizer(station: Diagram) -> Optional[MeshcatVisualizer]:
 
 # -- the drivers ---------------------------------------------------------------------------------
 
-def _ApplySimDriver(config: Irb120SimDriver, station: StationConfig, builder: DiagramBuilder,
+def _ApplySimDriver(config: Irb120SimDriver, station_config: StationConfig, builder: DiagramBuilder,
                     plant: MultibodyPlant, arm: ModelInstanceIndex, kinematics: Irb120Kinematics,
                     q_start: np.ndarray, control_period_sec: Optional[float]) -> ArmDriverSystem:
     dynamic = config.mode == "dynamic"
@@ -292,17 +342,17 @@ def _ApplySimDriver(config: Irb120SimDriver, station: StationConfig, builder: Di
     return driver
 
 
-def _ApplyRapidDriver(config: Irb120RapidDriver, station: StationConfig, builder: DiagramBuilder,
+def _ApplyRapidDriver(config: Irb120RapidDriver, station_config: StationConfig, builder: DiagramBuilder,
                       plant: MultibodyPlant, arm: ModelInstanceIndex, kinematics: Irb120Kinematics,
                       q_start: np.ndarray, control_period_sec: Optional[float]) -> ArmDriverSystem:
     return builder.AddNamedSystem(DRIVER_NAME, Irb120RapidArm(
-        kinematics, SensorInFlange(kinematics), to_transform(station.start_pose), q_start, config))
+        kinematics, SensorInFlange(kinematics), to_transform(station_config.start_pose), q_start, config))
 
 
-def _ApplyLcmDriver(config: Irb120LcmDriver, station: StationConfig, builder: DiagramBuilder,
+def _ApplyLcmDriver(config: Irb120LcmDriver, station_config: StationConfig, builder: DiagramBuilder,
                     plant: MultibodyPlant, arm: ModelInstanceIndex, kinematics: Irb120Kinematics,
                     q_start: np.ndarray, control_period_sec: Optional[float]) -> ArmDriverSystem:
-    lcm = DrakeLcm(station.lcm_buses[config.lcm_bus])
+    lcm = DrakeLcm(station_config.lcm_buses[config.lcm_bus])
     return builder.AddNamedSystem(DRIVER_NAME, Irb120LcmArm(
         kinematics, lcm, q_start, period_sec=config.period_sec,
         max_joint_step_rad=np.radians(config.max_joint_step_deg),
@@ -311,11 +361,11 @@ def _ApplyLcmDriver(config: Irb120LcmDriver, station: StationConfig, builder: Di
         workspace_min_mm=config.workspace_min_mm, workspace_max_mm=config.workspace_max_mm))
 
 
-def _ApplyEgmDriver(config: Irb120EgmDriver, station: StationConfig, builder: DiagramBuilder,
+def _ApplyEgmDriver(config: Irb120EgmDriver, station_config: StationConfig, builder: DiagramBuilder,
                     plant: MultibodyPlant, arm: ModelInstanceIndex, kinematics: Irb120Kinematics,
                     q_start: np.ndarray, control_period_sec: Optional[float]) -> ArmDriverSystem:
     return builder.AddNamedSystem(DRIVER_NAME, Irb120EgmArm(
-        kinematics, to_transform(station.start_pose), q_start, config))
+        kinematics, to_transform(station_config.start_pose), q_start, config))
 
 
 _DRIVERS = {Irb120SimDriver: _ApplySimDriver, Irb120RapidDriver: _ApplyRapidDriver, Irb120LcmDriver: _ApplyLcmDriver,
@@ -324,9 +374,9 @@ _DRIVERS = {Irb120SimDriver: _ApplySimDriver, Irb120RapidDriver: _ApplyRapidDriv
 
 # -- the sensors ---------------------------------------------------------------------------------
 
-def _ApplySimTactip(config: SimTactip, station: StationConfig, builder: DiagramBuilder, plant: MultibodyPlant,
+def _ApplySimTactip(config: SimTactip, station_config: StationConfig, builder: DiagramBuilder, plant: MultibodyPlant,
                     scene_graph: SceneGraph, tactip: ModelInstanceIndex, objects: list[ModelInstanceIndex],
-                    X_BS_true: OutputPort, X_BS_true_start: RigidTransform) -> LeafSystem:
+                    X_BS_true: OutputPort, X_BS_true_start: RigidTransform) -> TactileSensorSystem:
     """The simulated TacTip senses where it really is: at ``X_BS_true`` (mounting offset included)."""
     dome_ids = _collision_ids(plant, [tactip])
     object_ids = _collision_ids(plant, objects)
@@ -338,10 +388,10 @@ def _ApplySimTactip(config: SimTactip, station: StationConfig, builder: DiagramB
     return sensor
 
 
-def _ApplyTactipCamera(config: TactipCamera, station: StationConfig, builder: DiagramBuilder,
+def _ApplyTactipCamera(config: TactipCamera, station_config: StationConfig, builder: DiagramBuilder,
                        plant: MultibodyPlant, scene_graph: SceneGraph, tactip: ModelInstanceIndex,
                        objects: list[ModelInstanceIndex], X_BS_true: Optional[OutputPort],
-                       X_BS_true_start: Optional[RigidTransform]) -> LeafSystem:
+                       X_BS_true_start: Optional[RigidTransform]) -> TactileSensorSystem:
     return builder.AddNamedSystem(SENSOR_NAME, TactipCameraSensor(config))
 
 
@@ -349,8 +399,9 @@ _SENSORS = {SimTactip: _ApplySimTactip, TactipCamera: _ApplyTactipCamera}
 
 
 def MakeStation(config: StationConfig, meshcat: Optional[Meshcat] = None, *,
-                control_period_sec: Optional[float] = None) -> Diagram:
-    """Builds the station Diagram for ``config`` (see module docstring).
+                control_period_sec: Optional[float] = None) -> Station:
+    """Builds the station for ``config`` (see module docstring): a :class:`Station`, whose
+    devices ``with MakeStation(config) as station:`` closes at the end of the block.
 
     ``control_period_sec``: the period of whatever commands the arm, if known (the simulated IRC5
     warns once when a move outlasts it)."""
@@ -403,20 +454,27 @@ def MakeStation(config: StationConfig, meshcat: Optional[Meshcat] = None, *,
     true_pose = builder.AddNamedSystem(TRUE_POSE_NAME, SensorPose(physical))
     builder.Connect(driver.GetOutputPort("q_measured"), true_pose.get_input_port())
     X_BS_true, X_BS_true_start = true_pose.get_output_port(), physical.CalcSensorPose(q_start)
-    sensor = _SENSORS[type(config.sensor)](config.sensor, config, builder, plant, scene_graph, tactip, objects,
-                                           X_BS_true, X_BS_true_start)
-    if meshcat is not None:
-        visualizer = MeshcatVisualizer.AddToBuilder(
-            builder, scene_graph, meshcat, MeshcatVisualizerParams(role=Role.kIllustration, prefix="station"))
-        visualizer.set_name("meshcat_visualizer")
+    sensor = None
+    try:  # the devices are the station's once it is built; until then, a failure releases them here
+        sensor = _SENSORS[type(config.sensor)](config.sensor, config, builder, plant, scene_graph, tactip, objects,
+                                               X_BS_true, X_BS_true_start)
+        if meshcat is not None:
+            visualizer = MeshcatVisualizer.AddToBuilder(
+                builder, scene_graph, meshcat, MeshcatVisualizerParams(role=Role.kIllustration, prefix="station"))
+            visualizer.set_name("meshcat_visualizer")
 
-    builder.ExportInput(driver.GetInputPort("X_BS_command"), "irb120.X_BS_command")
-    for name in ("X_BS_measured", "q_measured", "status"):
-        builder.ExportOutput(driver.GetOutputPort(name), f"irb120.{name}")
-    for name in SENSOR_OUTPUT_PORTS:
-        builder.ExportOutput(sensor.GetOutputPort(name), f"tactip.{name}")
-    builder.ExportOutput(scene_graph.get_query_output_port(), "query_object")
-    builder.ExportOutput(X_BS_true, TRUE_POSE_PORT)
-    station = builder.Build()
+        builder.ExportInput(driver.GetInputPort("X_BS_command"), "irb120.X_BS_command")
+        for name in ("X_BS_measured", "q_measured", "status"):
+            builder.ExportOutput(driver.GetOutputPort(name), f"irb120.{name}")
+        for name in SENSOR_OUTPUT_PORTS:
+            builder.ExportOutput(sensor.GetOutputPort(name), f"tactip.{name}")
+        builder.ExportOutput(scene_graph.get_query_output_port(), "query_object")
+        builder.ExportOutput(X_BS_true, TRUE_POSE_PORT)
+        station = Station(builder)
+    except BaseException:
+        driver.Close()
+        if sensor is not None:
+            sensor.Close()
+        raise
     station.set_name("station")
     return station

@@ -21,15 +21,17 @@ GStreamer pipeline; those count as live).
   units; V4L2 may also need auto exposure off via ``auto_exposure``) are set at opening; what the
   backend does not take is logged as a warning, not an error.
 - Video files: every capture reads the next frame (a recording is replayed frame by frame, one
-  per period, whatever its own frame rate), so runs on a file are reproducible.
+  per period, whatever its own frame rate): the context's k-th frame is the video's frame k (the
+  file is sought there when it is elsewhere), so every run from a fresh context replays the same
+  frames.
 - A source that does not open, or a read that fails (a camera unplugged), raises ``RuntimeError``
   naming the source; the end of a video raises :class:`CameraStreamEnded`.
 
 The capture is a side effect in the periodic unrestricted update (or, with
 ``capture_on_demand``, in :meth:`CaptureFrame` alone); outputs are computed from the
-frame held in abstract state. The ``VideoCapture`` lives in the system, not the context: one
-camera serves one running context (a cloned context shares the device). Call :meth:`Close`
-(or use the system as a context manager) to release it.
+frame held in abstract state. The ``VideoCapture`` lives in the system, not the context: it is
+the device, and one live camera serves one running context (a cloned context shares it). Call
+:meth:`Close` (or use the system as a context manager) to release it.
 
 Outputs
 -------
@@ -68,14 +70,14 @@ from typing import Optional, Union
 import cv2
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.systems.framework import Context, LeafSystem, State
+from pydrake.systems.framework import Context, State
 from pydrake.systems.sensors import ImageGrey8U
 
 from pbts_drake.core.grey_image import write_grey_image
-from pbts_drake.core.shared_value import SharedWhenCopied
 from pbts_drake.tactip.config import TactipCamera
 from pbts_drake.tactip.image_processing import process_frame
 from pbts_drake.tactip.markers import detect_markers
+from pbts_drake.tactip.sensor_system import SensorFrame, TactileSensorSystem
 
 logger = logging.getLogger(__name__)
 
@@ -84,8 +86,9 @@ class CameraStreamEnded(RuntimeError):
     """A video file has no more frames: a run on it ends here (what was recorded is kept)."""
 
 
-class CameraFrame(SharedWhenCopied):
-    """One captured frame and what was measured on it (immutable; copies share the arrays)."""
+class CameraFrame(SensorFrame):
+    """One captured frame and what was measured on it (see
+    :class:`~pbts_drake.tactip.sensor_system.SensorFrame`)."""
 
     def __init__(self, camera_image: np.ndarray, tactile_image: np.ndarray, marker_px: np.ndarray,
                  in_contact: bool, index: int):
@@ -172,9 +175,10 @@ def _parse_source(source: Union[int, str]) -> tuple[Union[int, str], bool]:
     raise RuntimeError(f"TacTip camera source {text!r}: no such file or device")
 
 
-class TactipCameraSensor(LeafSystem):
-    """A real TacTip through OpenCV, with the simulated TactipSensor's output ports (see the module
-    docstring for sources, staleness, markers and contact).
+class TactipCameraSensor(TactileSensorSystem):
+    """A real TacTip through OpenCV, with the sensor contract
+    (:class:`~pbts_drake.tactip.sensor_system.TactileSensorSystem`; see the module docstring for
+    sources, staleness, markers and contact).
 
     .. pydrake_system::
 
@@ -194,7 +198,6 @@ class TactipCameraSensor(LeafSystem):
         self._source_text = repr(source) if isinstance(source, str) else f"device {source}"
         target, self._live = _parse_source(source)
         self._capture = cv2.VideoCapture(target)
-        self._frames_read = 0
         if not self._capture.isOpened():
             self._capture.release()
             raise RuntimeError(f"TacTip camera source {self._source_text}: cannot open it")
@@ -218,7 +221,7 @@ class TactipCameraSensor(LeafSystem):
 
         # The rest frame, taken now (the sensor must be out of contact when the station is built,
         # before the arm moves): the first frame of a video.
-        rest, reference = self.ProcessFrame(self.Read(), None, 0)
+        rest, reference = self.ProcessFrame(self.Read(0), None, 0)
         found = np.count_nonzero(np.isfinite(reference.markers[:, 0]))
         if found < n:
             logger.warning("TacTip camera source %s: %d of %d markers found in the rest frame",
@@ -279,26 +282,30 @@ class TactipCameraSensor(LeafSystem):
         return self._live
 
     def Close(self) -> None:
-        """Releases the camera (or file)."""
+        """Releases the camera (or file); safe to call twice."""
         if self._capture is not None:
             self._capture.release()
 
-    def __enter__(self) -> "TactipCameraSensor":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.Close()
-
-    def _lost(self, what: str) -> RuntimeError:
+    def _lost(self, what: str, frame_number: Optional[int] = None) -> RuntimeError:
         if not self._live:
-            return CameraStreamEnded(f"TacTip camera source {self._source_text}: the video has ended "
-                                     f"({what}) after {self._frames_read} frames")
+            after = "" if frame_number is None else f" after {frame_number} frames"
+            return CameraStreamEnded(f"TacTip camera source {self._source_text}: the video has ended ({what}){after}")
         return RuntimeError(f"TacTip camera source {self._source_text}: {what} (camera lost)")
 
-    def Read(self) -> np.ndarray:
-        """Takes the next frame (live: the freshest) as a grey uint8 array; raises RuntimeError on failure."""
+    def Read(self, frame_number: Optional[int] = None) -> np.ndarray:
+        """Takes the next frame (live: the freshest) as a grey uint8 array; raises RuntimeError on failure.
+
+        ``frame_number``: a video file's frame to read (it is sought where the file is elsewhere);
+        a live source ignores it."""
         if not self._capture.isOpened():
             raise self._lost("not open")
+        if not self._live:
+            position = int(self._capture.get(cv2.CAP_PROP_POS_FRAMES))
+            if frame_number is None:
+                frame_number = position
+            elif position != frame_number and not self._capture.set(cv2.CAP_PROP_POS_FRAMES, frame_number):
+                logger.warning("TacTip camera source %s: cannot seek frame %d (at %d): reading on from there",
+                               self._source_text, frame_number, position)
         if self._live:
             for _ in range(self._config.max_drain_grabs):
                 start = time.monotonic()
@@ -310,12 +317,11 @@ class TactipCameraSensor(LeafSystem):
         else:
             ok, frame = self._capture.read()
         if not ok or frame is None or frame.size == 0:
-            raise self._lost("no frame could be read")
+            raise self._lost("no frame could be read", frame_number)
         grey = _to_grey(frame)
         if grey.shape != (self._height, self._width):
             raise RuntimeError(f"TacTip camera source {self._source_text}: a {grey.shape[1]}x{grey.shape[0]} frame, "
                                f"expected {self._width}x{self._height}")
-        self._frames_read += 1
         return grey
 
     # -- the system ---------------------------------------------------------------------------
@@ -350,15 +356,19 @@ class TactipCameraSensor(LeafSystem):
         context.SetAbstractState(self._reference_index, reference)
         context.SetAbstractState(self._frame_index, new)
 
-
     def _next_frame(self, context: Context) -> CameraFrame:
         reference = context.get_abstract_state(self._reference_index).get_value()
-        frame, _ = self.ProcessFrame(self.Read(), reference, self._frame(context).index + 1)
+        index = self._frame(context).index + 1  # a video's frame number: the rest frame was its first
+        frame, _ = self.ProcessFrame(self.Read(index), reference, index)
         return frame
 
-    def CaptureFrame(self, context: Context) -> CameraFrame:
+    def CaptureFrame(self, context: Context, draw: bool = True, noise_key: Optional[int] = None) -> SensorFrame:
         """Takes the next frame now into ``context`` (for procedures that grab frames at chosen
-        instants, like data collection) and returns it."""
+        instants, like data collection) and returns it. ``draw=False`` takes none (a camera keeps
+        nothing between frames) and returns the frame held; ``noise_key`` is ignored (a real
+        camera's noise is its own)."""
+        if not draw:
+            return self._frame(context)
         frame = self._next_frame(context)
         context.SetAbstractState(self._frame_index, frame)
         return frame

@@ -2,27 +2,27 @@
 
 from __future__ import annotations
 
-import cv2
+from typing import Optional
+
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.geometry import GeometryId, QueryObject
 from pydrake.math import RigidTransform
-from pydrake.systems.framework import Context, LeafSystem, State
+from pydrake.systems.framework import Context, State
 from pydrake.systems.sensors import ImageGrey8U
 
 from pbts_drake.core.grey_image import write_grey_image
-from pbts_drake.core.shared_value import SharedWhenCopied
 from pbts_drake.tactip.config import SimTactip
 from pbts_drake.tactip.contact import DepthProbe, ObjectCompliance, contact_force, refine_along_rays
 from pbts_drake.tactip.image_processing import process_cropped
 from pbts_drake.tactip.rendering import CameraRenderer
+from pbts_drake.tactip.sensor_system import SensorFrame, TactileSensorSystem
 from pbts_drake.tactip.skin import SkinModel, SkinState
 
 
-class TactipFrame(SharedWhenCopied):
-    """One sensor frame: everything the outputs show until the next frame.
-
-    A frame is immutable once made, so copies (Drake clones abstract state) share its arrays."""
+class TactipFrame(SensorFrame):
+    """One simulated frame (see :class:`~pbts_drake.tactip.sensor_system.SensorFrame`): the raw
+    frame is kept as its drawn crop region, and the skin's deepest indentation beside it."""
 
     def __init__(self, camera_crop, tactile_image, marker_px, in_contact, indentation_max, index, camera):
         self.camera_crop = camera_crop  # the drawn crop region of the raw frame, uint8
@@ -39,8 +39,9 @@ class TactipFrame(SharedWhenCopied):
         return self._camera.full_frame(self.camera_crop)
 
 
-class TactipSensor(LeafSystem):
-    """A BRL TacTip simulated from SceneGraph geometry (see ``pbts_drake.tactip``).
+class TactipSensor(TactileSensorSystem):
+    """A BRL TacTip simulated from SceneGraph geometry (see ``pbts_drake.tactip``), with the
+    sensor contract (:class:`~pbts_drake.tactip.sensor_system.TactileSensorSystem`).
 
     At the start and every ``frame_period_sec`` (``frame_lead_sec`` ahead of the period's
     multiples, so that a controller at the same period reads the frame of where the arm now is)
@@ -69,16 +70,11 @@ class TactipSensor(LeafSystem):
 
     def __init__(self, config: SimTactip, dome_geometry_ids: list[GeometryId],
                  X_BS_initial: RigidTransform = RigidTransform(),
-                 refine_on: "list[GeometryId] | None" = None, opencv_threads: "int | None" = 1):
+                 refine_on: "list[GeometryId] | None" = None):
         """``refine_on``: the objects' proximity geometries, when all are primitives (their
-        rendered depth is then refined to the exact surface along the pins' rays).
-        ``opencv_threads``: OpenCV's worker threads, set here for the whole process (as
-        PoseEstimator sets torch's); None leaves them as they are. One by default: a frame's
-        OpenCV calls are too small to split (a 384x384 crop at most): waking a worker for a
-        share costs more than it saves (docs/performance.md)."""
+        rendered depth is then refined to the exact surface along the pins' rays). OpenCV's
+        threads are the application's to set (core/threads.py)."""
         super().__init__()
-        if opencv_threads is not None:
-            cv2.setNumThreads(int(opencv_threads))
         self._config = config.validate()
         self._probe = DepthProbe(config.dome_radius_mm * 1e-3, config.depth_image_size, config.depth_fov_deg)
         self._skin = SkinModel(config, self._probe)
@@ -123,9 +119,6 @@ class TactipSensor(LeafSystem):
     def probe(self) -> DepthProbe:
         return self._probe
 
-    def Close(self) -> None:
-        """Nothing to release (a real TacTip's camera is released here): the sensor contract."""
-
     def _frame(self, context: Context) -> TactipFrame:
         return context.get_abstract_state(self._frame_index).get_value()
 
@@ -136,9 +129,16 @@ class TactipSensor(LeafSystem):
     def GetSkinState(self, context: Context) -> SkinState:
         return context.get_abstract_state(self._skin_index).get_value()
 
-    def ResetSkin(self, context: Context) -> None:
+    def GetSkinShear(self, context: Context) -> np.ndarray:
+        """(shear x, shear y in S (m), twist (rad)) of the skin state held in ``context``."""
+        skin = self.GetSkinState(context)
+        return np.array([skin.shear[0], skin.shear[1], skin.torsion], dtype=float)
+
+    def RelaxSkin(self, context: Context) -> None:
         """Puts the skin at rest at the present pose (no shear), e.g. after teleporting the arm."""
         context.SetAbstractState(self._skin_index, SkinState.rest(self._pose_port.Eval(context)))
+
+    ResetSkin = RelaxSkin
 
     def _render(self, indentation, skin_state: SkinState, X_BS: RigidTransform, index: int,
                 pin_indentation=None) -> TactipFrame:
@@ -193,7 +193,7 @@ class TactipSensor(LeafSystem):
             return pins if share == 1.0 else pins * share
         return pins * self._skin.pin_share(share)
 
-    def CaptureFrame(self, context: Context, draw: bool = True, noise_key: "int | None" = None) -> TactipFrame:
+    def CaptureFrame(self, context: Context, draw: bool = True, noise_key: Optional[int] = None) -> SensorFrame:
         """Takes a frame now, from the present inputs, into ``context`` (for procedures that
         grab frames at chosen instants, like data collection; the periodic frames are the same
         computation). ``draw=False`` advances the skin state only (no image is drawn; the held
