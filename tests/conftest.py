@@ -1,8 +1,11 @@
 import sys
 from pathlib import Path
 
-# Test helpers (e.g. unshipped_objects) live beside the tests.
+# The tests mirror the package (tests/core, tests/station, ...); the shared helpers (e.g.
+# unshipped_objects) live here, and a test imports another folder's helpers by module name.
 sys.path.insert(0, str(Path(__file__).parent))
+sys.path[1:1] = [str(folder) for folder in sorted(Path(__file__).parent.iterdir())
+                 if folder.is_dir() and folder.name != "__pycache__"]
 
 
 import pytest  # noqa: E402

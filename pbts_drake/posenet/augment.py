@@ -13,7 +13,7 @@ the object on the other side (edge data). The unlabelled displacement's ranges a
 gravity is along the (mirror-invariant) surface normal when the pose is level. A mirrored sample
 is therefore a sample the sensor could have produced: flipping the image and the signs of its
 label doubles (edge) or quadruples (surface) the data the network sees, at no collection cost.
-``tests/test_augment.py`` checks the symmetry on the simulated sensor itself.
+``tests/posenet/test_augment.py`` checks the symmetry on the simulated sensor itself.
 """
 
 from __future__ import annotations

@@ -62,7 +62,7 @@ logger = logging.getLogger(__name__)
 #: The name of the SceneGraph renderer the TacTip's depth probe uses.
 TACTIP_RENDERER = "tactip_contact"
 #: Where the VTK engine's pixel rays pass, in pixels along u and v, relative to the pixel centres
-#: of Drake's documented camera model (see DepthProbe; checked by tests/test_contact_geometry.py).
+#: of Drake's documented camera model (see DepthProbe; checked by tests/tactip/test_contact_geometry.py).
 RENDER_PIXEL_OFFSET = 0.5
 
 

@@ -21,7 +21,7 @@ from pbts_drake.posenet.train import FINE_TUNE_LR_FACTOR, fine_tuning_config, lo
 
 pytestmark = pytest.mark.training
 
-MODELS = Path(__file__).resolve().parents[1] / "models"
+MODELS = Path(__file__).resolve().parents[2] / "models"
 N = 48  # samples per dataset: --init splits them 38 / 10 by default
 N_TRAIN, N_VAL = 38, 10
 

@@ -22,7 +22,7 @@ from pbts_drake.core.paths import add_package
 from pbts_drake.servo.run import RunServo
 from pbts_drake.servo.scenario import LoadScenario
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 SCRIPT = REPO / "scripts" / "make_objects.py"
 COMMITTED = REPO / "sdf" / "objects"
 OBJECTS_YAML = Path(str(files("pbts_drake.scenarios"))) / "objects.yaml"

@@ -19,7 +19,7 @@ from pbts_drake.servo.builder import BuildServoDiagram, RegisterEstimator
 from pbts_drake.servo.run import RunServo
 from pbts_drake.servo.scenario import LoadScenario, PoseNet
 
-EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "disk_loop_by_hand.py"
+EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "disk_loop_by_hand.py"
 
 
 @pytest.mark.slow

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-PACKAGE = Path(__file__).resolve().parents[1] / "pbts_drake"
+PACKAGE = Path(__file__).resolve().parents[2] / "pbts_drake"
 
 #: Each package's level: a module may import its own package and those of a lower level;
 #: packages of one level do not import each other.

@@ -22,7 +22,7 @@ from pbts_drake.servo.oracle_estimator import OracleEstimator
 from pbts_drake.servo.run import RunServo
 from pbts_drake.servo.scenario import LoadScenario, PoseNet
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 OBJECTS_YAML = Path(str(files("pbts_drake.scenarios"))) / "objects.yaml"
 UP = np.array([0, 0, 1.0])
 TOP_MM = 200.0  # the planar edge objects' tops in objects.yaml

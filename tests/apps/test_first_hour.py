@@ -13,7 +13,7 @@ import pytest
 from pbts_drake.apps.cli import build_parser, main
 from pbts_drake.core.paths import ResolveNetworkFolder, models_dir, sdf_dir
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 #: Arguments refused before Drake or torch is imported, with what the refusal must name.
 REFUSED_EARLY = [

@@ -34,7 +34,7 @@ def write_obj(path: Path, vertices=CORNERS, faces=CUBE_FACES, vertex_text=None) 
 def write_sdf(path: Path, visual: str, collision: str) -> Path:
     """A one-link object model of the given visual and collision <geometry> contents."""
     path.write_text(f"""<?xml version="1.0"?>
-<!-- a test object -- written by tests/test_object_files.py -->
+<!-- a test object -- written by tests/core/test_object_files.py -->
 <sdf version="1.9">
   <model name="{path.stem}">
     <link name="{path.stem}">

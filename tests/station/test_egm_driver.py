@@ -117,7 +117,7 @@ def test_bad_egm_settings_are_refused_by_name(field, value):
 
 
 def test_the_egm_station_moves_measures_and_refuses_an_unreachable_command(tmp_path):
-    """The station contract's checks (tests/test_station_contract.py) on the EGM driver."""
+    """The station contract's checks (tests/station/test_station_contract.py) on the EGM driver."""
     port = free_udp_port()
     config = egm_scenario(port, 5).station
     with EmulatorProcess(port, tmp_path) as emulator:

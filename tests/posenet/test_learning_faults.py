@@ -22,7 +22,7 @@ from pbts_drake.posenet.predictor import PosePredictor
 
 pytestmark = pytest.mark.training
 
-MODELS = Path(__file__).resolve().parents[1] / "models"
+MODELS = Path(__file__).resolve().parents[2] / "models"
 #: A small network and split for the synthetic data (30 samples).
 SMALL = ["--n-train", "20", "--n-val", "10", "--epochs", "1", "--quiet",
          "--set", "conv_layers=3", "--set", "filters=4", "--set", "dense_units=8"]

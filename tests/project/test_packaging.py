@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 SHIPPED = [
     "pbts_drake/sdf/package.xml",
@@ -151,7 +151,7 @@ def _declared(group: str | None = None) -> set[str]:
 def _imports(folder: Path) -> dict[str, list[tuple[Path, bool]]]:
     """The top-level modules imported under ``folder`` (absolute imports, third-party only), each
     with where and whether at a module's top level; ``pytest.importorskip("X")`` counts as an import."""
-    local = {p.stem for p in folder.glob("*.py")}
+    local = {p.stem for p in folder.rglob("*.py")}  # (the tests import each other's helpers by name)
     found: dict[str, list[tuple[Path, bool]]] = {}
     for path in sorted(folder.rglob("*.py")):
         tree = ast.parse(path.read_text(), str(path))
