@@ -37,3 +37,27 @@ def emulator():
     server = RapidEmulator("127.0.0.1", 0, time_scale=0.0, model=Irb120ModelOf()).start()
     yield server
     server.stop()
+
+
+@pytest.fixture(scope="session")
+def video_frames():
+    """Raw simulated frames: at rest, then pressed ever deeper into a disk."""
+    from pbts_drake.core.pose import to_transform
+    from pbts_drake.station.config import ObjectSpec
+    from pbts_drake.station.tactip_rig import TactipRig
+
+    rig = TactipRig([ObjectSpec("package://pbts_drake/objects/disk.sdf", [0, 0, 0, 0, 0, 0])])
+    return [rig.press(to_transform([0.0, 0.0, z, 0.0, 0.0, 0.0])).camera_image for z in (10.0, -1.0, -2.0, -3.0)]
+
+
+@pytest.fixture(scope="session")
+def video(video_frames, tmp_path_factory):
+    """The frames as a lossless video (decoded, the same bytes)."""
+    import cv2
+
+    path = tmp_path_factory.mktemp("video") / "tactip.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), 10.0, (640, 480), False)
+    for frame in video_frames:
+        writer.write(frame)
+    writer.release()
+    return path

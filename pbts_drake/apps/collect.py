@@ -249,7 +249,7 @@ def _locate_edge(query, ids, X_BO: RigidTransform, name: str) -> RigidTransform:
     R_BO, o = X_BO.rotation(), X_BO.translation()
     n, x = R_BO.col(2), R_BO.col(0)
     truth = EdgeGroundTruth(ids, n)
-    top, probe = truth.top_height(query), truth.probe_height(query)
+    top, probe = truth.CalcTopHeight(query), truth.CalcProbeHeight(query)
     start = o + (probe - o.dot(n)) * n  # the model's origin, at the probe depth below the top
     nearest = NearestSurface(query, start, ids)
     if nearest is None:

@@ -237,16 +237,16 @@ class EdgeGroundTruth:
                 return None
         return None
 
-    def top_height(self, query_object: QueryObject) -> float:
+    def CalcTopHeight(self, query_object: QueryObject) -> float:
         """The object's highest point along the up direction (m, in B)."""
         if self._slab is None:
             self._slab = self._calc_slab(query_object)
         return self._slab[0]
 
-    def probe_height(self, query_object: QueryObject) -> float:
+    def CalcProbeHeight(self, query_object: QueryObject) -> float:
         """The height along the up direction (m, in B) at which a sensor at or above the top
         probes for the side wall: the probe depth (at most half the thickness) below the top."""
-        top = self.top_height(query_object)
+        top = self.CalcTopHeight(query_object)
         _, bottom, depth = self._slab
         return top - min(depth, 0.5 * (top - bottom))
 
@@ -274,7 +274,7 @@ class EdgeGroundTruth:
 
     def CalcContactFrame(self, query_object: QueryObject, X_BS: RigidTransform) -> Optional[RigidTransform]:
         """X_BF for the sensor at X_BS, or None where the nearest edge is not determined."""
-        top = self.top_height(query_object)
+        top = self.CalcTopHeight(query_object)
         _, bottom, depth = self._slab
         n = self._n
         p = X_BS.translation()

@@ -88,7 +88,7 @@ def test_edge_on_disk_matches_analytic(disk):
     query, ids = disk
     centre, radius, top = np.array([0.35, 0.02]), 0.055, 0.2
     truth = EdgeGroundTruth(ids, np.array([0, 0, 1.0]))
-    assert truth.top_height(query) == pytest.approx(top, abs=1e-9)
+    assert truth.CalcTopHeight(query) == pytest.approx(top, abs=1e-9)
     rng = np.random.default_rng(5)
     for _ in range(30):
         theta = rng.uniform(-np.pi, np.pi)
@@ -112,7 +112,7 @@ def test_edge_probe_depth_outside_object_is_an_error(disk):
     query, ids = disk
     truth = EdgeGroundTruth(ids, np.array([0, 0, 1.0]), probe_depth=0.05)
     with pytest.raises(NoGroundTruth, match="thickness"):
-        truth.top_height(query)
+        truth.CalcTopHeight(query)
 
 
 def _trefoil_distance_mm(p_xy_mm, samples=20000):

@@ -4,7 +4,6 @@ per-run value in the Context (one station simulated twice from fresh contexts ru
 import logging
 import struct
 
-import cv2
 import numpy as np
 import pytest
 from pydrake.math import RigidTransform
@@ -16,7 +15,6 @@ from pbts_drake.station import irb120_sim_driver
 from pbts_drake.station.config import Irb120RapidDriver, ObjectSpec, StationConfig
 from pbts_drake.station.make_station import MakeStation, Station, StationDriver, StationSensor
 from pbts_drake.station.rapid_driver import Irb120RapidArm
-from pbts_drake.station.tactip_rig import TactipRig
 from pbts_drake.tactip.config import TactipCamera
 from pbts_drake.tactip.tactip_camera import CameraStreamEnded
 
@@ -24,22 +22,6 @@ pytestmark = pytest.mark.network
 
 DISK = ObjectSpec("package://pbts_drake/objects/disk.sdf", [0, 0, 0, 0, 0, 0])  # top face at z = 0
 PERIOD = 0.1
-
-
-@pytest.fixture(scope="module")
-def video_frames():
-    rig = TactipRig([DISK])
-    return [rig.press(to_transform([0.0, 0.0, z, 0.0, 0.0, 0.0])).camera_image for z in (10.0, -1.0, -2.0, -3.0)]
-
-
-@pytest.fixture(scope="module")
-def video(video_frames, tmp_path_factory):
-    path = tmp_path_factory.mktemp("video") / "tactip.avi"
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), 10.0, (640, 480), False)
-    for frame in video_frames:
-        writer.write(frame)
-    writer.release()
-    return path
 
 
 def _rig_config(emulator, video) -> StationConfig:

@@ -17,11 +17,9 @@ from pbts_drake.apps.collect import (
     _CollectionRig,
 )
 from pbts_drake.apps.randomisation import SampleVariant
-from pbts_drake.core.pose import to_transform
 from pbts_drake.station import make_station
 from pbts_drake.station.config import ObjectSpec, StationConfig
 from pbts_drake.station.make_station import MakeStation, StationSensor
-from pbts_drake.station.tactip_rig import TactipRig
 from pbts_drake.tactip import sensor_system
 from pbts_drake.tactip.config import ImageProcessingConfig, TactipCamera
 from pbts_drake.tactip.image_processing import process_frame
@@ -31,24 +29,6 @@ from pbts_drake.tactip.tactip_sensor import TactipSensor
 
 SENSORS = (TactipSensor, TactipCameraSensor)
 DISK = ObjectSpec("package://pbts_drake/objects/disk.sdf", [0, 0, 0, 0, 0, 0])  # top face at z = 0
-
-
-@pytest.fixture(scope="module")
-def video_frames():
-    """Raw simulated frames: at rest, then pressed ever deeper into a disk."""
-    rig = TactipRig([DISK])
-    return [rig.press(to_transform([0.0, 0.0, z, 0.0, 0.0, 0.0])).camera_image for z in (10.0, -1.0, -2.0, -3.0)]
-
-
-@pytest.fixture(scope="module")
-def video(video_frames, tmp_path_factory):
-    """The frames as a lossless video (decoded, the same bytes)."""
-    path = tmp_path_factory.mktemp("video") / "tactip.avi"
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), 10.0, (640, 480), False)
-    for frame in video_frames:
-        writer.write(frame)
-    writer.release()
-    return path
 
 
 def _stations(video):
