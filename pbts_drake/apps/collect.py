@@ -334,7 +334,7 @@ class _CollectionRig:
         self.h = driver.interpolation_period_sec if self.simulated_arm else driver.period_sec
         # A real arm's driver refuses long steps (a safety limit): long moves go in shorter ones.
         self.max_step = None if self.simulated_arm else (
-            0.9e-3 * driver.max_step_mm, np.radians(0.9 * driver.max_step_deg))
+            0.9e-3 * driver.safety.max_step_mm, np.radians(0.9 * driver.safety.max_step_deg))
         self._start = to_transform(station_config.start_pose)
         self.command.FixValue(self.context, self._start)
         self.simulator.Initialize()

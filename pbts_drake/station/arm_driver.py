@@ -13,8 +13,12 @@ by more than encoder noise, fault the driver. A driver whose arm acknowledges a 
 RAPID driver) also passes the reading back through :meth:`ArmDriverSystem._CheckReadBack`: the FK of
 the joints read after the move must lie within the arm's repeatability of the move's target, so
 a reading that contradicts the move (offset or frozen encoders, a confused server) faults the
-driver instead of steering the next command. :meth:`ArmDriverSystem._CheckCommand` limits a
-command's step from the measured pose and from the last commanded one.
+driver instead of steering the next command.
+
+Every real driver holds its commands to one :class:`~pbts_drake.station.config.SafetyLimits`,
+checked here alone, before anything is sent: :meth:`ArmDriverSystem.CheckCommand` refuses a command
+outside the workspace box, one stepping too far from the measured pose or from the last commanded
+one, and one whose IK solution comes within the joint margin of a joint limit, naming the limit.
 
 A driver that refuses a command, loses the arm or reads a broken measurement records the fault
 (``status``, :attr:`fault`), sends nothing more and raises out of the simulator, so the run stops where it is and keeps what it
@@ -35,6 +39,7 @@ from pydrake.systems.framework import Context, LeafSystem
 
 from pbts_drake.core.kinematics import Irb120Kinematics, UnreachablePoseError
 from pbts_drake.core.pose import format_pose6, from_transform
+from pbts_drake.station.config import SafetyLimits
 
 logger = logging.getLogger(__name__)
 
@@ -61,11 +66,24 @@ class ArmDriverSystem(LeafSystem):
 
     #: The error a fault found by this class raises (a driver may name its own subclass).
     fault_error: type[ArmDriverError] = ArmDriverError
+    #: The error a command refused by :meth:`CheckCommand` raises (None: :attr:`fault_error`).
+    refusal_error: Optional[type[ArmDriverError]] = None
 
-    def __init__(self, kinematics: Irb120Kinematics, X_BS_initial: RigidTransform):
+    def __init__(self, kinematics: Irb120Kinematics, X_BS_initial: RigidTransform,
+                 safety: Optional[SafetyLimits] = None):
+        """``safety``: the limits :meth:`CheckCommand` holds commands to (a real arm's driver);
+        None for a driver that checks none (the simulated arm)."""
         super().__init__()
         self._kinematics = kinematics
         self._fault: Optional[str] = None
+        if safety is not None:
+            safety.validate()
+            span = kinematics.position_upper_limits - kinematics.position_lower_limits
+            if not np.all(span > 2 * np.radians(safety.joint_margin_deg)):
+                i = int(np.argmin(span))
+                raise ValueError(f"joint_margin_deg {safety.joint_margin_deg:g} leaves no room for "
+                                 f"{kinematics.joint_names[i]}, whose range is {np.degrees(span[i]):.1f} deg")
+        self._safety = safety
         self._command_port = self.DeclareAbstractInputPort("X_BS_command", AbstractValue.Make(X_BS_initial))
 
     def _DeclareMeasuredOutputs(self, q_measured: Callable[[Context], np.ndarray], prerequisites: set) -> None:
@@ -82,6 +100,11 @@ class ArmDriverSystem(LeafSystem):
     @property
     def kinematics(self) -> Irb120Kinematics:
         return self._kinematics
+
+    @property
+    def safety(self) -> Optional[SafetyLimits]:
+        """The limits every command is held to (None: none are checked)."""
+        return self._safety
 
     @property
     def fault(self) -> Optional[str]:
@@ -132,24 +155,54 @@ class ArmDriverSystem(LeafSystem):
                 "allowed for encoder noise; nothing more is sent"))
         return q
 
-    def _CheckCommand(self, X_BS: RigidTransform, X_from: Optional[RigidTransform], q_guess: np.ndarray,
-                      limits, X_commanded: Optional[RigidTransform] = None) -> np.ndarray:
-        """The safety checks of a real arm's command, before anything is sent: inside ``limits``'
-        workspace box (``workspace_min_mm``/``workspace_max_mm``, in B), at most ``max_step_mm`` /
-        ``max_step_deg`` from the measured pose ``X_from`` and from the last commanded pose
-        ``X_commanded`` (each if given: a reading that lags or lies cannot stretch a step) and
-        reachable within the joint limits. Returns the IK joints (warm-started from ``q_guess``),
-        or raises :attr:`fault_error` (not yet recorded) naming the check."""
-        problem = WorkspaceProblem(X_BS, limits.workspace_min_mm, limits.workspace_max_mm)
+    def CheckCommand(self, X_command: RigidTransform, X_measured: Optional[RigidTransform],
+                     X_last_command: Optional[RigidTransform], q_goal: Optional[np.ndarray] = None) -> None:
+        """Refuses a command that breaks :attr:`safety`, before anything is sent: raises
+        :attr:`refusal_error` (not yet recorded as the fault) naming the first limit broken, in
+        order: the workspace box, the step from the measured pose ``X_measured``, the step from the
+        last commanded pose ``X_last_command`` (each step skipped where its pose is None), the
+        joint margin of the command's IK solution ``q_goal``. Without ``q_goal`` only the pose is
+        checked: a driver checks it before solving the IK, then the joints of the solution."""
+        if self._safety is None:
+            raise RuntimeError(f"{type(self).__name__} has no safety limits to check a command against")
+        limits = self._safety
+        problem = (WorkspaceProblem(X_command, limits.workspace_min_mm, limits.workspace_max_mm)
+                   or StepProblem(X_command, X_measured, X_last_command, limits.max_step_mm, limits.max_step_deg)
+                   or (None if q_goal is None else self._JointMarginProblem(q_goal)))
         if problem:
-            raise self.fault_error(f"command {format_pose6(from_transform(X_BS), 1)} is {problem}; nothing was sent")
-        problem = StepProblem(X_BS, X_from, X_commanded, limits.max_step_mm, limits.max_step_deg)
-        if problem:
-            raise self.fault_error(f"command {format_pose6(from_transform(X_BS), 1)} is {problem}; nothing was sent")
+            error = self.refusal_error or self.fault_error
+            raise error(f"command {format_pose6(from_transform(X_command), 1)} (mm, deg, in B) is {problem}; "
+                        "nothing was sent")
+
+    def _JointMarginProblem(self, q_goal: np.ndarray) -> Optional[str]:
+        """Why the joints ``q_goal`` (rad) come within the joint margin of a limit, or None."""
+        margin = np.radians(self._safety.joint_margin_deg)
+        q = np.asarray(q_goal, dtype=float)
+        lower, upper = self._kinematics.position_lower_limits, self._kinematics.position_upper_limits
+        # (1e-9 rad: the IK's own slack on a limit, as Irb120Kinematics.CheckLimits)
+        below, above = ~(q >= lower + margin - 1e-9), ~(q <= upper - margin + 1e-9)  # NaN is outside
+        if not (below.any() or above.any()):
+            return None
+        i = int(np.argmax(below | above))
+        side, limit = ("lower", lower[i]) if below[i] else ("upper", upper[i])
+        name, at, limit_deg = self._kinematics.joint_names[i], np.degrees(q[i]), np.degrees(limit)
+        if not np.isfinite(q[i]) or (q[i] < lower[i] if below[i] else q[i] > upper[i]):
+            return f"solved with {name} at {at:.1f} deg, past its {side} limit {limit_deg:.1f} deg"
+        return (f"solved with {name} at {at:.1f} deg, {abs(at - limit_deg):.1f} deg from its {side} limit "
+                f"{limit_deg:.1f} deg: inside the joint margin of {self._safety.joint_margin_deg:g} deg")
+
+    def _SolveCheckedCommand(self, X_command: RigidTransform, X_measured: Optional[RigidTransform],
+                             X_last_command: Optional[RigidTransform], q_guess: np.ndarray) -> np.ndarray:
+        """The IK joints of a command (warm-started from ``q_guess``) that passes
+        :meth:`CheckCommand`: its pose first, so that a pose outside the box is refused as such,
+        then reachability (:attr:`refusal_error` where the IK has no solution), then the joints."""
+        self.CheckCommand(X_command, X_measured, X_last_command)
         try:
-            return self._kinematics.Solve(X_BS, q_guess)
+            q_goal = self._kinematics.Solve(X_command, q_guess)
         except UnreachablePoseError as e:
-            raise self.fault_error(f"{e}; nothing was sent") from None
+            raise (self.refusal_error or self.fault_error)(f"{e}; nothing was sent") from None
+        self.CheckCommand(X_command, X_measured, X_last_command, q_goal)
+        return q_goal
 
     def _CheckReadBack(self, X_target: RigidTransform, q_read: np.ndarray, q_before: Optional[np.ndarray],
                        tolerance_mm: float, tolerance_deg: float, what: str) -> None:

@@ -48,11 +48,33 @@ def _is_ip_address(text: str) -> bool:
 
 
 def _workspace(config) -> None:
-    """The workspace box of a real driver: 3 values each, min below max on every axis (mm, in B)."""
+    """A workspace box: 3 values each, min below max on every axis (mm, in B)."""
     for name in ("workspace_min_mm", "workspace_max_mm"):
         require(len(getattr(config, name)) == 3, name, "3 values (x, y, z mm)", getattr(config, name))
     require(all(lo < hi for lo, hi in zip(config.workspace_min_mm, config.workspace_max_mm)), "workspace_min_mm",
              f"below workspace_max_mm {config.workspace_max_mm} on every axis", config.workspace_min_mm)
+
+
+@dataclass
+class SafetyLimits:
+    """The limits every real arm driver holds its commands to, checked before anything is sent
+    (see ``ArmDriverSystem.CheckCommand``): the commanded sensor pose must lie in the workspace box
+    (mm, in B), move at most ``max_step_mm`` / ``max_step_deg`` per command from the measured pose
+    and from the last commanded pose (a reading that lags or lies cannot stretch a step), and its IK
+    solution must keep every joint ``joint_margin_deg`` inside its limits (0: at most on them)."""
+
+    workspace_min_mm: list[float] = field(default_factory=lambda: [150.0, -300.0, 80.0])
+    workspace_max_mm: list[float] = field(default_factory=lambda: [560.0, 300.0, 450.0])
+    max_step_mm: float = 10.0
+    max_step_deg: float = 10.0
+    joint_margin_deg: float = 0.0
+
+    def validate(self) -> "SafetyLimits":
+        """Raises ValueError whose message starts with the bad field's name; returns self."""
+        _workspace(self)
+        positive(self, "max_step_mm", "max_step_deg")
+        require(self.joint_margin_deg >= 0, "joint_margin_deg", "non-negative", self.joint_margin_deg)
+        return self
 
 
 def _validate_plant_config(config: MultibodyPlantConfig) -> None:
@@ -176,10 +198,8 @@ class Irb120SimDriver:
 class Irb120RapidDriver:
     """A real (or emulated) IRB 120 behind its RAPID socket server.
 
-    Safety limits are checked before anything is sent: the commanded sensor pose must lie in the
-    workspace box (mm, in B), move at most ``max_step_mm`` / ``max_step_deg`` per command (from
-    the measured and from the last commanded pose), and be reachable within the joint limits.
-    After each acknowledged move the joints read back must put the sensor within
+    Every command is held to ``safety`` (:class:`SafetyLimits`) and must be reachable before
+    anything is sent. After each acknowledged move the joints read back must put the sensor within
     ``repeatability_mm`` / ``repeatability_deg`` of the move's target, or the driver faults
     (default 0.1 mm / 0.05 deg: ten times the IRB 120's 0.01 mm pose repeatability, and the
     collection's arrival tolerance).
@@ -190,10 +210,7 @@ class Irb120RapidDriver:
     period_sec: float = 0.02  # how often the driver looks for a new command
     tcp_speed_mm_s: float = 100.0
     angular_speed_deg_s: float = 100.0
-    workspace_min_mm: list[float] = field(default_factory=lambda: [150.0, -300.0, 80.0])
-    workspace_max_mm: list[float] = field(default_factory=lambda: [560.0, 300.0, 450.0])
-    max_step_mm: float = 10.0
-    max_step_deg: float = 10.0
+    safety: SafetyLimits = field(default_factory=SafetyLimits)
     connect_timeout_sec: float = 3.0
     reply_timeout_sec: float = 2.0
     move_timeout_sec: float = 10.0
@@ -206,10 +223,10 @@ class Irb120RapidDriver:
         _host(self)
         require(0 < self.port < 65536, "port", "a TCP port in [1, 65535]", self.port)
         CheckPeriods(self, "period_sec")
-        positive(self, "tcp_speed_mm_s", "angular_speed_deg_s", "max_step_mm", "max_step_deg",
-                  "connect_timeout_sec", "reply_timeout_sec", "move_timeout_sec", "repeatability_mm",
-                  "repeatability_deg")
-        _workspace(self)
+        positive(self, "tcp_speed_mm_s", "angular_speed_deg_s", "connect_timeout_sec", "reply_timeout_sec",
+                  "move_timeout_sec", "repeatability_mm", "repeatability_deg")
+        with within("safety."):
+            self.safety.validate()
         _joint_guess(self)
         return self
 
@@ -217,16 +234,14 @@ class Irb120RapidDriver:
 @dataclass
 class Irb120LcmDriver:
     """The IRB 120 over LCM: joint commands on ``command_channel`` (lcmt_iiwa_command), status on
-    ``status_channel`` (lcmt_iiwa_status), on the station's LCM bus ``lcm_bus``; the RAPID driver's
-    workspace box and step limits; see station/lcm_driver.py."""
+    ``status_channel`` (lcmt_iiwa_status), on the station's LCM bus ``lcm_bus``; every command held
+    to ``safety`` (:class:`SafetyLimits`), and its joint target at most ``max_joint_step_deg`` from
+    the measured joints (the bridge chases the target joint by joint); see station/lcm_driver.py."""
 
     lcm_bus: str = "default"
     period_sec: float = 0.01
-    max_step_mm: float = 10.0
-    max_step_deg: float = 10.0
+    safety: SafetyLimits = field(default_factory=SafetyLimits)
     max_joint_step_deg: float = 15.0
-    workspace_min_mm: list[float] = field(default_factory=lambda: [150.0, -300.0, 80.0])
-    workspace_max_mm: list[float] = field(default_factory=lambda: [560.0, 300.0, 450.0])
     command_channel: str = "IRB120_COMMAND"
     status_channel: str = "IRB120_STATUS"
     initial_joint_guess_deg: list[float] = field(default_factory=lambda: list(DEFAULT_JOINT_GUESS_DEG))
@@ -235,8 +250,9 @@ class Irb120LcmDriver:
         """Raises ValueError whose message starts with the bad field's name; returns self."""
         require(self.lcm_bus != "", "lcm_bus", "the name of one of station.lcm_buses", self.lcm_bus)
         CheckPeriods(self, "period_sec")
-        positive(self, "max_step_mm", "max_step_deg", "max_joint_step_deg")
-        _workspace(self)
+        with within("safety."):
+            self.safety.validate()
+        positive(self, "max_joint_step_deg")
         for name in ("command_channel", "status_channel"):
             require(getattr(self, name).strip() != "", name, "an LCM channel name", getattr(self, name))
         require(self.status_channel != self.command_channel, "status_channel",
@@ -251,10 +267,10 @@ class Irb120EgmDriver:
 
     The driver is EGM's sensor: it binds UDP ``host:port`` (the controller's UCdevice sends there)
     and answers each of the robot's messages, one EGM cycle (``period_sec``) per tick, with the IK
-    of the command. Safety limits as the RAPID driver's (workspace box, step per command from the
-    measured pose, reachability); the link faults where the robot is silent for
-    ``receive_timeout_sec``, loses more than ``max_lost_cycles`` messages in a row, or one arrives
-    ``max_delay_sec`` later than the fastest (see station/egm_driver.py).
+    of the command. Every command is held to ``safety`` (:class:`SafetyLimits`; 5 mm / 5 deg steps
+    by default, a command being one cycle's target) and must be reachable; the link faults where
+    the robot is silent for ``receive_timeout_sec``, loses more than ``max_lost_cycles`` messages in
+    a row, or one arrives ``max_delay_sec`` later than the fastest (see station/egm_driver.py).
     """
 
     host: str = "127.0.0.1"  # the address the driver binds (the PC's, on the robot's network)
@@ -265,10 +281,7 @@ class Irb120EgmDriver:
     receive_timeout_sec: float = 0.5
     max_lost_cycles: int = 10
     max_delay_sec: float = 0.05
-    workspace_min_mm: list[float] = field(default_factory=lambda: [150.0, -300.0, 80.0])
-    workspace_max_mm: list[float] = field(default_factory=lambda: [560.0, 300.0, 450.0])
-    max_step_mm: float = 5.0
-    max_step_deg: float = 5.0
+    safety: SafetyLimits = field(default_factory=lambda: SafetyLimits(max_step_mm=5.0, max_step_deg=5.0))
     initial_joint_guess_deg: list[float] = field(default_factory=lambda: list(DEFAULT_JOINT_GUESS_DEG))
 
     def validate(self) -> "Irb120EgmDriver":
@@ -278,10 +291,10 @@ class Irb120EgmDriver:
         require(self.robot_host == "" or _is_ip_address(self.robot_host), "robot_host",
                  "an IP address, or empty (the first sender is the robot)", self.robot_host)
         CheckPeriods(self, "period_sec")
-        positive(self, "startup_timeout_sec", "receive_timeout_sec", "max_delay_sec", "max_step_mm",
-                  "max_step_deg")
+        positive(self, "startup_timeout_sec", "receive_timeout_sec", "max_delay_sec")
         require(self.max_lost_cycles >= 0, "max_lost_cycles", "an integer >= 0", self.max_lost_cycles)
-        _workspace(self)
+        with within("safety."):
+            self.safety.validate()
         _joint_guess(self)
         return self
 

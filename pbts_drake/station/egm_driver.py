@@ -19,10 +19,12 @@ EGM cycle), it
    by newer ones is discarded, and not counted lost once it comes);
 3. checks the robot's state (motors on, MCI running, RAPID running) and its feedback joints (the
    contract's check: finite, within the joint limits): ``q_measured``;
-4. checks a new ``X_BS_command`` as the RAPID driver does (inside the workspace box, within the
-   maximum translation and rotation from the measured pose and from the last accepted command,
-   reachable: the model's IK warm-started from the last target) and replies with an ``EgmSensor``
-   whose planned joints are its IK (the last target again while the command is unchanged).
+4. checks a new ``X_BS_command`` against the config's ``safety`` limits by the contract's
+   :meth:`~pbts_drake.station.arm_driver.ArmDriverSystem.CheckCommand`, as every real driver does
+   (the workspace box, the step from the measured pose and from the last accepted command, the
+   joint margin of its IK solution, warm-started from the last target; reachable) and replies
+   with an ``EgmSensor`` whose planned joints are its IK (the last target again while the command
+   is unchanged).
 
 The robot is the first sender (or the configured ``robot_host``); a datagram from any other
 address faults the link unread, and nothing is ever sent to it.
@@ -120,7 +122,7 @@ class Irb120EgmArm(ArmDriverSystem):
 
     def __init__(self, kinematics: Irb120Kinematics, X_BS_start: RigidTransform, q_guess: np.ndarray,
                  config: Irb120EgmDriver):
-        super().__init__(kinematics, X_BS_start)
+        super().__init__(kinematics, X_BS_start, config.safety)
         self._X_BS_start = X_BS_start
         self._config = config
         self._stream = _Stream()
@@ -262,7 +264,7 @@ class Irb120EgmArm(ArmDriverSystem):
                                       "nothing more is sent"))
         q = self._CheckedJoints(message.q_feedback, f"at start-up: EgmRobot seqno {message.seqno} feedBack.joints")
         try:
-            q_target = self._CheckCommand(self._X_BS_start, self._kinematics.CalcSensorPose(q), q, self._config)
+            q_target = self._SolveCheckedCommand(self._X_BS_start, self._kinematics.CalcSensorPose(q), None, q)
             self._send(q_target)
         except EgmDriverError as e:
             self._fail(EgmDriverError(f"at start-up: the scenario's start pose: {e}"))
@@ -287,8 +289,8 @@ class Irb120EgmArm(ArmDriverSystem):
         q_target, X_goal = link.q_target, link.X_goal
         try:
             if not X_command.IsNearlyEqualTo(link.X_goal, 1e-12):
-                q_target = self._CheckCommand(X_command, self._kinematics.CalcSensorPose(q), link.q_target,
-                                              self._config, X_commanded=link.X_goal)
+                q_target = self._SolveCheckedCommand(X_command, self._kinematics.CalcSensorPose(q), link.X_goal,
+                                                     link.q_target)
                 X_goal = X_command
             self._send(q_target)
         except EgmDriverError as e:

@@ -55,17 +55,17 @@ Design of the driver
   use a watchdog); nothing is published before the first accepted command. Commands are only
   solved once a status has arrived (the IK starts from, and the step checks compare with, the
   measured joints); before that the outputs hold ``q_initial``.
-- A new ``X_BS_command`` (any change) is solved by IK warm-started from the last command, then
-  checked: inside the workspace box (``workspace_min_mm`` / ``workspace_max_mm``, as the RAPID and
-  EGM drivers'), joint limits (:meth:`Irb120Kinematics.CheckLimits`), the largest joint step from the
-  measured joints (``max_joint_step_rad``) and the Cartesian step from the measured sensor pose
-  and from the last accepted command (``max_step_m`` / ``max_step_rad``, as the RAPID driver's
-  ``max_step_mm`` / ``max_step_deg``: the contract's :func:`~pbts_drake.station.arm_driver.StepProblem`).
-  There is no acknowledged move to check the reading against (the arm streams towards its
-  target), so the RAPID driver's read-back plausibility check does not apply.
-  A refused command is never published. ``on_refusal="raise"`` (the default, as the sim driver)
-  faults the driver and raises :class:`~pbts_drake.core.kinematics.UnreachablePoseError`
-  (unreachable) or :class:`CommandRefusedError` (too large a step) out of the simulator; ``"hold"``
+- A new ``X_BS_command`` (any change) is held to ``safety`` by the contract's
+  :meth:`~pbts_drake.station.arm_driver.ArmDriverSystem.CheckCommand`, as every real driver's:
+  the workspace box and the Cartesian step from the measured sensor pose and from the last
+  accepted command before the IK, then (the IK warm-started from the last command) the joint
+  margin of the solution; and, this driver's own, the largest joint step from the measured joints
+  (``max_joint_step_rad``: the bridge chases a joint target joint by joint). There is no
+  acknowledged move to check the reading against (the arm streams towards its target), so the
+  RAPID driver's read-back plausibility check does not apply. A refused command is never
+  published. ``on_refusal="raise"`` (the default, as the sim driver) faults the driver and raises
+  :class:`~pbts_drake.core.kinematics.UnreachablePoseError` (unreachable) or
+  :class:`CommandRefusedError` (a safety limit, a joint step) out of the simulator; ``"hold"``
   logs a warning and keeps streaming the last accepted command (the arm holds).
 - The driver sends joint targets only: interpolation to them is the robot's (the emulator moves
   each joint at its speed limit; the sim driver's straight-line MoveL is not reproduced here).
@@ -93,7 +93,8 @@ from pydrake.systems.sensors import ImageGrey8U
 
 from pbts_drake.core.kinematics import Irb120Kinematics, UnreachablePoseError
 from pbts_drake.core.pose import COLUMN_SUFFIXES, format_pose6, from_transform, to_transform
-from pbts_drake.station.arm_driver import ArmDriverError, ArmDriverSystem, StepProblem, WorkspaceProblem
+from pbts_drake.station.arm_driver import ArmDriverError, ArmDriverSystem
+from pbts_drake.station.config import SafetyLimits
 
 logger = logging.getLogger(__name__)
 
@@ -109,7 +110,7 @@ POSE_COORDS: tuple[str, ...] = COLUMN_SUFFIXES
 
 
 class CommandRefusedError(ArmDriverError):
-    """A reachable command the driver will not send: it steps too far from where the arm is."""
+    """A reachable command the driver will not send: it breaks a safety limit or steps a joint too far."""
 
 
 def _utime(context: Context) -> int:
@@ -217,29 +218,27 @@ class Irb120LcmArm(ArmDriverSystem):
     State: discrete group 0 is q_measured (6), group 1 q_command (6); an abstract bookkeeping value.
     """
 
+    refusal_error = CommandRefusedError
+
     def __init__(self, kinematics: Irb120Kinematics, lcm: DrakeLcmInterface,
                  q_initial: Optional[np.ndarray] = None, *, period_sec: float = 0.01,
-                 max_joint_step_rad: float = np.radians(15.0), max_step_m: float = 0.010,
-                 max_step_rad: float = np.radians(10.0), on_refusal: str = "raise",
-                 command_channel: str = COMMAND_CHANNEL, status_channel: str = STATUS_CHANNEL,
-                 workspace_min_mm=(150.0, -300.0, 80.0), workspace_max_mm=(560.0, 300.0, 450.0)):
+                 safety: Optional[SafetyLimits] = None, max_joint_step_rad: float = np.radians(15.0),
+                 on_refusal: str = "raise", command_channel: str = COMMAND_CHANNEL,
+                 status_channel: str = STATUS_CHANNEL):
+        """``safety``: the limits every command is held to (None: the defaults of :class:`SafetyLimits`)."""
         q_initial = np.zeros(NUM_JOINTS) if q_initial is None else _joints(q_initial, "q_initial")
-        super().__init__(kinematics, kinematics.CalcSensorPose(q_initial))
+        super().__init__(kinematics, kinematics.CalcSensorPose(q_initial),
+                         SafetyLimits() if safety is None else safety)
         if not period_sec > 0:
             raise ValueError(f"period_sec must be positive, got {period_sec}")
         if on_refusal not in ("raise", "hold"):
             raise ValueError(f"on_refusal must be 'raise' or 'hold', got {on_refusal!r}")
-        for name, value in (("max_joint_step_rad", max_joint_step_rad), ("max_step_m", max_step_m),
-                            ("max_step_rad", max_step_rad)):
-            if not value > 0:
-                raise ValueError(f"{name} must be positive, got {value}")
+        if not max_joint_step_rad > 0:
+            raise ValueError(f"max_joint_step_rad must be positive, got {max_joint_step_rad}")
         self._lcm = lcm
         self._period = float(period_sec)
         self._max_joint_step = float(max_joint_step_rad)
-        self._max_step_m = float(max_step_m)
-        self._max_step_rad = float(max_step_rad)
         self._on_refusal = on_refusal
-        self._workspace_mm = (tuple(map(float, workspace_min_mm)), tuple(map(float, workspace_max_mm)))
         self._command_channel = command_channel
         self._status_channel = status_channel
         self._status = Subscriber(lcm, status_channel, lcmt_iiwa_status)
@@ -285,19 +284,15 @@ class Irb120LcmArm(ArmDriverSystem):
             self._fail(error)
         logger.warning("%s; holding the last accepted command", error)
 
-    def _check(self, X_command: RigidTransform, q_goal: np.ndarray, q_measured: np.ndarray,
-               X_goal: Optional[RigidTransform]) -> Optional[str]:
-        problem = WorkspaceProblem(X_command, *self._workspace_mm) or self._kinematics.CheckLimits(q_goal)
-        if problem:
-            return problem
+    def _CheckJointStep(self, X_command: RigidTransform, q_goal: np.ndarray, q_measured: np.ndarray) -> None:
+        """Refuses a joint target more than ``max_joint_step_rad`` from the measured joints on any joint."""
         steps = np.abs(q_goal - q_measured)
         j = int(np.argmax(steps))
         if steps[j] > self._max_joint_step:
-            return (f"{self._kinematics.joint_names[j]} would step {np.degrees(steps[j]):.1f} deg, more than "
-                    f"the {np.degrees(self._max_joint_step):.1f} deg allowed")
-        # The contract's step limit: from the measured pose and from the last accepted command.
-        return StepProblem(X_command, self._kinematics.CalcSensorPose(q_measured), X_goal,
-                           self._max_step_m * 1e3, float(np.degrees(self._max_step_rad)))
+            raise CommandRefusedError(
+                f"command {format_pose6(from_transform(X_command), 1)} (mm, deg, in B) would step "
+                f"{self._kinematics.joint_names[j]} {np.degrees(steps[j]):.1f} deg, more than the "
+                f"{np.degrees(self._max_joint_step):.1f} deg allowed; nothing was sent")
 
     def _tick(self, context: Context, state: State) -> None:
         self._check_not_faulted()
@@ -325,15 +320,14 @@ class Irb120LcmArm(ArmDriverSystem):
         book.X_last_seen = X_command
         state.get_mutable_abstract_state(self._book_index).set_value(book)  # a refusal is looked at once
         q_guess = q_measured if book.X_goal is None else context.get_discrete_state(self._q_command_index).get_value()
-        try:
+        X_measured = self._kinematics.CalcSensorPose(q_measured)
+        try:  # the pose's limits before the IK, the joints' after it
+            self.CheckCommand(X_command, X_measured, book.X_goal)
             q_goal = self._kinematics.Solve(X_command, q_guess)
-        except UnreachablePoseError as e:
+            self.CheckCommand(X_command, X_measured, book.X_goal, q_goal)
+            self._CheckJointStep(X_command, q_goal, q_measured)
+        except (CommandRefusedError, UnreachablePoseError) as e:
             self._refuse(e)
-            return
-        problem = self._check(X_command, q_goal, q_measured, book.X_goal)
-        if problem:
-            self._refuse(CommandRefusedError(
-                f"refused X_BS_command {format_pose6(from_transform(X_command), 1)} (mm, deg, in B): {problem}"))
             return
         book.X_goal = X_command
         state.get_mutable_abstract_state(self._book_index).set_value(book)

@@ -40,13 +40,14 @@ systems is the devices (a RAPID or EGM socket, an LCM subscriber, a camera) and 
 which stops the station until :meth:`~pbts_drake.station.arm_driver.ArmDriverSystem.Reset`.
 
 Inner systems are found by name (``station.GetSubsystemByName``): ``irb120_driver``, ``tactip``,
-``scene_graph``, ``sensor_pose_true`` (with ``tactip.X_BS_true``), ``meshcat_visualizer`` (with a
-Meshcat) and, in dynamic mode, ``plant``. Objects are welded to the world at their poses under
+``scene_graph``, ``sensor_pose_true`` (with ``tactip.X_BS_true``), ``meshcat_visualizer(illustration)``
+(with a Meshcat, by Drake's ``ApplyVisualizationConfig``) and, in dynamic mode, ``plant``. Objects are welded to the world at their poses under
 model instances named ``object_<i>::<model>``.
 """
 
 from __future__ import annotations
 
+import copy
 import logging
 from typing import Optional
 
@@ -56,7 +57,6 @@ from pydrake.geometry import (
     Meshcat,
     MeshcatParams,
     MeshcatVisualizer,
-    MeshcatVisualizerParams,
     Role,
     SceneGraph,
 )
@@ -75,6 +75,7 @@ from pydrake.multibody.tree import (
 from pydrake.systems.framework import Diagram, DiagramBuilder, OutputPort
 from pydrake.systems.primitives import Multiplexer
 from pydrake.systems.rendering import MultibodyPositionToGeometryPose
+from pydrake.visualization import ApplyVisualizationConfig, VisualizationConfig
 
 from pbts_drake.abb.rapid_emulator import Irb120Model
 from pbts_drake.core.kinematics import Irb120Kinematics, UnreachablePoseError
@@ -267,6 +268,7 @@ class Station(Diagram):
         super().__init__()
         builder.BuildInto(self)
         self._closed = False
+        self.visualization_lcm = None  # the in-process bus of Drake's visualisers, with a Meshcat
 
     def GetDriver(self) -> ArmDriverSystem:
         """The arm driver (see :func:`StationDriver`)."""
@@ -315,9 +317,9 @@ def MakeMeshcat(host: str = MESHCAT_HOST, port: Optional[int] = None) -> Meshcat
 
 
 def StationVisualizer(station: Diagram) -> Optional[MeshcatVisualizer]:
-    """The station's MeshcatVisualizer, if it was built with a Meshcat."""
-    return station.GetSubsystemByName("meshcat_visualizer") if station.HasSubsystemNamed("meshcat_visualizer") \
-        else None
+    """The station's MeshcatVisualizer of its illustration geometry, if it was built with a Meshcat."""
+    name = "meshcat_visualizer(illustration)"
+    return station.GetSubsystemByName(name) if station.HasSubsystemNamed(name) else None
 
 
 # -- the drivers ---------------------------------------------------------------------------------
@@ -354,11 +356,9 @@ def _ApplyLcmDriver(config: Irb120LcmDriver, station_config: StationConfig, buil
                     q_start: np.ndarray, control_period_sec: Optional[float]) -> ArmDriverSystem:
     lcm = DrakeLcm(station_config.lcm_buses[config.lcm_bus])
     return builder.AddNamedSystem(DRIVER_NAME, Irb120LcmArm(
-        kinematics, lcm, q_start, period_sec=config.period_sec,
+        kinematics, lcm, q_start, period_sec=config.period_sec, safety=config.safety,
         max_joint_step_rad=np.radians(config.max_joint_step_deg),
-        max_step_m=config.max_step_mm * 1e-3, max_step_rad=np.radians(config.max_step_deg),
-        command_channel=config.command_channel, status_channel=config.status_channel,
-        workspace_min_mm=config.workspace_min_mm, workspace_max_mm=config.workspace_max_mm))
+        command_channel=config.command_channel, status_channel=config.status_channel))
 
 
 def _ApplyEgmDriver(config: Irb120EgmDriver, station_config: StationConfig, builder: DiagramBuilder,
@@ -398,13 +398,29 @@ def _ApplyTactipCamera(config: TactipCamera, station_config: StationConfig, buil
 _SENSORS = {SimTactip: _ApplySimTactip, TactipCamera: _ApplyTactipCamera}
 
 
+def _ApplyVisualization(config: VisualizationConfig, builder: DiagramBuilder, plant: MultibodyPlant,
+                        scene_graph: SceneGraph, meshcat: Meshcat, dynamic: bool) -> DrakeLcm:
+    """Drake's visualisation of the station in ``meshcat`` (``ApplyVisualizationConfig``). Contacts and
+    inertia are drawn for the dynamic plant only: the kinematic station's plant is not simulated.
+    The messages for Meldis stay in the process (a memq:// bus): the station's LCM buses are its
+    devices'. Returns that bus, which must live as long as the station."""
+    config = copy.copy(config)
+    config.publish_contacts = config.publish_contacts and dynamic
+    config.publish_inertia = config.publish_inertia and dynamic
+    in_process = DrakeLcm("memq://")
+    ApplyVisualizationConfig(config, builder, plant=plant, scene_graph=scene_graph, meshcat=meshcat, lcm=in_process)
+    return in_process
+
+
 def MakeStation(config: StationConfig, meshcat: Optional[Meshcat] = None, *,
-                control_period_sec: Optional[float] = None) -> Station:
+                control_period_sec: Optional[float] = None,
+                visualization: Optional[VisualizationConfig] = None) -> Station:
     """Builds the station for ``config`` (see module docstring): a :class:`Station`, whose
     devices ``with MakeStation(config) as station:`` closes at the end of the block.
 
     ``control_period_sec``: the period of whatever commands the arm, if known (the simulated IRC5
-    warns once when a move outlasts it)."""
+    warns once when a move outlasts it); ``visualization``: how the station is drawn in ``meshcat``
+    (Drake's VisualizationConfig; default: its defaults)."""
     config.validate()
     builder = DiagramBuilder()
     dynamic = isinstance(config.driver, Irb120SimDriver) and config.driver.mode == "dynamic"
@@ -454,14 +470,13 @@ def MakeStation(config: StationConfig, meshcat: Optional[Meshcat] = None, *,
     true_pose = builder.AddNamedSystem(TRUE_POSE_NAME, SensorPose(physical))
     builder.Connect(driver.GetOutputPort("q_measured"), true_pose.get_input_port())
     X_BS_true, X_BS_true_start = true_pose.get_output_port(), physical.CalcSensorPose(q_start)
-    sensor = None
+    sensor = visualization_lcm = None
     try:  # the devices are the station's once it is built; until then, a failure releases them here
         sensor = _SENSORS[type(config.sensor)](config.sensor, config, builder, plant, scene_graph, tactip, objects,
                                                X_BS_true, X_BS_true_start)
         if meshcat is not None:
-            visualizer = MeshcatVisualizer.AddToBuilder(
-                builder, scene_graph, meshcat, MeshcatVisualizerParams(role=Role.kIllustration, prefix="station"))
-            visualizer.set_name("meshcat_visualizer")
+            visualization_lcm = _ApplyVisualization(visualization or VisualizationConfig(), builder, plant,
+                                                    scene_graph, meshcat, dynamic)
 
         builder.ExportInput(driver.GetInputPort("X_BS_command"), "irb120.X_BS_command")
         for name in ("X_BS_measured", "q_measured", "status"):
@@ -471,6 +486,7 @@ def MakeStation(config: StationConfig, meshcat: Optional[Meshcat] = None, *,
         builder.ExportOutput(scene_graph.get_query_output_port(), "query_object")
         builder.ExportOutput(X_BS_true, TRUE_POSE_PORT)
         station = Station(builder)
+        station.visualization_lcm = visualization_lcm  # (Drake's visualisers keep a reference to it)
     except BaseException:
         driver.Close()
         if sensor is not None:

@@ -6,9 +6,10 @@ corrected by the known ``mount.tcp_calibration``, never the unknown ``mount.moun
 the work object to the base frame B, the speed and a fine-point zone, and moves the arm (MoveL)
 to the scenario's start pose. Then, at each tick, a new ``X_BS_command`` is
 
-1. checked before a byte is sent: inside the workspace box, within the maximum translation and
-   rotation per command from the measured pose and from the last commanded one, and reachable
-   within the joint limits (the model's IK);
+1. checked before a byte is sent: held to the config's ``safety`` limits by the contract's
+   :meth:`~pbts_drake.station.arm_driver.ArmDriverSystem.CheckCommand` (the workspace box, the
+   step from the measured pose and from the last commanded one, the joint margin of its IK
+   solution) and reachable (the model's IK);
 2. sent as a MoveL (``move_linear``), whose reply comes when the move is done;
 3. followed by ``get_joint_angles``: the measured joints the station reports, once they pass the
    contract's check (finite, within the joint limits) and are plausible: their FK lies within
@@ -77,7 +78,7 @@ class Irb120RapidArm(ArmDriverSystem):
 
     def __init__(self, kinematics: Irb120Kinematics, X_tool0_S: RigidTransform, X_BS_start: RigidTransform,
                  q_guess: np.ndarray, config: Irb120RapidDriver, client: Optional[RapidClient] = None):
-        super().__init__(kinematics, X_BS_start)
+        super().__init__(kinematics, X_BS_start, config.safety)
         self._X_tool0_S = X_tool0_S
         self._X_BS_start = X_BS_start
         self._config = config
@@ -113,7 +114,7 @@ class Irb120RapidArm(ArmDriverSystem):
         cfg = self._config
         self._check_not_faulted()
         try:
-            self._CheckCommand(self._X_BS_start, None, link.q_measured, cfg)
+            self._SolveCheckedCommand(self._X_BS_start, None, None, link.q_measured)
             self._client.connect(cfg.host, cfg.port, cfg.connect_timeout_sec)
             logger.info("RAPID server: %s", self._client.get_info().strip())
             self._client.set_tcp(pose7(self._X_tool0_S))
@@ -139,7 +140,7 @@ class Irb120RapidArm(ArmDriverSystem):
         X_now = self._kinematics.CalcSensorPose(link.q_measured)
         cfg = self._config
         try:
-            self._CheckCommand(X_command, X_now, link.q_measured, cfg, X_commanded=link.X_goal)
+            self._SolveCheckedCommand(X_command, X_now, link.X_goal, link.q_measured)
             q = self._move(X_command)
         except RapidDriverError as e:
             self._fail(e)

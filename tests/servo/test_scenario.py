@@ -299,5 +299,5 @@ def test_a_real_sensor_needs_the_learned_estimator():
 
 
 def test_nan_workspace_bound_is_refused_by_name():
-    with pytest.raises(ValueError, match="workspace_min_mm"):
-        LoadScenario(data="station: {driver: !Irb120RapidDriver {workspace_min_mm: [.nan, 0, 0]}}\n")
+    with pytest.raises(ValueError, match="safety.workspace_min_mm"):
+        LoadScenario(data="station: {driver: !Irb120RapidDriver {safety: {workspace_min_mm: [.nan, 0, 0]}}}\n")

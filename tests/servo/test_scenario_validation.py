@@ -10,7 +10,7 @@ from pydrake.multibody.plant import MultibodyPlant
 from pbts_drake.core.config_checks import check_lcm_url
 from pbts_drake.core.paths import AddModelsFrom, resolve_model_file, sdf_dir
 from pbts_drake.servo.scenario import LoadScenario, PoseNet, Scenario
-from pbts_drake.station.config import Irb120LcmDriver, Irb120RapidDriver, ObjectSpec, StationConfig
+from pbts_drake.station.config import Irb120LcmDriver, Irb120RapidDriver, ObjectSpec, SafetyLimits, StationConfig
 from pbts_drake.tactip.config import SimTactip, TactipCamera
 
 ESCAPE = "package://pbts_drake/../../../etc/passwd"
@@ -24,8 +24,9 @@ def refused(text: str) -> str:
 
 
 @pytest.mark.parametrize("text, message", [
-    ("station: {driver: !Irb120RapidDriver {workspace_min_mm: [.nan, 0, 0]}}\nexperiment: {estimator: !PoseNet {}}",
-     "scenario: station.driver.workspace_min_mm[0] must be finite, got nan"),
+    ("station: {driver: !Irb120RapidDriver {safety: {workspace_min_mm: [.nan, 0, 0]}}}\n"
+     "experiment: {estimator: !PoseNet {}}",
+     "scenario: station.driver.safety.workspace_min_mm[0] must be finite, got nan"),
     ("station: {plant_config: {penetration_allowance: .nan}}",
      "scenario: station.plant_config.penetration_allowance must be finite, got nan"),
     ("station: {plant_config: {time_step: .inf}}", "scenario: station.plant_config.time_step must be finite, got inf"),
@@ -213,8 +214,10 @@ def test_a_python_made_scenario_is_checked_by_its_declared_types(change, message
     (Irb120RapidDriver(port=65536), "scenario: station.driver.port must be a TCP port"),
     (Irb120RapidDriver(port=5000.0), "scenario: station.driver.port must be an integer, got 5000.0"),
     (Irb120RapidDriver(host=""), "scenario: station.driver.host must be a host name or address"),
-    (Irb120RapidDriver(workspace_min_mm=[0, 0, 500]), "scenario: station.driver.workspace_min_mm must be below"),
-    (Irb120RapidDriver(workspace_max_mm=[1, 2]), "scenario: station.driver.workspace_max_mm must be 3 values"),
+    (Irb120RapidDriver(safety=SafetyLimits(workspace_min_mm=[0, 0, 500])),
+     "scenario: station.driver.safety.workspace_min_mm must be below"),
+    (Irb120RapidDriver(safety=SafetyLimits(workspace_max_mm=[1, 2])),
+     "scenario: station.driver.safety.workspace_max_mm must be 3 values"),
     (Irb120LcmDriver(lcm_bus="other"), "scenario: station.driver.lcm_bus 'other' is not among station.lcm_buses"),
     (Irb120LcmDriver(status_channel="IRB120_COMMAND"), "scenario: station.driver.status_channel must be other than"),
     (Irb120LcmDriver(max_joint_step_deg=float("nan")), "scenario: station.driver.max_joint_step_deg must be finite"),

@@ -25,6 +25,7 @@ from pbts_drake.apps.cli import main
 from pbts_drake.apps.plots import ReadTrajectory
 from pbts_drake.core.pose import from_transform, to_transform
 from pbts_drake.station.arm_driver import StepProblem
+from pbts_drake.station.config import SafetyLimits
 from pbts_drake.station.lcm_driver import COMMAND_CHANNEL, CommandRefusedError, DecodeCommand, Irb120LcmEmulator
 from pbts_drake.station.make_station import Irb120ModelOf
 from pbts_drake.station.rapid_driver import RapidDriverError
@@ -174,7 +175,8 @@ def test_the_lcm_driver_refuses_a_command_outside_its_workspace_box_before_publi
     emulator = Irb120LcmEmulator(lcm, model.kinematics, model.q_start)
     commands = _recorder(lcm, COMMAND_CHANNEL, lcmt_iiwa_command)
     # The start pose is 207 mm up: a box whose top is at 205 mm leaves it out.
-    rig = Rig(model.kinematics, lcm, model.q_start, to_transform(START), workspace_max_mm=[560.0, 300.0, 205.0])
+    rig = Rig(model.kinematics, lcm, model.q_start, to_transform(START),
+              safety=SafetyLimits(workspace_max_mm=[560.0, 300.0, 205.0]))
     emulator.Step(0.0)
     with pytest.raises(CommandRefusedError, match=r"outside the workspace box \[150\.0, -300\.0, 80\.0\]\.\."
                                                   r"\[560\.0, 300\.0, 205\.0\] mm"):

@@ -108,10 +108,14 @@ experiment: {controller: !VelocityPi {}}
 
 
 @pytest.mark.parametrize("field, value", [("port", 70000), ("max_lost_cycles", -1), ("max_delay_sec", 0.0),
-                                          ("workspace_min_mm", [0.0, 0.0]), ("host", "")])
+                                          ("safety.workspace_min_mm", [0.0, 0.0]), ("host", "")])
 def test_bad_egm_settings_are_refused_by_name(field, value):
     scenario = egm_scenario(6510, 5)
-    setattr(scenario.station.driver, field, value)
+    *parents, name = field.split(".")
+    owner = scenario.station.driver
+    for parent in parents:
+        owner = getattr(owner, parent)
+    setattr(owner, name, value)
     with pytest.raises(ValueError, match=f"station.driver.{field}"):
         scenario.validate()
 

@@ -21,6 +21,7 @@ from pydrake.systems.sensors import ImageGrey8U
 from pbts_drake.core.kinematics import UnreachablePoseError
 from pbts_drake.core.pose import to_transform
 from pbts_drake.servo.scenario import Scenario
+from pbts_drake.station.config import SafetyLimits
 from pbts_drake.station.lcm_driver import (
     COMMAND_CHANNEL,
     IMAGE_CHANNEL,
@@ -146,16 +147,45 @@ def test_no_command_goes_out_before_a_status(kinematics, q_start):
     np.testing.assert_array_equal(rig.out("q_command"), q_start)
 
 
-@pytest.mark.parametrize("pose, error, words", [
-    ([900.0, 0.0, 197.0, 0.0, 0.0, 0.0], UnreachablePoseError, "unreachable"),
-    (list(np.add(START, [30.0, 0, 0, 0, 0, 0])), CommandRefusedError, "30.0 mm"),  # reachable, too far
-    (list(np.add(START, [0, 0, 0, 0, 0, 25.0])), CommandRefusedError, "deg"),  # a 25 deg twist
+def test_drakes_command_publisher_would_send_before_a_status():
+    """Why the driver publishes itself: Drake's IiwaCommandSender behind an LcmPublisherSystem sends
+    a command every period whatever it holds, where the driver sends none before a status."""
+    from pydrake.manipulation import IiwaCommandSender
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.lcm import LcmPublisherSystem
+    from pydrake.systems.primitives import ConstantVectorSource
+
+    lcm = DrakeLcm("memq://")
+    commands = _recorder(lcm, COMMAND_CHANNEL, lcmt_iiwa_command)
+    builder = DiagramBuilder()
+    joints = builder.AddSystem(ConstantVectorSource(np.zeros(6)))
+    sender = builder.AddSystem(IiwaCommandSender(6))
+    publisher = builder.AddSystem(LcmPublisherSystem.Make(
+        channel=COMMAND_CHANNEL, lcm_type=lcmt_iiwa_command, lcm=lcm, publish_period=PERIOD, use_cpp_serializer=True))
+    builder.Connect(joints.get_output_port(), sender.get_position_input_port())
+    builder.Connect(sender.get_output_port(), publisher.get_input_port())
+    simulator = Simulator(builder.Build())
+    simulator.AdvanceTo(5 * PERIOD)
+    lcm.HandleSubscriptions(0)
+    assert len(commands) == 6  # at t = 0, 1, ..., 5 periods, no status ever received
+
+
+#: Limits that let any pose through to the IK.
+WIDE_OPEN = SafetyLimits(workspace_min_mm=[-1000.0, -1000.0, -1000.0], workspace_max_mm=[1000.0, 1000.0, 1000.0],
+                         max_step_mm=1000.0, max_step_deg=180.0)
+
+
+@pytest.mark.parametrize("pose, safety, error, words", [
+    ([900.0, 0.0, 197.0, 0.0, 0.0, 0.0], None, CommandRefusedError, "outside the workspace box"),
+    ([900.0, 0.0, 197.0, 0.0, 0.0, 0.0], WIDE_OPEN, UnreachablePoseError, "unreachable"),
+    (list(np.add(START, [30.0, 0, 0, 0, 0, 0])), None, CommandRefusedError, "30.0 mm"),  # reachable, too far
+    (list(np.add(START, [0, 0, 0, 0, 0, 25.0])), None, CommandRefusedError, "deg"),  # a 25 deg twist
 ])
-def test_refused_commands_are_never_published(kinematics, q_start, pose, error, words):
+def test_refused_commands_are_never_published(kinematics, q_start, pose, safety, error, words):
     lcm = DrakeLcm("memq://")
     emulator = Irb120LcmEmulator(lcm, kinematics, q_start)
     commands = _recorder(lcm, COMMAND_CHANNEL, lcmt_iiwa_command)
-    rig = Rig(kinematics, lcm, q_start, to_transform(pose))
+    rig = Rig(kinematics, lcm, q_start, to_transform(pose), safety=safety)
     emulator.Step(0.0)
     with pytest.raises(error, match=words):
         rig.simulator.Initialize()

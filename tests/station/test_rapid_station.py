@@ -108,8 +108,8 @@ def test_stall_past_the_timeout_stops_the_run(emulator, tmp_path):
 
 def test_workspace_violation_is_refused_before_a_byte_is_sent(emulator, tmp_path):
     scenario = _scenario(emulator, 60)
-    scenario.station.driver.workspace_max_mm = [560.0, 300.0, 450.0]
-    scenario.station.driver.workspace_min_mm = [150.0, -300.0, 200.0]  # the sphere run goes below 200 mm
+    scenario.station.driver.safety.workspace_max_mm = [560.0, 300.0, 450.0]
+    scenario.station.driver.safety.workspace_min_mm = [150.0, -300.0, 200.0]  # the sphere run goes below 200 mm
     summary = RunServo(scenario, tmp_path)
     assert "outside the workspace box" in summary["error"]
     for raw in _moves(emulator):
