@@ -345,7 +345,8 @@ def BuildServoDiagram(scenario: Scenario, meshcat: Optional[Meshcat] = None, rec
     in ``meshcat`` if given. Nothing moves until the diagram is simulated."""
     builder = DiagramBuilder()
     station = builder.AddNamedSystem("station", MakeStation(
-        scenario.station, meshcat, control_period_sec=scenario.experiment.period_sec))
+        scenario.station, meshcat, control_period_sec=scenario.experiment.period_sec,
+        visualization=scenario.visualization))
     loop = AddServoLoop(builder, station, scenario, record)
     visualizer = None
     if meshcat is not None:

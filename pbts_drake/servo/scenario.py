@@ -29,7 +29,8 @@ from typing import Optional, Union
 
 import numpy as np
 import yaml
-from pydrake.common.yaml import yaml_load_typed
+from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+from pydrake.visualization import VisualizationConfig
 
 from pbts_drake.core.config_checks import FieldTypesChanged, RefuseDuplicateKeys, check_typed, positive, require, within
 from pbts_drake.core.features import FeatureConfig, resolve_feature
@@ -217,6 +218,10 @@ class Scenario:
 
     station: StationConfig = field(default_factory=StationConfig)
     experiment: Experiment = field(default_factory=Experiment)
+    visualization: VisualizationConfig = field(default_factory=VisualizationConfig)  # how Meshcat draws the station
+
+    def __eq__(self, other) -> bool:  # Drake's config types (visualization, the station's) have no __eq__
+        return isinstance(other, Scenario) and yaml_dump_typed(self) == yaml_dump_typed(other)
 
     def validate(self) -> "Scenario":
         """Raises ValueError naming the first malformed field (``scenario: ...``); returns self; each
@@ -225,6 +230,8 @@ class Scenario:
             check_typed(self, Scenario)  # every value's type and finiteness, before any range
         self.station.validate()
         self.experiment.validate()
+        with within("scenario: visualization."):
+            positive(self.visualization, "publish_period")
         experiment, station = self.experiment, self.station
         if not station.objects and station.simulated_sensor:
             raise ValueError("scenario: station.objects: the simulated TacTip needs at least one object")

@@ -279,7 +279,7 @@ def test_html_replay(tmp_path, capsys):
     commands = embedded_meshcat_commands(html)
     assert commands, "the replay embeds no Meshcat scene commands"
     # The replay holds the robot, the servo path, one triad per step, and the recorded animation.
-    for needle in (b"/drake/station/irb120", b"/drake/station/tactip", b"/drake/servo/path",
+    for needle in (b"/drake/illustration/irb120", b"/drake/illustration/tactip", b"/drake/servo/path",
                    b"/drake/servo/frames/00000/surface_normal", b"/drake/servo/frames/00004/surface_normal",
                    b"set_animation"):
         assert needle in commands, needle

@@ -80,13 +80,14 @@ def test_packed_transform_decoder(meshcat):
 
 def test_station_scene(meshcat):
     run(meshcat, "sphere")
-    for path in ("/drake/station", "/drake/station/irb120/base_link", "/drake/station/irb120/link_6",
-                 "/drake/station/tactip/tactip_body", "/drake/station/object_0/sphere"):
+    for path in ("/drake/illustration", "/drake/illustration/irb120/base_link", "/drake/illustration/irb120/link_6",
+                 "/drake/illustration/tactip/tactip_body", "/drake/illustration/object_0/sphere",
+                 "/drake/proximity/object_0/sphere"):
         assert meshcat.HasPath(path), path
-    assert not meshcat.HasPath("/drake/station/object_0/disk")
+    assert not meshcat.HasPath("/drake/illustration/object_0/disk")
     run(meshcat, "disk")
-    assert meshcat.HasPath("/drake/station/object_0/disk")
-    assert not meshcat.HasPath("/drake/station/object_0/sphere")
+    assert meshcat.HasPath("/drake/illustration/object_0/disk")
+    assert not meshcat.HasPath("/drake/illustration/object_0/sphere")
 
 
 def test_servo_path_and_surface_triads(meshcat):

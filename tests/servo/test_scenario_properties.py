@@ -35,6 +35,7 @@ from pbts_drake.station.config import (
     Irb120RapidDriver,
     Irb120SimDriver,
     ObjectSpec,
+    SafetyLimits,
     SensorMount,
     StationConfig,
 )
@@ -164,7 +165,9 @@ def test_every_number_set_non_finite_is_refused_by_its_field(base, line, element
     with pytest.raises(ValueError) as info:
         LoadScenario(data="\n".join(lines))
     message = str(info.value)
-    if message.startswith("scenario:"):  # a float: the generic walk names its path
+    if key == "rgba":  # a colour of Drake's VisualizationConfig: Drake's reader refuses it, naming the colour
+        assert message.startswith("malformed scenario") and "Rgba values must be within the range [0, 1]" in message
+    elif message.startswith("scenario:"):  # a float: the generic walk names its path
         assert "must be finite" in message and (f"{key} " if element is None else f"{key}[{element}] ") in message
     else:  # an integer: Drake's reader refuses the float, naming the key (a list item's key is '_' there)
         assert message.startswith("malformed scenario") and f"'{key if element is None else '_'}'" in message
@@ -202,7 +205,8 @@ objects = st.builds(ObjectSpec, file=st.sampled_from(OBJECTS).map(lambda n: f"pa
 sim_drivers = st.builds(Irb120SimDriver, mode=st.sampled_from(["kinematic", "dynamic"]), tcp_speed_mm_s=positive,
                         joint_damping=positive, initial_joint_guess_deg=pose6)
 rapid_drivers = st.builds(Irb120RapidDriver, host=names.filter(lambda h: h.strip() and not any(c.isspace() for c in h)),
-                          port=st.integers(1, 65535), max_step_mm=positive, move_timeout_sec=positive)
+                          port=st.integers(1, 65535), safety=st.builds(SafetyLimits, max_step_mm=positive),
+                          move_timeout_sec=positive)
 lcm_drivers = st.builds(Irb120LcmDriver, period_sec=st.floats(1e-3, 10), command_channel=names.filter(str.strip),
                         status_channel=st.just("STATUS"))
 sim_sensors = st.builds(SimTactip, noise_std=st.floats(0, 50), seed=st.integers(0, 2**31),
