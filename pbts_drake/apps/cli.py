@@ -835,6 +835,9 @@ def _attach_pose_values(argv: Sequence[str]) -> list[str]:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    # Drake's C++ messages straight to stderr, not through Python's logging: a Ctrl-C that comes
+    # while Drake logs (Meshcat's "listening" as it starts) is lost in that call otherwise.
+    os.environ.setdefault("DRAKE_PYTHON_LOGGING", "0")
     try:
         args = build_parser().parse_args(_attach_pose_values(sys.argv[1:] if argv is None else argv))
     except SystemExit as e:  # --help, --version, or a bad argument (argparse has said which)
