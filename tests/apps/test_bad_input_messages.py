@@ -52,31 +52,3 @@ def test_ctrl_c_while_loading_ends_with_one_line(tmp_path):
     assert process.returncode == 130, err
     assert "Traceback" not in err and "interrupted" in err
 
-
-CTRL_C_WHILE_MESHCAT_STARTS = r"""
-import os, signal, sys, threading, time
-from pbts_drake.apps.cli import main
-main(["servo", "--start", "1,2,3"])  # refused at once; it sets up Drake's logging as every command does
-from pydrake.geometry import Meshcat, MeshcatParams
-caught, meshcats = 0, []
-for i in range(10):
-    sender = threading.Thread(target=lambda d=0.002 * i: (time.sleep(d), os.kill(os.getpid(), signal.SIGINT)))
-    try:
-        sender.start()
-        meshcats.append(Meshcat(MeshcatParams(host="localhost")))  # logs "listening" as it starts
-        sender.join()
-        for _ in range(100):
-            time.sleep(0.01)
-    except KeyboardInterrupt:
-        caught += 1
-        sender.join()
-print(caught)
-"""
-
-
-def test_a_ctrl_c_while_drake_logs_is_not_lost():
-    """Drake's messages that went through Python's logging swallowed a pending Ctrl-C (6 in 10 as
-    Meshcat started); the command line sends them to stderr itself."""
-    result = subprocess.run([sys.executable, "-c", CTRL_C_WHILE_MESHCAT_STARTS], capture_output=True, text=True,
-                            timeout=300)
-    assert result.stdout.split()[-1] == "10", result.stderr

@@ -28,9 +28,17 @@ def test_the_disk_loop_built_by_hand_writes_the_commands_trajectory(tmp_path):
     assert main(["servo", "--scenario-name", "disk", "--estimator", "posenet", "--steps", "25",
                  "--out", str(tmp_path / "command")]) == 0
     command = tmp_path / "command" / "trajectory.csv"
-    assert by_hand.read_bytes() == command.read_bytes()
-    rows = list(csv.DictReader(command.open()))
-    assert len(rows) == 25 and all(row["est_x_mm"] and row["true_x_mm"] for row in rows)
+    rows, hand_rows = list(csv.DictReader(command.open())), list(csv.DictReader(by_hand.open()))
+    assert len(rows) == len(hand_rows) == 25 and all(row["est_x_mm"] and row["true_x_mm"] for row in rows)
+    assert rows[0].keys() == hand_rows[0].keys()
+    # To float rounding: each PoseNet picks its faster first layer by timing, and the two layers'
+    # sums round differently in the last bits (the CSV's sixth decimal, at most).
+    for row, hand_row in zip(rows, hand_rows):
+        assert row["feature"] == hand_row["feature"]
+        numbers = [key for key in row if key != "feature" and row[key]]
+        assert [key for key in row if not row[key]] == [key for key in hand_row if not hand_row[key]]
+        np.testing.assert_allclose([float(hand_row[k]) for k in numbers], [float(row[k]) for k in numbers],
+                                   rtol=0, atol=1e-4)
 
 
 def _recorded_twice(scenario):
