@@ -17,15 +17,12 @@ from __future__ import annotations
 import io
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from pbts_drake.apps.plots import ReadTrajectory  # noqa: E402
-from pbts_drake.core.outputs import CheckOutputPath, WriteAtomically  # noqa: E402
-from pbts_drake.core.pose import COLUMN_SUFFIXES, COMPONENTS, PREDICTED_COMPONENTS, UNITS, to_transform  # noqa: E402
+from pbts_drake.apps.plots import ReadTrajectory
+from pbts_drake.core.outputs import CheckOutputPath, WriteAtomically
+from pbts_drake.core.pose import COLUMN_SUFFIXES, COMPONENTS, PREDICTED_COMPONENTS, UNITS, to_transform
 
 COLOURS = {"x": "tab:blue", "y": "tab:olive", "z": "tab:red", "alpha": "tab:orange", "beta": "tab:green",
            "gamma": "tab:purple"}
@@ -36,7 +33,6 @@ def _save(fig, path: Path, overwrite: bool) -> Path:
     CheckOutputPath(path, overwrite)
     png = io.BytesIO()
     fig.savefig(png, format="png", dpi=100)
-    plt.close(fig)
     return WriteAtomically(path, png.getvalue())
 
 
@@ -96,7 +92,7 @@ def TrajectoriesFigure(results: dict, folder: Path, overwrite: bool = False) -> 
     runs = results["runs"]
     columns = min(len(runs), 4)
     rows = int(np.ceil(len(runs) / columns))
-    fig = plt.figure(figsize=(4.2 * columns, 4.0 * rows))
+    fig = Figure(figsize=(4.2 * columns, 4.0 * rows))
     for i, run in enumerate(runs):
         ax = fig.add_subplot(rows, columns, i + 1, projection="3d")
         _draw_3d(ax, run, every=max(1, run["steps_recorded"] // 40), label=i == 0)
@@ -119,7 +115,7 @@ def _deviation_axes(fig, spec, run: dict, components) -> None:
 
 def SphereDirectionsFigure(results: dict, folder: Path, overwrite: bool = False) -> list[Path]:
     runs = results["runs"]
-    fig = plt.figure(figsize=(15, 4.5))
+    fig = Figure(figsize=(15, 4.5))
     ax3d = fig.add_subplot(1, 4, 1, projection="3d")
     for i, run in enumerate(runs):
         _draw_3d(ax3d, run, every=10, length=6, label=i == 0)
@@ -163,7 +159,8 @@ def SweepSlopes(results: dict) -> dict[str, dict]:
 def SweepFigure(results: dict, folder: Path, overwrite: bool = False) -> list[Path]:
     swept = list(dict.fromkeys(r["swept"]["component"] for r in results["runs"]))
     slopes = SweepSlopes(results)
-    fig, axes = plt.subplots(2, len(swept), figsize=(4.5 * len(swept), 7), squeeze=False)
+    fig = Figure(figsize=(4.5 * len(swept), 7))
+    axes = fig.subplots(2, len(swept), squeeze=False)
     for j, component in enumerate(swept):
         runs = [r for r in results["runs"] if r["swept"]["component"] == component]
         values = [r["swept"]["value"] for r in runs]
@@ -206,7 +203,8 @@ def CommandedAxisTilt(run: dict) -> np.ndarray:
 
 
 def MountingOffsetFigure(results: dict, folder: Path, overwrite: bool = False) -> list[Path]:
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig = Figure(figsize=(11, 4))
+    axes = fig.subplots(1, 2)
     for run in results["runs"]:
         tilt = CommandedAxisTilt(run)
         line = "-" if "uncalibrated" in run["name"] else ":"
@@ -243,7 +241,8 @@ def _bars(ax, keys, ours, paper, title, spread=None) -> None:
 
 
 def AccuracyFigure(results: dict, folder: Path, overwrite: bool = False) -> list[Path]:
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    fig = Figure(figsize=(10, 4))
+    axes = fig.subplots(1, 2)
     for ax, (feature, r) in zip(axes, results["features"].items()):
         keys = list(r["mae_mean"])
         spread = {k: [s["mae"][k] for s in results["sets"] if s["feature"] == feature] for k in keys}
@@ -254,7 +253,8 @@ def AccuracyFigure(results: dict, folder: Path, overwrite: bool = False) -> list
 
 
 def ShearFigure(results: dict, folder: Path, overwrite: bool = False) -> list[Path]:
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig = Figure(figsize=(6, 4))
+    ax = fig.subplots()
     keys = list(results["with_displacement"])
     _bars(ax, keys, results["with_displacement"], results["without_displacement"],
           "test MAE on data with displacement")

@@ -7,14 +7,11 @@ import io
 from pathlib import Path
 from typing import Optional
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from pbts_drake.core.outputs import WriteAtomically  # noqa: E402
-from pbts_drake.core.pose import COLUMN_SUFFIXES, COMPONENTS  # noqa: E402
+from pbts_drake.core.outputs import WriteAtomically
+from pbts_drake.core.pose import COLUMN_SUFFIXES, COMPONENTS
 
 _COLOURS = dict(zip(COMPONENTS, ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown"]))
 
@@ -33,7 +30,8 @@ def PlotDeviations(trajectory_csv: Path, out_png: Path, summary: Optional[dict] 
     """Ground-truth pose components (solid) and estimates (dotted) against step, as the paper's
     deviation figures: translations in mm on top, rotations in degrees below."""
     data = ReadTrajectory(Path(trajectory_csv))
-    fig, (ax_t, ax_r) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    fig = Figure(figsize=(8, 6))
+    ax_t, ax_r = fig.subplots(2, 1, sharex=True)
     predicted = set(summary["predicted_components"]) if summary else set(COMPONENTS)
     if data:
         steps = data["step"]
@@ -57,5 +55,4 @@ def PlotDeviations(trajectory_csv: Path, out_png: Path, summary: Optional[dict] 
     fig.tight_layout()
     png = io.BytesIO()
     fig.savefig(png, format="png", dpi=110)
-    plt.close(fig)
     return WriteAtomically(Path(out_png), png.getvalue())

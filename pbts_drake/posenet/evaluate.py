@@ -30,11 +30,10 @@ PREDICTIONS_FIGURE = "predictions.png"
 
 
 def _plot(truth: np.ndarray, predicted: np.ndarray, components, mae: dict, path: Path, title: str) -> None:
-    import matplotlib
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # (no pyplot: the caller's backend is left alone)
 
-    fig, axes = plt.subplots(1, len(components), figsize=(3.2 * len(components), 3.4), dpi=100, squeeze=False)
+    fig = Figure(figsize=(3.2 * len(components), 3.4), dpi=100)
+    axes = fig.subplots(1, len(components), squeeze=False)
     for ax, c in zip(axes[0], components):
         i = COMPONENTS.index(c)
         t, p = truth[:, i], predicted[:, i]
@@ -51,7 +50,6 @@ def _plot(truth: np.ndarray, predicted: np.ndarray, components, mae: dict, path:
     fig.tight_layout()
     png = io.BytesIO()
     fig.savefig(png, format="png")
-    plt.close(fig)
     WriteAtomically(path, png.getvalue())
 
 

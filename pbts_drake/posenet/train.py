@@ -234,12 +234,11 @@ def mae_per_component(dataset: TactileDataset, predicted6: np.ndarray) -> dict[s
 
 
 def _plot_losses(history: list[dict], best_epoch: int, path: Path, title: str, loss: str) -> None:
-    import matplotlib
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # (no pyplot: the caller's backend is left alone)
 
     epochs = [h["epoch"] for h in history]
-    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    fig = Figure(figsize=(6, 4), dpi=100)
+    ax = fig.subplots()
     ax.semilogy(epochs, [h["train_loss"] for h in history], label=f"train ({loss.upper()})")
     ax.semilogy(epochs, [h["val_loss"] for h in history], label=f"validation ({loss.upper()})")
     if best_epoch:
@@ -252,7 +251,6 @@ def _plot_losses(history: list[dict], best_epoch: int, path: Path, title: str, l
     fig.tight_layout()
     png = io.BytesIO()
     fig.savefig(png, format="png")
-    plt.close(fig)
     WriteAtomically(path, png.getvalue())
 
 
