@@ -7,6 +7,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.pbts-installed
 TEST_STAMP := $(VENV)/.pbts-test-installed
+NOTEBOOKS_STAMP := $(VENV)/.pbts-notebooks-installed
 
 # PyTorch's CPU build, asked for by name (+cpu) from PyTorch's CPU index: PyPI's torch is the CUDA
 # build, some GB more. It is installed first, alone (--no-deps: its dependencies come with the
@@ -19,7 +20,7 @@ TORCH_PIP_OPTIONS ?= --retries 1 --timeout 30
 # pytest's workers: the suite on every core (pytest-xdist, in the dev extra); -n 0 runs it in one process.
 PYTEST_WORKERS ?= auto
 
-.PHONY: demo test bench experiments sysdeps sysdeps-demo install install-test clean egm-proto
+.PHONY: demo test bench experiments lab notebooks sysdeps sysdeps-demo install install-test clean egm-proto
 
 $(PY):
 	$(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -31,8 +32,12 @@ $(STAMP): pyproject.toml | $(PY)
 	touch $(STAMP)
 
 $(TEST_STAMP): $(STAMP)
-	$(PY) -m pip install -q -e ".[dev,scale]"
+	$(PY) -m pip install -q -e ".[dev,scale,notebooks]"
 	touch $(TEST_STAMP)
+
+$(NOTEBOOKS_STAMP): $(STAMP)
+	$(PY) -m pip install -q -e ".[notebooks]"
+	touch $(NOTEBOOKS_STAMP)
 
 install: $(STAMP)
 
@@ -56,6 +61,16 @@ test: $(TEST_STAMP) sysdeps
 # the last run's time, 9.6 min).
 experiments: $(STAMP)
 	$(VENV)/bin/pbts experiment all --out runs/experiments --overwrite --report docs/results.md
+
+# JupyterLab on the notebooks, on the loopback interface (it prints the address with its token).
+lab: $(NOTEBOOKS_STAMP) sysdeps-demo
+	$(VENV)/bin/jupyter lab --ip=127.0.0.1 --no-browser notebooks/
+
+# Every notebook executed in full and exported with its outputs (the diagrams, the Meshcat
+# replays, the plots) to docs/notebooks/NAME.html.
+notebooks: $(NOTEBOOKS_STAMP) sysdeps-demo
+	cd notebooks && $(abspath $(VENV))/bin/jupyter nbconvert --to html --execute --ExecutePreprocessor.timeout=3600 \
+		--output-dir ../docs/notebooks *.ipynb
 
 bench: $(STAMP)
 	$(VENV)/bin/pbts bench --out runs/bench.json --report docs/performance.md --speed-paths docs/speed_paths.json

@@ -123,7 +123,7 @@ DISTRIBUTION = {
     "google": "protobuf", "lcm": "lcm",
     # The tests'.
     "pytest": "pytest", "hypothesis": "hypothesis", "scipy": "scipy", "nbformat": "nbformat", "nbclient": "nbclient",
-    "psycopg2": "psycopg2-binary", "ray": "ray", "psutil": "psutil",
+    "psycopg2": "psycopg2-binary", "ray": "ray", "psutil": "psutil", "nbconvert": "nbconvert",
 }
 #: Imports of the package that need no run-time dependency: each in a function only, where it is
 #: used (the extra that brings it, or why none does).
@@ -131,6 +131,7 @@ OPTIONAL_IMPORTS = {
     "ray": "the scale extra (pbts collect --ray)",
     "gym": "tactile_gym's environment, timed beside ours by pbts bench where it is installed (not on PyPI)",
     "tactile_gym": "as gym",
+    "IPython": "the notebooks extra (apps/notebook_display.py shows diagrams and Meshcat in a notebook)",
 }
 #: The scale-out's distributions: in the scale extra only (nothing else needs them).
 SCALE = {"ray", "psycopg2-binary"}
@@ -209,11 +210,12 @@ def test_the_extras_split():
     assert not SCALE & (_declared() | _declared("dev")), "Ray and psycopg2 are for the scale-out only"
     assert "scipy" in _declared("dev") and "scipy" not in _declared()  # only the tests use it
     assert {"pytest", "pytest-timeout", "hypothesis", "nbformat", "nbclient", "ipykernel"} <= _declared("dev")
-    assert set(extras) == {"dev", "scale", "ray", "search"}
+    assert set(extras) == {"dev", "scale", "ray", "search", "notebooks"}
+    assert {"jupyterlab", "nbconvert"} <= _declared("notebooks")
 
 
 def test_the_tests_import_what_make_test_installs():
-    installed_for_tests = _declared() | _declared("dev") | _declared("scale")
+    installed_for_tests = _declared() | _declared("dev") | _declared("scale") | _declared("notebooks")
     for module, places in _imports(REPO / "tests").items():
         assert module in DISTRIBUTION, f"{module}, imported by {places[0][0]}: add its distribution to DISTRIBUTION"
         assert DISTRIBUTION[module] in installed_for_tests, (
