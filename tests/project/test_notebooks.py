@@ -96,9 +96,13 @@ def test_notebook_runs_and_its_page_shows_the_diagram_and_the_scene(path, tmp_pa
     scene = tmp_path / "scene.html"
     scene.write_text(html.unescape(scenes[0]))
     image = screenshot(scene, tmp_path / "scene.png", (800, 600))
-    share = non_blank_share(image)
-    print(f"{path.name}: the Meshcat scene covers {share:.0%} of its view")
-    assert share > 0.05, "the Meshcat scene is a blank canvas"
+    assert non_blank_share(image) > 0.05, "the Meshcat scene is a blank canvas"
+    # The background and the grid are grey; saturated pixels come from the drawn models (the orange
+    # arm, the triads): an empty scene has none.
+    import cv2
+
+    saturated = (cv2.cvtColor(image, cv2.COLOR_BGR2HSV)[..., 1] > 100).mean()
+    assert saturated > 0.01, f"the Meshcat scene shows no model ({saturated:.2%} saturated pixels)"
 
 
 @pytest.mark.slow
