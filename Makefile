@@ -62,9 +62,10 @@ test: $(TEST_STAMP) sysdeps
 experiments: $(STAMP)
 	$(VENV)/bin/pbts experiment all --out runs/experiments --overwrite --report docs/results.md
 
-# JupyterLab on the notebooks, on the loopback interface (it prints the address with its token).
+# JupyterLab on the notebooks, on the loopback interface (it prints the address with its token;
+# as root, in a container, it needs --allow-root).
 lab: $(NOTEBOOKS_STAMP) sysdeps-demo
-	$(VENV)/bin/jupyter lab --ip=127.0.0.1 --no-browser notebooks/
+	$(VENV)/bin/jupyter lab --ip=127.0.0.1 --no-browser $(if $(filter 0,$(shell id -u)),--allow-root) notebooks/
 
 # Every notebook executed in full and exported with its outputs (the diagrams, the Meshcat
 # replays, the plots) to docs/notebooks/NAME.html.
