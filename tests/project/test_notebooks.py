@@ -55,7 +55,7 @@ def screenshot(page: Path, png: Path, size=(1000, 700)):
                "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run",
                f"--user-data-dir={profile}", f"--screenshot={png}", f"--window-size={size[0]},{size[1]}",
                "--virtual-time-budget=8000", page.resolve().as_uri()]
-    result = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    result = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert png.is_file(), f"chromium wrote no screenshot (rc {result.returncode}): {result.stderr[-2000:]}"
     return cv2.imread(str(png))
 
@@ -80,7 +80,8 @@ def test_notebook_runs_and_its_page_shows_the_diagram_and_the_scene(path, tmp_pa
     assert _text(notebook)
 
     page, _ = HTMLExporter().from_notebook_node(notebook)
-    (tmp_path / "page.html").write_text(page)
+    # The page without its scenes (each is rendered below, alone): WebGL in SwiftShader is slow.
+    (tmp_path / "page.html").write_text(re.sub(r'<iframe srcdoc=".*?"', '<iframe srcdoc=""', page, flags=re.S))
     assert non_blank_share(screenshot(tmp_path / "page.html", tmp_path / "page.png")) > 0.02
 
     diagrams = re.findall(r"<svg.*?</svg>", page, flags=re.S)

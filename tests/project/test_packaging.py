@@ -238,7 +238,7 @@ def test_the_makefile_installs_for_the_demo_and_for_the_tests():
     _, base = _recipe(makefile, "$(STAMP)")
     _, tests = _recipe(makefile, "$(TEST_STAMP)")
     assert re.search(r"pip install .*-e \.$", base, re.MULTILINE), base  # the package alone: no extra
-    assert '-e ".[dev,scale]"' in tests, tests
+    assert '-e ".[dev,scale,notebooks]"' in tests, tests
     # PyTorch's CPU build by name, from PyTorch's CPU index given on the command line.
     assert variables["TORCH_INDEX"] == "https://download.pytorch.org/whl/cpu"
     torch_line = next(line for line in base.splitlines() if "torch==" in line)
