@@ -41,16 +41,14 @@ def test_a_scenario_file_of_megabytes_is_refused_at_once(tmp_path, capsys):
 
 def test_ctrl_c_while_loading_ends_with_one_line(tmp_path):
     """``pbts demo`` says what it runs before it loads Drake; a Ctrl-C then ends it with a line."""
+    # (Ctrl-C as in a shell: a worker process may hold SIGINT ignored, which a child would inherit)
     process = subprocess.Popen([sys.executable, "-m", "pbts_drake.apps.cli", "demo", "--out", str(tmp_path / "demo")],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         assert process.stdout.readline().startswith("pbts demo:")  # ready: loading starts now
         process.send_signal(signal.SIGINT)
-        try:
-            _, err = process.communicate(timeout=60)
-        except subprocess.TimeoutExpired:  # a Ctrl-C lost while loading, on a busy machine (an open bug): again
-            process.send_signal(signal.SIGINT)
-            _, err = process.communicate(timeout=600)
+        _, err = process.communicate(timeout=600)
     finally:
         process.kill()
     assert process.returncode == 130, err
