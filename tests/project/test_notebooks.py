@@ -55,9 +55,28 @@ def screenshot(page: Path, png: Path, size=(1000, 700)):
                "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run",
                f"--user-data-dir={profile}", f"--screenshot={png}", f"--window-size={size[0]},{size[1]}",
                "--virtual-time-budget=8000", page.resolve().as_uri()]
-    result = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    result = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert png.is_file(), f"chromium wrote no screenshot (rc {result.returncode}): {result.stderr[-2000:]}"
     return cv2.imread(str(png))
+
+
+#: How Drake's static Meshcat page delivers each scene command: fetched from a data: URL.
+_FETCHED_COMMAND = re.compile(r'fetch\("data:application/octet-binary;base64,([A-Za-z0-9+/=]*)"\)\s*'
+                              r'\.then\(res => res\.arrayBuffer\(\)\)\s*'
+                              r'\.then\(buffer => viewer\.handle_command_bytearray\(new Uint8Array\(buffer\)\)\);')
+
+
+def with_commands_inline(scene: str) -> str:
+    """``scene`` (a static Meshcat page) with its commands decoded in place, not fetched.
+
+    Hundreds of data: URL fetches at once now and then stall headless Chromium's virtual clock, and
+    the render then hangs until it is killed; decoded in place, the same commands reach the same
+    viewer, in the page's order."""
+    inline, count = _FETCHED_COMMAND.subn(
+        lambda m: f'viewer.handle_command_bytearray(Uint8Array.from(atob("{m.group(1)}"), c => c.charCodeAt(0)));', scene)
+    assert count > 0 and 'fetch("data:application/octet-binary' not in inline, \
+        "the Meshcat page no longer fetches its commands as this test expects"
+    return inline
 
 
 def non_blank_share(image: np.ndarray) -> float:
@@ -95,7 +114,7 @@ def test_notebook_runs_and_its_page_shows_the_diagram_and_the_scene(path, tmp_pa
         return  # its loop runs in pytest, with no scene
     assert scenes, "the page embeds no Meshcat scene"
     scene = tmp_path / "scene.html"
-    scene.write_text(html.unescape(scenes[0]))
+    scene.write_text(with_commands_inline(html.unescape(scenes[0])))
     image = screenshot(scene, tmp_path / "scene.png", (800, 600))
     assert non_blank_share(image) > 0.05, "the Meshcat scene is a blank canvas"
     # The background and the grid are grey; saturated pixels come from the drawn models (the orange
