@@ -16,6 +16,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 
 from pbts_drake.core.features import resolve_feature
+from pbts_drake.core.machine import CpuModel
 from pbts_drake.core.outputs import WriteResultFile
 from pbts_drake.core.paths import scenarios_file
 from pbts_drake.core.pose import from_transform, to_transform
@@ -166,17 +167,6 @@ def _collect_rate(feature: str, samples: int = 100) -> float:
         return samples / (time.perf_counter() - start)
 
 
-def _cpu_model() -> str:
-    """The CPU's model name (Linux /proc/cpuinfo), else what platform reports."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def Machine() -> dict:
     """What the figures were measured on."""
     from importlib.metadata import PackageNotFoundError, version
@@ -187,7 +177,7 @@ def Machine() -> dict:
         drake = version("drake")
     except PackageNotFoundError:  # a Drake built from source
         drake = "unknown"
-    return {"cpu": _cpu_model(), "cpus": os.cpu_count(), "platform": platform.platform(),
+    return {"cpu": CpuModel(), "cpus": os.cpu_count(), "platform": platform.platform(),
             "python": platform.python_version(), "torch": torch.__version__, "drake": drake,
             "load_average_1min": os.getloadavg()[0]}
 

@@ -389,8 +389,8 @@ def run_evaluate_model(args: argparse.Namespace) -> int:
 
 
 def add_search_arguments(p: argparse.ArgumentParser) -> None:
-    """Arguments of ``pbts search`` (Optuna over activation, dropout, L1, L2, learning rate)."""
-    from pbts_drake.posenet.search import DEFAULT_HEARTBEAT_S, PRUNERS, SAMPLERS
+    """Arguments of ``pbts search`` (Optuna over the regularisation, the network's shape, or both)."""
+    from pbts_drake.posenet.search import DEFAULT_HEARTBEAT_S, OBJECTIVES, PRUNERS, SAMPLERS, SPACES
 
     _add_data_arguments(p)
     p.add_argument("--trials", type=int, default=20,
@@ -414,9 +414,20 @@ def add_search_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--heartbeat", type=int, default=DEFAULT_HEARTBEAT_S, metavar="S",
                    help=f"seconds between a running trial's heartbeats; a trial silent for 3 of them (its "
                         f"worker died) is run again by another worker (default {DEFAULT_HEARTBEAT_S})")
+    p.add_argument("--objectives", default="loss", metavar="NAMES",
+                   help=f"what to minimise, comma-separated, of {','.join(OBJECTIVES)}: loss (the validation loss, "
+                        "the paper's), mae (the worst component's validation MAE over the paper's), latency (ms per "
+                        "estimate on this machine); two or more make a multi-objective study and its Pareto front "
+                        "(pareto.md, pareto.png in --out)")
+    p.add_argument("--space", choices=sorted(SPACES), default="regularisation",
+                   help="what to search: regularisation (the paper's: activation, dropout, L1, L2, learning rate), "
+                        "architecture (layers, kernels, kernel sizes, striding, separable convolutions, input "
+                        "resolution, dense units) or both")
     p.add_argument("--export-best", type=Path, metavar="DIR",
                    help="then write the study's best trial as a model folder (as pbts train writes): its "
                         "trial folder copied where it is on this machine, else trained again on --data")
+    p.add_argument("--export-trial", type=int, metavar="N",
+                   help="with --export-best: export trial N (e.g. a point of the Pareto front) instead of the best")
     p.add_argument("--overwrite", action="store_true", help="replace a model already in --export-best DIR")
 
 
@@ -424,7 +435,7 @@ def run_search(args: argparse.Namespace) -> int:
     """``pbts search``: adds trials to a resumable study, prints the best parameters (and exports them)."""
     import optuna
 
-    from pbts_drake.posenet.search import export_best, search
+    from pbts_drake.posenet.search import SPACES, export_best, search
 
     if args.quiet:
         optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -440,18 +451,26 @@ def run_search(args: argparse.Namespace) -> int:
         result = search(train_set, val_set, config, args.trials, storage=args.storage, study_name=study,
                         out_dir=args.out, seed=config.seed, progress=not args.quiet, workers=args.workers,
                         sampler=args.sampler, pruner="none" if args.no_prune else args.pruner,
-                        heartbeat_s=args.heartbeat, mixed_precision=False if args.no_amp else None)
-        print(f"study {result['study']} ({result['storage']}): {result['n_complete']} complete trials "
-              f"({result['n_pruned']} pruned, {result['n_failed']} failed); best validation loss "
-              f"{result['best_value']:.4g} (trial {result['best_trial']}) with {result['best_params']}")
-        if result["n_waiting"]:
+                        heartbeat_s=args.heartbeat, mixed_precision=False if args.no_amp else None,
+                        objectives=args.objectives, space=SPACES[args.space])
+        if "front" in result:
+            print(f"study {result['study']} ({result['storage']}): {result['n_complete']} complete trials; "
+                  f"Pareto front of {', '.join(result['objectives'])}:")
+            for row in result["front"]:
+                print(f"  trial {row['trial']}: " + ", ".join(f"{o} {row[o]:.4g}" for o in result["objectives"]))
+            print(f"wrote the front's table and figure to {args.out or 'runs/search/' + study}/pareto.md, pareto.png")
+        else:
+            print(f"study {result['study']} ({result['storage']}): {result['n_complete']} complete trials "
+                  f"({result['n_pruned']} pruned, {result['n_failed']} failed); best {args.objectives} "
+                  f"{result['best_value']:.4g} (trial {result['best_trial']}) with {result['best_params']}")
+        if result.get("n_waiting"):
             print(f"note: {result['n_waiting']} trials still wait in the study (a worker that died left them): "
                   "run pbts search again to run them")
         if args.export_best is not None:
             from pbts_drake.posenet.search import default_storage
 
             exported = export_best(args.storage or default_storage(study), study, args.export_best, train_set,
-                                   val_set, overwrite=args.overwrite)
+                                   val_set, overwrite=args.overwrite, trial=args.export_trial)
             print(f"wrote {args.export_best}: trial {exported['trial']}'s model, {exported['how']}")
     except ValueError as e:  # bad data, config or storage: one line
         print(f"pbts search: {e}", file=sys.stderr)

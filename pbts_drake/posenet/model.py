@@ -32,6 +32,8 @@ from pbts_drake.posenet import COMPONENTS
 ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU}
 #: Devices the config may name (besides explicit "cuda:N").
 DEVICES = ("cpu", "cuda", "auto")
+#: How a conv layer halves the image: a 2x2 max pool after it (the paper's), or its own stride of 2.
+DOWNSAMPLING = ("pool", "stride")
 #: Arithmetic of the conv layers: float32, or bfloat16 autocast (the weights stay float32). Which
 #: is faster depends on the hardware: measure both (``pbts bench``); float32 is the default.
 PRECISIONS = ("float32", "bfloat16")
@@ -69,8 +71,13 @@ class PoseNetConfig:
     """Network and training hyperparameters of a PoseNet.
 
     Architecture: ``conv_layers`` conv layers of ``filters`` kernels (one number for all layers, as
-    in the paper, or one per layer) of ``kernel_size`` x ``kernel_size``, each followed by the activation and a 2x2 max pool; one dense layer of
-    ``dense_units``; ``dropout`` before the dense and the output layer.
+    in the paper, or one per layer) of ``kernel_size`` x ``kernel_size`` (one odd size, or one per
+    layer), each followed by the activation and a 2x2 max pool; one dense layer of
+    ``dense_units``; ``dropout`` before the dense and the output layer. Beyond the paper, for fast
+    networks: ``downsample`` "stride" halves the image by a stride-2 convolution instead of the
+    pool; ``separable`` makes every conv layer after the first depthwise-separable (a depthwise
+    k x k then a pointwise 1 x 1 convolution); ``input_size`` (a divisor of the image size) first
+    averages the image down to that many pixels a side.
     Regularisation: ``l1``, ``l2`` kernel penalties (Keras semantics).
     Training: Adam at ``learning_rate`` with ``batch_size``; at most ``max_epochs`` epochs,
     early stopping after ``patience`` epochs without a better validation loss (best weights
@@ -102,7 +109,7 @@ class PoseNetConfig:
 
     conv_layers: int = 5
     filters: int | tuple[int, ...] = 32
-    kernel_size: int = 3
+    kernel_size: int | tuple[int, ...] = 3
     dense_units: int = 128
     activation: str = "relu"
     dropout: float = 0.0
@@ -126,10 +133,14 @@ class PoseNetConfig:
     coord_channels: bool = False
     loss_weights: dict[str, float] = field(default_factory=dict, hash=False)  # a dict: not hashed
     skin_aux_weight: float = 0.0
+    downsample: str = "pool"
+    separable: bool = False
+    input_size: int | None = None
 
     def __post_init__(self):
-        if isinstance(self.filters, list):  # from JSON
-            object.__setattr__(self, "filters", tuple(self.filters))
+        for name in ("filters", "kernel_size"):
+            if isinstance(getattr(self, name), list):  # from JSON
+                object.__setattr__(self, name, tuple(getattr(self, name)))
         self.validate()
         object.__setattr__(self, "loss_weights", {k: float(v) for k, v in self.loss_weights.items()})
 
@@ -143,7 +154,7 @@ class PoseNetConfig:
             if not ok:
                 raise ValueError(f"PoseNetConfig.{name} must be {what}, got {getattr(self, name)!r}")
 
-        for name in ("conv_layers", "kernel_size", "dense_units", "batch_size", "max_epochs"):
+        for name in ("conv_layers", "dense_units", "batch_size", "max_epochs"):
             value = getattr(self, name)
             require(_is_int(value) and value > 0, name, "a positive integer")
         for name in ("patience", "lr_patience", "seed"):
@@ -153,7 +164,14 @@ class PoseNetConfig:
         require(bool(widths) and all(_is_int(f) and f > 0 for f in widths)
                 and (not isinstance(self.filters, tuple) or len(self.filters) == self.conv_layers),
                 "filters", f"a positive integer or one per conv layer ({self.conv_layers})")
-        require(self.kernel_size % 2 == 1, "kernel_size", "odd ('same' padding)")
+        sizes = self.kernel_size if isinstance(self.kernel_size, tuple) else (self.kernel_size,)
+        require(bool(sizes) and all(_is_int(k) and k > 0 and k % 2 == 1 for k in sizes)
+                and (not isinstance(self.kernel_size, tuple) or len(self.kernel_size) == self.conv_layers),
+                "kernel_size", f"an odd positive integer ('same' padding) or one per conv layer ({self.conv_layers})")
+        require(isinstance(self.downsample, str) and self.downsample in DOWNSAMPLING, "downsample",
+                f"one of {list(DOWNSAMPLING)}")
+        require(self.input_size is None or (_is_int(self.input_size) and self.input_size > 0), "input_size",
+                "a positive integer or None")
         require(isinstance(self.activation, str) and self.activation in ACTIVATIONS, "activation",
                 f"one of {list(ACTIVATIONS)}")
         require(_is_number(self.dropout) and 0.0 <= self.dropout < 1.0, "dropout", "a number in [0, 1)")
@@ -166,7 +184,7 @@ class PoseNetConfig:
         require(self.max_train_time_s is None or (_is_number(self.max_train_time_s) and self.max_train_time_s > 0),
                 "max_train_time_s", "a finite number > 0 or None")
         require(_is_number(self.ema_decay) and 0.0 <= self.ema_decay < 1.0, "ema_decay", "a number in [0, 1)")
-        for name in ("mirror_augmentation", "cosine_anneal", "coord_channels"):
+        for name in ("mirror_augmentation", "cosine_anneal", "coord_channels", "separable"):
             require(isinstance(getattr(self, name), bool), name, "true or false")
         require(isinstance(self.loss, str) and self.loss in LOSSES, "loss", f"one of {list(LOSSES)}")
         require(isinstance(self.loss_weights, Mapping) and all(
@@ -183,6 +201,32 @@ class PoseNetConfig:
         if isinstance(self.filters, tuple):
             return self.filters
         return (self.filters,) * self.conv_layers
+
+    @property
+    def layer_kernel_sizes(self) -> tuple[int, ...]:
+        """The kernel size of each conv layer."""
+        if isinstance(self.kernel_size, tuple):
+            return self.kernel_size
+        return (self.kernel_size,) * self.conv_layers
+
+    def input_side(self, image_size: int) -> int:
+        """The side of the image the first conv layer reads (``input_size``, or the image's);
+        ValueError if ``input_size`` does not divide ``image_size``."""
+        side = image_size if self.input_size is None else self.input_size
+        if side > image_size or image_size % side:
+            raise ValueError(f"PoseNetConfig.input_size {side} must divide the image size {image_size}")
+        return side
+
+    def feature_side(self, image_size: int) -> int:
+        """The side of the last conv layer's output for ``image_size`` square images; ValueError if
+        the layers halve it to nothing."""
+        side = self.input_side(image_size)
+        for _ in range(self.conv_layers):
+            side = side // 2 if self.downsample == "pool" else (side + 1) // 2
+        if side < 1:
+            raise ValueError(f"PoseNet: {self.conv_layers} halving conv layers leave nothing of a "
+                             f"{self.input_side(image_size)}x{self.input_side(image_size)} image")
+        return side
 
     def component_weights(self, components: tuple[str, ...]) -> torch.Tensor:
         """The loss weight of each of ``components`` (in order), normalised to a mean of 1."""
@@ -268,29 +312,31 @@ class PoseNet(nn.Module):
         super().__init__()
         if n_outputs <= 0:
             raise ValueError(f"PoseNet: n_outputs must be positive, got {n_outputs}")
-        side = image_size
-        for _ in range(config.conv_layers):
-            side //= 2
-        if side < 1:
-            raise ValueError(f"PoseNet: {config.conv_layers} pooling layers leave nothing of a "
-                             f"{image_size}x{image_size} image")
+        side = config.feature_side(image_size)
         self.config = config
         self.n_outputs = n_outputs
         self.image_size = image_size
+        input_side = config.input_side(image_size)
+        self.resize = nn.AvgPool2d(image_size // input_side) if input_side < image_size else None
         act = ACTIVATIONS[config.activation]
         layers: list[nn.Module] = []
         channels = 3 if config.coord_channels else 1
         if config.coord_channels:
-            ramp = torch.linspace(-1.0, 1.0, image_size)
-            coords = torch.stack([ramp.expand(image_size, image_size), ramp[:, None].expand(image_size, image_size)])
+            ramp = torch.linspace(-1.0, 1.0, input_side)
+            coords = torch.stack([ramp.expand(input_side, input_side), ramp[:, None].expand(input_side, input_side)])
             self.register_buffer("coords", coords[None].contiguous(), persistent=False)  # (1, 2, H, W): column, row
         else:
             self.coords = None
-        for width in config.layer_filters:
+        for k, (width, size) in enumerate(zip(config.layer_filters, config.layer_kernel_sizes)):
+            stride = 2 if config.downsample == "stride" else 1
+            if config.separable and k > 0:
+                conv = nn.Sequential(nn.Conv2d(channels, channels, size, stride=stride, padding=size // 2,
+                                               groups=channels), nn.Conv2d(channels, width, 1))
+            else:
+                conv = nn.Conv2d(channels, width, size, stride=stride, padding=size // 2)
             # conv -> pool -> activation equals the paper's conv -> activation -> pool exactly (a max
             # commutes with a non-decreasing activation) at a quarter of the activation's cost.
-            layers += [nn.Conv2d(channels, width, config.kernel_size, padding=config.kernel_size // 2),
-                       nn.MaxPool2d(2), act()]
+            layers += [conv, nn.MaxPool2d(2), act()] if config.downsample == "pool" else [conv, act()]
             channels = width
         self.features = nn.Sequential(*layers)
         self.head = nn.Sequential(
@@ -335,9 +381,17 @@ class PoseNet(nn.Module):
         self.head[-1] = kept
         self.n_outputs = n
 
+    @property
+    def first_layer_is_tabulable(self) -> bool:
+        """Whether the first layer is the paper's, a 3x3 convolution and a 2x2 pool of the full
+        image, which :mod:`~pbts_drake.posenet.binary_input` can look up for binary images."""
+        return self.resize is None and self.config.downsample == "pool" and self.config.layer_kernel_sizes[0] == 3
+
     def with_coords(self, images: torch.Tensor) -> torch.Tensor:
-        """(N, 1, H, W) float images -> the first layer's input (the coordinate channels appended
-        where the config asks for them), channels-last."""
+        """(N, 1, H, W) float images -> the first layer's input (averaged down to ``input_size``
+        and the coordinate channels appended where the config asks for them), channels-last."""
+        if self.resize is not None:
+            images = self.resize(images)
         if self.coords is not None:
             images = torch.cat([images, self.coords.expand(images.size(0), -1, -1, -1)], dim=1)  # size(0): traced as dynamic
         return images.contiguous(memory_format=torch.channels_last)

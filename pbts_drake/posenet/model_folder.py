@@ -63,9 +63,10 @@ def check_model_meta(meta: dict, path: Path) -> tuple[dict, PoseNetConfig, Label
         if not hi > lo:
             raise ValueError(f"{where}: label_ranges[{c!r}] = {[lo, hi]} is empty, but the model predicts {c}")
     size = meta["image_size"]
-    if size >> config.conv_layers < 1:  # each conv layer's pool halves the image
-        raise ValueError(f"{where}: image_size {size} is too small for the config's {config.conv_layers} "
-                         "conv layers (each halves the image)")
+    try:
+        config.feature_side(size)
+    except ValueError as e:
+        raise ValueError(f"{where}: image_size {size} does not fit the config: {e}") from None
     return meta, config, LabelScaler(meta["components"], meta["label_ranges"])
 
 

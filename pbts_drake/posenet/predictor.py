@@ -124,7 +124,7 @@ class PosePredictor:
         self._table = None
         self.first_layer = "convolution"
         if (first_layer != "convolution" and self.device.type == "cpu" and precision == "float32"
-                and self.config.kernel_size == 3 and self.image_size % 2 == 0):
+                and self.model.first_layer_is_tabulable and self.image_size % 2 == 0):
             self._table = BinaryInputPoseNet.FromPoseNet(self.model)
             self._code_axes = [tuple(d - 1 for d in dims) for dims, _ in self._group]  # dims of (N, H, W)
             self.first_layer = first_layer or self._faster_first_layer()

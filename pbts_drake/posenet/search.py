@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import io
 import json
 import logging
 import multiprocessing
@@ -46,6 +47,7 @@ import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Optional
 
+from pbts_drake.core.machine import MachineName
 from pbts_drake.core.outputs import CheckResultFile, WriteResultFile
 
 if TYPE_CHECKING:  # torch is imported where a trial trains, so that the command line starts fast
@@ -63,10 +65,40 @@ SEARCH_SPACE: dict[str, tuple[str, Any]] = {
     "learning_rate": ("float", (1e-4, 3e-3, True)),
 }
 
+#: The network's shape, for a search of fast networks (:func:`config_of` turns the parameters into
+#: config fields): conv layers; ``width``, the first layer's kernels, and ``growth``, each next
+#: layer's over its predecessor's (at most :data:`MAX_WIDTH`); the first layer's kernel size (the
+#: others are 3x3); how a layer halves the image; separable convolutions; the input resolution;
+#: the dense units.
+ARCHITECTURE_SPACE: dict[str, tuple[str, Any]] = {
+    "conv_layers": ("int", (3, 5)),
+    "width": ("categorical", (8, 16, 32)),
+    "growth": ("categorical", (1, 2)),
+    "first_kernel_size": ("categorical", (3, 5)),
+    "downsample": ("categorical", ("pool", "stride")),
+    "separable": ("categorical", (False, True)),
+    "input_size": ("categorical", (64, 128)),
+    "dense_units": ("categorical", (32, 64, 128, 256)),
+}
+#: The search spaces by name: the paper's (regularisation), the network's shape, or both.
+SPACES: dict[str, dict[str, tuple[str, Any]]] = {
+    "regularisation": SEARCH_SPACE, "architecture": ARCHITECTURE_SPACE, "both": {**SEARCH_SPACE, **ARCHITECTURE_SPACE}}
+#: Parameters that are not config fields but make them (:func:`config_of`).
+DERIVED_PARAMS = ("width", "growth", "first_kernel_size")
+#: The most kernels ``growth`` gives a layer.
+MAX_WIDTH = 64
+#: What a search can minimise: ``loss``, the validation loss (the paper's objective); ``mae``, the
+#: worst predicted component's validation MAE over the paper's test MAE (at most 1: as accurate as
+#: the paper everywhere); ``latency``, ms per estimate at batch 1 as the servo loop makes it (the
+#: model's test-time mirroring), on the machine running the trial, in its process, after warm-up.
+OBJECTIVES = ("loss", "mae", "latency")
+
 BEST_PARAMS_FILE = "best_params.json"
+#: The files of a multi-objective search's Pareto front, in its folder.
+PARETO_FILES = ("pareto.md", "pareto.png", "pareto.json")
 
 #: The samplers and pruners a search takes by name.
-SAMPLERS = ("tpe", "random")
+SAMPLERS = ("tpe", "nsga2", "random")
 PRUNERS = ("median", "hyperband", "none")
 #: Seconds between a running trial's heartbeats; a trial is stale after GRACE_BEATS of them missed.
 DEFAULT_HEARTBEAT_S = 30
@@ -196,6 +228,67 @@ def draw_params(space: dict[str, tuple[str, Any]], n: int, seed: int) -> list[di
     return drawn
 
 
+def config_of(base_config: PoseNetConfig, params: dict[str, Any]) -> PoseNetConfig:
+    """``base_config`` with a trial's parameters: config fields as they are, and the
+    :data:`DERIVED_PARAMS` turned into ``filters`` and ``kernel_size`` per layer. A depth other than
+    the base's takes the base's first width and kernel size where the trial names none."""
+    fields = {k: v for k, v in params.items() if k not in DERIVED_PARAMS}
+    layers = fields.get("conv_layers", base_config.conv_layers)
+    if {"width", "growth"} & set(params) or layers != base_config.conv_layers:
+        width = params.get("width", base_config.layer_filters[0])
+        growth = params.get("growth", 1)
+        fields["filters"] = tuple(min(max(MAX_WIDTH, width), width * growth ** k) for k in range(layers))
+    if "first_kernel_size" in params or layers != base_config.conv_layers:
+        first = params.get("first_kernel_size", base_config.layer_kernel_sizes[0])
+        fields["kernel_size"] = (first,) + (3,) * (layers - 1)
+    return base_config.replace(**fields)
+
+
+def latency_ms(model_dir: Path, repeats: int = 50) -> float:
+    """Median ms of one estimate (batch 1, the model's test-time mirroring, as the servo loop
+    makes it) of a binary tactile image inside the training data's mask, after a warm-up."""
+    import numpy as np
+
+    from pbts_drake.posenet.predictor import PosePredictor
+    from pbts_drake.tactip.config import ImageProcessingConfig
+    from pbts_drake.tactip.image_processing import circular_mask
+
+    predictor = PosePredictor(model_dir)
+    fraction = (predictor.sensor.get("image_processing") or {}).get(
+        "mask_radius_fraction", ImageProcessingConfig().mask_radius_fraction)
+    rng = np.random.default_rng(0)
+    image = ((rng.random((predictor.image_size,) * 2) > 0.7) * 255).astype(np.uint8)
+    image &= circular_mask(predictor.image_size, fraction)
+    for _ in range(10):
+        predictor.predict(image)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        predictor.predict(image)
+        times.append(time.perf_counter() - start)
+    return 1e3 * sorted(times)[len(times) // 2]
+
+
+def worst_mae_ratio(feature: str, val_mae: dict[str, float]) -> float:
+    """The largest of the components' validation MAE over the paper's test MAE (the ``mae`` objective)."""
+    from pbts_drake.posenet.evaluate import PAPER_MAE
+
+    paper = PAPER_MAE.get(feature)
+    if not paper:
+        raise ValueError(f"search: the paper gives no MAE for the {feature!r} feature (the mae objective)")
+    return max((val_mae[key] / target for key, target in paper.items() if key in val_mae), default=float("nan"))
+
+
+def check_objectives(objectives: Any) -> tuple[str, ...]:
+    """``objectives`` as a tuple of :data:`OBJECTIVES` names, or ValueError naming what is wrong."""
+    names = tuple(objectives.split(",")) if isinstance(objectives, str) else tuple(objectives)
+    names = tuple(n.strip() for n in names)
+    unknown = [n for n in names if n not in OBJECTIVES]
+    if not names or unknown or len(set(names)) != len(names):
+        raise ValueError(f"search: objectives must be distinct names of {list(OBJECTIVES)}, got {list(names)}")
+    return names
+
+
 class BudgetSpent(Exception):
     """A worker started a trial after the search's waiting trials were all taken."""
 
@@ -219,6 +312,7 @@ class _Job:
     torch_threads: Optional[int] = None
     log_level: int = logging.WARNING
     mixed_precision: Optional[bool] = None
+    objectives: tuple[str, ...] = ("loss",)
 
 
 def _sha256(path: Path) -> str:
@@ -237,7 +331,7 @@ def _objective(job: _Job):
         trial.set_user_attr("host", socket.gethostname())
         trial.set_user_attr("pid", os.getpid())
         params = suggest(trial, job.space)
-        config = job.base_config.replace(**params)
+        config = config_of(job.base_config, params)
         folder = (job.out_dir / f"trial_{trial.number:04d}").resolve()
         trial.set_user_attr("model_dir", str(folder))
         trial.set_user_attr("config", config.to_dict())  # (machines may search one study with different bases)
@@ -249,13 +343,24 @@ def _objective(job: _Job):
 
         from pbts_drake.posenet.train import train
 
-        metrics = train(job.train_set, job.val_set, config, folder, progress=job.progress, epoch_callback=report,
-                        mixed_precision=job.mixed_precision)
+        single = len(job.objectives) == 1  # (Optuna prunes single-objective studies only)
+        metrics = train(job.train_set, job.val_set, config, folder, progress=job.progress,
+                        epoch_callback=report if single else None, mixed_precision=job.mixed_precision)
         trial.set_user_attr("epochs_run", metrics["epochs_run"])
         trial.set_user_attr("train_wall_time_s", metrics["train_wall_time_s"])
         trial.set_user_attr("val_mae", metrics["val_mae"])
         trial.set_user_attr("model_sha256", _sha256(folder / MODEL_FILE))
-        return metrics["best_val_loss"]
+        trial.set_user_attr("cpu", MachineName())
+        values = []
+        for name in job.objectives:
+            if name == "loss":
+                values.append(metrics["best_val_loss"])
+            elif name == "mae":
+                values.append(worst_mae_ratio(job.train_set.feature, metrics["val_mae"]))
+            else:
+                values.append(latency_ms(folder))
+            trial.set_user_attr(name, values[-1])
+        return values[0] if single else tuple(values)
 
     return objective
 
@@ -268,6 +373,8 @@ def _work(job: _Job, index: int) -> None:
     rdb = open_storage(job.storage, job.heartbeat_s)
     if job.sampler == "tpe":  # each worker its own stream, so that their first random trials differ
         sampler = optuna.samplers.TPESampler(seed=job.seed + 7919 * index, constant_liar=True)
+    elif job.sampler == "nsga2":
+        sampler = optuna.samplers.NSGAIISampler(seed=job.seed + 7919 * index)
     else:  # the queued trials carry their parameters
         sampler = optuna.samplers.RandomSampler(seed=job.seed + 7919 * index)
     study = optuna.load_study(study_name=job.study_name, storage=rdb, sampler=sampler,
@@ -335,8 +442,14 @@ def search(train_set: TactileDataset, val_set: TactileDataset, base_config: Pose
            storage: Optional[str] = None, study_name: str = "posenet", out_dir: str | Path | None = None,
            seed: int = 0, space: dict[str, tuple[str, Any]] = SEARCH_SPACE, prune: bool = True,
            progress: bool = False, *, workers: int = 1, sampler: str = "tpe", pruner: Any = None,
-           heartbeat_s: int = DEFAULT_HEARTBEAT_S, mixed_precision: Optional[bool] = None) -> dict:
+           heartbeat_s: int = DEFAULT_HEARTBEAT_S, mixed_precision: Optional[bool] = None,
+           objectives: Any = ("loss",)) -> dict:
     """Adds ``n_trials`` trials to the study, runs them with ``workers`` workers, returns (and writes) the best so far.
+
+    ``objectives``: names of :data:`OBJECTIVES` to minimise (a list, or "mae,latency"); with more
+    than one the study is Optuna's multi-objective study, nothing is pruned, the best is the Pareto
+    front, and its table and figure are written (:func:`pareto_report`). A study keeps the
+    objectives it was created with.
 
     ``workers`` 1 runs them in this process; more spawns that many worker processes (each with an
     equal share of torch's CPU threads). Other machines may work on the same study at the same
@@ -357,9 +470,14 @@ def search(train_set: TactileDataset, val_set: TactileDataset, base_config: Pose
         raise ValueError(f"search: workers must be a whole number >= 1, got {workers!r}")
     if sampler not in SAMPLERS:
         raise ValueError(f"search: unknown sampler {sampler!r}; choose from {list(SAMPLERS)}")
+    objectives = check_objectives(objectives)
     pruner = pruner if pruner is not None else ("median" if prune else "none")
     make_pruner(pruner, base_config.max_epochs)  # (checks the name)
-    unknown = sorted(set(space) - set(base_config.to_dict()))
+    if len(objectives) > 1:
+        pruner = "none"
+    if "mae" in objectives:
+        worst_mae_ratio(train_set.feature, {})  # (refuses a feature the paper gives no MAE for)
+    unknown = sorted(set(space) - set(base_config.to_dict()) - set(DERIVED_PARAMS))
     if unknown:
         raise ValueError(f"search: {unknown} are not PoseNetConfig fields")
     if storage is None or out_dir is None:
@@ -373,7 +491,13 @@ def search(train_set: TactileDataset, val_set: TactileDataset, base_config: Pose
     CheckResultFile(out_dir / BEST_PARAMS_FILE)  # a link planted there is refused before any trial
     _claim_trial_folder(out_dir, storage, study_name)
 
-    study = optuna.create_study(study_name=study_name, storage=rdb, load_if_exists=True, direction="minimize")
+    study = optuna.create_study(study_name=study_name, storage=rdb, load_if_exists=True,
+                                directions=["minimize"] * len(objectives))
+    held = tuple(study.user_attrs.get("objectives", ["loss"] if study.trials else objectives))
+    if held != objectives or len(study.directions) != len(objectives):
+        raise ValueError(f"search: study {study_name!r} in {shown_storage(storage)} minimises {list(held)}, "
+                         f"not {list(objectives)}: give this search another --study")
+    study.set_user_attr("objectives", list(objectives))
     study.set_user_attr("feature", train_set.feature)
     study.set_user_attr("base_config", base_config.to_dict())
     # Resuming with the same seed would replay the first suggestions: offset it by the trials so far.
@@ -387,11 +511,14 @@ def search(train_set: TactileDataset, val_set: TactileDataset, base_config: Pose
     job = _Job(train_set, val_set, base_config, storage, study_name, out_dir, seed + offset, dict(space),
                sampler, pruner, heartbeat_s, progress and workers == 1,
                torch_threads=max(1, torch.get_num_threads() // workers) if workers > 1 else None,
-               log_level=logging.getLogger().getEffectiveLevel(), mixed_precision=mixed_precision)
+               log_level=logging.getLogger().getEffectiveLevel(), mixed_precision=mixed_precision,
+               objectives=objectives)
     if workers == 1:
         _work(job, 0)
     else:
         _run_workers(job, workers)
+    if len(objectives) > 1:
+        return pareto_report(storage, study_name, out_dir)
     return _summary(study_name, storage, rdb, base_config, train_set.feature, out_dir)
 
 
@@ -437,7 +564,7 @@ def _summary(study_name, storage, rdb, base_config, feature, out_dir) -> dict:
         "best_value": best.value,
         "best_trial": best.number,
         "best_user_attrs": dict(best.user_attrs),
-        "best_config": base_config.replace(**best.params).to_dict(),
+        "best_config": config_of(base_config, best.params).to_dict(),
         "n_complete": len(complete),
         "n_pruned": sum(t.state == TrialState.PRUNED for t in trials),
         "n_failed": sum(t.state == TrialState.FAIL for t in trials),
@@ -448,9 +575,95 @@ def _summary(study_name, storage, rdb, base_config, feature, out_dir) -> dict:
     return result
 
 
+def _front(study) -> list:
+    """The study's Pareto-optimal complete trials, fastest first (its best trial if it has one objective)."""
+    if len(study.directions) == 1:
+        return [study.best_trial]
+    return sorted(study.best_trials, key=lambda t: tuple(reversed(t.values)))
+
+
+def pareto_report(storage: str, study_name: str, out_dir: str | Path) -> dict:
+    """Writes the Pareto front of a multi-objective study into ``out_dir`` (:data:`PARETO_FILES`): a
+    table of the front's trials (their objectives, the network's shape, the validation MAE per
+    component) and a figure of every complete trial's first two objectives, the front marked.
+    Returns what ``pareto.json`` holds."""
+    import optuna
+    from matplotlib.figure import Figure
+    from optuna.trial import TrialState
+
+    rdb = open_storage(storage)
+    study = optuna.load_study(study_name=study_name, storage=rdb)
+    objectives = list(study.user_attrs.get("objectives", ["loss"]))
+    trials = study.get_trials(deepcopy=False)
+    complete = [t for t in trials if t.state == TrialState.COMPLETE]
+    if not complete:
+        raise ValueError(f"search: study {study_name!r} in {shown_storage(storage)} has no completed trial")
+    front = _front(study)
+    base = study.user_attrs.get("base_config") or {}
+    from pbts_drake.posenet.model import PoseNetConfig
+
+    def shape(trial) -> dict:
+        config = PoseNetConfig.from_dict(trial.user_attrs["config"]) if "config" in trial.user_attrs else \
+            config_of(PoseNetConfig.from_dict(base), trial.params)
+        return {"filters": list(config.layer_filters), "kernel_sizes": list(config.layer_kernel_sizes),
+                "downsample": config.downsample, "separable": config.separable,
+                "input_size": config.input_size or "full", "dense_units": config.dense_units}
+
+    rows = [{"trial": t.number, **dict(zip(objectives, t.values)), **shape(t),
+             "val_mae": t.user_attrs.get("val_mae", {}), "model_dir": t.user_attrs.get("model_dir"),
+             "cpu": t.user_attrs.get("cpu")} for t in front]
+    machines = sorted({str(t.user_attrs.get("cpu")) for t in complete})
+    result = {"study": study_name, "storage": shown_storage(storage), "feature": study.user_attrs.get("feature"),
+              "objectives": objectives, "n_complete": len(complete), "n_trials_total": len(trials),
+              "machines": machines, "front": rows}
+    out_dir = Path(out_dir)
+    WriteResultFile(out_dir / "pareto.json", json.dumps(result, indent=2) + "\n")
+
+    units = {"loss": "validation loss", "mae": "worst MAE / paper's", "latency": "ms per estimate"}
+    lines = [f"# Pareto front of study {study_name} ({result['feature']})", "",
+             f"{len(complete)} complete trials of {len(trials)}, on {', '.join(machines)}; objectives "
+             f"{', '.join(f'{o} ({units[o]})' for o in objectives)}, all minimised.", "",
+             "| trial | " + " | ".join(objectives) + " | filters | kernels | downsample | separable | input | dense |"
+             " validation MAE |", "|" + "---|" * (len(objectives) + 8)]
+    for r in rows:
+        mae = ", ".join(f"{k} {v:.3f}" for k, v in r["val_mae"].items())
+        lines.append(f"| {r['trial']} | " + " | ".join(f"{r[o]:.4g}" for o in objectives) +
+                     f" | {'-'.join(map(str, r['filters']))} | {'-'.join(map(str, r['kernel_sizes']))} | "
+                     f"{r['downsample']} | {'yes' if r['separable'] else 'no'} | {r['input_size']} | "
+                     f"{r['dense_units']} | {mae} |")
+    WriteResultFile(out_dir / "pareto.md", "\n".join(lines) + "\n")
+
+    fig = Figure(figsize=(6.4, 4.4), dpi=100)
+    ax = fig.subplots()
+    x_name, y_name = (objectives[1], objectives[0]) if len(objectives) > 1 else (objectives[0], objectives[0])
+    if "latency" in objectives and "latency" != x_name:
+        x_name, y_name = "latency", next(o for o in objectives if o != "latency")
+    at = {o: i for i, o in enumerate(objectives)}
+    ax.scatter([t.values[at[x_name]] for t in complete], [t.values[at[y_name]] for t in complete], s=14,
+               color="0.6", label=f"trials ({len(complete)})")
+    fx, fy = [t.values[at[x_name]] for t in front], [t.values[at[y_name]] for t in front]
+    ax.plot(fx, fy, "o-", color="tab:red", label=f"Pareto front ({len(front)})", drawstyle="steps-post")
+    for t, x, y in zip(front, fx, fy):
+        ax.annotate(str(t.number), (x, y), textcoords="offset points", xytext=(4, 4), fontsize=8)
+    if y_name == "mae":
+        ax.axhline(1.0, color="tab:blue", linestyle="--", linewidth=1, label="the paper's accuracy")
+    ax.set_xlabel(units[x_name])
+    ax.set_ylabel(units[y_name])
+    ax.set_title(f"{result['feature']}: {study_name} on {machines[0] if len(machines) == 1 else 'several machines'}",
+                 fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png")
+    WriteResultFile(out_dir / "pareto.png", buffer.getvalue())
+    return result
+
+
 def export_best(storage: str, study_name: str, out: str | Path, train_set: Optional[TactileDataset] = None,
-                val_set: Optional[TactileDataset] = None, overwrite: bool = False) -> dict:
-    """Writes the study's best trial as a model folder at ``out`` (the layout of ``pbts train``).
+                val_set: Optional[TactileDataset] = None, overwrite: bool = False,
+                trial: Optional[int] = None) -> dict:
+    """Writes the study's best trial (or its trial number ``trial``, e.g. a point of a Pareto
+    front) as a model folder at ``out`` (the layout of ``pbts train``).
 
     The trial's own model folder is copied where it is on this machine with the weights it
     recorded (SHA-256); else, given the data, the trial is trained again with the config it
@@ -468,14 +681,30 @@ def export_best(storage: str, study_name: str, out: str | Path, train_set: Optio
         study = optuna.load_study(study_name=study_name, storage=rdb)
     except KeyError:
         raise ValueError(f"export: no study {study_name!r} in {shown_storage(storage)}") from None
-    try:
-        best = study.best_trial
-    except ValueError:
-        raise ValueError(f"export: study {study_name!r} in {shown_storage(storage)} has no completed trial") from None
+    from optuna.trial import TrialState
+
+    if trial is not None:
+        chosen = [t for t in study.get_trials(deepcopy=False) if t.number == trial]
+        if not chosen or chosen[0].state != TrialState.COMPLETE:
+            raise ValueError(f"export: study {study_name!r} in {shown_storage(storage)} has no completed trial "
+                             f"{trial}")
+        best = chosen[0]
+    elif len(study.directions) > 1:
+        front = ", ".join(str(t.number) for t in _front(study))
+        raise ValueError(f"export: study {study_name!r} minimises {len(study.directions)} objectives: name a trial "
+                         f"of its Pareto front ({front})")
+    else:
+        try:
+            best = study.best_trial
+        except ValueError:
+            raise ValueError(f"export: study {study_name!r} in {shown_storage(storage)} has no completed "
+                             "trial") from None
     out = PrepareRunFolder(out, MODEL_OUTPUTS, overwrite)
     source = Path(best.user_attrs.get("model_dir", "")) if best.user_attrs.get("model_dir") else None
     sha = best.user_attrs.get("model_sha256")
-    record = {"study": study_name, "storage": shown_storage(storage), "trial": best.number, "value": best.value,
+    record = {"study": study_name, "storage": shown_storage(storage), "trial": best.number,
+              "value": best.values[0] if len(best.values) == 1 else None,
+              "values": dict(zip(study.user_attrs.get("objectives", ["loss"]), best.values)),
               "params": dict(best.params), "trial_host": best.user_attrs.get("host"),
               "trial_model_dir": str(source) if source else None}
     if source is not None and (source / MODEL_FILE).is_file() and sha == _sha256(source / MODEL_FILE):
@@ -495,7 +724,7 @@ def export_best(storage: str, study_name: str, out: str | Path, train_set: Optio
         if isinstance(recorded, dict):
             config = PoseNetConfig.from_dict(recorded)
         elif isinstance(base, dict):
-            config = PoseNetConfig.from_dict(base).replace(**best.params)
+            config = config_of(PoseNetConfig.from_dict(base), best.params)
         else:
             raise ValueError(f"export: study {study_name!r} records no config to train trial {best.number} with")
         train(train_set, val_set, config, out, progress=False, overwrite=True)

@@ -80,7 +80,8 @@ def package_version() -> str:
 
 
 #: The config fields that make the network's function: fixed when fine-tuning.
-ARCHITECTURE_FIELDS = ("conv_layers", "filters", "kernel_size", "dense_units", "activation", "coord_channels")
+ARCHITECTURE_FIELDS = ("conv_layers", "filters", "kernel_size", "dense_units", "activation", "coord_channels",
+                       "downsample", "separable", "input_size")
 #: Fine-tuning's default learning rate, as a fraction of the initial model's: Adam's first steps
 #: are about the learning rate in every weight, and at the from-scratch rate they would undo much
 #: of the trained network before its moments settle (and overfit a small data set).

@@ -217,7 +217,7 @@ DAMAGES = {
     "image size text": (_edit_meta(lambda meta: meta.update(image_size="128")),
                         "meta.json: image_size must be a positive integer, got '128'"),
     "image size too small": (_edit_meta(lambda meta: meta.update(image_size=16)),
-                             "meta.json: image_size 16 is too small"),
+                             "meta.json: image_size 16 does not fit the config"),
     "image size of other weights": (_edit_meta(lambda meta: meta.update(image_size=96)),
                                     "model.pt do not fit the network of .*meta.json: head.2.weight is \\(128, 1024\\)"),
     "a huge network": (_edit_meta(lambda meta: meta["config"].update(dense_units=10**9)),

@@ -197,6 +197,8 @@ def short_form(command: str, stand_ins: Stand_ins) -> list[str]:
         _set(words, "--epochs", "1")
     if sub == "search":
         _cap(words, "--trials", MAX_TRIALS)
+        if _value(words, "--export-trial") is not None:  # the page's trial of its own search: the short one's first
+            _set(words, "--export-trial", "0")
     if sub in ("search", "collect"):
         _cap(words, "--workers", MAX_WORKERS)
     if sub == "shear-study":
