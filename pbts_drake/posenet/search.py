@@ -647,6 +647,7 @@ def pareto_report(storage: str, study_name: str, out_dir: str | Path) -> dict:
         ax.annotate(str(t.number), (x, y), textcoords="offset points", xytext=(4, 4), fontsize=8)
     if y_name == "mae":
         ax.axhline(1.0, color="tab:blue", linestyle="--", linewidth=1, label="the paper's accuracy")
+        ax.set_yscale("log")
     ax.set_xlabel(units[x_name])
     ax.set_ylabel(units[y_name])
     ax.set_title(f"{result['feature']}: {study_name} on {machines[0] if len(machines) == 1 else 'several machines'}",

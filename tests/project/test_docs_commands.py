@@ -51,6 +51,7 @@ MAX_CAMERA_SAMPLES = VIDEO_FRAMES - 2  # a frame a sample, from the camera's vid
 MAX_TRIALS = 1
 MAX_WORKERS = 2
 SHEAR_STUDY_SIZES = {"--n-train": "24", "--n-val": "8", "--n-test": "8"}
+SPLIT_SIZES = {"--n-train": "24", "--n-val": "8"}  # of the short form's samples
 #: What the temporary folder links of the repository, as a clone has them.
 CLONE_LINKS = ("models", "sdf", "pbts_drake")
 #: Options whose value is written: it goes to the workspace wherever the page puts it.
@@ -195,6 +196,8 @@ def short_form(command: str, stand_ins: Stand_ins) -> list[str]:
         _cap(words, "--samples", MAX_CAMERA_SAMPLES if _value(words, "--camera") else MAX_SAMPLES)
     if sub in ("train", "search"):
         _set(words, "--epochs", "1")
+        for option, value in SPLIT_SIZES.items():
+            _cap(words, option, int(value))
     if sub == "search":
         _cap(words, "--trials", MAX_TRIALS)
         if _value(words, "--export-trial") is not None:  # the page's trial of its own search: the short one's first
