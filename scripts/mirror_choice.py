@@ -12,13 +12,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
-import time
 from pathlib import Path
 
-import numpy as np
-
 from pbts_drake.core.outputs import WriteResultFile
+from pbts_drake.posenet.benchmark import alternating_latency_ms
 from pbts_drake.posenet.dataset import load_dataset
 from pbts_drake.posenet.predictor import PosePredictor
 from pbts_drake.posenet.train import mae_per_component
@@ -40,17 +37,8 @@ def main(argv=None) -> int:
         images = test_set.images.numpy()[:, 0]  # (N, 1, H, W) -> (N, H, W)
         result["mae"][str(folder)] = {name: mae_per_component(test_set, p.predict(images))
                                       for name, p in predictors.items()}
-    image = images[0]
-    times = {name: [] for name in predictors}
-    for _ in range(args.repeats):
-        for name, predictor in predictors.items():
-            for _ in range(5):
-                predictor.predict(image)
-            start = time.perf_counter()
-            for _ in range(50):
-                predictor.predict(image)
-            times[name].append((time.perf_counter() - start) / 50 * 1e3)
-    result["latency_ms"] = {name: statistics.median(t) for name, t in times.items()}
+    result["latency_ms"] = alternating_latency_ms(predictors, images[0], args.repeats, n=50)
+    result["first_layer"] = {name: p.first_layer for name, p in predictors.items()}  # each predictor's own choice
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:

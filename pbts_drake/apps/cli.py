@@ -607,8 +607,10 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     unknown = [n for n in args.names if n != "all" and n not in EXPERIMENTS]
     if unknown:
         raise ValueError(f"unknown experiment(s) {unknown}; `pbts experiment --list` lists them")
+    if args.models is not None and not any((args.models / f).is_dir() for f in ("surface", "edge")):
+        raise ValueError(f"--models {args.models} holds neither a surface/ nor an edge/ model folder")
     ctx = ExperimentSettings(args.out, quick=args.quick, estimator=args.estimator, jobs=args.jobs,
-                             overwrite=args.overwrite, progress=sys.stderr.isatty())
+                             overwrite=args.overwrite, progress=sys.stderr.isatty(), models=args.models)
     results = RunExperiments(args.names, ctx)
     for name, r in results.items():
         traced = f", traced {r['traced']}" if "traced" in r else ""
@@ -794,6 +796,9 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument("--quick", action="store_true", help="a short version (a few runs and steps)")
     experiment.add_argument("--estimator", choices=["posenet", "oracle"], default="posenet",
                             help="the learned loop (default) or the ground truth, as a reference")
+    experiment.add_argument("--models", type=Path, metavar="DIR",
+                            help="a folder of surface/ and/or edge/ PoseNets to use instead of the shipped ones "
+                                 "(a feature it has no folder for keeps the shipped model)")
     experiment.add_argument("--out", type=Path, default=Path("runs/experiments"), help="output folder")
     experiment.add_argument("--jobs", type=_positive_count, default=os.cpu_count() or 1,
                             help="worker processes (default: one per CPU)")

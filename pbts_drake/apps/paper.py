@@ -31,7 +31,7 @@ from pydrake.common.yaml import yaml_dump_typed
 from pbts_drake.core.outputs import PrepareRunFolder, RefuseEarlierRun, WriteAtomically
 from pbts_drake.core.paths import scenarios_file
 from pbts_drake.core.pose import COMPONENTS, PREDICTED_COMPONENTS, UNITS
-from pbts_drake.servo.scenario import EstimatorName, EstimatorNamed, LoadScenario, Scenario
+from pbts_drake.servo.scenario import EstimatorName, EstimatorNamed, LoadScenario, PoseNet, Scenario
 
 logger = logging.getLogger(__name__)
 
@@ -60,6 +60,26 @@ class ExperimentSettings:
     jobs: int = 1
     overwrite: bool = False
     progress: bool = False
+    models: Optional[Path] = None  # a folder of surface/ and/or edge/ PoseNets instead of the shipped ones
+
+    def model_dir(self, feature: str) -> Path:
+        """The PoseNet folder the experiments use for ``feature``: ``models``' own, else the shipped one."""
+        from pbts_drake.core.paths import models_dir
+
+        if self.models is not None and (self.models / feature).is_dir():
+            return self.models / feature
+        return models_dir() / feature
+
+
+def _with_models(scenario: Scenario, ctx: ExperimentSettings) -> Scenario:
+    """``scenario`` with ``ctx.models``' PoseNets for its feature (and the feature it switches to)."""
+    experiment = scenario.experiment
+    if ctx.models is None or not isinstance(experiment.estimator, PoseNet):
+        return scenario
+    experiment.estimator.model = str(ctx.model_dir(experiment.feature.name))
+    if experiment.switch is not None:
+        experiment.switch.model = str(ctx.model_dir(experiment.switch.to.name))
+    return scenario
 
 
 def _scenario(name: str, file: Path = None, *, reference=None, steps=None, estimator="posenet",
@@ -158,7 +178,8 @@ def _run_result(run: PaperRun, summary: dict, folder: Path) -> dict:
 
 def RunServoSet(runs: list[PaperRun], folder: Path, ctx: ExperimentSettings) -> list[dict]:
     """Runs ``runs`` into ``folder/<run name>/``; returns their results.json entries."""
-    jobs = [(r.name, yaml_dump_typed(r.scenario), str(folder / r.name), ctx.overwrite) for r in runs]
+    jobs = [(r.name, yaml_dump_typed(_with_models(r.scenario, ctx)), str(folder / r.name), ctx.overwrite)
+            for r in runs]
     done = {d["name"]: d["summary"] for d in _map(_run_one, jobs, ctx, folder.name)}
     return [_run_result(r, done[r.name], folder / r.name) for r in runs]
 
@@ -361,7 +382,7 @@ def _accuracy(ctx: ExperimentSettings, folder: Path) -> dict:
     """The shipped PoseNets' test MAE on fresh test sets of three seeds (the paper's Table)."""
     n = 100 if ctx.quick else 2000
     seeds = ACCURACY_SEEDS[:1] if ctx.quick else ACCURACY_SEEDS
-    jobs = [(feature, seed, n, str(folder / f"{feature}_seed{seed}"), ctx.overwrite)
+    jobs = [(feature, seed, n, str(folder / f"{feature}_seed{seed}"), ctx.overwrite, str(ctx.model_dir(feature)))
             for feature in ("surface", "edge") for seed in seeds]
     per_set = _map(_accuracy_one, jobs, ctx, "accuracy")
     from pbts_drake.posenet.evaluate import PAPER_MAE
@@ -378,15 +399,14 @@ def _accuracy(ctx: ExperimentSettings, folder: Path) -> dict:
 
 def _accuracy_one(job: tuple) -> dict:
     from pbts_drake.apps.collect import Collect
-    from pbts_drake.core.paths import models_dir
     from pbts_drake.posenet.dataset import load_dataset
     from pbts_drake.posenet.evaluate import evaluate
     from pbts_drake.posenet.predictor import PosePredictor
 
-    feature, seed, n, folder, overwrite = job
+    feature, seed, n, folder, overwrite, model = job
     data = Path(folder) / "test_data"
     Collect(feature, n, seed, data, progress=False)
-    metrics = evaluate(PosePredictor(models_dir() / feature), load_dataset(data), Path(folder), overwrite=overwrite)
+    metrics = evaluate(PosePredictor(model), load_dataset(data), Path(folder), overwrite=overwrite)
     return {"feature": feature, "seed": seed, "n": metrics["n"], "mae": metrics["mae"]}
 
 
@@ -455,7 +475,8 @@ def RunExperiment(name: str, ctx: ExperimentSettings) -> dict:
     folder = PrepareRunFolder(ctx.out_dir / name, ["results.json"], ctx.overwrite)
     start = time.perf_counter()
     results = {"experiment": name, "title": experiment.title, "paper": experiment.paper,
-               "estimator": ctx.estimator, "quick": ctx.quick}
+               "estimator": ctx.estimator, "quick": ctx.quick,
+               "models": str(ctx.models) if ctx.models is not None else "shipped"}
     if experiment.runs is not None:
         results["runs"] = RunServoSet(experiment.runs(ctx), folder, ctx)
         results["traced"] = f"{sum(r['traced'] for r in results['runs'])}/{len(results['runs'])}"

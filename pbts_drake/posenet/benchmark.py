@@ -68,6 +68,21 @@ def inference_times(predictor, repeats_single: int = 200, repeats_batch: int = 2
             "batch64_ms_per_image": 1e3 * batch / 64}
 
 
+def alternating_latency_ms(predictors: dict, image: np.ndarray, rounds: int = 7, n: int = 100) -> dict[str, float]:
+    """Median ms of a batch-1 estimate of ``image`` for each named predictor, timed in turn
+    (``n`` estimates each, ``rounds`` times, after a warm-up), so that a change of load hits all alike."""
+    times = {name: [] for name in predictors}
+    for _ in range(rounds):
+        for name, predictor in predictors.items():
+            for _ in range(5):
+                predictor.predict(image)
+            start = time.perf_counter()
+            for _ in range(n):
+                predictor.predict(image)
+            times[name].append((time.perf_counter() - start) / n * 1e3)
+    return {name: statistics.median(t) for name, t in times.items()}
+
+
 def _untrained_model_dir(feature: str, config: PoseNetConfig, root: Path) -> Path:
     """A model folder of an untrained network (for timing only)."""
     from pbts_drake.posenet.train import META_FILE, MODEL_FILE

@@ -47,8 +47,8 @@ from pbts_drake.core.outputs import (
 )
 from pbts_drake.core.pose import COMPONENTS, UNITS, to_transform
 from pbts_drake.core.threads import SetComputeThreads
-from pbts_drake.servo.builder import BuildServoDiagram
-from pbts_drake.servo.scenario import EstimatorName, Scenario
+from pbts_drake.servo.builder import BuildServoDiagram, ModelDir
+from pbts_drake.servo.scenario import EstimatorName, PoseNet, Scenario
 from pbts_drake.servo.stop_request import StopRequest
 from pbts_drake.station.make_station import MakeMeshcat, StationVisualizer
 from pbts_drake.tactip.config import DOME_RADIUS_MM
@@ -127,6 +127,7 @@ def Summarize(scenario: Scenario, feature: Feature, recorded: dict[str, np.ndarr
     summary = {
         "feature": feature.name,
         "estimator": EstimatorName(scenario.experiment.estimator),
+        "model": str(ModelDir(scenario, feature)) if isinstance(scenario.experiment.estimator, PoseNet) else None,
         "object": scenario.station.objects[0].file if scenario.station.objects else None,
         "reference": reference.tolist(),
         "steps_requested": scenario.experiment.steps,

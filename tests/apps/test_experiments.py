@@ -84,3 +84,32 @@ def test_an_experiment_keeps_an_earlier_one_unless_overwrite(quick_results, caps
     assert main(["experiment", "disk", "--quick", "--out", str(out), "--jobs", "1"]) == 2
     assert "--overwrite" in capsys.readouterr().err
     assert (out / "disk" / "results.json").read_bytes() == before
+
+
+def test_experiments_run_on_the_models_they_are_given(tmp_path, capsys):
+    """``--models DIR``: every PoseNet run of an experiment reads DIR's model of its feature."""
+    from pbts_drake.core.paths import models_dir
+
+    models = tmp_path / "models"
+    models.mkdir()
+    for feature in ("surface", "edge"):
+        (models / feature).symlink_to(models_dir() / feature, target_is_directory=True)
+    out = tmp_path / "out"
+    assert main(["experiment", "sphere-directions", "disk", "--quick", "--jobs", "1", "--models", str(models),
+                 "--out", str(out)]) == 0
+    for name, feature in (("sphere-directions", "surface"), ("disk", "edge")):
+        results = json.loads((out / name / "results.json").read_text())
+        assert results["models"] == str(models)
+        runs = [p for p in (out / name).iterdir() if (p / "summary.json").is_file()]
+        assert runs
+        for run in runs:
+            assert json.loads((run / "summary.json").read_text())["model"] == str(models / feature)
+    # A feature the folder has no model for keeps the shipped one; a folder of neither is refused.
+    (models / "edge").unlink()
+    assert main(["experiment", "disk", "--quick", "--jobs", "1", "--models", str(models),
+                 "--out", str(tmp_path / "shipped")]) == 0
+    run = next(p for p in (tmp_path / "shipped/disk").iterdir() if (p / "summary.json").is_file())
+    assert json.loads((run / "summary.json").read_text())["model"] == str(models_dir() / "edge")
+    (models / "surface").unlink()
+    assert main(["experiment", "disk", "--quick", "--models", str(models), "--out", str(tmp_path / "again")]) == 2
+    assert "holds neither a surface/ nor an edge/ model folder" in capsys.readouterr().err

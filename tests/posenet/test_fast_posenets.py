@@ -143,3 +143,28 @@ def test_cli_search_of_accuracy_and_latency(sets, tmp_path, capsys):
     assert main([*argv, "--trials", "0", "--export-best", str(tmp_path / "m"),
                  "--export-trial", str(front[0]["trial"])]) == 0
     assert f"trial {front[0]['trial']}'s model" in capsys.readouterr().out
+
+
+def _script(name: str):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[2] / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_mirroring_and_latency_scripts_measure_the_shipped_model(tmp_path, capsys):
+    from pbts_drake.core.paths import models_dir
+
+    data = tmp_path / "surface"
+    write_dataset(data, n=12, seed=4)
+    model = models_dir() / "surface"
+    assert _script("mirror_choice").main([str(model), str(data), "--repeats", "1", "--out", str(tmp_path / "m.json")]) == 0
+    mirror = json.loads((tmp_path / "m.json").read_text())
+    assert set(mirror["mae"][str(data)]) == {"one image", "image and mirror"}
+    assert all(ms > 0 for ms in mirror["latency_ms"].values())
+    assert _script("estimate_latency").main([str(model), "--image-data", str(data), "--rounds", "1"]) == 0
+    assert "ms (" in capsys.readouterr().out
