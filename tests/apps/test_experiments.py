@@ -86,6 +86,7 @@ def test_an_experiment_keeps_an_earlier_one_unless_overwrite(quick_results, caps
     assert (out / "disk" / "results.json").read_bytes() == before
 
 
+@pytest.mark.slow
 def test_experiments_run_on_the_models_they_are_given(tmp_path, capsys):
     """``--models DIR``: every PoseNet run of an experiment reads DIR's model of its feature."""
     from pbts_drake.core.paths import models_dir

@@ -80,6 +80,7 @@ def _dominated(a, b) -> bool:
     return all(y <= x for x, y in zip(a, b)) and any(y < x for x, y in zip(a, b))
 
 
+@pytest.mark.slow
 def test_the_accuracy_latency_search_reports_its_front_and_exports_a_point(sets, tmp_path):
     from pbts_drake.posenet.model_folder import load_model
     from pbts_drake.posenet.predictor import PosePredictor
@@ -127,6 +128,7 @@ def test_the_accuracy_latency_search_reports_its_front_and_exports_a_point(sets,
         search(train_set, val_set, base, 1, storage=storage, study_name="other", objectives="mae,speed")
 
 
+@pytest.mark.slow
 def test_cli_search_of_accuracy_and_latency(sets, tmp_path, capsys):
     from pbts_drake.apps.cli import main
 
