@@ -29,7 +29,8 @@ from pbts_drake.posenet import PREDICTED_COMPONENTS
 from pbts_drake.posenet.model import CPU_DEFAULT, PAPER, PoseNet, PoseNetConfig
 
 
-def _median_time(fn, repeats: int, warmup: int = 2) -> float:
+def median_time(fn, repeats: int, warmup: int = 2) -> float:
+    """Median seconds of ``repeats`` calls of ``fn``, each timed alone, after ``warmup`` untimed ones."""
     for _ in range(warmup):
         fn()
     times = []
@@ -55,15 +56,15 @@ def train_step_time(config: PoseNetConfig, n_outputs: int, batch: int = 16, repe
         loss.backward()
         optimizer.step()
 
-    return _median_time(step, repeats, warmup=2)
+    return median_time(step, repeats, warmup=2)
 
 
 def inference_times(predictor, repeats_single: int = 200, repeats_batch: int = 20) -> dict:
     size = predictor.image_size
     rng = np.random.default_rng(0)
     images = ((rng.random((64, size, size)) < 0.16) * 255).astype(np.uint8)
-    single = _median_time(lambda: predictor.predict(images[0]), repeats_single, warmup=10)
-    batch = _median_time(lambda: predictor.predict(images), repeats_batch, warmup=3)
+    single = median_time(lambda: predictor.predict(images[0]), repeats_single, warmup=10)
+    batch = median_time(lambda: predictor.predict(images), repeats_batch, warmup=3)
     return {"batch1_ms_per_image": 1e3 * single, "batch64_images_per_s": 64 / batch,
             "batch64_ms_per_image": 1e3 * batch / 64}
 

@@ -134,14 +134,7 @@ class PosePredictor:
     def _faster_first_layer(self, repeats: int = 15) -> str:
         """Times estimates of a blank (masked) tactile image by table and by convolution,
         alternately, and names the faster by its median."""
-        from pbts_drake.tactip.config import ImageProcessingConfig
-        from pbts_drake.tactip.image_processing import circular_mask
-
-        fraction = (self.sensor.get("image_processing") or {}).get(
-            "mask_radius_fraction", ImageProcessingConfig().mask_radius_fraction)
-        rng = np.random.default_rng(0)
-        image = ((rng.random((1, self.image_size, self.image_size)) > 0.7) * 255).astype(np.uint8)
-        image &= circular_mask(self.image_size, fraction)
+        image = self.probe_image()[None]
         times = {"table": [], "convolution": []}
         table = self._table
         for k in range(repeats + 2):
@@ -153,6 +146,18 @@ class PosePredictor:
                     times[name].append(time.perf_counter() - start)
         self._table = table
         return min(times, key=lambda name: statistics.median(times[name]))
+
+    def probe_image(self) -> np.ndarray:
+        """A seeded random binary (H, W) image inside the training data's circular mask: what a
+        timing of this model's estimates reads."""
+        from pbts_drake.tactip.config import ImageProcessingConfig
+        from pbts_drake.tactip.image_processing import circular_mask
+
+        fraction = (self.sensor.get("image_processing") or {}).get(
+            "mask_radius_fraction", ImageProcessingConfig().mask_radius_fraction)
+        rng = np.random.default_rng(0)
+        image = ((rng.random((self.image_size, self.image_size)) > 0.7) * 255).astype(np.uint8)
+        return image & circular_mask(self.image_size, fraction)
 
     def _inputs(self, chunk: np.ndarray) -> tuple[torch.Tensor, bool]:
         """The network's input for ``chunk`` (N, H, W) uint8 and its mirrors (stacked in the order

@@ -247,26 +247,12 @@ def config_of(base_config: PoseNetConfig, params: dict[str, Any]) -> PoseNetConf
 def latency_ms(model_dir: Path, repeats: int = 50) -> float:
     """Median ms of one estimate (batch 1, the model's test-time mirroring, as the servo loop
     makes it) of a binary tactile image inside the training data's mask, after a warm-up."""
-    import numpy as np
-
+    from pbts_drake.posenet.benchmark import median_time
     from pbts_drake.posenet.predictor import PosePredictor
-    from pbts_drake.tactip.config import ImageProcessingConfig
-    from pbts_drake.tactip.image_processing import circular_mask
 
     predictor = PosePredictor(model_dir)
-    fraction = (predictor.sensor.get("image_processing") or {}).get(
-        "mask_radius_fraction", ImageProcessingConfig().mask_radius_fraction)
-    rng = np.random.default_rng(0)
-    image = ((rng.random((predictor.image_size,) * 2) > 0.7) * 255).astype(np.uint8)
-    image &= circular_mask(predictor.image_size, fraction)
-    for _ in range(10):
-        predictor.predict(image)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        predictor.predict(image)
-        times.append(time.perf_counter() - start)
-    return 1e3 * sorted(times)[len(times) // 2]
+    image = predictor.probe_image()
+    return 1e3 * median_time(lambda: predictor.predict(image), repeats, warmup=10)
 
 
 def worst_mae_ratio(feature: str, val_mae: dict[str, float]) -> float:
